@@ -1,0 +1,70 @@
+"""The `snapseg` command line. Start-up stays light: a subcommand's module is imported only when it
+runs (or when its --help is asked for), so `snapseg --help` never imports torch or Lightning.
+
+Each command module exposes ``add_arguments(parser)`` and ``run(args) -> int``. Bad input raises
+:class:`snapseg.errors.InputError`, printed as one line with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help). Stage packages are dispatched to lazily, never imported here.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "synth": ("snapseg.synth.cli", "generate the built-in synthetic city dataset"),
+    "validate": ("snapseg.validate_cli", "check a dataset folder and report the first problem"),
+    "rasterize": ("rasterize.cli", "bin labelled points into surface and object rasters"),
+    "pretrain": ("pretrain.cli", "contrastive pretraining of the neural mapper"),
+    "localize": ("pretrain.localize_cli", "evaluate single-image localization with a mapper"),
+    "finetune": ("finetune.cli", "train the semantic head on frozen neural maps"),
+    "report": ("finetune.report_cli", "rebuild figures and tables from saved fine-tuning outputs"),
+    "demo": ("snapseg.demo", "run the whole pipeline end to end on the synthetic city"),
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="snapseg", description="SNAP neural maps: pretrain, rasterize, fine-tune.")
+    parser.add_argument("--version", action="version", version=f"snapseg {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_,
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        if name == command:
+            importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("snapseg")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .errors import InputError
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    module = importlib.import_module(COMMANDS[args.command][0])
+    try:
+        return int(module.run(args) or 0)
+    except InputError as e:
+        print(f"snapseg {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
