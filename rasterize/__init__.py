@@ -1,0 +1,16 @@
+"""Labelled LiDAR / SfM points -> ground-truth surface and object rasters of map tiles.
+
+Python API::
+
+    from rasterize import rasterize, read_points, RasterResult
+    xyz, labels = read_points("scan.las")                      # (N, 3) float64, (N,) integer
+    result = rasterize(xyz, labels, Tile(cx, cy, yaw), "asprs")  # RasterResult
+    result.save("tile.npz")
+
+See docs/rasterize.md for the exact semantics, the file format and the CLI.
+"""
+
+from .core import RasterizeWarning, RasterParams, RasterResult, bin_points, cell_keys, rasterize
+from .readers import read_points
+
+__all__ = ["RasterParams", "RasterResult", "RasterizeWarning", "bin_points", "cell_keys", "rasterize", "read_points"]

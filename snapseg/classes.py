@@ -81,11 +81,13 @@ class ClassMap:
             raise TypeError(f"labels must be integers, got dtype {labels.dtype}")
         ids = labels.astype(np.int64)
         if self.mask is not None:
-            ids = ids & self.mask
-        out = np.full(ids.shape, IGNORED, np.int16)
-        ok = (ids >= 0) & (ids < len(self._lut))
-        out[ok] = self._lut[ids[ok]]
-        return out
+            ids &= self.mask
+        # one gather from the table padded with IGNORED on both sides: ids < 0 -> 0, ids >= len -> last
+        n = len(self._lut)
+        padded = np.concatenate([[IGNORED], self._lut, [IGNORED]]).astype(np.int16)
+        np.clip(ids, -1, n, out=ids)
+        ids += 1
+        return padded[ids]
 
     @classmethod
     def from_names(cls, name: str, mapping: dict[int, str], **kw) -> ClassMap:
@@ -123,7 +125,7 @@ def load_class_map_json(path: str | Path) -> ClassMap:
             raise InputError(path, f"source id {src!r} is not an integer") from None
         if src_id < 0:
             raise InputError(path, f"source id {src_id} is negative")
-        if cls_name not in CLASS_IDS:
+        if not isinstance(cls_name, str) or cls_name not in CLASS_IDS:
             raise InputError(path, f"unknown class name {cls_name!r} for id {src}; known: {', '.join(CLASSES)}")
         mapping[src_id] = CLASS_IDS[cls_name]
     return ClassMap(str(doc.get("name", path.stem)), mapping)

@@ -1,0 +1,128 @@
+"""`snapseg rasterize`: labelled points -> surface / object rasters of a tile (see docs/rasterize.md).
+
+File mode:    snapseg rasterize INPUT... --classes NAME|FILE.json --tile CX,CY,YAW --out OUT.npz
+Dataset mode: snapseg rasterize --dataset DIR [--kind lidar|sfm] [--workers N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from snapseg.errors import InputError
+
+from .readers import FORMATS
+
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("inputs", nargs="*", metavar="INPUT", help="labelled point files (file mode)")
+    p.add_argument("--classes", help="class map: a name (snapseg, semantickitti, asprs) or a JSON file")
+    p.add_argument("--tile", metavar="CX,CY,YAW", help="tile centre (world m) and yaw (radians, CCW from world +x)")
+    p.add_argument("--out", type=Path, help="output raster .npz")
+    p.add_argument("--format", default="auto", choices=FORMATS, help="input format (auto: from the suffix)")
+    p.add_argument("--label-attribute", default="labels", help="PLY/PCD point attribute holding the labels")
+    p.add_argument("--length", type=float, default=64.0, help="tile length L along its +x (m)")
+    p.add_argument("--width", type=float, default=16.0, help="tile width W along its +y (m)")
+    p.add_argument("--cell", type=float, default=0.2, help="cell size (m)")
+    p.add_argument("--z-range", metavar="ZMIN,ZMAX", help="keep points with ZMIN <= world z <= ZMAX")
+    p.add_argument("--object-min-points", type=int, default=2, help="points for an object class to be present")
+    p.add_argument("--min-surface-points", type=int, default=1, help="surface points for a cell to get a surface")
+    p.add_argument("--poses", type=Path, help="KITTI poses.txt: accumulate scans (scan i = file stem i)")
+    p.add_argument("--calib", type=Path, help="KITTI calib.txt with Tr (velodyne -> cam0), used with --poses")
+    p.add_argument("--preview", type=Path, help="also write a coloured PNG preview with a legend")
+    d = p.add_argument_group("dataset mode")
+    d.add_argument("--dataset", type=Path, help="dataset folder: rasterize every segment's tiles into DIR/rasters")
+    d.add_argument("--kind", default="lidar", choices=("lidar", "sfm"), help="which point files to rasterize")
+    d.add_argument("--workers", type=int, default=1, help="processes (one segment each at a time)")
+    d.add_argument("--overwrite", action="store_true", help="redo tiles whose raster already exists")
+
+
+def _numbers(text: str | None, n: int, flag: str, names: str) -> list[float]:
+    parts = [] if text is None else text.split(",")
+    try:
+        vals = [float(v) for v in parts]
+    except ValueError:
+        vals = []
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise InputError(flag, f"expected {n} finite comma-separated numbers {names}, got {text!r}")
+    return vals
+
+
+def _warn(lines: list[str]) -> None:
+    for line in lines:
+        print(f"snapseg rasterize: warning: {line}", file=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.dataset is not None:
+        return _run_dataset(args)
+    return _run_files(args)
+
+
+def _run_dataset(args: argparse.Namespace) -> int:
+    from .dataset_mode import rasterize_dataset
+
+    if args.inputs:
+        raise InputError(args.inputs[0], "give either INPUT files or --dataset, not both")
+    summary = rasterize_dataset(args.dataset, args.kind, args.workers, _params(args), args.overwrite)
+    _warn(summary.warnings)
+    print(f"{args.dataset}: wrote {len(summary.written)} rasters, {len(summary.skipped)} already done")
+    return 0
+
+
+def _params(args: argparse.Namespace):
+    from .core import RasterParams
+
+    for flag, v in (("--min-surface-points", args.min_surface_points), ("--object-min-points", args.object_min_points)):
+        if v < 1:
+            raise InputError(flag, f"must be >= 1, got {v}")
+    return RasterParams(args.min_surface_points, args.object_min_points)
+
+
+def _run_files(args: argparse.Namespace) -> int:
+    from snapseg.classes import get_class_map
+    from snapseg.tiles import Tile
+
+    from .core import bin_points, result_warnings
+    from .kitti import read_calib, read_poses, world_T_scans
+    from .sources import PointSource, load_sources
+
+    if not args.inputs:
+        raise InputError(None, "no INPUT files (or use --dataset DIR)")
+    for flag, value in (("--classes", args.classes), ("--tile", args.tile), ("--out", args.out)):
+        if value is None:
+            raise InputError(flag, "required in file mode")
+    if args.out.suffix.lower() != ".npz":
+        raise InputError(args.out, "output raster must be a .npz file")
+    if args.preview is not None and args.preview.suffix.lower() != ".png":
+        raise InputError(args.preview, "preview must be a .png file")
+    if args.calib is not None and args.poses is None:
+        raise InputError(args.calib, "--calib needs --poses")
+    cx, cy, yaw = _numbers(args.tile, 3, "--tile", "CX,CY,YAW")
+    z_min, z_max = _numbers(args.z_range, 2, "--z-range", "ZMIN,ZMAX") if args.z_range else (None, None)
+    try:
+        tile = Tile(cx, cy, yaw, args.length, args.width, args.cell, z_min, z_max)
+    except ValueError as e:
+        raise InputError("--tile", str(e)) from None
+    params = _params(args)
+    cmap = get_class_map(args.classes)
+    poses = None
+    if args.poses is not None:
+        poses = world_T_scans(read_poses(args.poses), read_calib(args.calib) if args.calib else None)
+    sources = [PointSource(Path(p), cmap, args.format, args.label_attribute) for p in args.inputs]
+    points = load_sources(sources, poses)
+    result = bin_points(points.xyz, points.ids, tile, params)
+    if result.num_nonfinite:
+        _warn([f"{f}: dropped {n} points with non-finite coordinates" for f, n in points.nonfinite_by_file().items()])
+    _warn([f"{args.out}: {w}" for w in result_warnings(result) if "non-finite" not in w])
+    if args.preview is not None:
+        from .preview import write_preview
+
+        write_preview(result, args.preview)
+    result.save(args.out)
+    print(f"{args.out}: {result.num_in_tile} of {result.num_points} points in the tile, "
+          f"{int(result.observed.sum())} cells observed, {int((result.surface != 255).sum())} with a surface")
+    return 0

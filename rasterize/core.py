@@ -1,0 +1,248 @@
+"""Binning labelled points into the surface / object rasters of one tile.
+
+A world point (x, y, z) lands in the tile's cell (row, col) by exactly the formula of
+:meth:`snapseg.tiles.Tile.world_to_cell`, evaluated here in float64 with the same operations in the
+same order (so both agree bit for bit, also on cell boundaries)::
+
+    x_t = cos(yaw)(x - cx) + sin(yaw)(y - cy)      col = floor((x_t + L/2) / cell)
+    y_t = -sin(yaw)(x - cx) + cos(yaw)(y - cy)     row = floor((y_t + W/2) / cell)
+
+Points outside 0 <= col < cols, 0 <= row < rows, outside the tile's z-range (inclusive,
+z_min <= z <= z_max, where the tile has one) or with a non-finite coordinate are dropped.
+Non-finite points are dropped rather than rejected because real sweeps and SfM exports mark
+invalid returns that way; they carry no position, so they cannot belong to any cell, and one bad
+return must not make a whole file unusable. Their number is kept in :attr:`RasterResult.num_nonfinite`.
+
+All points of a tile are binned by one ``np.bincount`` over ``cell * 11 + slot`` where slot 0 holds
+ignored labels (-1) and slot 1 + c holds snapseg class c.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from snapseg.atomic import save_npz
+from snapseg.classes import CLASSES, IGNORED, NO_SURFACE, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES, ClassMap, get_class_map
+from snapseg.errors import InputError
+from snapseg.tiles import Tile
+
+_SLOTS = len(CLASSES) + 1  # slot 0 = ignored label, slot 1 + c = class c
+
+
+class RasterizeWarning(UserWarning):
+    """A tile was rasterized but something about its input deserves attention (empty, dropped points)."""
+
+
+@dataclass(frozen=True)
+class RasterParams:
+    """Thresholds of the raster semantics (both >= 1)."""
+
+    min_surface_points: int = 1  # a cell gets a surface label only with at least this many surface points
+    object_min_points: int = 2  # an object class is present in a cell with at least this many points
+
+    def __post_init__(self):
+        for name in ("min_surface_points", "object_min_points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+
+
+@dataclass
+class RasterResult:
+    """Ground-truth rasters of one tile (rows, cols) = tile.shape.
+
+    surface:  (rows, cols) uint8, surface class id 0-4 (SURFACE_CLASSES order), 255 = none
+    objects:  (rows, cols, 5) bool, object class k (OBJECT_CLASSES order) present
+    counts:   (rows, cols, 10) uint32, points of each snapseg class (CLASSES order)
+    observed: (rows, cols) bool, at least one point of any label (ignored ones too) in the cell
+    """
+
+    surface: np.ndarray
+    objects: np.ndarray
+    counts: np.ndarray
+    observed: np.ndarray
+    tile: Tile
+    params: RasterParams = RasterParams()
+    num_points: int = 0  # points handed in
+    num_in_tile: int = 0  # points binned (inside the tile and z-range, finite)
+    num_nonfinite: int = 0  # points dropped for a NaN/inf coordinate
+
+    def save(self, path: str | Path) -> Path:
+        """Write the raster NPZ atomically (format in docs/rasterize.md; loadable without pickle)."""
+        t = self.tile
+        z_range = [np.nan if t.z_min is None else t.z_min, np.nan if t.z_max is None else t.z_max]
+        save_npz(
+            path,
+            surface=self.surface.astype(np.uint8),
+            objects=self.objects.astype(bool),
+            counts=self.counts.astype(np.uint32),
+            observed=self.observed.astype(bool),
+            surface_classes=np.array(SURFACE_CLASSES),
+            object_classes=np.array(OBJECT_CLASSES),
+            tile=t.to_array(),
+            z_range=np.array(z_range, np.float64),
+            min_points=np.array([self.params.min_surface_points, self.params.object_min_points], np.int64),
+        )
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> RasterResult:
+        """Read a raster NPZ written by :meth:`save` (InputError naming the file if it is not one)."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise InputError(path, "file does not exist") from None
+        except Exception as e:  # zipfile, zlib and format errors of a damaged file
+            raise InputError(path, f"not a readable raster NPZ ({type(e).__name__}: {e})") from None
+        need = ("surface", "objects", "counts", "observed", "surface_classes", "object_classes", "tile")
+        missing = [k for k in need if k not in arrays]
+        if missing:
+            raise InputError(path, f"raster NPZ lacks arrays {missing}")
+        if tuple(arrays["surface_classes"]) != SURFACE_CLASSES or tuple(arrays["object_classes"]) != OBJECT_CLASSES:
+            raise InputError(path, "raster classes differ from this snapseg's taxonomy")
+        z = arrays.get("z_range", np.array([np.nan, np.nan]))
+        tile = Tile(*[float(v) for v in arrays["tile"]], *[None if math.isnan(v) else float(v) for v in z])
+        if arrays["surface"].shape != tile.shape:
+            raise InputError(path, f"surface shape {arrays['surface'].shape} does not match the tile {tile.shape}")
+        mp = arrays.get("min_points", np.array([1, 2]))
+        counts = arrays["counts"]
+        return cls(arrays["surface"], arrays["objects"], counts, arrays["observed"], tile,
+                   RasterParams(int(mp[0]), int(mp[1])), num_in_tile=int(counts.sum()))
+
+
+def cell_keys(xyz: np.ndarray, tile: Tile) -> tuple[np.ndarray, np.ndarray]:
+    """Flat cell index row * cols + col of every point, and the keep mask.
+
+    xyz: (N, 3) world coordinates (converted to float64). Returns (key (N,) intp, keep (N,) bool);
+    key is rows * cols (one past the last cell) where keep is False.
+    """
+    key, keep, _ = _cell_keys(xyz, tile)
+    return key, keep
+
+
+def _cell_keys(xyz: np.ndarray, tile: Tile) -> tuple[np.ndarray, np.ndarray, int]:
+    """(key, keep, number of points with a non-finite coordinate); see :func:`cell_keys`."""
+    xyz = np.asarray(xyz, np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"xyz must have shape (N, 3), got {xyz.shape}")
+    rows, cols = tile.shape
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    c, s = math.cos(tile.yaw), math.sin(tile.yaw)
+    with np.errstate(invalid="ignore"):  # inf * 0 and inf - inf give NaN, which the tests below drop
+        dx = x - tile.cx
+        dy = y - tile.cy
+        # u = (c*dx + s*dy + L/2) / cell and v = (-s*dx + c*dy + W/2) / cell, same operation order as Tile
+        u = np.multiply(c, dx)
+        tmp = np.multiply(s, dy)
+        u += tmp
+        u += tile.length / 2
+        u /= tile.cell
+        v = np.multiply(-s, dx, out=dx)
+        np.multiply(c, dy, out=tmp)
+        v += tmp
+        v += tile.width / 2
+        v /= tile.cell
+    del tmp
+    # floor(u) in [0, cols) <=> u in [0, cols); NaN/inf in x or y make u or v NaN/inf and fail these
+    keep = u >= 0
+    test = np.less(u, cols)
+    keep &= test
+    keep &= np.greater_equal(v, 0, out=test)
+    keep &= np.less(v, rows, out=test)
+    if tile.z_min is not None:
+        keep &= np.greater_equal(z, tile.z_min, out=test)
+    if tile.z_max is not None:
+        keep &= np.less_equal(z, tile.z_max, out=test)
+    # a non-finite x or y always makes u or v non-finite, so only those candidates need the exact test
+    finite = np.isfinite(u, out=test)
+    finite &= np.isfinite(v)
+    finite &= np.isfinite(z)
+    keep &= finite
+    suspects = np.flatnonzero(~finite)
+    nonfinite = count_nonfinite(xyz[suspects]) if len(suspects) else 0
+    np.floor(u, out=u)
+    np.floor(v, out=v)
+    v *= cols
+    v += u
+    del u
+    np.copyto(v, rows * cols, where=~keep)
+    return v.astype(np.intp), keep, nonfinite
+
+
+def count_nonfinite(xyz: np.ndarray) -> int:
+    """Number of points (rows of (N, 3)) with a NaN or infinite coordinate."""
+    xyz = np.asarray(xyz)
+    with np.errstate(invalid="ignore"):
+        zero = xyz[:, 0] * 0.0  # 0 for finite values, NaN for NaN/inf (no overflow, unlike a sum)
+        zero += xyz[:, 1] * 0.0
+        zero += xyz[:, 2] * 0.0
+    return int(len(zero) - np.count_nonzero(zero == 0))
+
+
+def bin_points(xyz: np.ndarray, ids: np.ndarray, tile: Tile, params: RasterParams = RasterParams()) -> RasterResult:
+    """Bin points with snapseg class ids into the rasters of ``tile``.
+
+    xyz: (N, 3) world coordinates; ids: (N,) integer snapseg ids 0-9, -1 (IGNORED) for labels outside
+    the taxonomy (they mark cells observed but count for no class).
+    """
+    ids = np.asarray(ids)
+    if not np.issubdtype(ids.dtype, np.integer):
+        raise TypeError(f"class ids must be integers, got dtype {ids.dtype}")
+    n = len(ids)
+    if np.asarray(xyz).shape[:1] != (n,):
+        raise ValueError(f"xyz has {np.asarray(xyz).shape[0]} points but ids has {n}")
+    if n and (ids.min() < IGNORED or ids.max() >= len(CLASSES)):
+        raise ValueError(f"class ids must be in [-1, {len(CLASSES) - 1}], got [{ids.min()}, {ids.max()}]")
+    rows, cols = tile.shape
+    key, keep, nonfinite = _cell_keys(xyz, tile)
+    key *= _SLOTS
+    key += ids  # ids + 1 is the slot; the +1 is folded into the offset below
+    key += 1
+    hist = np.bincount(key, minlength=(rows * cols + 1) * _SLOTS)[: rows * cols * _SLOTS]
+    hist = hist.reshape(rows, cols, _SLOTS)
+    counts = hist[..., 1:].astype(np.uint32)
+    observed = hist.any(axis=-1)
+    surf = counts[..., :NUM_SURFACE]
+    surface = np.argmax(surf, axis=-1).astype(np.uint8)  # ties go to the earlier class
+    surface[surf.sum(axis=-1, dtype=np.int64) < params.min_surface_points] = NO_SURFACE
+    objects = counts[..., NUM_SURFACE:] >= params.object_min_points
+    num_in = int(np.count_nonzero(keep))
+    return RasterResult(surface, objects, counts, observed, tile, params, n, num_in, nonfinite)
+
+
+def rasterize(
+    xyz: np.ndarray,
+    labels: np.ndarray,
+    tile: Tile,
+    class_map: ClassMap | str = "snapseg",
+    *,
+    min_surface_points: int = 1,
+    object_min_points: int = 2,
+) -> RasterResult:
+    """Points (N, 3) world xyz + source labels (N,) integer + tile + class map -> RasterResult.
+
+    ``class_map``: a :class:`ClassMap` or a registered name / JSON path (see snapseg.classes). Warns
+    (:class:`RasterizeWarning`) when points with non-finite coordinates were dropped or the tile is empty.
+    """
+    cmap = class_map if isinstance(class_map, ClassMap) else get_class_map(class_map)
+    result = bin_points(xyz, cmap.apply(labels), tile, RasterParams(min_surface_points, object_min_points))
+    for message in result_warnings(result):
+        warnings.warn(message, RasterizeWarning, stacklevel=2)
+    return result
+
+
+def result_warnings(result: RasterResult) -> list[str]:
+    """One-line descriptions of what deserves a warning about a raster result."""
+    out = []
+    if result.num_nonfinite:
+        out.append(f"dropped {result.num_nonfinite} of {result.num_points} points with non-finite coordinates")
+    if result.num_in_tile == 0:
+        out.append("no point falls inside the tile: the raster is empty (all 255, nothing observed)")
+    return out
