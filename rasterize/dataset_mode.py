@@ -49,7 +49,8 @@ def _run_job(job: _Job) -> tuple[list[Path], list[str], tuple[str | None, str] |
                 continue
             path = reader.path(rec.file)
             try:
-                cmap = get_class_map(rec.class_map)
+                name = rec.class_map
+                cmap = get_class_map(reader.path(name) if name.endswith(".json") else name)
             except InputError as e:
                 raise InputError(path, f"class map of points {rec.id!r}: {e.problem}") from None
             sources.append(PointSource(path, cmap, "auto", rec.label_attribute))

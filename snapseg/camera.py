@@ -59,6 +59,8 @@ class Camera:
         dtype: torch.dtype = torch.float32,
     ) -> Camera:
         """One camera from plain numbers; ``max_fov_deg`` defaults to 179 (fisheye) or 170 (pinhole)."""
+        if model not in MODELS:
+            raise ValueError(f"unknown camera model {model!r}; expected one of {sorted(MODELS)}")
         dist = [0.0] * MODELS[model] if dist is None else list(dist)
         fov = max_fov_deg if max_fov_deg is not None else (179.0 if model == "fisheye" else 170.0)
         t = lambda v: torch.tensor(v, dtype=dtype)  # noqa: E731

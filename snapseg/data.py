@@ -75,6 +75,9 @@ def load_views(reader: DatasetReader, views: list[View], where: str = "") -> Vie
         imgs.append(image_tensor(rgb))
     if len({i.shape for i in imgs}) != 1:
         raise InputError(where or reader.root, "views of one batch must share the image size")
+    if len({v.camera.model for v in views}) != 1:
+        raise InputError(where or reader.root, "views of one batch must share the camera model, got "
+                         + ", ".join(sorted({v.camera.model for v in views})))
     return ViewTensors(
         torch.stack(imgs),
         Camera.stack([v.camera.to_camera() for v in views]),

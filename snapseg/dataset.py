@@ -24,6 +24,7 @@ import torch
 
 from .atomic import write_json, write_jsonl
 from .camera import MODELS, Camera
+from .classes import class_map_names
 from .errors import InputError
 from .geometry import Pose3, is_rotation
 from .tiles import Tile
@@ -124,7 +125,8 @@ class Aerial:
 
 @dataclass
 class PointCloud:
-    """Labelled points: PLY with an integer attribute ``label_attribute`` or NPZ with xyz + labels."""
+    """Labelled points: PLY with an integer attribute ``label_attribute`` or NPZ with xyz + labels.
+    ``class_map``: a registered class-map name (snapseg.classes) or a dataset-relative .json path."""
 
     id: str
     file: str
@@ -258,7 +260,7 @@ def _parse_pose(ctx: _Ctx, d: dict, key: str, where: str) -> np.ndarray:
         ctx.fail(f"{where}.{key}", "expected a 4x4 (or 3x4) matrix as nested lists")
     m = np.eye(4)
     for i, r in enumerate(rows):
-        m[i] = ctx.numbers({key: r}, key, f"{where}.{key}[{i}]", 4)
+        m[i] = ctx.numbers({f"{key}[{i}]": r}, f"{key}[{i}]", where, 4)
     if not np.allclose(m[3], [0, 0, 0, 1]):
         ctx.fail(f"{where}.{key}", "last row must be [0, 0, 0, 1]")
     if not is_rotation(m[:3, :3], tol=1e-3):
@@ -289,8 +291,12 @@ def _parse_view(ctx: _Ctx, d: dict, where: str) -> View:
 def _parse_tile(ctx: _Ctx, d: dict, where: str) -> TileRecord:
     tid = ctx.get(d, "id", where, str)
     where = f"{where}[{tid}]"
+    _check_name(ctx, tid, f"{where}.id")
     cx, cy = ctx.numbers(d, "center", where, 2)
-    z = ctx.numbers(d, "z_range", where, 2, optional=True) or [None, None]
+    z = ctx.get(d, "z_range", where, list, optional=True) or [None, None]
+    if len(z) != 2:
+        ctx.fail(f"{where}.z_range", f"expected [z_min, z_max] (numbers or null), got {len(z)} entries")
+    z = [None if v is None else ctx.get({"z_range": v}, "z_range", where, float) for v in z]
     try:
         tile = Tile(cx, cy, ctx.get(d, "yaw", where, float), ctx.get(d, "length", where, float),
                     ctx.get(d, "width", where, float), ctx.get(d, "cell", where, float), z[0], z[1])
@@ -315,8 +321,13 @@ def _parse_points(ctx: _Ctx, d: dict, where: str) -> PointCloud:
     kind = ctx.get(d, "kind", where, str, optional=True, default="lidar")
     if kind not in POINT_KINDS:
         ctx.fail(f"{where}.kind", f"must be one of {POINT_KINDS}, got {kind!r}")
-    return PointCloud(pid, ctx.path(d, "file", where), kind,
-                      ctx.get(d, "class_map", where, str, optional=True, default="snapseg"),
+    cmap = ctx.get(d, "class_map", where, str, optional=True, default="snapseg")
+    if cmap not in class_map_names():
+        if not cmap.endswith(".json"):
+            ctx.fail(f"{where}.class_map", f"unknown class map {cmap!r}; expected one of "
+                     f"{', '.join(class_map_names())} or a .json file in the dataset folder")
+        ctx.path(d, "class_map", where)
+    return PointCloud(pid, ctx.path(d, "file", where), kind, cmap,
                       ctx.get(d, "label_attribute", where, str, optional=True, default="labels"))
 
 
@@ -329,6 +340,12 @@ def _read_json(path: Path) -> Any:
         raise InputError(path, f"cannot read: {e}") from None
     except json.JSONDecodeError as e:
         raise InputError(path, f"not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+
+
+def _check_name(ctx: _Ctx, name: str, where: str) -> None:
+    """Segment and tile ids name folders and files (segments/<id>/, rasters/<seg>/<tile>.npz)."""
+    if name in ("", ".", "..") or "/" in name or "\\" in name:
+        ctx.fail(where, f"id {name!r} must be a plain file name (no path separators, not '.' or '..')")
 
 
 def _unique(ctx: _Ctx, ids: Iterable[str], what: str):
@@ -370,6 +387,8 @@ class DatasetReader:
                 ctx.fail("dataset.splits", f"unknown split {s!r}; expected {SPLITS}")
             if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
                 ctx.fail(f"dataset.splits.{s}", "expected a list of segment ids")
+            for i in ids:
+                _check_name(ctx, i, f"dataset.splits.{s}")
             self.splits[s] = list(ids)
         _unique(ctx, [i for ids in self.splits.values() for i in ids], "dataset.splits")
         self.meta = meta
@@ -415,6 +434,8 @@ class DatasetReader:
         if not tiles:
             ctx.fail("tiles", "a segment needs at least one tile")
         split = ctx.get(d, "split", "segment", str, optional=True, default=self.split_of(sid))
+        if split != self.split_of(sid):
+            ctx.fail("segment.split", f"{split!r} differs from dataset.json, which lists it in {self.split_of(sid)!r}")
         return Segment(sid, split, views, tiles, aerial, points, ctx.get(d, "meta", "segment", dict, optional=True, default={}))
 
     def queries(self) -> list[Query]:
@@ -428,7 +449,11 @@ class DatasetReader:
             return []
         ctx = _Ctx(path, self.root, self.check_files)
         out = []
-        for n, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            lines = path.read_text().splitlines()
+        except (OSError, UnicodeDecodeError) as e:
+            raise InputError(path, f"cannot read: {e}") from None
+        for n, line in enumerate(lines, 1):
             if not line.strip():
                 continue
             try:

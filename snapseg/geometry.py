@@ -88,9 +88,12 @@ class Pose3:
 
     def error(self, other: Pose3) -> tuple[Tensor, Tensor]:
         """(translation error in metres, rotation angle error in degrees) between two poses, each (...)."""
-        d = self.inverse() @ other
-        cos = ((d.R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-        return (self.t - other.t).norm(dim=-1), torch.rad2deg(torch.arccos(cos))
+        R = self.R.transpose(-1, -2) @ other.R
+        # atan2(sin, cos) of the relative rotation: accurate near 0 and 180 degrees (arccos is not).
+        cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+        w = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+        angle = torch.atan2(w.norm(dim=-1) / 2, cos)
+        return (self.t - other.t).norm(dim=-1), torch.rad2deg(angle)
 
 
 @dataclass
@@ -102,7 +105,7 @@ class Pose2:
 
     @classmethod
     def identity(cls, *batch: int, dtype: torch.dtype = torch.float32) -> Pose2:
-        return cls(torch.zeros(*batch, dtype=dtype), torch.zeros(*batch, 2, dtype=dtype))
+        return cls(torch.zeros(batch, dtype=dtype), torch.zeros(*batch, 2, dtype=dtype))
 
     @classmethod
     def from_xy_angle(cls, x: float, y: float, angle: float, dtype: torch.dtype = torch.float32) -> Pose2:
