@@ -1,0 +1,72 @@
+"""`snapseg finetune`: train the semantic head on frozen neural maps (or from scratch) and report.
+
+Heavy imports (torch, Lightning) happen inside :func:`run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _fractions(text: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not vals or any(not 0 < v <= 1 for v in vals):
+        raise argparse.ArgumentTypeError(f"fractions must be in (0, 1], got {text!r}")
+    return sorted(set(vals))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, type=Path, help="dataset folder with rasters/ (snapseg rasterize --dataset)")
+    p.add_argument("--mapper", required=True, type=Path, help="mapper run folder (mapper.json + mapper.safetensors)")
+    p.add_argument("--out", required=True, type=Path, help="output run folder")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="baseline: the same head on a fresh mapper of the same config, trained end to end")
+    p.add_argument("--max-steps", type=int, default=5000, help="optimizer steps")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="wall-time cap on training; stops early keeping the best state so far")
+    p.add_argument("--train-fraction", type=float, default=1.0, help="share of the labelled train tiles to use")
+    p.add_argument("--sweep", type=_fractions, default=None, metavar="F1,F2,...",
+                   help="label-efficiency sweep: train pretrained AND scratch at each fraction into OUT/<mode>_f<F>/")
+    p.add_argument("--batch-size", type=int, default=4, help="tiles per step")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    p.add_argument("--hidden", type=int, default=64, help="channels of the head's two 3x3 convs")
+    p.add_argument("--val-every", type=int, default=250, help="steps between validations (lowest val loss kept)")
+    p.add_argument("--class-weighting", action=argparse.BooleanOptionalAction, default=True,
+                   help="inverse class-frequency loss weights (official SNAP scheme) from the train labels")
+    p.add_argument("--flips", action=argparse.BooleanOptionalAction, default=True, help="random x/y flips")
+    p.add_argument("--splits", nargs=3, default=["train", "val", "test"], metavar=("TRAIN", "VAL", "TEST"),
+                   help="dataset split names")
+    p.add_argument("--seed", type=int, default=0, help="seed of the subset, init, sampling and flips")
+    p.add_argument("--accelerator", default="cpu", help="Lightning accelerator")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from snapseg.errors import InputError
+
+    from .pipeline import FinetuneOptions, finetune, sweep
+
+    if args.max_steps < 1 or args.batch_size < 1 or args.val_every < 1:
+        raise InputError(None, "--max-steps, --batch-size and --val-every must be >= 1")
+    if args.max_minutes is not None and args.max_minutes <= 0:
+        raise InputError(None, f"--max-minutes must be positive, got {args.max_minutes}")
+    opts = FinetuneOptions(
+        mode="scratch" if args.from_scratch else "pretrained", max_steps=args.max_steps, max_minutes=args.max_minutes,
+        train_fraction=args.train_fraction, batch_size=args.batch_size, lr=args.lr, hidden=args.hidden,
+        class_weighting=args.class_weighting, flips=args.flips, val_every=args.val_every, seed=args.seed,
+        splits=tuple(args.splits), accelerator=args.accelerator, progress=not args.quiet)
+    if args.sweep:
+        rows = sweep(args.data, args.mapper, args.out, args.sweep, opts)
+        for r in rows:
+            mr = "n/a" if r.mean_recall is None else f"{r.mean_recall:.3f}"
+            print(f"{r.mode:10s} fraction {r.fraction:<5g} tiles {r.num_train_tiles:4d} mean recall {mr}")
+        print(f"sweep written to {args.out}/sweep.json")
+        return 0
+    report = finetune(args.data, args.mapper, args.out, opts)
+    mr = "n/a" if report["mean_recall"] is None else f"{report['mean_recall']:.3f}"
+    print(f"{opts.mode}: mean recall {mr} over {report['num_test_tiles']} test tiles; report in {args.out}/report.md")
+    return 0

@@ -1,0 +1,204 @@
+"""Ground-truth rasters in, cached frozen neural maps out.
+
+A *labelled tile* is a dataset tile with a raster ``DATASET/rasters/<segment>/<tile>.npz``. Its key is
+``<segment>__<tile>``. :func:`extract_split` runs a mapper frozen (eval mode, ``torch.no_grad``) over the
+labelled tiles of one split and caches, per tile, ``CACHE/<split>/<key>.npz`` (see docs/finetune.md):
+
+    features (C, R, W) float16   neural map, 0 where invalid
+    valid    (R, W) bool         neural-map validity
+    surface  (R, W) uint8        GT surface ids 0-4, 255 = none (raster layout)
+    objects  (R, W, 5) bool      GT objects
+    observed (R, W) bool         cells with at least one labelled point
+    tile     (6,) float64        [cx, cy, yaw, L, W, cell]
+    segment, tile_id             unicode scalars
+    mapper_digest, raster_digest unicode scalars (sha256): a cache entry is reused only if both match
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from snapseg.atomic import save_npz
+from snapseg.classes import NO_SURFACE, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.dataset import DatasetReader
+from snapseg.errors import InputError
+from snapseg.tiles import Tile
+
+RASTER_KEYS = ("surface", "objects", "observed", "tile")
+
+
+def tile_key(segment: str, tile_id: str) -> str:
+    return f"{segment}__{tile_id}"
+
+
+@dataclass
+class Labels:
+    """GT of one tile in raster layout: surface (R, W) uint8, objects (R, W, 5) bool, observed (R, W) bool."""
+
+    surface: np.ndarray
+    objects: np.ndarray
+    observed: np.ndarray
+    tile: Tile
+
+
+def load_raster(path: Path, expected: Tile | None = None) -> Labels:
+    """Read and check a GT raster file; InputError names the file and the problem."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "ground-truth raster does not exist (run `snapseg rasterize --dataset` first)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in RASTER_KEYS if k not in z.files]
+            if missing:
+                raise InputError(path, f"raster lacks array(s) {', '.join(missing)}")
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise InputError(path, f"not a readable raster NPZ: {e}") from None
+    surface, objects, observed = arrays["surface"], arrays["objects"], arrays["observed"]
+    if surface.ndim != 2 or surface.dtype != np.uint8:
+        raise InputError(path, f"surface must be (rows, cols) uint8, got {surface.shape} {surface.dtype}")
+    rows, cols = surface.shape
+    if objects.shape != (rows, cols, NUM_OBJECT) or observed.shape != (rows, cols):
+        raise InputError(path, f"objects {objects.shape} / observed {observed.shape} do not match surface {surface.shape}")
+    bad = (surface != NO_SURFACE) & (surface >= NUM_SURFACE)
+    if bad.any():
+        raise InputError(path, f"surface holds ids outside 0-{NUM_SURFACE - 1} and {NO_SURFACE}")
+    for key, names in (("surface_classes", SURFACE_CLASSES), ("object_classes", OBJECT_CLASSES)):
+        if key in arrays and tuple(str(s) for s in arrays[key]) != names:
+            raise InputError(path, f"{key} {list(arrays[key])} differ from the taxonomy {list(names)}")
+    try:
+        tile = Tile.from_array(arrays["tile"])
+    except (ValueError, TypeError) as e:
+        raise InputError(path, f"bad tile array: {e}") from None
+    if tile.shape != (rows, cols):
+        raise InputError(path, f"raster shape {(rows, cols)} differs from its tile grid {tile.shape}")
+    if expected is not None and not np.allclose(tile.to_array(), expected.to_array(), atol=1e-6):
+        raise InputError(path, "raster tile differs from the dataset's tile record (stale raster?)")
+    return Labels(surface, objects.astype(bool), observed.astype(bool), tile)
+
+
+def labelled_tiles(reader: DatasetReader, split: str) -> list[tuple[str, str]]:
+    """(segment, tile id) of every tile of ``split``; InputError naming the first missing raster."""
+    out = []
+    for seg in reader.segments(split):
+        for t in seg.tiles:
+            path = reader.raster_path(seg.id, t.id)
+            if not path.is_file():
+                raise InputError(path, "ground-truth raster does not exist (run `snapseg rasterize --dataset` first)")
+            out.append((seg.id, t.id))
+    return out
+
+
+def file_digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def module_digest(module: torch.nn.Module) -> str:
+    """sha256 over a module's state dict (names, dtypes, shapes and values)."""
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+@dataclass
+class CachedTile:
+    """One cached tile: neural map + validity + GT, as stored (features float16)."""
+
+    key: str
+    segment: str
+    tile_id: str
+    tile: Tile
+    features: np.ndarray
+    valid: np.ndarray
+    surface: np.ndarray
+    objects: np.ndarray
+    observed: np.ndarray
+
+    def scored(self) -> tuple[np.ndarray, np.ndarray]:
+        """(valid surface cells, valid object cells) (R, W) bool: labelled/observed and map-valid."""
+        obj = self.observed & self.valid
+        return obj & (self.surface != NO_SURFACE), obj
+
+
+def load_cached(path: Path) -> CachedTile:
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+        return CachedTile(str(a["key"]), str(a["segment"]), str(a["tile_id"]), Tile.from_array(a["tile"]),
+                          a["features"], a["valid"].astype(bool), a["surface"], a["objects"].astype(bool),
+                          a["observed"].astype(bool))
+    except (OSError, ValueError, KeyError) as e:
+        raise InputError(path, f"not a readable feature cache file: {e}") from None
+
+
+def _cache_is_fresh(path: Path, mapper_digest: str, raster_digest: str) -> bool:
+    if not path.is_file():
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return str(z["mapper_digest"]) == mapper_digest and str(z["raster_digest"]) == raster_digest
+    except (OSError, ValueError, KeyError):
+        return False
+
+
+def tile_inputs(reader: DatasetReader, segment: str):
+    """The mapper inputs of a segment: (ViewTensors of its map views or None, AerialTensor or None)."""
+    from snapseg.data import load_aerial, load_views
+
+    seg = reader.segment(segment)
+    views = load_views(reader, seg.views, f"segment {segment}") if seg.views else None
+    aerial = load_aerial(reader, seg.aerial[0]) if seg.aerial else None
+    return views, aerial
+
+
+def extract_split(reader: DatasetReader, mapper: torch.nn.Module, split: str, cache_dir: Path,
+                  progress: bool = True, items: list[tuple[str, str]] | None = None) -> list[Path]:
+    """Cache the frozen neural maps of every labelled tile of ``split`` (or of ``items``, (segment, tile)
+    pairs) under ``cache_dir/split``.
+
+    The mapper runs in eval mode under ``torch.no_grad``; its training flag is restored afterwards.
+    Entries whose mapper and raster digests match are reused. Returns the cache files in tile order.
+    """
+    from tqdm.auto import tqdm
+
+    items = labelled_tiles(reader, split) if items is None else items
+    digest = module_digest(mapper)
+    was_training = mapper.training
+    mapper.eval()
+    paths = []
+    inputs: dict[str, tuple] = {}
+    try:
+        for seg_id, tile_id in tqdm(items, desc=f"neural maps ({split})", disable=not progress or not items):
+            key = tile_key(seg_id, tile_id)
+            out = Path(cache_dir) / split / f"{key}.npz"
+            raster_path = reader.raster_path(seg_id, tile_id)
+            raster_digest = file_digest(raster_path)
+            paths.append(out)
+            if _cache_is_fresh(out, digest, raster_digest):
+                continue
+            tile = reader.segment(seg_id).tile(tile_id).tile
+            labels = load_raster(raster_path, tile)
+            if seg_id not in inputs:
+                inputs = {seg_id: tile_inputs(reader, seg_id)}  # tiles come grouped by segment
+            with torch.no_grad():
+                nm = mapper.build_map(tile, *inputs[seg_id], train=False)
+            feats, valid = nm.features, nm.valid
+            if tuple(valid.shape) != labels.surface.shape:
+                raise InputError(raster_path, f"raster shape {labels.surface.shape} differs from the neural map "
+                                 f"{tuple(valid.shape)}")
+            save_npz(out, features=feats.detach().cpu().to(torch.float16).numpy(),
+                     valid=valid.cpu().numpy().astype(bool), surface=labels.surface, objects=labels.objects,
+                     observed=labels.observed, tile=tile.to_array(), key=np.array(key), segment=np.array(seg_id),
+                     tile_id=np.array(tile_id), mapper_digest=np.array(digest), raster_digest=np.array(raster_digest))
+    finally:
+        mapper.train(was_training)
+    return paths

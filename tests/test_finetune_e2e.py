@@ -1,0 +1,179 @@
+"""End to end on the tiny synthetic city: every output is written, the mapper stays frozen, the numbers
+in report.json are reproduced exactly from predictions/*.npz alone, inputs are checked."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from snapseg.classes import CLASSES, NO_SURFACE, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.cli import main
+
+pytestmark = pytest.mark.slow
+
+FAST = ["--max-steps", "4", "--val-every", "2", "--batch-size", "2", "--hidden", "8", "--quiet"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory):
+    """3 tiny segments (train, val, test; 2 tiles each) with LiDAR rasters, and a saved tiny mapper."""
+    from rasterize.dataset_mode import rasterize_dataset
+    from snapseg.model import MapperConfig, NeuralMapper
+    from snapseg.synth import generate
+
+    root = tmp_path_factory.mktemp("ft")
+    data = generate(root / "city", preset="tiny", segments=3, seed=0)
+    rasterize_dataset(data, progress=False)
+    torch.manual_seed(123)  # not the fine-tuning seed, so a fresh mapper differs from this one
+    NeuralMapper(MapperConfig.preset("tiny")).save(root / "mapper")
+    return data, root / "mapper"
+
+
+def recompute(pred_dir):
+    """Independent numpy recomputation of every class entry and mean from the prediction files."""
+    tp = dict.fromkeys(CLASSES, 0)
+    fp, fn = dict(tp), dict(tp)
+    for p in sorted(pred_dir.glob("*.npz")):
+        z = np.load(p, allow_pickle=False)
+        v, vo = z["valid"], z["valid_objects"]
+        assert not (v & (z["gt_surface"] == NO_SURFACE)).any() and not (v & ~vo).any()
+        for k, name in enumerate(SURFACE_CLASSES):
+            g, q = z["gt_surface"][v] == k, z["surface"][v] == k
+            tp[name] += int((g & q).sum()); fp[name] += int((~g & q).sum()); fn[name] += int((g & ~q).sum())
+        for k, name in enumerate(OBJECT_CLASSES):
+            g, q = z["gt_objects"][..., k][vo], z["objects"][..., k][vo]
+            tp[name] += int((g & q).sum()); fp[name] += int((~g & q).sum()); fn[name] += int((g & ~q).sum())
+    out = {}
+    for name in CLASSES:
+        s = tp[name] + fn[name]
+        out[name] = {"tp": tp[name], "fp": fp[name], "fn": fn[name], "support": s,
+                     "recall": tp[name] / s if s else None,
+                     "precision": tp[name] / (tp[name] + fp[name]) if tp[name] + fp[name] else None,
+                     "iou": tp[name] / (tp[name] + fp[name] + fn[name]) if s else None}
+    return out
+
+
+def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, monkeypatch):
+    import finetune.pipeline as pipeline
+    from finetune.features import module_digest
+    from snapseg.model import NeuralMapper
+
+    data, mapper_dir = city
+    seen = {}
+    load = pipeline._load_mapper
+
+    def spy(*a, **kw):
+        seen["mapper"] = m = load(*a, **kw)
+        seen["digest"] = module_digest(m)
+        return m
+
+    monkeypatch.setattr(pipeline, "_load_mapper", spy)
+    weights_before = (mapper_dir / "mapper.safetensors").read_bytes()
+    out = tmp_path / "run"
+    assert main(["finetune", "--data", str(data), "--mapper", str(mapper_dir), "--out", str(out), *FAST]) == 0
+
+    m = seen["mapper"]
+    assert module_digest(m) == seen["digest"] == module_digest(NeuralMapper.load(mapper_dir))
+    assert all(p.grad is None and not p.requires_grad for p in m.parameters())
+    assert (mapper_dir / "mapper.safetensors").read_bytes() == weights_before
+
+    for f in ("report.json", "report.md", "head.safetensors", "head.json"):
+        assert (out / f).is_file(), f
+    for f in ("recall", "rasters", "neural_maps", "tsne"):
+        assert (out / "figures" / f"{f}.png").is_file(), f
+    for split, seg in (("train", "s0000"), ("val", "s0001"), ("test", "s0002")):
+        for tile in ("left", "right"):
+            z = np.load(out / "features" / split / f"{seg}__{tile}.npz", allow_pickle=False)
+            assert z["features"].dtype == np.float16 and z["features"].shape[0] == m.config.feature_dim
+    preds = sorted((out / "predictions").glob("*.npz"))
+    assert [p.stem for p in preds] == ["s0002__left", "s0002__right"]
+    z = np.load(preds[0], allow_pickle=False)
+    assert z["surface"].dtype == np.uint8 and z["objects"].dtype == bool
+    assert z["objects"].shape == z["gt_objects"].shape == z["surface"].shape + (5,)
+    assert set(np.unique(z["surface"])) <= set(range(NUM_SURFACE)) | {NO_SURFACE}
+
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["classes"]) == set(CLASSES) and report["mode"] == "pretrained"
+    # every reported number, recomputed from the predictions alone
+    again = recompute(out / "predictions")
+    for name in CLASSES:
+        assert {k: report["classes"][name][k] for k in again[name]} == again[name], name
+    with_support = [again[n]["recall"] for n in CLASSES if again[n]["support"] > 0]
+    assert report["mean_recall"] == sum(with_support) / len(with_support)
+    ious = [again[n]["iou"] for n in CLASSES if again[n]["support"] > 0]
+    assert report["mean_iou"] == sum(ious) / len(ious)
+
+    head = json.loads((out / "head.json").read_text())
+    assert head["steps"] == 4 and head["best_step"] in (2, 4) and len(head["val_history"]) == 2
+    assert head["train_tiles"] == ["s0000__left", "s0000__right"]
+    from safetensors.torch import load_file
+
+    from finetune.head import HeadConfig, SemanticHead
+
+    SemanticHead(HeadConfig.from_json(head["config"])).load_state_dict(load_file(out / "head.safetensors"))
+
+    # `snapseg report` rebuilds tables and figures from the saved outputs, numbers unchanged
+    (out / "figures" / "tsne.png").unlink()
+    (out / "report.md").unlink()
+    assert main(["report", "--run", str(out), "--baseline", str(out), "--tsne-per-class", "10"]) == 0
+    assert json.loads((out / "report.json").read_text()) == report
+    assert (out / "figures" / "tsne.png").is_file() and "baseline" in (out / "report.md").read_text()
+
+
+def test_scratch_run_trains_a_fresh_mapper(city, tmp_path):
+    from finetune.features import module_digest
+    from snapseg.model import NeuralMapper
+
+    data, mapper_dir = city
+    out = tmp_path / "scratch"
+    args = ["finetune", "--data", str(data), "--mapper", str(mapper_dir), "--out", str(out), "--from-scratch",
+            "--max-steps", "1", "--val-every", "1", "--batch-size", "1", "--hidden", "8", "--quiet"]
+    assert main(args) == 0
+    trained = NeuralMapper.load(out / "mapper")
+    torch.manual_seed(0)
+    fresh = NeuralMapper(trained.config)
+    pretrained = NeuralMapper.load(mapper_dir)
+    # trained end to end from fresh weights (seeded like the run), not from the pretrained ones
+    assert len({module_digest(trained), module_digest(fresh), module_digest(pretrained)}) == 3
+    changed = [k for k, v in trained.state_dict().items() if not torch.equal(v, fresh.state_dict()[k])]
+    assert any(k.startswith("image_encoder") for k in changed)
+    report = json.loads((out / "report.json").read_text())
+    assert report["mode"] == "scratch" and len(list((out / "predictions").glob("*.npz"))) == 2
+    assert set(report["classes"]) == set(CLASSES)
+
+
+def test_sweep_and_label_efficiency(city, tmp_path):
+    from finetune.pipeline import FinetuneOptions, sweep
+
+    data, mapper_dir = city
+    opts = FinetuneOptions(max_steps=2, val_every=2, batch_size=1, hidden=8, progress=False)
+    rows = sweep(data, mapper_dir, tmp_path / "sw", [0.5, 1.0], opts, modes=("pretrained",))
+    assert [(r.fraction, r.num_train_tiles) for r in rows] == [(0.5, 1), (1.0, 2)]
+    doc = json.loads((tmp_path / "sw" / "sweep.json").read_text())
+    assert [r["run"] for r in doc["rows"]] == ["pretrained_f0.5", "pretrained_f1"]
+    assert (tmp_path / "sw" / "figures" / "label_efficiency.png").is_file()
+    assert (tmp_path / "sw" / "sweep.md").is_file()
+    assert main(["report", "--run", str(tmp_path / "sw")]) == 0
+
+
+def test_bad_inputs_name_the_file(city, tmp_path, capsys):
+    data, mapper_dir = city
+    out = tmp_path / "bad"
+    assert main(["finetune", "--data", str(data), "--mapper", str(tmp_path / "nomapper"), "--out", str(out)]) == 2
+    assert "nomapper/mapper.json" in capsys.readouterr().err
+    broken = tmp_path / "city"
+    shutil.copytree(data, broken)
+    (broken / "rasters" / "s0001" / "right.npz").unlink()
+    assert main(["finetune", "--data", str(broken), "--mapper", str(mapper_dir), "--out", str(out)]) == 2
+    assert "rasters/s0001/right.npz" in capsys.readouterr().err
+    assert not out.exists()

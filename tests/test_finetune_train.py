@@ -1,0 +1,123 @@
+"""Training loop, best-state keeping, predictions, report and figures on synthetic cached neural maps
+(labels are a function of the features, so a head can learn them)."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from finetune.features import CachedTile
+from finetune.head import ClassWeights, HeadConfig, SemanticHead
+from finetune.module import (CachedTileDataset, KeepBest, SemanticDataModule, SemanticModule, dataset_frequencies,
+                             select_fraction)
+from finetune.pipeline import FinetuneOptions, _trainer, build_report, metrics_from_predictions, write_predictions
+from finetune.report import write_report
+from snapseg.classes import CLASSES
+from snapseg.tiles import Tile
+
+C, R, W = 10, 16, 32
+
+
+def synthetic_tile(i: int, rng: np.random.Generator) -> CachedTile:
+    f = rng.normal(size=(C, R, W)).astype(np.float32)
+    surface = f[:5].argmax(0).astype(np.uint8)
+    objects = np.stack([f[5 + k] > 0.8 for k in range(5)], -1)
+    observed = rng.random((R, W)) > 0.1
+    surface[rng.random((R, W)) < 0.1] = 255
+    valid = np.ones((R, W), bool)
+    valid[:, :2] = False
+    f[:, ~valid] = 0
+    tile = Tile(100.0 * i, 0.0, 0.0, W * 0.2, R * 0.2, 0.2)
+    return CachedTile(f"seg{i}__t0", f"seg{i}", "t0", tile, f.astype(np.float16), valid, surface, objects, observed)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Small convs run ~10x faster on one thread than on two contended cores."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def tiles():
+    rng = np.random.default_rng(0)
+    return [synthetic_tile(i, rng) for i in range(12)]
+
+
+def test_select_fraction_deterministic_nested():
+    keys = [f"k{i}" for i in range(20)]
+    a, b = select_fraction(keys, 0.25), select_fraction(list(reversed(keys)), 0.25)
+    assert a == b and len(a) == 5
+    assert set(a) <= set(select_fraction(keys, 0.5)) and select_fraction(keys, 1.0) == sorted(keys)
+    assert len(select_fraction(keys, 0.01)) == 1
+    with pytest.raises(ValueError):
+        select_fraction(keys, 0.0)
+
+
+def test_dataset_items_mask_unscored_cells(tiles):
+    ds = CachedTileDataset(tiles)
+    it = ds[0]
+    t = tiles[0]
+    assert it["features"].dtype == torch.float32 and it["features"].shape == (C, R, W)
+    scored_s, scored_o = t.scored()
+    assert torch.equal(it["surface"] != 255, torch.from_numpy(scored_s))
+    assert torch.equal(it["object_mask"], torch.from_numpy(scored_o))
+    sf, of = dataset_frequencies(ds)
+    assert sf.sum().item() == pytest.approx(1.0) and (of > 0).all()
+
+
+def test_training_learns_keeps_best_and_reports(tiles, tmp_path):
+    torch.manual_seed(0)
+    train, val, test = CachedTileDataset(tiles[:8]), CachedTileDataset(tiles[8:10]), CachedTileDataset(tiles[10:])
+    head = SemanticHead(HeadConfig(in_dim=C, hidden=32))
+    w = ClassWeights.from_frequencies(*dataset_frequencies(train))
+    module = SemanticModule(head, w, lr=1e-2)
+    opts = FinetuneOptions(max_steps=200, val_every=50, progress=False)
+    keep = KeepBest()
+    trainer = _trainer(opts, keep, has_val=True)
+    trainer.fit(module, datamodule=SemanticDataModule(train, val, batch_size=2, steps=opts.max_steps))
+    assert trainer.global_step == 200
+    assert [h["step"] for h in keep.history] == [50, 100, 150, 200]
+    best = min(keep.history, key=lambda h: h["val_loss"])
+    assert keep.best_step == best["step"] and keep.best == best["val_loss"]
+    keep.restore(module, trainer)
+    module.eval()
+    # the restored state really is the best one: its val loss (mean over the val tiles) matches
+    with torch.no_grad():
+        losses = []
+        for i in range(len(val)):
+            batch = {k: v.unsqueeze(0) if isinstance(v, torch.Tensor) else [v] for k, v in val[i].items()}
+            losses.append(module.step(batch, flip=False)["total"].item())
+    assert sum(losses) / len(losses) == pytest.approx(keep.best, rel=1e-4)
+
+    metrics = write_predictions(head, test, tmp_path / "predictions")
+    report = build_report(metrics, mode="pretrained", data="synthetic", mapper="none", split="test",
+                          num_test_tiles=len(test), num_train_tiles=8, num_labelled_train_tiles=8,
+                          train_fraction=1.0, steps=200, best_step=keep.best_step, features="features/test")
+    assert report["surface"]["mean_recall"] > 0.8
+    assert report["object"]["mean_recall"] > 0.6
+
+    # prediction files alone reproduce the numbers exactly
+    again, n = metrics_from_predictions(tmp_path / "predictions")
+    assert n == 2 and again.compute() == {k: report[k] for k in again.compute()}
+    z = np.load(tmp_path / "predictions" / "seg10__t0.npz", allow_pickle=False)
+    assert z["surface"].dtype == np.uint8 and z["objects"].dtype == bool and z["objects"].shape == (R, W, 5)
+    assert (z["surface"][:, :2] == 255).all() and not z["objects"][:, :2].any()
+
+    # report + figures (the cached test features are found through report["features"])
+    for t in test.tiles:
+        from snapseg.atomic import save_npz
+
+        save_npz(tmp_path / "features" / "test" / f"{t.key}.npz", features=t.features, valid=t.valid,
+                 surface=t.surface, objects=t.objects, observed=t.observed, tile=t.tile.to_array(),
+                 key=np.array(t.key), segment=np.array(t.segment), tile_id=np.array(t.tile_id))
+    write_report(tmp_path, report, baseline=report, tsne_per_class=8)
+    doc = json.loads((tmp_path / "report.json").read_text())
+    assert set(doc["classes"]) == set(CLASSES)
+    md = (tmp_path / "report.md").read_text()
+    assert all(c in md for c in CLASSES) and "baseline" in md
+    for name in ("recall", "rasters", "neural_maps", "tsne"):
+        assert (tmp_path / "figures" / f"{name}.png").stat().st_size > 1000
