@@ -1,0 +1,39 @@
+"""Run-folder exports: the mapper (safetensors + JSON) at each new best validation and at the end."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import lightning as L
+
+
+class ExportMapper(L.Callback):
+    """Writes RUN/mapper.* when ``monitor`` improves (or at the end when there is no monitor), and
+    RUN/last/mapper.* at the end of training. Rank zero only."""
+
+    def __init__(self, run_dir: str | Path, monitor: str | None):
+        self.run_dir, self.monitor = Path(run_dir), monitor
+        self.best = -math.inf
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if self.monitor is None or trainer.sanity_checking:
+            return
+        value = trainer.callback_metrics.get(self.monitor)
+        if value is not None and float(value) > self.best:
+            self.best = float(value)
+            if trainer.is_global_zero:
+                pl_module.mapper.save(self.run_dir)
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not trainer.is_global_zero:
+            return
+        pl_module.mapper.save(self.run_dir / "last")
+        if self.monitor is None or not (self.run_dir / "mapper.json").exists():
+            pl_module.mapper.save(self.run_dir)
+
+    def state_dict(self) -> dict:
+        return {"best": self.best}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.best = float(state.get("best", -math.inf))

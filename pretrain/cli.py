@@ -1,0 +1,120 @@
+"""`snapseg pretrain`: contrastive pretraining of the neural mapper on a dataset folder.
+
+RUN/ holds: pretrain.json (the full config; a resume must match it), mapper.safetensors + mapper.json
+(the best-validated mapper, or the final one when there is no validation), last/mapper.* (the final
+mapper), checkpoints/ (Lightning: best-*.ckpt and last.ckpt), logs/version_N/metrics.csv (one per
+attempt: a resume starts version N+1), tensorboard/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from snapseg.errors import InputError
+
+MONITOR = "val/recall_2m_5deg"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, type=Path, help="dataset folder (snapseg format)")
+    p.add_argument("--out", required=True, type=Path, help="run folder (created; an existing one is resumed)")
+    p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "tiny"], help="configuration preset")
+    p.add_argument("--max-steps", type=int, default=None, help="optimizer steps (default: the preset's)")
+    p.add_argument("--devices", type=int, default=1, help="devices (processes) per node")
+    p.add_argument("--num-nodes", type=int, default=1, help="nodes (multi-node through Lightning's launcher)")
+    p.add_argument("--strategy", default="auto", help="Lightning strategy, e.g. ddp")
+    p.add_argument("--accelerator", default="auto", help="Lightning accelerator: auto, cpu, gpu")
+    p.add_argument("--modalities", default=None, help="map modalities, comma-separated subset of streetview,aerial")
+    p.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
+    p.add_argument("--precision", default=None, help="Lightning precision, e.g. 32-true, bf16-mixed (default: the preset's)")
+    p.add_argument("--val-every", type=int, default=None, help="validate every N steps (default: the preset's)")
+    p.add_argument("--workers", type=int, default=None, help="data-loader workers (default: the preset's)")
+
+
+def config_from_args(args: argparse.Namespace):
+    from dataclasses import replace
+
+    from .config import PretrainConfig
+
+    cfg = PretrainConfig.preset(args.preset)
+    over = {k: v for k, v in (("max_steps", args.max_steps), ("lr", args.lr), ("precision", args.precision),
+                              ("val_every_steps", args.val_every), ("num_workers", args.workers)) if v is not None}
+    if over.get("max_steps", 1) < 1:
+        raise InputError(None, "--max-steps must be >= 1")
+    cfg = replace(cfg, **over)
+    if args.modalities:
+        mods = [m.strip() for m in args.modalities.split(",") if m.strip()]
+        try:
+            cfg = replace(cfg, mapper=replace(cfg.mapper, modalities=mods))
+        except ValueError as e:
+            raise InputError(None, f"--modalities: {e}") from None
+    return cfg
+
+
+def check_resume(out: Path, config) -> Path | None:
+    """Refuse a run folder made with another config; return its last checkpoint to resume, if any."""
+    saved = out / "pretrain.json"
+    if saved.exists():
+        try:
+            old = json.loads(saved.read_text())
+        except json.JSONDecodeError as e:
+            raise InputError(saved, f"not valid JSON: {e}") from None
+        if old != json.loads(config.to_json()):
+            diff = sorted(k for k in set(old) | set(config.to_dict()) if old.get(k) != json.loads(config.to_json()).get(k))
+            raise InputError(saved, f"the run folder was made with another config (differs in {diff}); "
+                                    "use a new --out or the same options")
+    last = out / "checkpoints" / "last.ckpt"
+    return last if last.is_file() else None
+
+
+def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto", accelerator: str = "auto",
+          num_nodes: int = 1, callbacks: list | None = None, progress: bool = True):
+    """Fit (or resume) a run; returns the Trainer. Lightning is imported here, not at CLI start-up."""
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+    from snapseg.atomic import write_text
+
+    from .callbacks import ExportMapper
+    from .data import PairDataModule
+    from .module import PretrainModule
+
+    out = Path(out)
+    if not (Path(data) / "dataset.json").is_file():
+        raise InputError(data, "not a dataset folder (no dataset.json)")
+    resume = check_resume(out, config)
+    dm = PairDataModule(data, config)
+    has_val = dm.has_val
+    L.seed_everything(config.seed, workers=True, verbose=False)
+    model = PretrainModule(config)
+    if strategy == "ddp":
+        from lightning.pytorch.strategies import DDPStrategy
+
+        strategy = DDPStrategy(find_unused_parameters=True)
+    ckpt = ModelCheckpoint(dirpath=out / "checkpoints", filename="best-{step}", monitor=MONITOR if has_val else None,
+                           mode="max", save_top_k=1, save_last=True,
+                           every_n_train_steps=None if has_val else config.val_every_steps)
+    trainer = L.Trainer(
+        default_root_dir=out, max_steps=config.max_steps, accelerator=accelerator, devices=devices,
+        num_nodes=num_nodes, strategy=strategy, precision=config.precision, gradient_clip_val=config.grad_clip,
+        logger=[CSVLogger(out, name="logs"), TensorBoardLogger(out, name="tensorboard", version="")],
+        callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None), *(callbacks or [])],
+        val_check_interval=config.val_every_steps if has_val else None, check_val_every_n_epoch=None,
+        limit_val_batches=None if has_val else 0, num_sanity_val_steps=0,
+        log_every_n_steps=config.log_every_steps, enable_progress_bar=progress, enable_model_summary=False,
+    )
+    if trainer.is_global_zero:
+        write_text(out / "pretrain.json", config.to_json())
+    trainer.fit(model, datamodule=dm, ckpt_path=resume)
+    return trainer
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    train(args.data, args.out, config, devices=args.devices, strategy=args.strategy,
+          accelerator=args.accelerator, num_nodes=args.num_nodes)
+    print(f"mapper written to {args.out / 'mapper.json'}")
+    return 0

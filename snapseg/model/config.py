@@ -1,0 +1,109 @@
+"""MapperConfig: every architectural number of the neural mapper, JSON-serialisable, with presets.
+
+Presets: ``tiny`` (unit tests, seconds), ``cpu`` (trains on 2 CPU cores), ``paper`` (SNAP: BiT R50,
+128/32 dims, 60 height planes over 12 m, 32 depth bins over [1, 32] m, 4 views per point).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from ..errors import InputError
+
+MODALITIES = ("streetview", "aerial")
+
+
+@dataclass
+class MapperConfig:
+    # --- image backbone (BiT ResNet-v2) of the ground-level encoder
+    backbone_blocks: list[int] = field(default_factory=lambda: [3, 4, 6, 3])  # units per stage (R50)
+    backbone_width: int = 64  # root width; stage i has 64*w*2^i mid channels, 4x that out
+    image_scale: float = 1.0  # input images are resized by this factor before encoding
+    # --- aerial backbone (stride 1, no root block)
+    aerial_blocks: list[int] = field(default_factory=lambda: [3, 4, 6, 3])
+    aerial_width: int = 64
+    # --- features
+    feature_dim: int = 128  # C: neural-map feature channels
+    matching_dim: int = 32  # Cm: matching features (L2-normalised)
+    fusion_hidden: int = 256  # hidden width of the per-point fusion MLP (2C+1 -> hidden -> C)
+    # --- ground-level lifting
+    depth_bins: int = 32  # D log-spaced depth-score bins per pixel
+    depth_min: float = 1.0  # metres, first bin
+    depth_max: float = 32.0  # metres, last bin
+    height_planes: int = 60  # K planes per BEV column
+    z_below: float = 4.0  # the column starts this far below the (median) camera height
+    z_height: float = 12.0  # column height in metres (plane spacing = z_height / height_planes)
+    views_per_point: int = 4  # closest visible views kept per 3D point
+    max_view_distance: float | None = None  # metres; points farther from every kept view are invalid
+    chunk_cells: int = 1024  # BEV columns per gradient-checkpointed chunk
+    checkpoint_backbones: bool = True  # gradient-checkpoint every ResNet unit (memory for compute)
+    encoder_chunk: int = 4  # views per gradient-checkpointed image-encoder call (0: one call, no checkpoint)
+    # --- map / query
+    cell: float = 0.2  # expected map cell (metres); the tile's own cell is used when building
+    modalities: list[str] = field(default_factory=lambda: list(MODALITIES))  # map modalities
+    modality_dropout: float = 0.5  # probability to drop a modality at train time (all dropped -> keep all)
+    query_depth: float = 16.0  # query frustum depth, metres
+    query_hfov_deg: float = 72.0  # query frustum horizontal field of view, degrees
+    query_cell: float = 0.2  # query grid spacing, metres (>= cell)
+
+    def __post_init__(self):
+        self.backbone_blocks = [int(b) for b in self.backbone_blocks]
+        self.aerial_blocks = [int(b) for b in self.aerial_blocks]
+        self.modalities = list(self.modalities)
+        bad = [m for m in self.modalities if m not in MODALITIES]
+        if bad or not self.modalities:
+            raise ValueError(f"modalities must be a non-empty subset of {MODALITIES}, got {self.modalities}")
+        if not self.backbone_blocks or not self.aerial_blocks or min(self.backbone_blocks + self.aerial_blocks) < 1:
+            raise ValueError("backbone_blocks and aerial_blocks need at least one stage of >= 1 unit")
+        if self.query_cell < self.cell - 1e-9:
+            raise ValueError("query_cell must be >= cell")
+        if not 0 <= self.modality_dropout < 1:
+            raise ValueError("modality_dropout must be in [0, 1)")
+        if self.depth_bins < 2 or self.depth_min <= 0 or self.depth_max <= self.depth_min:
+            raise ValueError("need depth_bins >= 2 and 0 < depth_min < depth_max")
+
+    @property
+    def plane_spacing(self) -> float:
+        return self.z_height / self.height_planes
+
+    # --- presets and JSON --------------------------------------------------------------------
+    @classmethod
+    def preset(cls, name: str, **overrides) -> MapperConfig:
+        if name not in PRESETS:
+            raise ValueError(f"unknown mapper preset {name!r}; choose from {sorted(PRESETS)}")
+        return replace(cls(**PRESETS[name]), **overrides)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "mapper config") -> MapperConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise InputError(where, f"unknown mapper config keys {unknown}")
+        try:
+            return cls(**d)
+        except (TypeError, ValueError) as e:
+            raise InputError(where, f"invalid mapper config: {e}") from None
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n"
+
+
+PRESETS: dict[str, dict] = {
+    "paper": {},
+    "cpu": dict(
+        backbone_blocks=[1, 1, 1], backbone_width=16, image_scale=0.5,
+        aerial_blocks=[1, 1, 1], aerial_width=8,
+        feature_dim=48, matching_dim=32, fusion_hidden=64,
+        depth_bins=16, height_planes=12, views_per_point=2, chunk_cells=4096, checkpoint_backbones=False, encoder_chunk=0,
+        query_cell=0.4,
+    ),
+    "tiny": dict(
+        backbone_blocks=[1, 1], backbone_width=8, aerial_blocks=[1], aerial_width=8,
+        feature_dim=16, matching_dim=8, fusion_hidden=16, depth_bins=8, height_planes=4,
+        views_per_point=2, chunk_cells=256, checkpoint_backbones=False, encoder_chunk=0, query_depth=8.0, query_cell=0.8,
+    ),
+}

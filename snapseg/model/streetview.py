@@ -1,0 +1,126 @@
+"""Ground-level encoder: lift image features into BEV columns of K height planes.
+
+For every 3D point of a column: project into the views (feature-map cameras), keep the closest
+``views_per_point`` views that see it, read C features (bilinear) and D depth-bin scores (bilinear
+in the image, linear in log-depth: trilinear), pool across views with softmax(score) weights into
+[mean (C), variance (C), max score (1)], apply an MLP, then take the max over the valid points of
+the column. Columns are processed in chunks under gradient checkpointing, so no tensor of size
+columns x K x C exists beyond one chunk.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
+
+from ..camera import Camera
+from ..geometry import Pose3
+from .config import MapperConfig
+
+
+def bilinear_gather(table: Tensor, hw: tuple[int, int], view: Tensor, uv: Tensor) -> Tensor:
+    """Bilinear lookup with border clamp (grid_sample align_corners=False convention).
+
+    table (V*h*w, F) flattened feature maps; view (...) view indices; uv (..., 2) pixel coordinates
+    (corner convention) in the feature maps -> (..., F).
+    """
+    h, w = hw
+    x, y = uv[..., 0] - 0.5, uv[..., 1] - 0.5
+    x0, y0 = torch.floor(x), torch.floor(y)
+    ax, ay = (x - x0)[..., None], (y - y0)[..., None]
+    x0, y0 = x0.long(), y0.long()
+    base = view * (h * w)
+    out = 0
+    for dy, wy in ((0, 1 - ay), (1, ay)):
+        yi = (y0 + dy).clamp(0, h - 1)
+        for dx, wx in ((0, 1 - ax), (1, ax)):
+            xi = (x0 + dx).clamp(0, w - 1)
+            out = out + (wy * wx) * table[base + yi * w + xi]
+    return out
+
+
+def depth_score(scores: Tensor, depth: Tensor, dmin: float, dmax: float) -> Tensor:
+    """Read D log-spaced bin scores (..., D) at metric depths (...): linear in log-depth, clamped."""
+    d = scores.shape[-1]
+    t = torch.log(depth.clamp(dmin, dmax) / dmin) / math.log(dmax / dmin)
+    u = t * (d - 1)
+    i0 = torch.floor(u).long().clamp(0, d - 2)
+    a = u - i0
+    s0 = scores.gather(-1, i0[..., None])[..., 0]
+    s1 = scores.gather(-1, (i0 + 1)[..., None])[..., 0]
+    return (1 - a) * s0 + a * s1
+
+
+class ColumnLifter(nn.Module):
+    """Image features of V posed views -> BEV columns (M, C) + validity (M,)."""
+
+    def __init__(self, config: MapperConfig):
+        super().__init__()
+        c = config.feature_dim
+        self.config = config
+        self.mlp = nn.Sequential(nn.Linear(2 * c + 1, config.fusion_hidden), nn.ReLU(), nn.Linear(config.fusion_hidden, c))
+        for layer in (self.mlp[0], self.mlp[2]):
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def forward(self, xy: Tensor, z: Tensor, feats: Tensor, scores: Tensor, cameras: Camera,
+                F_T_cam: Pose3) -> tuple[Tensor, Tensor]:
+        """xy (M, 2) column positions and z (K,) plane heights in frame F; feats (V, C, h, w) and
+        scores (V, D, h, w) per view; cameras (V,) of the feature maps; F_T_cam (V,) view poses.
+        Returns features (M, C) (0 where invalid) and validity (M,)."""
+        v, _, h, w = feats.shape
+        table = torch.cat([feats, scores.to(feats.dtype)], 1).permute(0, 2, 3, 1).reshape(v * h * w, -1)
+        cam_T_F = F_T_cam.inverse()
+        n = self.config.chunk_cells
+        outs, valids = [], []
+        for s in range(0, xy.shape[0], n):
+            args = (xy[s : s + n], z, table, (h, w), cameras, cam_T_F, F_T_cam.t)
+            if torch.is_grad_enabled() and table.requires_grad:
+                f, m = checkpoint(self._chunk, *args, use_reentrant=False)
+            else:
+                f, m = self._chunk(*args)
+            outs.append(f)
+            valids.append(m)
+        return torch.cat(outs), torch.cat(valids)
+
+    def _chunk(self, xy: Tensor, z: Tensor, table: Tensor, hw: tuple[int, int], cameras: Camera,
+               cam_T_F: Pose3, centers: Tensor) -> tuple[Tensor, Tensor]:
+        cfg = self.config
+        m, k, c = xy.shape[0], z.shape[0], cfg.feature_dim
+        p = torch.cat([xy[:, None, :].expand(m, k, 2), z[None, :, None].expand(m, k, 1)], -1).reshape(-1, 3)
+        v = centers.shape[0]
+        p_cam = cam_T_F.transform(p[None].expand(v, -1, -1))  # (V, P, 3)
+        uv, vis = cameras.project(p_cam)
+        uv, vis, depth = uv.transpose(0, 1), vis.transpose(0, 1), p_cam[..., 2].transpose(0, 1)  # (P, V, ...)
+        ok = torch.ones_like(vis[:, 0])  # optional distance filter
+        if v > cfg.views_per_point:
+            dist = torch.cdist(p, centers).masked_fill(~vis, math.inf)  # (P, V)
+            dist, idx = dist.topk(cfg.views_per_point, dim=1, largest=False)
+            uv = uv.gather(1, idx[..., None].expand(-1, -1, 2))
+            depth = depth.gather(1, idx)
+            vis = torch.isfinite(dist)
+            if cfg.max_view_distance is not None:
+                ok = dist[:, 0] <= cfg.max_view_distance
+        else:
+            idx = torch.arange(v, device=p.device).expand(p.shape[0], v)
+        valid = vis.any(1) & ok
+        sel = torch.nonzero(valid, as_tuple=True)[0]  # only points seen by a kept view are sampled
+        uv, idx, vis, depth = uv[sel], idx[sel], vis[sel], depth[sel]
+        uv = uv.masked_fill(~vis[..., None], 0.0)  # no stray coordinates from unseen views
+        sampled = bilinear_gather(table, hw, idx, uv)  # (S, Kv, C + D)
+        f = sampled[..., :c]
+        s = depth_score(sampled[..., c:].float(), depth.float(), cfg.depth_min, cfg.depth_max)
+        wts = torch.softmax(s.masked_fill(~vis, -math.inf), 1)
+        mean = (wts[..., None] * f).sum(1)
+        var = (wts[..., None] * (f - mean[:, None]) ** 2).sum(1)
+        smax = s.masked_fill(~vis, -math.inf).amax(1)
+        x = torch.cat([mean, var, smax[:, None].to(mean.dtype)], -1)
+        y = self.mlp(x).float()
+        y = torch.full((valid.shape[0], c), -math.inf, dtype=y.dtype, device=y.device).index_copy(0, sel, y)
+        y = y.reshape(m, k, c).amax(1)
+        any_valid = valid.reshape(m, k).any(1)
+        return y.masked_fill(~any_valid[:, None], 0), any_valid
