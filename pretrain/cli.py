@@ -31,6 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", default=None, help="Lightning precision, e.g. 32-true, bf16-mixed (default: the preset's)")
     p.add_argument("--val-every", type=int, default=None, help="validate every N steps (default: the preset's)")
     p.add_argument("--workers", type=int, default=None, help="data-loader workers (default: the preset's)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop training after this wall time (a run-time limit, not part of the config)")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -70,7 +72,8 @@ def check_resume(out: Path, config) -> Path | None:
 
 
 def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto", accelerator: str = "auto",
-          num_nodes: int = 1, callbacks: list | None = None, progress: bool = True):
+          num_nodes: int = 1, callbacks: list | None = None, progress: bool = True,
+          max_minutes: float | None = None):
     """Fit (or resume) a run; returns the Trainer. Lightning is imported here, not at CLI start-up."""
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
@@ -98,7 +101,9 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
                            mode="max", save_top_k=1, save_last=True,
                            every_n_train_steps=None if has_val else config.val_every_steps)
     trainer = L.Trainer(
-        default_root_dir=out, max_steps=config.max_steps, accelerator=accelerator, devices=devices,
+        default_root_dir=out, max_steps=config.max_steps,
+        max_time=None if max_minutes is None else {"seconds": max(1, round(max_minutes * 60))},
+        accelerator=accelerator, devices=devices,
         num_nodes=num_nodes, strategy=strategy, precision=config.precision, gradient_clip_val=config.grad_clip,
         logger=[CSVLogger(out, name="logs"), TensorBoardLogger(out, name="tensorboard", version="")],
         callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None), *(callbacks or [])],
@@ -114,7 +119,9 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
 
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
+    if args.max_minutes is not None and args.max_minutes <= 0:
+        raise InputError(None, "--max-minutes must be positive")
     train(args.data, args.out, config, devices=args.devices, strategy=args.strategy,
-          accelerator=args.accelerator, num_nodes=args.num_nodes)
+          accelerator=args.accelerator, num_nodes=args.num_nodes, max_minutes=args.max_minutes)
     print(f"mapper written to {args.out / 'mapper.json'}")
     return 0

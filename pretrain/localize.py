@@ -1,0 +1,316 @@
+"""Single-image localization (and map-to-map alignment) against neural maps, and its evaluation loop.
+
+Solvers, on the same matching maps:
+- ``ransac``: similarity maps relu(q . M) scaled by exp(tau) -> ``num_poses`` RANSAC hypotheses sampled
+  from the per-point softmax -> the best pose score E -> optional grid refinement (paper: +-4 m, +-5 deg
+  at 0.2 m, 0.25 deg).
+- ``voting``: exhaustive FFT voting over ``num_rotations`` x all translations (pretrain.voting) -> the
+  same optional refinement.
+
+Frames: a query's points are in its gravity frame; a map is in its tile frame; poses are ``tile_T_q``.
+Modality variants of the map: ``multi`` (ground-level views + aerial), ``streetview`` (views only),
+``aerial`` (aerial only). For map-to-map alignment, ``map_as_query`` turns a second map into a query
+whose points are its cell centres in its own tile frame, so the same solvers give ``tile_T_tile2``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from snapseg.data import ViewTensors, load_aerial, load_views
+from snapseg.dataset import DatasetReader, Query
+from snapseg.geometry import Pose2, Pose3
+from snapseg.model import NeuralMap, QueryBEV
+from snapseg.tiles import Tile
+
+from .data import gt_pose, views_near
+from .poses import refine_coarse_to_fine, refine_on_grid, sample_poses_ransac, score_poses, similarity_maps
+from .voting import exhaustive_voting
+
+SOLVERS = ("ransac", "voting")
+VARIANTS = {"multi": ("streetview", "aerial"), "streetview": ("streetview",), "aerial": ("aerial",)}
+
+
+@dataclass
+class SolverConfig:
+    solver: str = "ransac"  # "ransac" or "voting"
+    num_poses: int = 20_000  # RANSAC hypotheses (paper eval: 20k)
+    retries: int = 8  # minimal sets per hypothesis; the most rigid pair is kept
+    log_temperature: float = 2.0  # sampling logits = sim * exp(this) (paper init; use the trained value)
+    num_rotations: int = 360  # voting: yaw bins over 360 deg (1440 = the refinement's 0.25 deg)
+    min_overlap: float = 0.3  # voting: valid map cells under a template, fraction of its valid cells
+    refine: bool = True  # local grid refinement around the best pose
+    coarse_to_fine: bool = False  # refine on a 4x coarser grid first, then locally (same final steps)
+    xy_range: float = 4.0  # refinement half-range, metres
+    xy_step: float = 0.2  # refinement translation step, metres
+    deg_range: float = 5.0  # refinement half-range, degrees
+    deg_step: float = 0.25  # refinement rotation step, degrees
+    mask_out_of_map: bool = False  # score points off the map / on invalid cells as 0 (else border value)
+    chunk: int = 2048  # poses scored at a time
+    seed: int = 0  # RANSAC sampling seed (per query: seed + query index)
+
+    def __post_init__(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, not {self.solver!r}")
+        if self.num_poses < 1 or self.retries < 1 or self.num_rotations < 1:
+            raise ValueError("num_poses, retries and num_rotations must be >= 1")
+
+
+@dataclass
+class Alignment:
+    """Estimated tile_T_q (batch ()), its score E, the pose before refinement, solver seconds."""
+
+    pose: Pose2
+    score: float
+    coarse: Pose2
+    seconds: float
+
+
+def align(query: QueryBEV, nmap: NeuralMap, config: SolverConfig,
+          generator: torch.Generator | None = None) -> Alignment:
+    """Localize one query BEV in one neural map with ``config.solver``; returns tile_T_q."""
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        if not bool(query.valid.any()):
+            raise ValueError("the query has no valid BEV points")
+        sim = similarity_maps(query.matching, nmap.matching)
+        map_valid = nmap.valid if config.mask_out_of_map else None
+        if config.solver == "ransac":
+            logits = sim * math.exp(config.log_temperature)
+            cands = sample_poses_ransac(logits, query.points, query.valid, nmap.tile, config.num_poses,
+                                        config.retries, generator)
+            scores = score_poses(sim, query.points, query.valid, cands, nmap.tile, config.chunk, map_valid)
+            best = int(scores.argmax())
+            coarse, score = cands[best], float(scores[best])
+        else:
+            vote = exhaustive_voting(query.points, query.matching, query.valid, nmap.matching, nmap.valid,
+                                     nmap.tile, config.num_rotations, config.min_overlap)
+            coarse = vote.pose
+            score = float(score_poses(sim, query.points, query.valid, coarse, nmap.tile, map_valid=map_valid))
+        pose = coarse
+        if config.refine and config.coarse_to_fine:
+            pose, score = refine_coarse_to_fine(sim, query.points, query.valid, nmap.tile, coarse, config.xy_range,
+                                                config.xy_step, config.deg_range, config.deg_step,
+                                                chunk=config.chunk, map_valid=map_valid)
+        elif config.refine:
+            pose, vol = refine_on_grid(sim, query.points, query.valid, nmap.tile, coarse, config.xy_range,
+                                       config.xy_step, config.deg_range, config.deg_step, config.chunk, map_valid)
+            score = float(vol.max())
+    return Alignment(pose, score, coarse, time.perf_counter() - t0)
+
+
+def map_as_query(nmap: NeuralMap, stride: int = 2, max_points: int = 4096,
+                 generator: torch.Generator | None = None) -> QueryBEV:
+    """A neural map seen as a query for map-to-map alignment: every ``stride``-th cell (both axes), at
+    most ``max_points`` of the valid ones (random subset), points = cell centres in ITS tile frame."""
+    rows, cols = nmap.valid.shape
+    sel = torch.zeros(rows, cols, dtype=torch.bool, device=nmap.valid.device)
+    sel[stride // 2::stride, stride // 2::stride] = True
+    idx = torch.nonzero((sel & nmap.valid).reshape(-1), as_tuple=True)[0]
+    if idx.numel() > max_points:
+        idx = idx[torch.randperm(idx.numel(), generator=generator)[:max_points].to(idx.device).sort().values]
+    uv = torch.stack([(idx % cols).double() + 0.5, (idx // cols).double() + 0.5], -1)
+    points = nmap.tile.grid_to_tile(uv).float()
+    flat = lambda x: x.reshape(x.shape[0], -1)[:, idx].T  # noqa: E731
+    return QueryBEV(points, flat(nmap.features), torch.ones(len(idx), dtype=torch.bool), flat(nmap.matching))
+
+
+def map_to_map_gt(tile: Tile, tile2: Tile) -> Pose2:
+    """Ground truth of map-to-map alignment: tile_T_tile2."""
+    return (tile.world_T_tile(torch.float64).inverse() @ tile2.world_T_tile(torch.float64)).to(torch.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# synthetic matching pairs (tests and benchmarks)
+# --------------------------------------------------------------------------------------------
+@dataclass
+class MatchingPair:
+    """A query BEV and a neural map made from one random smooth texture, with the true tile_T_q."""
+
+    query: QueryBEV
+    nmap: NeuralMap
+    tile_T_q: Pose2
+
+
+def synthetic_pair(tile: Tile, tile_T_q: Pose2, dim: int = 16, smooth: float = 1.0, noise: float = 0.0,
+                   query_points: Tensor | None = None, map_invalid: float = 0.0,
+                   generator: torch.Generator | None = None) -> MatchingPair:
+    """Matching maps of a random texture (features correlated over about ``smooth`` metres), L2-normalised.
+
+    The texture covers the tile plus a 20 m margin, so query points may see beyond the map. Query points
+    (default: SNAP's 16 m, 72 deg frustum at 0.2 m) read the texture at ``tile_T_q`` applied to them,
+    plus Gaussian ``noise`` before normalisation; a ``map_invalid`` fraction of map cells is invalid.
+    """
+    from snapseg.model import query_grid
+
+    rows, cols = tile.shape
+    pad = math.ceil(20.0 / tile.cell)
+    coarse = max(tile.cell, smooth)
+    low = (math.ceil((rows + 2 * pad) * tile.cell / coarse) + 1, math.ceil((cols + 2 * pad) * tile.cell / coarse) + 1)
+    tex = torch.randn(1, dim, *low, generator=generator)
+    tex = F.interpolate(tex, size=(rows + 2 * pad, cols + 2 * pad), mode="bicubic", align_corners=False)[0]
+    m_valid = torch.rand(rows, cols, generator=generator) >= map_invalid
+    m_feat = tex[:, pad:pad + rows, pad:pad + cols] * m_valid
+    pts = query_grid(16.0, 72.0, tile.cell) if query_points is None else query_points.float()
+    uv = tile.tile_to_grid(tile_T_q.to(torch.float32).transform(pts)) + pad
+    big = torch.tensor([cols + 2 * pad, rows + 2 * pad], dtype=torch.float32)
+    grid = (uv / big * 2 - 1)[None, :, None]
+    q_feat = F.grid_sample(tex[None], grid, mode="bilinear", padding_mode="border", align_corners=False)[0, :, :, 0].T
+    q_feat = q_feat + noise * torch.randn(q_feat.shape, generator=generator)
+    q_match = F.normalize(q_feat, dim=-1)
+    q_valid = torch.ones(len(pts), dtype=torch.bool)
+    m_match = F.normalize(m_feat, dim=0) * m_valid
+    return MatchingPair(QueryBEV(pts, q_feat, q_valid, q_match), NeuralMap(m_feat, m_valid, m_match, tile),
+                        tile_T_q.to(torch.float32))
+
+
+# --------------------------------------------------------------------------------------------
+# evaluation over a dataset
+# --------------------------------------------------------------------------------------------
+@dataclass
+class QueryRecord:
+    """One localized query. Errors of the final pose; poses in the tile frame (m, deg)."""
+
+    query: str
+    segment: str
+    tile: str
+    solver: str
+    modality: str
+    err_m: float
+    err_deg: float
+    closest_view_m: float  # distance from the query camera to the closest map-view camera
+    closest_view_deg: float  # 3D angle between the optical axes of the query and that view
+    platform: str
+    gap_days: float  # |query time - median time of the map views| in days
+    score: float
+    seconds: float  # query BEV + solver (the map is built once per tile and variant: map_seconds)
+    map_seconds: float
+    pred_x: float
+    pred_y: float
+    pred_yaw_deg: float
+    gt_x: float
+    gt_y: float
+    gt_yaw_deg: float
+
+    def to_row(self) -> dict:
+        return asdict(self)
+
+
+def closest_view(query_T_cam: Pose3, views_T_cam: Pose3) -> tuple[float, float]:
+    """(distance m, angle deg) from a query camera (world_T_cam, batch ()) to the closest of the map
+    view cameras (batch (V,)): the nearest camera centre, and the 3D angle between the two optical axes."""
+    if views_T_cam.shape[0] == 0:
+        return math.inf, 180.0
+    d = (views_T_cam.t.double() - query_T_cam.t.double()).norm(dim=-1)
+    i = int(d.argmin())
+    cos = (views_T_cam.R[i, :, 2].double() @ query_T_cam.R[:, 2].double()).clamp(-1, 1)
+    return float(d[i]), math.degrees(math.acos(float(cos)))
+
+
+@dataclass
+class EvalPlan:
+    """What to evaluate: solver configs, modality variants, map view selection, split, query cap."""
+
+    solvers: list[SolverConfig] = field(default_factory=lambda: [SolverConfig()])
+    variants: list[str] = field(default_factory=lambda: ["multi"])
+    split: str = "test"
+    map_views: int = 20  # map views per tile (evenly spread over those near the tile)
+    view_margin: float = 16.0  # metres around the tile where a map view's camera may stand
+    max_queries: int | None = None  # evenly spread subset of the split's queries
+
+
+def _pick(near: list[int], k: int) -> list[int]:
+    if len(near) <= k:
+        return near
+    return [near[i] for i in np.linspace(0, len(near) - 1, k).round().astype(int)]
+
+
+def select_queries(reader: DatasetReader, split: str, max_queries: int | None) -> list[Query]:
+    ids = set(reader.splits.get(split, []))
+    qs = [q for q in reader.queries() if q.segment in ids]
+    if max_queries is not None and len(qs) > max_queries:
+        qs = [qs[i] for i in np.linspace(0, len(qs) - 1, max_queries).round().astype(int)]
+    return sorted(qs, key=lambda q: (q.segment, q.tile, q.id))
+
+
+def evaluate(reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_map=None) -> Iterator[QueryRecord]:
+    """Localize every selected query of ``plan.split`` with every solver and modality variant.
+
+    ``mapper`` satisfies the NeuralMapper contract (``build_map(tile, views, aerial)``,
+    ``build_query(view)``, ``config.modalities``). Maps are built once per (tile, variant). Queries whose
+    segment lacks a variant's modality are skipped for that variant. ``progress`` is called once per
+    query; ``on_map(segment_id, tile_id, variant, nmap)`` once per built map. Yields records as they are
+    computed.
+    """
+    for v in plan.variants:
+        if v not in VARIANTS:
+            raise ValueError(f"unknown modality variant {v!r}; choose from {sorted(VARIANTS)}")
+    queries = select_queries(reader, plan.split, plan.max_queries)
+    current: tuple[str, str] | None = None
+    maps: dict[str, tuple[NeuralMap, float]] = {}
+    map_views: Pose3 | None = None
+    map_times: np.ndarray | None = None
+    device = next(iter(mapper.parameters()), torch.zeros(0)).device
+    for qi, q in enumerate(queries):
+        seg = reader.segment(q.segment)
+        tile = seg.tile(q.tile).tile
+        if current != (q.segment, q.tile):
+            current, maps = (q.segment, q.tile), {}
+            picks = _pick(views_near(seg, tile, plan.view_margin), plan.map_views)
+            views = load_views(reader, [seg.views[i] for i in picks], f"segment {seg.id}") if picks else None
+            aerial = load_aerial(reader, seg.aerial[0]) if seg.aerial else None
+            map_views = Pose3.from_matrix(torch.as_tensor(np.stack([seg.views[i].world_T_cam for i in picks]))
+                                          if picks else torch.zeros(0, 4, 4, dtype=torch.float64))
+            map_times = np.array([seg.views[i].time for i in picks], np.float64)
+            for v in plan.variants:
+                need = VARIANTS[v]
+                have_views = views is not None and "streetview" in need
+                have_aerial = aerial is not None and "aerial" in need
+                if ("streetview" in need and views is None) or ("aerial" in need and aerial is None):
+                    continue
+                t0 = time.perf_counter()
+                with torch.no_grad():
+                    nm = mapper.build_map(tile, _to(views, device) if have_views else None,
+                                          aerial if have_aerial else None)
+                maps[v] = (nm, time.perf_counter() - t0)
+                if on_map is not None:
+                    on_map(q.segment, q.tile, v, nm)
+        qv = load_views(reader, [q.view], f"query {q.id}")
+        gt = gt_pose(tile, qv)
+        cam = qv.world_T_cam.to(torch.float64)[0]
+        dist, ang = closest_view(cam, map_views)
+        ref_time = float(np.median(map_times)) if map_times.size else (seg.aerial[0].time if seg.aerial else q.view.time)
+        gap = abs(q.view.time - ref_time) / 86400.0
+        for v in plan.variants:
+            if v not in maps:
+                continue
+            nm, map_sec = maps[v]
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                qb = mapper.build_query(_to(qv, device))
+            q_sec = time.perf_counter() - t0
+            for cfg in plan.solvers:
+                g = torch.Generator(device=nm.matching.device).manual_seed(cfg.seed + qi)
+                res = align(qb, nm, cfg, g)
+                pose = res.pose.to("cpu")
+                dt, dr = pose.error(gt)
+                yield QueryRecord(q.id, q.segment, q.tile, cfg.solver, v, float(dt), float(dr), dist, ang,
+                                  q.view.platform, gap, res.score, q_sec + res.seconds, map_sec,
+                                  float(pose.t[0]), float(pose.t[1]), math.degrees(float(pose.angle)),
+                                  float(gt.t[0]), float(gt.t[1]), math.degrees(float(gt.angle)))
+        if progress is not None:
+            progress()
+
+
+def _to(views: ViewTensors, device: torch.device) -> ViewTensors:
+    if device.type == "cpu":
+        return views
+    return ViewTensors(views.images.to(device), views.cameras.to(device), views.world_T_cam.to(device), views.times)

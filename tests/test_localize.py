@@ -1,0 +1,204 @@
+"""Localization loop, map-to-map alignment and the `snapseg localize` CLI, with a texture mapper.
+
+The texture mapper satisfies the NeuralMapper contract (build_map / build_query) with features read
+from one fixed smooth random field of WORLD xy, so frames and bookkeeping are tested independently of
+the learned mapper.
+"""
+
+import csv
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pretrain.localize import (EvalPlan, SolverConfig, align, closest_view, evaluate, map_as_query, map_to_map_gt)
+from snapseg.data import write_image
+from snapseg.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
+from snapseg.geometry import Pose3, gravity_frame
+from snapseg.model import NeuralMap, QueryBEV, query_grid
+from snapseg.tiles import Tile
+
+
+class TextureMapper(nn.Module):
+    """Matching features = normalised sums of random sinusoids of world xy (wavelengths 1.5-4 m)."""
+
+    def __init__(self, dim: int = 8, modalities=("streetview", "aerial"), seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        ang = torch.rand(dim, 6, generator=g) * 2 * math.pi
+        k = 2 * math.pi / (1.5 + 2.5 * torch.rand(dim, 6, generator=g))
+        self.register_buffer("freq", torch.stack([torch.cos(ang), torch.sin(ang)], -1) * k[..., None])
+        self.register_buffer("phase", torch.rand(dim, 6, generator=g) * 2 * math.pi)
+        self.config = SimpleNamespace(modalities=list(modalities))
+        self.calls: list[tuple[bool, bool]] = []
+
+    def field(self, xy: torch.Tensor) -> torch.Tensor:
+        f = torch.cos(torch.einsum("...j,ckj->...ck", xy.double(), self.freq.double()) + self.phase).sum(-1)
+        return F.normalize(f.float(), dim=-1)
+
+    def build_map(self, tile, views, aerial, train=False):
+        self.calls.append((views is not None, aerial is not None))
+        f = self.field(torch.from_numpy(tile.cell_centers("world"))).permute(2, 0, 1)
+        valid = torch.ones(tile.shape, dtype=torch.bool)
+        return NeuralMap(f, valid, f, tile)
+
+    def build_query(self, view, z_offset=0.0):
+        pts = query_grid(8.0, 72.0, 0.2)
+        world_T_grav = gravity_frame(view.world_T_cam.to(torch.float64)[0]).to_pose2()
+        f = self.field(world_T_grav.transform(pts.double()))
+        return QueryBEV(pts, f, torch.ones(len(pts), dtype=torch.bool), f)
+
+
+def _cam(x: float, y: float, heading: float, z: float = 1.5) -> np.ndarray:
+    fwd = np.array([math.cos(heading), math.sin(heading), 0.0])
+    right = np.array([math.sin(heading), -math.cos(heading), 0.0])
+    T = np.eye(4)
+    T[:3, :3] = np.stack([right, [0, 0, -1.0], fwd], 1)
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+TILE = Tile(10.0, 5.0, 0.3, length=16.0, width=8.0, cell=0.2)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("locdata")
+    w = DatasetWriter(root, "loc")
+    cam = CameraSpec("pinhole", 16, 12, 10.0, 10.0, 8.0, 6.0)
+    img = np.zeros((12, 16, 3), np.uint8)
+    write_image(root / "img.png", img)
+    write_image(root / "aerial.png", np.zeros((40, 40, 3), np.uint8))
+    day = 86400.0
+    views = [View(f"v{i}", "img.png", cam, _cam(*TILE.tile_to_world(np.array([-6.0 + 3 * i, -3.5])), TILE.yaw + 1.2),
+                  100 * day + i, "car", "s0", "c0") for i in range(5)]
+    seg = Segment("seg0", "test", views, [TileRecord("t0", TILE)], [Aerial("a0", "aerial.png", (-10.0, 30.0), 1.0, 90 * day)])
+    w.write_segment(seg)
+    rng = np.random.default_rng(0)
+    queries = []
+    for i in range(3):  # cameras near either end of the tile, looking inwards (most of the frustum on the map)
+        side = 1 if i % 2 else -1
+        xy = TILE.tile_to_world(np.array([side * rng.uniform(4, 6), rng.uniform(-2, 2)]))
+        heading = TILE.yaw + (math.pi if side > 0 else 0.0) + rng.uniform(-0.35, 0.35)
+        v = View(f"q{i}", "img.png", cam, _cam(*xy, heading), 130 * day, "backpack", "s1", "c1")
+        queries.append(Query(f"q{i}", "seg0", "t0", v))
+    w.write_queries(queries)
+    w.write_index({"test": ["seg0"]})
+    return root
+
+
+def test_evaluate_localizes_every_query_with_both_solvers_and_variants(dataset):
+    from snapseg.dataset import DatasetReader
+
+    mapper = TextureMapper()
+    plan = EvalPlan([SolverConfig("ransac", num_poses=500, log_temperature=3.0, xy_range=0.6, deg_range=5.0),
+                     SolverConfig("voting", num_rotations=36, xy_range=0.6, deg_range=5.0)],
+                    ["multi", "streetview", "aerial"], "test", map_views=20, view_margin=16.0)
+    recs = list(evaluate(DatasetReader(dataset), mapper, plan))
+    assert len(recs) == 3 * 2 * 3
+    assert sorted(set(mapper.calls)) == [(False, True), (True, False), (True, True)]
+    assert len(mapper.calls) == 3  # one map per variant for the shared tile
+    for r in recs:
+        assert r.err_m < 0.3 and r.err_deg < 2.5, r  # within the 0.2 m / 0.25 deg grid quantisation
+        assert r.platform == "backpack" and r.gap_days == pytest.approx(30.0, abs=1e-3)
+        assert r.closest_view_m > 0 and 0 <= r.closest_view_deg <= 180
+
+
+def test_closest_view_distance_and_axis_angle():
+    q = Pose3.from_matrix(torch.as_tensor(_cam(0, 0, 0.0)))
+    views = Pose3.from_matrix(torch.as_tensor(np.stack([_cam(3, 4, math.pi / 2), _cam(10, 0, 0.0)])))
+    d, a = closest_view(q, views)
+    assert d == pytest.approx(5.0) and a == pytest.approx(90.0)
+
+
+def test_map_to_map_alignment_recovers_relative_tile_pose():
+    mapper = TextureMapper(seed=3)
+    tile2 = Tile(11.3, 4.2, 0.3 + math.radians(7), length=9.6, width=6.4, cell=0.2)
+    query = map_as_query(mapper.build_map(tile2, None, None), stride=2, max_points=300,
+                         generator=torch.Generator().manual_seed(0))
+    assert query.points.shape == (300, 2)  # 16 x 24 cells at stride 2, capped at 300
+    nmap = mapper.build_map(TILE, None, None)
+    res = align(query, nmap, SolverConfig(num_poses=1000, log_temperature=3.0, xy_range=1.0, deg_range=2.0),
+                torch.Generator().manual_seed(0))
+    dt, dr = res.pose.error(map_to_map_gt(TILE, tile2))
+    assert dt < 0.15 and dr < 0.3
+
+
+def test_align_refinement_does_not_lower_the_score():
+    from pretrain.localize import synthetic_pair
+    from pretrain.poses import score_poses, similarity_maps
+    from snapseg.geometry import Pose2
+
+    pair = synthetic_pair(TILE, Pose2.from_xy_angle(1.0, 0.5, 0.7), dim=8, noise=0.3,
+                          query_points=query_grid(8.0, 72.0, 0.2), generator=torch.Generator().manual_seed(0))
+    res = align(pair.query, pair.nmap, SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0),
+                torch.Generator().manual_seed(1))
+    sim = similarity_maps(pair.query.matching, pair.nmap.matching)
+    coarse = float(score_poses(sim, pair.query.points, pair.query.valid, res.coarse, TILE))
+    assert res.score >= coarse - 1e-6
+
+
+def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch):
+    import snapseg.model
+    from snapseg.cli import main
+
+    monkeypatch.setattr(snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: TextureMapper()))
+    out = tmp_path / "loc"
+    rc = main(["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(out),
+               "--solver", "ransac,voting", "--modalities", "multi,aerial", "--num-poses", "500",
+               "--num-rotations", "72", "--refine-range", "0.6", "5", "--log-temperature", "3", "--figures", "1"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"ransac-multi", "voting-multi", "ransac-aerial", "voting-aerial"}
+    one = json.loads((out / "voting-aerial" / "summary.json").read_text())
+    assert one == summary["voting-aerial"]
+    assert set(one) == {"queries", "seconds_per_query", "recall", "auc", "splits"}
+    assert set(one["splits"]) == {"easy", "medium", "hard"}
+    assert sum(s["queries"] for s in one["splits"].values()) == one["queries"] == 3
+    assert one["recall"]["1m_2deg"] == 100.0
+    rows = list(csv.DictReader((out / "errors.csv").open()))
+    assert len(rows) == 12 and {"err_m", "err_deg", "closest_view_m", "gap_days", "platform"} <= set(rows[0])
+    assert (out / "figures" / "recall_2.5m_5deg.png").stat().st_size > 0
+    assert (out / "figures" / "map_seg0_t0.png").stat().st_size > 0
+
+
+def test_cli_rejects_unknown_solver(dataset, tmp_path, capsys):
+    from snapseg.cli import main
+
+    rc = main(["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(tmp_path / "o"),
+               "--solver", "magic"])
+    assert rc == 2 and "--solver" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_real_mapper_on_tiny_synthetic_city(tmp_path_factory):
+    """End to end with an untrained NeuralMapper (tiny preset) on the synthetic city: bookkeeping only."""
+    synth = pytest.importorskip("snapseg.synth")
+    from snapseg.cli import main
+    from snapseg.model import MapperConfig, NeuralMapper
+
+    data = synth.generate(tmp_path_factory.mktemp("city"), preset="tiny", segments=2, seed=0)
+    run = tmp_path_factory.mktemp("run")
+    torch.manual_seed(0)
+    NeuralMapper(MapperConfig.preset("tiny")).save(run)
+    out = run / "loc"
+    from snapseg.dataset import DatasetReader
+
+    reader = DatasetReader(data)
+    split = next(s for s, ids in reader.splits.items() if any(q.segment in ids for q in reader.queries()))
+    rc = main(["localize", "--data", str(data), "--mapper", str(run), "--out", str(out), "--split", split,
+               "--solver", "ransac,voting", "--num-poses", "200", "--num-rotations", "36", "--coarse-to-fine",
+               "--max-queries", "2", "--figures", "1"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert {k.split("-")[0] for k in summary} == {"ransac", "voting"}
+    for s in summary.values():
+        assert s["queries"] == 2 and s["seconds_per_query"] > 0
+    rows = list(csv.DictReader((out / "errors.csv").open()))
+    assert all(math.isfinite(float(r["err_m"])) and 0 <= float(r["err_deg"]) <= 180 for r in rows)
