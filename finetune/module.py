@@ -79,10 +79,12 @@ class CachedTileDataset(Dataset):
 
 
 class RawTileDataset(Dataset):
-    """Labelled tiles as mapper inputs + GT (map validity is applied in the step)."""
+    """Labelled tiles as mapper inputs + GT (map validity is applied in the step). A segment's images
+    are decoded once and kept (a few MB per segment at the CPU preset's image size)."""
 
     def __init__(self, reader: DatasetReader, items: list[tuple[str, str]]):
         self.reader, self.items = reader, items
+        self._inputs: dict[str, tuple] = {}
 
     def __len__(self) -> int:
         return len(self.items)
@@ -97,7 +99,9 @@ class RawTileDataset(Dataset):
         seg_id, tile_id = self.items[i]
         tile = self.reader.segment(seg_id).tile(tile_id).tile
         item = self.labels(i)
-        item.update(key=tile_key(seg_id, tile_id), inputs=(tile, *tile_inputs(self.reader, seg_id)))
+        if seg_id not in self._inputs:
+            self._inputs[seg_id] = tile_inputs(self.reader, seg_id)
+        item.update(key=tile_key(seg_id, tile_id), inputs=(tile, *self._inputs[seg_id]))
         return item
 
 

@@ -7,10 +7,19 @@ from pathlib import Path
 
 import lightning as L
 
+from snapseg.atomic import write_json
+
+
+def export(pl_module: L.LightningModule, folder: Path) -> None:
+    """folder/mapper.safetensors + mapper.json, and folder/objective.json with the learned
+    ``log_temperature`` (localization samples poses from the softmax at that temperature)."""
+    pl_module.mapper.save(folder)
+    write_json(folder / "objective.json", {"log_temperature": float(pl_module.objective.log_temperature.detach())})
+
 
 class ExportMapper(L.Callback):
-    """Writes RUN/mapper.* when ``monitor`` improves (or at the end when there is no monitor), and
-    RUN/last/mapper.* at the end of training. Rank zero only."""
+    """Writes RUN/mapper.* (+ objective.json) when ``monitor`` improves (or at the end when there is
+    no monitor), and RUN/last/ the same at the end of training. Rank zero only."""
 
     def __init__(self, run_dir: str | Path, monitor: str | None):
         self.run_dir, self.monitor = Path(run_dir), monitor
@@ -23,14 +32,14 @@ class ExportMapper(L.Callback):
         if value is not None and float(value) > self.best:
             self.best = float(value)
             if trainer.is_global_zero:
-                pl_module.mapper.save(self.run_dir)
+                export(pl_module, self.run_dir)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not trainer.is_global_zero:
             return
-        pl_module.mapper.save(self.run_dir / "last")
+        export(pl_module, self.run_dir / "last")
         if self.monitor is None or not (self.run_dir / "mapper.json").exists():
-            pl_module.mapper.save(self.run_dir)
+            export(pl_module, self.run_dir)
 
     def state_dict(self) -> dict:
         return {"best": self.best}

@@ -29,6 +29,10 @@ class PretrainConfig:
     retries: int = 8  # minimal sets drawn per pose; the most rigid pair is kept
     init_log_temperature: float = 2.0  # learnable log inverse temperature, scores scale by exp()
     mask_out_of_map: bool = False  # score points outside the map / footprint as 0 instead of the border
+    # weight of a dense point-level loss added to the pose InfoNCE: -log softmax over map cells of each
+    # query cell's similarity, read bilinearly at its GT location (the official code's early BEVMatcher
+    # objective). 0 = the paper's objective; it gives short CPU runs a much denser learning signal.
+    point_loss_weight: float = 0.0
     # --- data
     map_views: int = 20  # map views per example (random subset at train, evenly spaced at val)
     view_margin: float = 16.0  # metres around the tile where a map view's camera may stand
@@ -73,7 +77,7 @@ PRESETS = {
     "paper": lambda: PretrainConfig(),
     "cpu": lambda: PretrainConfig(
         mapper=MapperConfig.preset("cpu"), lr=1e-3, max_steps=400, precision="32-true",
-        num_poses=2000, val_num_poses=2000, map_views=8, num_workers=0,
+        num_poses=2000, val_num_poses=2000, map_views=8, num_workers=0, point_loss_weight=1.0,
         val_every_steps=100, val_examples=16, log_every_steps=10,
     ),
     "tiny": lambda: PretrainConfig(

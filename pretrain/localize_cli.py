@@ -66,32 +66,22 @@ def _csv_list(value: str, allowed, flag: str) -> list[str]:
 
 
 def run_settings(run: Path) -> dict:
-    """map_views, view_margin and the trained log temperature of a pretraining run, where recorded."""
+    """map_views, view_margin and the trained log temperature of a pretraining run, where recorded
+    (RUN/pretrain.json and RUN/objective.json, written next to the mapper by `snapseg pretrain`)."""
     run = run if run.is_dir() else run.parent
     out: dict = {}
-    cfg = run / "pretrain.json"
-    if cfg.is_file():
+    for name in ("pretrain.json", "objective.json"):
+        path = run / name
+        if not path.is_file():
+            continue
         try:
-            d = json.loads(cfg.read_text())
+            d = json.loads(path.read_text())
         except json.JSONDecodeError as e:
-            raise InputError(cfg, f"not valid JSON: {e.msg}") from None
+            raise InputError(path, f"not valid JSON: {e.msg}") from None
         out.update({k: d[k] for k in ("map_views", "view_margin") if k in d})
-        if "init_log_temperature" in d:
-            out["log_temperature"], out["log_temperature_source"] = float(d["init_log_temperature"]), str(cfg)
-    ckpts = sorted((run / "checkpoints").glob("best-*.ckpt"), key=lambda p: p.stat().st_mtime)
-    ckpts += [run / "checkpoints" / "last.ckpt"] if not ckpts else []
-    for ck in ckpts[-1:]:
-        if not ck.is_file():
-            continue
-        import torch
-
-        try:
-            state = torch.load(ck, map_location="cpu", weights_only=True).get("state_dict", {})
-        except Exception:  # a checkpoint holding non-tensor objects: keep the configured value
-            continue
-        if "objective.log_temperature" in state:
-            out["log_temperature"] = float(state["objective.log_temperature"])
-            out["log_temperature_source"] = str(ck)
+        for key in ("init_log_temperature", "log_temperature"):
+            if key in d:
+                out["log_temperature"], out["log_temperature_source"] = float(d[key]), str(path)
     return out
 
 

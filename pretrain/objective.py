@@ -37,6 +37,19 @@ def pose_metrics(pred: Pose2, samples: Pose2, gt: Pose2) -> dict[str, Tensor]:
     return out
 
 
+def point_loss(sim: Tensor, q_points: Tensor, q_valid: Tensor, gt: Pose2, tile) -> Tensor:
+    """Dense correspondence NLL: mean over valid query cells whose GT location lies inside the map of
+    -bilinear(log_softmax over map cells of sim[n], grid(gt p_n)). sim (N, rows, cols) scaled logits."""
+    n, rows, cols = sim.shape
+    uv = tile.tile_to_grid(gt.to(sim.device).transform(q_points.to(sim.device)))
+    inside = (uv[:, 0] >= 0.5) & (uv[:, 0] <= cols - 0.5) & (uv[:, 1] >= 0.5) & (uv[:, 1] <= rows - 0.5)
+    keep = q_valid.to(sim.device) & inside
+    if not bool(keep.any()):
+        return sim.sum() * 0
+    logp = torch.log_softmax(sim.reshape(n, -1), dim=1).reshape(n, rows, cols)
+    return -score_poses(logp, q_points, keep, gt, tile)
+
+
 class PoseObjective(nn.Module):
     """Holds the learnable log-temperature; ``forward`` returns (loss, metrics) for one example."""
 
@@ -65,6 +78,10 @@ class PoseObjective(nn.Module):
         map_valid = nm.valid if cfg.mask_out_of_map else None
         scores = score_poses(sim, qb.points, qb.valid, cands, ex.tile, map_valid=map_valid)
         loss = info_nce(scores)
+        point_nll = None
+        if cfg.point_loss_weight > 0:
+            point_nll = point_loss(sim, qb.points, qb.valid, gt, ex.tile)
+            loss = loss + cfg.point_loss_weight * point_nll
         with torch.no_grad():
             best = int(scores[1:].argmax())
             metrics = pose_metrics(samples[best], samples, gt)
@@ -72,4 +89,6 @@ class PoseObjective(nn.Module):
             metrics["temperature"] = temperature
             metrics["valid_query"] = qb.valid.float().mean()
             metrics["valid_map"] = nm.valid.float().mean()
+            if point_nll is not None:
+                metrics["point_nll"] = point_nll.detach()
         return loss, metrics

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from snapseg.classes import CLASSES, NO_SURFACE, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.classes import CLASSES, NO_SURFACE, NUM_SURFACE
 from snapseg.cli import main
+
+from semantic_check import recompute
 
 pytestmark = pytest.mark.slow
 
@@ -37,30 +39,6 @@ def city(tmp_path_factory):
     torch.manual_seed(123)  # not the fine-tuning seed, so a fresh mapper differs from this one
     NeuralMapper(MapperConfig.preset("tiny")).save(root / "mapper")
     return data, root / "mapper"
-
-
-def recompute(pred_dir):
-    """Independent numpy recomputation of every class entry and mean from the prediction files."""
-    tp = dict.fromkeys(CLASSES, 0)
-    fp, fn = dict(tp), dict(tp)
-    for p in sorted(pred_dir.glob("*.npz")):
-        z = np.load(p, allow_pickle=False)
-        v, vo = z["valid"], z["valid_objects"]
-        assert not (v & (z["gt_surface"] == NO_SURFACE)).any() and not (v & ~vo).any()
-        for k, name in enumerate(SURFACE_CLASSES):
-            g, q = z["gt_surface"][v] == k, z["surface"][v] == k
-            tp[name] += int((g & q).sum()); fp[name] += int((~g & q).sum()); fn[name] += int((g & ~q).sum())
-        for k, name in enumerate(OBJECT_CLASSES):
-            g, q = z["gt_objects"][..., k][vo], z["objects"][..., k][vo]
-            tp[name] += int((g & q).sum()); fp[name] += int((~g & q).sum()); fn[name] += int((g & ~q).sum())
-    out = {}
-    for name in CLASSES:
-        s = tp[name] + fn[name]
-        out[name] = {"tp": tp[name], "fp": fp[name], "fn": fn[name], "support": s,
-                     "recall": tp[name] / s if s else None,
-                     "precision": tp[name] / (tp[name] + fp[name]) if tp[name] + fp[name] else None,
-                     "iou": tp[name] / (tp[name] + fp[name] + fn[name]) if s else None}
-    return out
 
 
 def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, monkeypatch):

@@ -11,10 +11,11 @@ from pretrain.cli import check_resume
 from pretrain.config import PretrainConfig
 from pretrain.data import PairDataModule, PairDataset, gt_pose
 from pretrain.module import lr_factor
-from pretrain.objective import pose_metrics
+from pretrain.objective import point_loss, pose_metrics
 from pretrain_scene import write_dataset
 from snapseg.errors import InputError
 from snapseg.geometry import Pose2
+from snapseg.tiles import Tile
 
 
 @pytest.fixture(scope="module")
@@ -92,3 +93,17 @@ def test_resume_refuses_a_changed_config(tmp_path):
     assert check_resume(tmp_path, cfg) == tmp_path / "checkpoints" / "last.ckpt"
     with pytest.raises(InputError, match="lr"):
         check_resume(tmp_path, PretrainConfig.preset("tiny", lr=1.0))
+
+
+def test_point_loss_is_the_nll_at_the_gt_cells():
+    """Query points that the GT pose puts exactly on cell centres read -log softmax at those cells;
+    points the GT puts off the map and invalid points are left out of the mean."""
+    tile = Tile(0.0, 0.0, 0.0, length=2.0, width=1.0, cell=0.5)  # 2 x 4 cells
+    torch.manual_seed(0)
+    sim = torch.randn(4, 2, 4)
+    gt = Pose2.from_xy_angle(0.25, -0.25, 0.0)  # query (0, 0) -> tile (0.25, -0.25): cell (row 0, col 2)
+    q = torch.tensor([[0.0, 0.0], [-0.5, 0.5], [5.0, 0.0], [0.5, 0.0]])  # -> (0,2), (1,1), off map, (0,3)
+    valid = torch.tensor([True, True, True, False])
+    logp = torch.log_softmax(sim.reshape(4, -1), 1).reshape(4, 2, 4)
+    expected = -(logp[0, 0, 2] + logp[1, 1, 1]) / 2
+    assert point_loss(sim, q, valid, gt, tile) == pytest.approx(float(expected), abs=1e-5)

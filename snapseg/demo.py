@@ -1,0 +1,159 @@
+"""`snapseg demo`: the whole pipeline on the built-in synthetic city, resumable, with one report page.
+
+Stages run through the same subcommands a user would call (dispatched lazily via snapseg.cli), each
+writing its documented outputs under DIR; a stage whose outputs are complete is skipped on rerun.
+
+    DIR/data                  dataset (synth) + rasters/ (rasterize)
+    DIR/pretrain              mapper run (mapper.safetensors + mapper.json, checkpoints, metrics)
+    DIR/localize              localization evaluation (summary.json per solver/modality)
+    DIR/finetune-pretrained   semantic head on the frozen pretrained mapper
+    DIR/finetune-scratch      the same head + a fresh mapper trained end to end
+    DIR/report/index.html     one static page with tables and figures
+    DIR/summary.json          stage wall times, localization summary, both fine-tuning reports
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from .atomic import write_json
+
+
+@dataclass
+class Stage:
+    name: str
+    done: Callable[[Path], bool]  # are the stage's outputs complete?
+    argv: Callable[[argparse.Namespace, Path, float], list[str]]  # (args, out, minutes) -> snapseg argv
+    share: float  # share of the time budget
+
+
+def _stages() -> list[Stage]:
+    return [
+        Stage("synth", lambda o: (o / "data" / "dataset.json").is_file(),
+              lambda a, o, m: ["synth", "--out", str(o / "data"), "--preset", a.preset, "--seed", str(a.seed),
+                               *(["--segments", str(a.segments)] if a.segments else []),
+                               "--workers", str(a.workers)], 0.08),
+        Stage("rasterize", lambda o: False,  # cheap, and skips the tiles already done
+              lambda a, o, m: ["rasterize", "--dataset", str(o / "data"), "--workers", str(a.workers)], 0.01),
+        Stage("pretrain", lambda o: (o / "pretrain" / "last" / "mapper.json").is_file(),  # written when training ends
+              lambda a, o, m: ["pretrain", "--data", str(o / "data"), "--out", str(o / "pretrain"),
+                               "--preset", a.pretrain_preset, "--max-minutes", f"{m:.2f}",
+                               *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else [])], 0.50),
+        Stage("localize", lambda o: (o / "localize" / "summary.json").is_file(),
+              lambda a, o, m: ["localize", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
+                               "--out", str(o / "localize"), "--solver", "ransac,voting",
+                               "--modalities", "multi,streetview,aerial",
+                               # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
+                               # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
+                               "--num-poses", "5000", "--coarse-to-fine", "--num-rotations", "36",
+                               *(["--max-queries", str(a.max_queries)] if a.max_queries else [])], 0.08),
+        Stage("finetune-pretrained", lambda o: (o / "finetune-pretrained" / "report.json").is_file(),
+              lambda a, o, m: ["finetune", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
+                               "--out", str(o / "finetune-pretrained"), "--max-minutes", f"{m:.2f}",
+                               "--train-fraction", str(a.train_fraction),
+                               *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else [])], 0.15),
+        Stage("finetune-scratch", lambda o: (o / "finetune-scratch" / "report.json").is_file(),
+              lambda a, o, m: ["finetune", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
+                               "--from-scratch", "--out", str(o / "finetune-scratch"), "--max-minutes", f"{m:.2f}",
+                               "--train-fraction", str(a.train_fraction),
+                               *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else [])], 0.12),
+    ]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="demo-out", help="output folder (rerunning resumes where it stopped)")
+    p.add_argument("--budget-minutes", type=float, default=12.0,
+                   help="wall-time budget shared by the stages (a fresh `make demo` adds ~1.5 min of set-up)")
+    p.add_argument("--preset", default="default", choices=["tiny", "default", "paper"], help="synthetic city preset")
+    p.add_argument("--segments", type=int, default=None, help="number of city segments (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the city")
+    p.add_argument("--workers", type=int, default=2, help="parallel workers for synth and rasterize")
+    p.add_argument("--pretrain-preset", default="cpu", choices=["tiny", "cpu", "paper"], help="mapper/training preset")
+    p.add_argument("--pretrain-steps", type=int, default=None, help="cap on pretraining steps")
+    p.add_argument("--finetune-steps", type=int, default=None, help="cap on fine-tuning steps")
+    p.add_argument("--train-fraction", type=float, default=0.5, help="share of labelled train tiles for fine-tuning")
+    p.add_argument("--max-queries", type=int, default=12, help="cap on localization queries (evenly spread)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .cli import main as snapseg_main
+    from .errors import InputError
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    times_path = out / "stage_times.json"
+    times: dict[str, float] = json.loads(times_path.read_text()) if times_path.is_file() else {}
+    stages = _stages()
+    budget_s = args.budget_minutes * 60
+    t_start = time.time()
+    for i, st in enumerate(stages, 1):
+        if st.done(out):
+            print(f"[{i}/{len(stages) + 1}] {st.name}: done already, skipped", flush=True)
+            continue
+        # Give the stage its share, plus what earlier stages left unused.
+        left = budget_s - (time.time() - t_start)
+        remaining_share = sum(s.share for s in stages[i - 1:])
+        minutes = max(0.5, left * st.share / remaining_share / 60)
+        argv = st.argv(args, out, minutes)
+        print(f"[{i}/{len(stages) + 1}] {st.name}: snapseg {' '.join(argv)}", flush=True)
+        t0 = time.time()
+        rc = snapseg_main(argv)
+        if rc != 0:
+            raise InputError(out, f"stage {st.name} failed with exit status {rc}")
+        times[st.name] = round(time.time() - t0, 1)
+        write_json(times_path, times)
+        print(f"    {st.name}: {times[st.name]:.0f} s", flush=True)
+    t0 = time.time()
+    summary = _write_summary(out, times)
+    from .demo_report import write_demo_report
+
+    page = write_demo_report(out, summary)
+    times["report"] = round(time.time() - t0, 1)
+    write_json(times_path, times)
+    summary["stage_seconds"] = times
+    write_json(out / "summary.json", summary)
+    print(f"[{len(stages) + 1}/{len(stages) + 1}] report: {page}", flush=True)
+    _print_summary(summary)
+    return 0
+
+
+def _load(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _write_summary(out: Path, times: dict[str, float]) -> dict:
+    summary = {
+        "stage_seconds": times,
+        "localization": _load(out / "localize" / "summary.json"),
+        "finetune": {
+            "pretrained": _load(out / "finetune-pretrained" / "report.json"),
+            "scratch": _load(out / "finetune-scratch" / "report.json"),
+        },
+    }
+    write_json(out / "summary.json", summary)
+    return summary
+
+
+def _print_summary(summary: dict) -> None:
+    from .classes import CLASSES
+
+    pre, scr = summary["finetune"]["pretrained"], summary["finetune"]["scratch"]
+    fmt = lambda v: "   -  " if v is None else f"{v:6.3f}"  # noqa: E731
+    print("\nper-class recall      pretrained  scratch   support")
+    for c in CLASSES:
+        p = pre["classes"][c] if pre else {}
+        s = scr["classes"][c] if scr else {}
+        print(f"  {c:<18} {fmt(p.get('recall'))}    {fmt(s.get('recall'))}   {p.get('support', '-')}")
+    print(f"  {'mean':<18} {fmt(pre and pre.get('mean_recall'))}    {fmt(scr and scr.get('mean_recall'))}")
+    print("\nlocalization recall in % (1m/2deg, 2.5m/5deg, 5m/10deg) and AUC 2.5m/5deg:")
+    for name, s in sorted((summary.get("localization") or {}).items()):
+        r = s["recall"]
+        print(f"  {name:<20} {fmt(r['1m_2deg'])} {fmt(r['2.5m_5deg'])} {fmt(r['5m_10deg'])}   {fmt(s['auc']['2.5m_5deg'])}")
+    sys.stdout.flush()

@@ -1,0 +1,86 @@
+"""The demo's static report page, DIR/report/index.html, from the stages' saved outputs.
+
+Figures are copied into DIR/report/figures/ so the folder can be moved or shared as a whole.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from .classes import CLASSES
+from .html_report import Section, Table, write_page
+
+FIGURE_SOURCES = (  # (stage folder, section title)
+    ("localize", "Localization"),
+    ("finetune-pretrained", "Fine-tuning on the frozen pretrained mapper"),
+    ("finetune-scratch", "Fine-tuning from scratch"),
+)
+
+
+def _copy_figures(out: Path, stage: str, dest: Path) -> list[tuple[str, str]]:
+    figs = []
+    for png in sorted((out / stage).rglob("*.png")):
+        if "predictions" in png.parts or "cache" in png.parts:
+            continue
+        rel = png.relative_to(out / stage)
+        target = dest / stage / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(png, target)
+        figs.append((str(target.relative_to(dest.parent)), f"{stage}: {rel.with_suffix('')}"))
+    return figs
+
+
+def _class_table(summary: dict) -> Table:
+    pre = summary["finetune"].get("pretrained") or {"classes": {}}
+    scr = summary["finetune"].get("scratch") or {"classes": {}}
+    rows = []
+    for c in CLASSES:
+        p, s = pre["classes"].get(c, {}), scr["classes"].get(c, {})
+        rows.append([c, p.get("recall"), s.get("recall"), p.get("iou"), s.get("iou"), p.get("support")])
+    rows.append(["mean", pre.get("mean_recall"), scr.get("mean_recall"), pre.get("mean_iou"), scr.get("mean_iou"), None])
+    return Table(["class", "recall (pretrained)", "recall (scratch)", "IoU (pretrained)", "IoU (scratch)",
+                  "support (cells)"], rows, "Per-class semantic metrics on the test split (accumulated over all test tiles)")
+
+
+def _localization_tables(loc: dict | None) -> list[Table]:
+    if not loc:
+        return []
+    rows, split_rows = [], []
+    for name, s in sorted(loc.items()):  # "<solver>-<modality>" -> summary (percent)
+        r, a = s["recall"], s["auc"]
+        rows.append([name, s["queries"], r["1m_2deg"], r["2.5m_5deg"], r["5m_10deg"], a["2.5m_5deg"], a["5m_10deg"],
+                     s.get("seconds_per_query")])
+        for split, ss in sorted(s.get("splits", {}).items()):
+            split_rows.append([name, split, ss["queries"], ss["auc"]["2.5m_5deg"], ss["auc"]["5m_10deg"]])
+    return [
+        Table(["solver-modality", "queries", "R@1m/2°", "R@2.5m/5°", "R@5m/10°", "AUC 2.5m/5°", "AUC 5m/10°",
+               "s/query"], rows, "Single-image localization on the held-out test area (recall and AUC in %)"),
+        Table(["solver-modality", "split", "queries", "AUC 2.5m/5°", "AUC 5m/10°"], split_rows,
+              "AUC per difficulty split (easy / medium / hard by distance and angle to the closest map view)"),
+    ]
+
+
+def write_demo_report(out: Path, summary: dict) -> Path:
+    report = out / "report"
+    figs_dir = report / "figures"
+    if figs_dir.exists():
+        shutil.rmtree(figs_dir)
+    figs_dir.mkdir(parents=True)
+    sections = []
+    sheets = sorted((out / "data" / "segments").glob("*/contact_sheet.png"))[:2]
+    data_figs = []
+    for sheet in sheets:
+        target = figs_dir / "data" / f"{sheet.parent.name}_contact_sheet.png"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(sheet, target)
+        data_figs.append((str(target.relative_to(report)), f"contact sheet of segment {sheet.parent.name}"))
+    times = summary.get("stage_seconds", {})
+    sections.append(Section("Pipeline", "Synthetic city -> rasters -> pretraining -> localization -> fine-tuning.",
+                            [Table(["stage", "seconds"], [[k, v] for k, v in times.items()], "Wall time per stage")],
+                            data_figs))
+    sections.append(Section("Semantic mapping", tables=[_class_table(summary)]))
+    for stage, title in FIGURE_SOURCES:
+        tables = _localization_tables(summary.get("localization")) if stage == "localize" else []
+        sections.append(Section(title, tables=tables, figures=_copy_figures(out, stage, figs_dir)))
+    return write_page(report / "index.html", "snapseg demo report", sections)

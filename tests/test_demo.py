@@ -1,0 +1,99 @@
+"""A reduced `snapseg demo` (tiny city) end to end: every output exists, summary.json carries the stage
+reports, the reported numbers equal those recomputed from the saved predictions, and the report page
+loads in headless Chromium with no console errors and every image present."""
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from semantic_check import recompute
+from snapseg.classes import CLASSES
+from snapseg.cli import main
+
+pytestmark = pytest.mark.slow
+
+ARGS = ["--preset", "tiny", "--segments", "3", "--pretrain-preset", "tiny", "--budget-minutes", "4",
+        "--pretrain-steps", "6", "--finetune-steps", "6", "--max-queries", "2", "--workers", "1"]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "out"
+    assert main(["demo", "--out", str(out), *ARGS]) == 0
+    return out
+
+
+def test_every_output_exists(demo):
+    for rel in ("data/dataset.json", "data/queries.jsonl", "pretrain/mapper.json", "pretrain/mapper.safetensors",
+                "pretrain/objective.json", "localize/summary.json", "localize/errors.csv",
+                "finetune-pretrained/report.json", "finetune-scratch/report.json", "report/index.html",
+                "summary.json"):
+        assert (demo / rel).is_file(), rel
+    assert len(list((demo / "data" / "rasters").rglob("*.npz"))) == 6  # 3 segments x 2 tiles
+    for run in ("finetune-pretrained", "finetune-scratch"):
+        assert sorted(p.stem for p in (demo / run / "predictions").glob("*.npz")) == ["s0002__left", "s0002__right"]
+
+
+def test_summary_matches_stage_outputs(demo):
+    summary = json.loads((demo / "summary.json").read_text())
+    assert set(summary["stage_seconds"]) >= {"synth", "rasterize", "pretrain", "localize", "finetune-pretrained",
+                                             "finetune-scratch", "report"}
+    assert summary["localization"] == json.loads((demo / "localize" / "summary.json").read_text())
+    assert set(summary["localization"]) == {f"{s}-{m}" for s in ("ransac", "voting")
+                                            for m in ("multi", "streetview", "aerial")}
+    for mode in ("pretrained", "scratch"):
+        report = summary["finetune"][mode]
+        assert report == json.loads((demo / f"finetune-{mode}" / "report.json").read_text())
+        again = recompute(demo / f"finetune-{mode}" / "predictions")
+        assert set(report["classes"]) == set(CLASSES)
+        for name in CLASSES:
+            for key in ("recall", "precision", "iou", "support"):
+                assert report["classes"][name][key] == pytest.approx(again[name][key]), (mode, name, key)
+
+
+def test_rerun_resumes_without_recomputing(demo, capsys):
+    before = (demo / "pretrain" / "mapper.safetensors").stat().st_mtime_ns
+    assert main(["demo", "--out", str(demo), *ARGS]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("done already, skipped") == 5  # all but rasterize (which skips its tiles itself)
+    assert (demo / "pretrain" / "mapper.safetensors").stat().st_mtime_ns == before
+
+
+def _chromium() -> tuple[str, str] | None:
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver = shutil.which("chromedriver")
+    return (browser, driver) if browser and driver else None
+
+
+@pytest.mark.skipif(_chromium() is None and not os.environ.get("CI"),
+                    reason="needs Debian's chromium + chromium-driver (.ci/run installs them; required in CI)")
+def test_report_page_loads_in_headless_chromium(demo):
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    browser, driver_path = _chromium()
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = browser
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 f"--user-data-dir={demo / 'chromium-profile'}"):
+        opts.add_argument(flag)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    drv = webdriver.Chrome(service=Service(driver_path), options=opts)
+    try:
+        page = demo / "report" / "index.html"
+        drv.get(page.as_uri())
+        images = drv.execute_script(
+            "return Array.from(document.images).map(i => [i.getAttribute('src'), i.complete && i.naturalWidth > 0]);")
+        errors = [e for e in drv.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
+        title = drv.title
+    finally:
+        drv.quit()
+    assert title == "snapseg demo report"
+    assert not errors, errors
+    assert len(images) >= 4
+    for src, loaded in images:
+        assert (page.parent / src).is_file() and loaded, src
