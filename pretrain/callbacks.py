@@ -29,7 +29,7 @@ class ExportMapper(L.Callback):
         if self.monitor is None or trainer.sanity_checking:
             return
         value = trainer.callback_metrics.get(self.monitor)
-        if value is not None and float(value) > self.best:
+        if value is not None and float(value) >= self.best:  # ties go to the later, longer-trained mapper
             self.best = float(value)
             if trainer.is_global_zero:
                 export(pl_module, self.run_dir)

@@ -77,7 +77,7 @@ PRESETS = {
     "paper": lambda: PretrainConfig(),
     "cpu": lambda: PretrainConfig(
         mapper=MapperConfig.preset("cpu"), lr=1e-3, max_steps=400, precision="32-true",
-        num_poses=2000, val_num_poses=2000, map_views=8, num_workers=0, point_loss_weight=1.0,
+        num_poses=1000, val_num_poses=2000, map_views=8, num_workers=0, point_loss_weight=1.0,
         val_every_steps=100, val_examples=16, log_every_steps=10,
     ),
     "tiny": lambda: PretrainConfig(

@@ -99,7 +99,7 @@ PRESETS: dict[str, dict] = {
         aerial_blocks=[1, 1, 1], aerial_width=8,
         feature_dim=48, matching_dim=32, fusion_hidden=64,
         depth_bins=16, height_planes=12, views_per_point=2, chunk_cells=4096, checkpoint_backbones=False, encoder_chunk=0,
-        query_cell=0.4,
+        query_cell=0.8,  # 0.8 m query grid (~290 cells): 2x faster steps than 0.4 m on 2 cores
     ),
     "tiny": dict(
         backbone_blocks=[1, 1], backbone_width=8, aerial_blocks=[1], aerial_width=8,
