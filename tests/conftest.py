@@ -81,3 +81,15 @@ def write_tiny_dataset(root: Path) -> Path:
 def tiny_dataset(tmp_path: Path) -> Path:
     """A fresh copy of the tiny dataset (see :func:`write_tiny_dataset`) that a test may corrupt."""
     return write_tiny_dataset(tmp_path / "tiny")
+
+
+# --- torch threads ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def one_thread():
+    """Small convs run ~10x faster on one thread than on two contended cores (use via usefixtures)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

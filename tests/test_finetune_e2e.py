@@ -13,17 +13,10 @@ from snapseg.cli import main
 
 from semantic_check import recompute
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
 
 FAST = ["--max-steps", "4", "--val-every", "2", "--batch-size", "2", "--hidden", "8", "--quiet"]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,8 @@ from finetune.report import write_report
 from snapseg.classes import CLASSES
 from snapseg.tiles import Tile
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 C, R, W = 10, 16, 32
 
 
@@ -31,14 +33,6 @@ def synthetic_tile(i: int, rng: np.random.Generator) -> CachedTile:
     tile = Tile(100.0 * i, 0.0, 0.0, W * 0.2, R * 0.2, 0.2)
     return CachedTile(f"seg{i}__t0", f"seg{i}", "t0", tile, f.astype(np.float16), valid, surface, objects, observed)
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small convs run ~10x faster on one thread than on two contended cores."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
