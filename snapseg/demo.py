@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -110,14 +109,13 @@ def run(args: argparse.Namespace) -> int:
         times[st.name] = round(time.time() - t0, 1)
         write_json(times_path, times)
         print(f"    {st.name}: {times[st.name]:.0f} s", flush=True)
-    t0 = time.time()
-    summary = _write_summary(out, times)
     from .demo_report import write_demo_report
 
+    t0 = time.time()
+    summary = _summary(out, times)  # `times` is the same dict, so the report's own time lands in it
     page = write_demo_report(out, summary)
     times["report"] = round(time.time() - t0, 1)
     write_json(times_path, times)
-    summary["stage_seconds"] = times
     write_json(out / "summary.json", summary)
     print(f"[{len(stages) + 1}/{len(stages) + 1}] report: {page}", flush=True)
     _print_summary(summary)
@@ -128,8 +126,8 @@ def _load(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def _write_summary(out: Path, times: dict[str, float]) -> dict:
-    summary = {
+def _summary(out: Path, times: dict[str, float]) -> dict:
+    return {
         "stage_seconds": times,
         "localization": _load(out / "localize" / "summary.json"),
         "finetune": {
@@ -137,8 +135,6 @@ def _write_summary(out: Path, times: dict[str, float]) -> dict:
             "scratch": _load(out / "finetune-scratch" / "report.json"),
         },
     }
-    write_json(out / "summary.json", summary)
-    return summary
 
 
 def _print_summary(summary: dict) -> None:
