@@ -12,9 +12,10 @@ from snapseg.atomic import write_json
 
 def export(pl_module: L.LightningModule, folder: Path) -> None:
     """folder/mapper.safetensors + mapper.json, and folder/objective.json with the learned
-    ``log_temperature`` (localization samples poses from the softmax at that temperature)."""
+    ``log_temperature`` and ``clip_negative_scores`` (localization scores poses the same way)."""
     pl_module.mapper.save(folder)
-    write_json(folder / "objective.json", {"log_temperature": float(pl_module.objective.log_temperature.detach())})
+    write_json(folder / "objective.json", {"log_temperature": float(pl_module.objective.log_temperature.detach()),
+                                           "clip_negative_scores": pl_module.objective.config.clip_negative_scores})
 
 
 class ExportMapper(L.Callback):

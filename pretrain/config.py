@@ -29,6 +29,9 @@ class PretrainConfig:
     retries: int = 8  # minimal sets drawn per pose; the most rigid pair is kept
     init_log_temperature: float = 2.0  # learnable log inverse temperature, scores scale by exp()
     mask_out_of_map: bool = False  # score points outside the map / footprint as 0 instead of the border
+    # relu(q . M) as the paper; off, plain dot products: a small model trained from scratch can push every
+    # similarity below 0, where the ReLU passes no gradient and the loss sits at chance for good
+    clip_negative_scores: bool = True
     # weight of a dense point-level loss added to the pose InfoNCE: -log softmax over map cells of each
     # query cell's similarity, read bilinearly at its GT location (the official code's early BEVMatcher
     # objective). 0 = the paper's objective; it gives short CPU runs a much denser learning signal.
@@ -78,6 +81,7 @@ PRESETS = {
     "cpu": lambda: PretrainConfig(
         mapper=MapperConfig.preset("cpu"), lr=1e-3, max_steps=400, precision="32-true",
         num_poses=1000, val_num_poses=2000, map_views=8, num_workers=0, point_loss_weight=1.0,
+        clip_negative_scores=False,
         val_every_steps=100, val_examples=16, log_every_steps=10,
     ),
     "tiny": lambda: PretrainConfig(

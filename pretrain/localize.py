@@ -45,6 +45,7 @@ class SolverConfig:
     num_poses: int = 20_000  # RANSAC hypotheses (paper eval: 20k)
     retries: int = 8  # minimal sets per hypothesis; the most rigid pair is kept
     log_temperature: float = 2.0  # sampling logits = sim * exp(this) (paper init; use the trained value)
+    clip_negative_scores: bool = True  # relu(q . M) as the paper; use the training run's setting
     num_rotations: int = 360  # voting: yaw bins over 360 deg (1440 = the refinement's 0.25 deg)
     min_overlap: float = 0.3  # voting: valid map cells under a template, fraction of its valid cells
     refine: bool = True  # local grid refinement around the best pose
@@ -81,7 +82,7 @@ def align(query: QueryBEV, nmap: NeuralMap, config: SolverConfig,
     with torch.no_grad():
         if not bool(query.valid.any()):
             raise ValueError("the query has no valid BEV points")
-        sim = similarity_maps(query.matching, nmap.matching)
+        sim = similarity_maps(query.matching, nmap.matching, config.clip_negative_scores)
         map_valid = nmap.valid if config.mask_out_of_map else None
         if config.solver == "ransac":
             logits = sim * math.exp(config.log_temperature)

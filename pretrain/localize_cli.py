@@ -66,7 +66,7 @@ def _csv_list(value: str, allowed, flag: str) -> list[str]:
 
 
 def run_settings(run: Path) -> dict:
-    """map_views, view_margin and the trained log temperature of a pretraining run, where recorded
+    """map_views, view_margin, clip_negative_scores and the trained log temperature of a pretraining run
     (RUN/pretrain.json and RUN/objective.json, written next to the mapper by `snapseg pretrain`)."""
     run = run if run.is_dir() else run.parent
     out: dict = {}
@@ -78,7 +78,7 @@ def run_settings(run: Path) -> dict:
             d = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise InputError(path, f"not valid JSON: {e.msg}") from None
-        out.update({k: d[k] for k in ("map_views", "view_margin") if k in d})
+        out.update({k: d[k] for k in ("map_views", "view_margin", "clip_negative_scores") if k in d})
         for key in ("init_log_temperature", "log_temperature"):
             if key in d:
                 out["log_temperature"], out["log_temperature_source"] = float(d[key]), str(path)
@@ -195,7 +195,8 @@ def run(args: argparse.Namespace) -> int:
                                 coarse_to_fine=args.coarse_to_fine,
                                 xy_range=args.refine_range[0], deg_range=args.refine_range[1],
                                 xy_step=args.refine_step[0], deg_step=args.refine_step[1],
-                                mask_out_of_map=args.mask_out_of_map, seed=args.seed) for s in solvers]
+                                mask_out_of_map=args.mask_out_of_map, seed=args.seed,
+                                clip_negative_scores=bool(settings.get("clip_negative_scores", True))) for s in solvers]
     except ValueError as e:
         raise InputError(None, str(e)) from None
     plan = EvalPlan(configs, variants, args.split,

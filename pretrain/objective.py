@@ -67,7 +67,7 @@ class PoseObjective(nn.Module):
 
     def _align(self, nm, qb, ex: Example, train: bool, generator) -> tuple[Tensor, dict[str, Tensor]]:
         cfg = self.config
-        sim = similarity_maps(qb.matching.float(), nm.matching.float()) * self.log_temperature.float().exp()
+        sim = similarity_maps(qb.matching, nm.matching, cfg.clip_negative_scores) * self.log_temperature.float().exp()
         gt = ex.tile_T_q.to(sim.device)
         temperature = self.log_temperature.detach().exp()
         if not bool(qb.valid.any()):  # nothing to align: a zero loss that keeps the graph connected

@@ -21,13 +21,15 @@ from snapseg.geometry import Pose2
 from snapseg.tiles import Tile
 
 
-def similarity_maps(q_matching: Tensor, m_matching: Tensor) -> Tensor:
-    """Per-query-point similarity maps ``relu(q_n . M[:, i, j])``.
+def similarity_maps(q_matching: Tensor, m_matching: Tensor, clip_negative: bool = True) -> Tensor:
+    """Per-query-point similarity maps ``relu(q_n . M[:, i, j])`` (plain dot products if not
+    ``clip_negative``).
 
     q_matching (N, Cm) query matching features; m_matching (Cm, rows, cols) map matching features
     (both L2-normalised, 0 where invalid) -> (N, rows, cols) float32.
     """
-    return torch.relu(torch.einsum("nc,chw->nhw", q_matching.float(), m_matching.float()))
+    sim = torch.einsum("nc,chw->nhw", q_matching.float(), m_matching.float())
+    return torch.relu(sim) if clip_negative else sim
 
 
 def _pixel_coords(poses: Pose2, pts: Tensor, tile: Tile) -> tuple[Tensor, Tensor]:

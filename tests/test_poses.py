@@ -247,3 +247,10 @@ def test_coarse_to_fine_refinement_reaches_the_fine_grid_optimum():
     dt, dr = best.error(T)
     assert dt < 1e-4 and dr < 1e-3
     assert score == pytest.approx(float(score_poses(sim, q.points, q.valid, T, tile)), abs=1e-5)
+
+
+def test_similarity_maps_clip_only_when_asked():
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    m = torch.tensor([[[1.0, -1.0]], [[0.0, 0.0]]])  # (Cm=2, rows=1, cols=2)
+    assert similarity_maps(q, m).tolist() == [[[1.0, 0.0]], [[0.0, 0.0]]]
+    assert similarity_maps(q, m, clip_negative=False).tolist() == [[[1.0, -1.0]], [[0.0, 0.0]]]
