@@ -33,13 +33,17 @@ def _matrix_3x4(values: list[str], path: Path, where: str) -> np.ndarray:
     return m
 
 
+def _read_lines(path: Path, what: str) -> list[str]:
+    try:
+        return path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(path, f"cannot read {what}: {e}") from None
+
+
 def read_poses(path: str | Path) -> np.ndarray:
     """poses.txt -> (S, 4, 4) float64, one homogeneous matrix per line."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read poses: {e}") from None
+    lines = _read_lines(path, "poses")
     poses = [_matrix_3x4(ln.split(), path, f"line {i}") for i, ln in enumerate(lines, 1) if ln.strip()]
     if not poses:
         raise InputError(path, "no poses in the file")
@@ -49,11 +53,7 @@ def read_poses(path: str | Path) -> np.ndarray:
 def read_calib(path: str | Path) -> np.ndarray:
     """calib.txt -> cam0_T_velo (4, 4) float64 from its ``Tr:`` (or ``Tr_velo_to_cam:``) line."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read calibration: {e}") from None
-    for ln in lines:
+    for ln in _read_lines(path, "calibration"):
         key, _, rest = ln.partition(":")
         if key.strip() in ("Tr", "Tr_velo_to_cam"):
             m = _matrix_3x4(rest.split(), path, key.strip())
