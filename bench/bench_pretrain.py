@@ -25,7 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pretrain.config import PretrainConfig  # noqa: E402
-from pretrain.data import Example, PairDataset  # noqa: E402
+from pretrain.data import Example, MapDataset, QueryItem, gt_pose  # noqa: E402
 from pretrain.module import PretrainModule  # noqa: E402
 from snapseg.camera import Camera  # noqa: E402
 from snapseg.data import AerialTensor, ViewTensors  # noqa: E402
@@ -62,12 +62,13 @@ def bench_cpu(args) -> None:
         data = Path(tempfile.mkdtemp()) / "synth"
         generate(data, preset="tiny", segments=3, seed=0)
     cfg = PretrainConfig.preset("cpu")
-    ds = PairDataset(data, "train", cfg, train=True)
+    ds = MapDataset(data, "train", cfg, train=True)
     module = PretrainModule(cfg)
     opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
     ex0 = ds[0]
     print(f"cpu preset: tile {ex0.tile.shape} cells, {len(ex0.views)} map views "
-          f"{tuple(ex0.views.images.shape[-2:])}, {cfg.num_poses} poses, threads {torch.get_num_threads()}")
+          f"{tuple(ex0.views.images.shape[-2:])}, {len(ex0.queries)} queries, {cfg.num_poses} poses, "
+          f"threads {torch.get_num_threads()}")
     for name, ac in (("fp32", None), ("bf16 autocast", torch.bfloat16)):
         times = [step(module, opt, ds[i % len(ds)], ac, "cpu") for i in range(args.steps + 1)][1:]
         print(f"  {name}: {statistics.median(times):.3f} s/step (median of {args.steps}), "
@@ -91,9 +92,7 @@ def paper_example(device: str) -> Example:
     query = ViewTensors(torch.rand(1, 3, h, w, generator=g), Camera.stack([cam]),
                         Pose3(poses[9].R[None], poses[9].t[None] + torch.tensor([0.5, 0.3, 0.0])), torch.zeros(1))
     aerial = AerialTensor(torch.rand(3, 400, 400, generator=g), (-40.0, 40.0), 0.2)
-    from pretrain.data import gt_pose
-
-    return Example("paper", tile, views, aerial, query, gt_pose(tile, query), 0.0)
+    return Example("paper", tile, views, aerial, [QueryItem("q", query, gt_pose(tile, query))])
 
 
 def bench_paper(args) -> None:

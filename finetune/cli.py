@@ -23,14 +23,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, type=Path, help="dataset folder with rasters/ (snapseg rasterize --dataset)")
     p.add_argument("--mapper", required=True, type=Path, help="mapper run folder (mapper.json + mapper.safetensors)")
     p.add_argument("--out", required=True, type=Path, help="output run folder")
-    p.add_argument("--from-scratch", action="store_true",
-                   help="baseline: the same head on a fresh mapper of the same config, trained end to end")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--from-scratch", action="store_true",
+                      help="baseline: the same head on a fresh mapper of the same config, trained end to end")
+    mode.add_argument("--random-init", action="store_true",
+                      help="control: the same head on a FROZEN fresh mapper of the same config (what pretraining adds)")
+    p.add_argument("--init-seed", type=int, default=None,
+                   help="seed of the fresh mapper weights for --random-init / --from-scratch (default: --seed)")
     p.add_argument("--max-steps", type=int, default=5000, help="optimizer steps")
     p.add_argument("--max-minutes", type=float, default=None,
                    help="wall-time cap on training; stops early keeping the best state so far")
     p.add_argument("--train-fraction", type=float, default=1.0, help="share of the labelled train tiles to use")
     p.add_argument("--sweep", type=_fractions, default=None, metavar="F1,F2,...",
-                   help="label-efficiency sweep: train pretrained AND scratch at each fraction into OUT/<mode>_f<F>/")
+                   help="label-efficiency sweep: train pretrained, random and scratch at each fraction into OUT/<mode>_f<F>/")
     p.add_argument("--batch-size", type=int, default=4, help="tiles per step")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     p.add_argument("--hidden", type=int, default=64, help="channels of the head's two 3x3 convs")
@@ -55,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     if args.max_minutes is not None and args.max_minutes <= 0:
         raise InputError(None, f"--max-minutes must be positive, got {args.max_minutes}")
     opts = FinetuneOptions(
-        mode="scratch" if args.from_scratch else "pretrained", max_steps=args.max_steps, max_minutes=args.max_minutes,
+        mode="scratch" if args.from_scratch else "random" if args.random_init else "pretrained",
+        max_steps=args.max_steps, max_minutes=args.max_minutes, init_seed=args.init_seed,
         train_fraction=args.train_fraction, batch_size=args.batch_size, lr=args.lr, hidden=args.hidden,
         class_weighting=args.class_weighting, flips=args.flips, val_every=args.val_every, seed=args.seed,
         splits=tuple(args.splits), accelerator=args.accelerator, progress=not args.quiet)

@@ -26,7 +26,7 @@ from .module import (CachedTileDataset, KeepBest, RawTileDataset, SemanticDataMo
                      dataset_frequencies, select_fraction)
 
 
-MODES = ("pretrained", "scratch")
+MODES = ("pretrained", "random", "scratch")
 REPORT_FORMAT = "snapseg.finetune.report"
 HEAD_FORMAT = "snapseg.finetune.head"
 
@@ -35,7 +35,9 @@ HEAD_FORMAT = "snapseg.finetune.head"
 class FinetuneOptions:
     """Training and evaluation settings (defaults are the CLI's)."""
 
-    mode: str = "pretrained"  # "pretrained": frozen mapper + head; "scratch": fresh mapper + head end to end
+    # "pretrained": the run's mapper, frozen, + head; "random": a freshly initialised mapper of the run's config,
+    # frozen, + head (the control for pretraining); "scratch": a fresh mapper + head trained end to end
+    mode: str = "pretrained"
     max_steps: int = 5000  # optimizer steps
     max_minutes: float | None = None  # wall-time cap on training (feature caching and prediction excluded)
     train_fraction: float = 1.0  # share of the labelled train tiles used (deterministic subset)
@@ -46,6 +48,7 @@ class FinetuneOptions:
     flips: bool = True  # random x/y flips of maps and labels at train time
     val_every: int = 250  # steps between validations (best val loss is kept)
     seed: int = 0  # subset choice, initialisation, sampling, flips
+    init_seed: int | None = None  # seed of the fresh mapper weights in random and scratch modes (None: seed)
     splits: tuple[str, str, str] = ("train", "val", "test")  # train / val / test split names
     accelerator: str = "cpu"  # Lightning accelerator
     progress: bool = True  # tqdm / Lightning progress bars
@@ -71,10 +74,7 @@ def _load_mapper(cfg: Path, fresh: bool, seed: int):
     from snapseg.model import NeuralMapper
 
     mapper = NeuralMapper.load(cfg)
-    if fresh:
-        torch.manual_seed(seed)
-        mapper = NeuralMapper(mapper.config)
-    return mapper
+    return NeuralMapper.fresh(mapper.config, seed) if fresh else mapper
 
 
 # --------------------------------------------------------------------------------------------
@@ -180,7 +180,8 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     train_items = [i for i in items[train_split] if tile_key(*i) in chosen]
 
     scratch = opts.mode == "scratch"
-    mapper = _load_mapper(cfg, fresh=scratch, seed=opts.seed)
+    init_seed = opts.seed if opts.init_seed is None else opts.init_seed
+    mapper = _load_mapper(cfg, fresh=opts.mode != "pretrained", seed=init_seed)
     pretrained_digest = None if scratch else module_digest(mapper)
     if scratch:
         train_set = RawTileDataset(reader, train_items)
@@ -208,6 +209,7 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     module.cpu().eval()
     if not scratch and module_digest(mapper) != pretrained_digest:
         raise RuntimeError("the frozen mapper changed during fine-tuning")
+    mapper_weights = "pretrained" if opts.mode == "pretrained" else f"fresh (seed {init_seed})"
 
     # test maps: the frozen mapper's cache, or the trained scratch mapper's own maps
     test_cache = features_dir if not scratch else out / "features"
@@ -226,7 +228,8 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
         "steps": int(trainer.global_step), "best_step": keep.best_step,
         "best_val_loss": keep.best if keep.state is not None else None, "val_history": keep.history,
     })
-    report = build_report(metrics, mode=opts.mode, data=str(reader.root), mapper=str(cfg), split=test_split,
+    report = build_report(metrics, mode=opts.mode, data=str(reader.root), mapper=str(cfg),
+                          mapper_weights=mapper_weights, mapper_digest=module_digest(mapper), split=test_split,
                           num_test_tiles=len(test_set), num_train_tiles=len(chosen),
                           num_labelled_train_tiles=len(items[train_split]), train_fraction=opts.train_fraction,
                           steps=int(trainer.global_step), best_step=keep.best_step,
@@ -259,14 +262,15 @@ def sweep_row(report: dict, run: str) -> SweepRow:
 def sweep(data: Path, mapper_run: Path, out: Path, fractions: list[float], opts: FinetuneOptions,
           modes: tuple[str, ...] = MODES) -> list[SweepRow]:
     """Run :func:`finetune` for every (mode, fraction) into ``out/<mode>_f<fraction>/`` (frozen features
-    shared in ``out/features``), then write ``out/sweep.json``. Returns the rows."""
+    shared in ``out/features``, ``out/features-random`` for the random control), then write
+    ``out/sweep.json``. Returns the rows."""
     out = Path(out)
     rows = []
     for mode in modes:
         for f in sorted(fractions):
             name = f"{mode}_f{f:g}"
             report = finetune(data, mapper_run, out / name, replace(opts, mode=mode, train_fraction=f),
-                              features_dir=out / "features")
+                              features_dir=out / ("features" if mode == "pretrained" else f"features-{mode}"))
             rows.append(sweep_row(report, name))
     from .report import write_sweep_report
 

@@ -43,17 +43,29 @@ def comparison_table(reports: dict[str, dict], metric: str = "recall") -> str:
     return "\n".join(lines) + "\n"
 
 
-def report_markdown(report: dict, baseline: dict | None = None) -> str:
+def _labelled(report: dict, baselines: list[dict]) -> dict[str, dict]:
+    """{label: report} for this run and its baselines, labelled by mode (numbered if a mode repeats)."""
+    out: dict[str, dict] = {}
+    for r in [report, *baselines]:
+        label, k = r["mode"], 2
+        while label in out:
+            label, k = f"{r['mode']} ({k})", k + 1
+        out[label] = r
+    return out
+
+
+def report_markdown(report: dict, baselines: list[dict] = ()) -> str:
     head = (f"# Semantic fine-tuning report ({report['mode']})\n\n"
             f"- data: `{report['data']}`, test split `{report['split']}` ({report['num_test_tiles']} tiles)\n"
-            f"- mapper: `{report['mapper']}`; head trained on {report['num_train_tiles']} of "
-            f"{report['num_labelled_train_tiles']} labelled train tiles (fraction {report['train_fraction']:g}), "
-            f"{report['steps']} steps, kept step {report['best_step']}\n"
+            f"- mapper: `{report['mapper']}` ({report.get('mapper_weights', 'pretrained')} weights); head trained on "
+            f"{report['num_train_tiles']} of {report['num_labelled_train_tiles']} labelled train tiles (fraction "
+            f"{report['train_fraction']:g}), {report['steps']} steps, kept step {report['best_step']}\n"
             f"- metrics in %: {report['aggregation']}\n\n")
     text = head + markdown_table(report)
-    if baseline is not None:
-        text += (f"\n## Recall: this run vs baseline\n\n"
-                 + comparison_table({report["mode"]: report, f"baseline ({baseline['mode']})": baseline}))
+    if baselines:
+        text += ("\n## Recall: this run and its baselines\n\n"
+                 + "Each run's steps: " + ", ".join(f"{k} {r['steps']}" for k, r in _labelled(report, baselines).items())
+                 + "\n\n" + comparison_table(_labelled(report, baselines)))
     return text
 
 
@@ -74,7 +86,7 @@ def load_predictions(pred_dir: Path, limit: int | None = None) -> list[tuple[str
     return out
 
 
-def render_figures(run: Path, report: dict, baseline: dict | None = None, tiles: int = 3,
+def render_figures(run: Path, report: dict, baselines: list[dict] = (), tiles: int = 3,
                    tsne_per_class: int = 150, seed: int = 0) -> list[Path]:
     """Write figures/*.png of a run from its predictions/ and cached test features."""
     from . import figures
@@ -88,10 +100,7 @@ def render_figures(run: Path, report: dict, baseline: dict | None = None, tiles:
         save_figure(fig, fig_dir / name)
         written.append(fig_dir / name)
 
-    reps = {report["mode"]: report}
-    if baseline is not None:
-        reps[f"baseline ({baseline['mode']})"] = baseline
-    save(figures.recall_bars(reps), "recall.png")
+    save(figures.recall_bars(_labelled(report, list(baselines))), "recall.png")
     preds = load_predictions(run / "predictions")
     shown = preds[:tiles]
     save(figures.raster_comparison([p for _, p in shown], [k for k, _ in shown]), "rasters.png")
@@ -111,11 +120,12 @@ def render_figures(run: Path, report: dict, baseline: dict | None = None, tiles:
     return written
 
 
-def write_report(run: Path, report: dict, baseline: dict | None = None, **figure_kw) -> None:
-    """Figures, then report.md, then report.json (atomic files)."""
+def write_report(run: Path, report: dict, baselines: list[dict] = (), **figure_kw) -> None:
+    """Figures, then report.md, then report.json (atomic files). ``baselines``: other runs' reports shown
+    beside this one (e.g. the random-init control and the scratch baseline)."""
     run = Path(run)
-    render_figures(run, report, baseline, **figure_kw)
-    write_text(run / "report.md", report_markdown(report, baseline))
+    render_figures(run, report, list(baselines), **figure_kw)
+    write_text(run / "report.md", report_markdown(report, list(baselines)))
     write_json(run / "report.json", report)
 
 

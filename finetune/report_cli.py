@@ -13,8 +13,8 @@ from pathlib import Path
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, type=Path, help="run folder of `snapseg finetune` (or a --sweep folder)")
-    p.add_argument("--baseline", type=Path, default=None,
-                   help="another run folder to compare against (e.g. the --from-scratch run)")
+    p.add_argument("--baseline", type=Path, nargs="+", default=[],
+                   help="other run folders to compare against (e.g. the --random-init and --from-scratch runs)")
     p.add_argument("--tiles", type=int, default=3, help="tiles shown in the raster and neural-map figures")
     p.add_argument("--tsne-per-class", type=int, default=150, help="cells per class sampled for the t-SNE")
     p.add_argument("--seed", type=int, default=0, help="seed of the PCA/t-SNE sampling")
@@ -46,8 +46,8 @@ def run(args: argparse.Namespace) -> int:
     report = {**old, "aggregation": AGGREGATION, "num_test_tiles": n, **fresh}
     if any(old.get(k) != report[k] for k in ("classes", "mean_recall", "mean_iou", "num_test_tiles")):
         print("note: report.json differed from its predictions; rewritten from predictions/")
-    baseline = read_json(args.baseline / "report.json") if args.baseline else None
-    write_report(run_dir, report, baseline, tiles=args.tiles, tsne_per_class=args.tsne_per_class, seed=args.seed)
+    baselines = [read_json(b / "report.json") for b in args.baseline]
+    write_report(run_dir, report, baselines, tiles=args.tiles, tsne_per_class=args.tsne_per_class, seed=args.seed)
     mr = "n/a" if report["mean_recall"] is None else f"{report['mean_recall']:.3f}"
     print(f"rebuilt {run_dir}/report.md, report.json and figures/ (mean recall {mr})")
     return 0

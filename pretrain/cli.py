@@ -82,14 +82,14 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
     from snapseg.atomic import write_text
 
     from .callbacks import ExportMapper
-    from .data import PairDataModule
+    from .data import MapDataModule
     from .module import PretrainModule
 
     out = Path(out)
     if not (Path(data) / "dataset.json").is_file():
         raise InputError(data, "not a dataset folder (no dataset.json)")
     resume = check_resume(out, config)
-    dm = PairDataModule(data, config)
+    dm = MapDataModule(data, config)
     has_val = dm.has_val
     L.seed_everything(config.seed, workers=True, verbose=False)
     model = PretrainModule(config)

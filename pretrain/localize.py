@@ -30,8 +30,9 @@ from snapseg.dataset import DatasetReader, Query
 from snapseg.geometry import Pose2, Pose3
 from snapseg.model import NeuralMap, QueryBEV
 from snapseg.tiles import Tile
+from snapseg.views import evenly_spaced, views_for_tile
 
-from .data import gt_pose, views_near
+from .data import gt_pose
 from .poses import refine_coarse_to_fine, refine_on_grid, sample_poses_ransac, score_poses, similarity_maps
 from .voting import exhaustive_voting
 
@@ -46,6 +47,7 @@ class SolverConfig:
     retries: int = 8  # minimal sets per hypothesis; the most rigid pair is kept
     log_temperature: float = 2.0  # sampling logits = sim * exp(this) (paper init; use the trained value)
     clip_negative_scores: bool = True  # relu(q . M) as the paper; use the training run's setting
+    mask_invalid_cells: bool = True  # unobserved cells are never sampled and score the similarity floor
     num_rotations: int = 360  # voting: yaw bins over 360 deg (1440 = the refinement's 0.25 deg)
     min_overlap: float = 0.3  # voting: valid map cells under a template, fraction of its valid cells
     refine: bool = True  # local grid refinement around the best pose
@@ -82,10 +84,13 @@ def align(query: QueryBEV, nmap: NeuralMap, config: SolverConfig,
     with torch.no_grad():
         if not bool(query.valid.any()):
             raise ValueError("the query has no valid BEV points")
-        sim = similarity_maps(query.matching, nmap.matching, config.clip_negative_scores)
+        observed = nmap.valid if config.mask_invalid_cells else None
+        sim = similarity_maps(query.matching, nmap.matching, config.clip_negative_scores, observed)
         map_valid = nmap.valid if config.mask_out_of_map else None
         if config.solver == "ransac":
             logits = sim * math.exp(config.log_temperature)
+            if observed is not None:
+                logits = logits.masked_fill(~observed[None], -math.inf)
             cands = sample_poses_ransac(logits, query.points, query.valid, nmap.tile, config.num_poses,
                                         config.retries, generator)
             scores = score_poses(sim, query.points, query.valid, cands, nmap.tile, config.chunk, map_valid)
@@ -200,9 +205,15 @@ class QueryRecord:
     gt_x: float
     gt_y: float
     gt_yaw_deg: float
+    mapper: str = "trained"  # "trained" (the run's mapper) or "random" (the frozen random-init control)
 
     def to_row(self) -> dict:
         return asdict(self)
+
+    @property
+    def name(self) -> str:
+        """Summary key: "<solver>-<modality>", prefixed "random-" for the random-init control."""
+        return f"{'random-' if self.mapper == 'random' else ''}{self.solver}-{self.modality}"
 
 
 def closest_view(query_T_cam: Pose3, views_T_cam: Pose3) -> tuple[float, float]:
@@ -225,13 +236,8 @@ class EvalPlan:
     split: str = "test"
     map_views: int = 20  # map views per tile (evenly spread over those near the tile)
     view_margin: float = 16.0  # metres around the tile where a map view's camera may stand
+    min_view_overlap: float = 0.0  # share of a view's ground frustum inside the tile to map it (0: any)
     max_queries: int | None = None  # evenly spread subset of the split's queries
-
-
-def _pick(near: list[int], k: int) -> list[int]:
-    if len(near) <= k:
-        return near
-    return [near[i] for i in np.linspace(0, len(near) - 1, k).round().astype(int)]
 
 
 def select_queries(reader: DatasetReader, split: str, max_queries: int | None) -> list[Query]:
@@ -242,14 +248,37 @@ def select_queries(reader: DatasetReader, split: str, max_queries: int | None) -
     return sorted(qs, key=lambda q: (q.segment, q.tile, q.id))
 
 
-def evaluate(reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_map=None) -> Iterator[QueryRecord]:
+def chance_errors(records: list[QueryRecord], tiles: dict[tuple[str, str], Tile], draws: int = 1000,
+                  seed: int = 0) -> dict[str, np.ndarray]:
+    """The chance-level reference: for every distinct query of ``records``, ``draws`` poses drawn uniformly
+    on its tile (position uniform over the rectangle, yaw uniform) -> per-draw arrays err_m, err_deg,
+    closest_view_m, closest_view_deg, seconds (0), so that summaries over them are expected recalls/AUCs."""
+    rng = np.random.default_rng(seed)
+    first = {r.query: r for r in records}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("err_m", "err_deg", "closest_view_m", "closest_view_deg")}
+    for r in first.values():
+        tile = tiles[(r.segment, r.tile)]
+        x = rng.uniform(-tile.length / 2, tile.length / 2, draws)
+        y = rng.uniform(-tile.width / 2, tile.width / 2, draws)
+        yaw = rng.uniform(-180.0, 180.0, draws)
+        cols["err_m"].append(np.hypot(x - r.gt_x, y - r.gt_y))
+        cols["err_deg"].append(np.abs((yaw - r.gt_yaw_deg + 180.0) % 360.0 - 180.0))
+        cols["closest_view_m"].append(np.full(draws, r.closest_view_m))
+        cols["closest_view_deg"].append(np.full(draws, r.closest_view_deg))
+    out = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+    out["seconds"] = np.zeros_like(out["err_m"])
+    return out
+
+
+def evaluate(reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_map=None,
+             mapper_name: str = "trained") -> Iterator[QueryRecord]:
     """Localize every selected query of ``plan.split`` with every solver and modality variant.
 
     ``mapper`` satisfies the NeuralMapper contract (``build_map(tile, views, aerial)``,
     ``build_query(view)``, ``config.modalities``). Maps are built once per (tile, variant). Queries whose
     segment lacks a variant's modality are skipped for that variant. ``progress`` is called once per
     query; ``on_map(segment_id, tile_id, variant, nmap)`` once per built map. Yields records as they are
-    computed.
+    computed, tagged with ``mapper_name``.
     """
     for v in plan.variants:
         if v not in VARIANTS:
@@ -265,7 +294,7 @@ def evaluate(reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_ma
         tile = seg.tile(q.tile).tile
         if current != (q.segment, q.tile):
             current, maps = (q.segment, q.tile), {}
-            picks = _pick(views_near(seg, tile, plan.view_margin), plan.map_views)
+            picks = evenly_spaced(views_for_tile(seg, tile, plan.view_margin, plan.min_view_overlap), plan.map_views)
             views = load_views(reader, [seg.views[i] for i in picks], f"segment {seg.id}") if picks else None
             aerial = load_aerial(reader, seg.aerial[0]) if seg.aerial else None
             map_views = Pose3.from_matrix(torch.as_tensor(np.stack([seg.views[i].world_T_cam for i in picks]))
@@ -306,7 +335,7 @@ def evaluate(reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_ma
                 yield QueryRecord(q.id, q.segment, q.tile, cfg.solver, v, float(dt), float(dr), dist, ang,
                                   q.view.platform, gap, res.score, q_sec + res.seconds, map_sec,
                                   float(pose.t[0]), float(pose.t[1]), math.degrees(float(pose.angle)),
-                                  float(gt.t[0]), float(gt.t[1]), math.degrees(float(gt.angle)))
+                                  float(gt.t[0]), float(gt.t[1]), math.degrees(float(gt.angle)), mapper_name)
         if progress is not None:
             progress()
 

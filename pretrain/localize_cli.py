@@ -1,8 +1,10 @@
 """`snapseg localize`: evaluate single-image localization of a split's queries with a trained mapper.
 
 OUT/ (replaced atomically as a whole):
-  errors.csv                    one row per (query, solver, modality) (columns: pretrain.localize.QueryRecord)
-  summary.json                  {"<solver>-<modality>": summary, ...}
+  errors.csv                    one row per (query, solver, modality, mapper) (columns: pretrain.localize.QueryRecord)
+  summary.json                  {"<solver>-<modality>": summary, ...}, with --random-control also
+                                "random-<solver>-<modality>" (frozen random-init mapper), and "chance" (poses
+                                drawn uniformly on the tile: expected recall and AUC)
   <solver>-<modality>/summary.json   {"queries", "seconds_per_query", "recall", "auc", "splits"} (percent)
   <solver>-<modality>/errors.csv     that variant's rows
   figures/recall_<auc key>.png  joint recall curves of every solver/modality
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+from dataclasses import replace
 import io
 import json
 import math
@@ -52,6 +55,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--view-margin", type=float, default=None,
                    help="metres around a tile where map views may stand (default: the run's, else 16)")
     p.add_argument("--max-queries", type=int, default=None, help="evaluate an evenly spread subset")
+    p.add_argument("--random-control", action="store_true",
+                   help="also localize with a frozen mapper of the run's config and fresh weights (seed --seed), "
+                        "first solver only: rows random-<solver>-<modality>")
+    p.add_argument("--chance-draws", type=int, default=1000,
+                   help="poses drawn uniformly on the tile per query for the chance-level row 'chance' (0: none)")
     p.add_argument("--figures", type=int, default=3, help="maps drawn with their queries (0: none)")
     p.add_argument("--device", default="auto", help="torch device (auto: cuda if available)")
     p.add_argument("--seed", type=int, default=0, help="RANSAC sampling seed")
@@ -78,10 +86,13 @@ def run_settings(run: Path) -> dict:
             d = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise InputError(path, f"not valid JSON: {e.msg}") from None
-        out.update({k: d[k] for k in ("map_views", "view_margin", "clip_negative_scores") if k in d})
+        out.update({k: d[k] for k in ("map_views", "view_margin", "min_view_overlap", "clip_negative_scores",
+                                      "mask_invalid_cells") if k in d})
         for key in ("init_log_temperature", "log_temperature"):
             if key in d:
                 out["log_temperature"], out["log_temperature_source"] = float(d[key]), str(path)
+        if "init_log_temperature" in d:
+            out["init_log_temperature"] = float(d["init_log_temperature"])
     return out
 
 
@@ -171,7 +182,7 @@ def run(args: argparse.Namespace) -> int:
     from snapseg.dataset import DatasetReader
     from snapseg.model import NeuralMapper
 
-    from .localize import evaluate, select_queries
+    from .localize import chance_errors, evaluate, select_queries
 
     solvers = _csv_list(args.solver, SOLVERS, "--solver")
     variants = _csv_list(args.modalities, tuple(VARIANTS), "--modalities")
@@ -196,13 +207,14 @@ def run(args: argparse.Namespace) -> int:
                                 xy_range=args.refine_range[0], deg_range=args.refine_range[1],
                                 xy_step=args.refine_step[0], deg_step=args.refine_step[1],
                                 mask_out_of_map=args.mask_out_of_map, seed=args.seed,
-                                clip_negative_scores=bool(settings.get("clip_negative_scores", True))) for s in solvers]
+                                clip_negative_scores=bool(settings.get("clip_negative_scores", True)),
+                                mask_invalid_cells=bool(settings.get("mask_invalid_cells", True))) for s in solvers]
     except ValueError as e:
         raise InputError(None, str(e)) from None
     plan = EvalPlan(configs, variants, args.split,
                     args.map_views if args.map_views is not None else int(settings.get("map_views", 20)),
                     args.view_margin if args.view_margin is not None else float(settings.get("view_margin", 16.0)),
-                    args.max_queries)
+                    float(settings.get("min_view_overlap", 0.0)), args.max_queries)
     n = len(select_queries(reader, plan.split, plan.max_queries))
     if n == 0:
         raise InputError(args.data / "queries.jsonl", f"no query of a {args.split!r}-split segment")
@@ -217,11 +229,24 @@ def run(args: argparse.Namespace) -> int:
         records.extend(evaluate(reader, mapper, plan, progress=bar.update, on_map=keep_map))
     if not records:
         raise InputError(args.data, "no query could be evaluated (missing modalities for every variant)")
+    if args.random_control:  # the same solver on a frozen, freshly initialised mapper: what training added
+        fresh = NeuralMapper.fresh(mapper.config, args.seed).to(device).eval()
+        untrained = replace(configs[0], log_temperature=settings.get("init_log_temperature", 2.0))
+        with tqdm(total=n, desc="localize (random-init control)", unit="query") as bar:
+            records.extend(evaluate(reader, fresh, replace(plan, solvers=[untrained]), progress=bar.update,
+                                    mapper_name="random"))
 
-    names = [f"{c.solver}-{v}" for v in variants for c in configs]
-    by_name = {nm: [r for r in records if f"{r.solver}-{r.modality}" == nm] for nm in names}
-    by_name = {k: v for k, v in by_name.items() if v}
+    by_name: dict[str, list[QueryRecord]] = {}
+    for r in records:
+        by_name.setdefault(r.name, []).append(r)
     summaries = {k: variant_summary(v) for k, v in by_name.items()}
+    if args.chance_draws > 0:
+        first = next(iter(by_name.values()))
+        tiles = {(r.segment, r.tile): reader.segment(r.segment).tile(r.tile).tile for r in first}
+        c = chance_errors(first, tiles, args.chance_draws, args.seed)
+        summaries["chance"] = summarize(c["err_m"], c["err_deg"], c["closest_view_m"], c["closest_view_deg"],
+                                        c["seconds"])
+        summaries["chance"]["queries"] = len({r.query for r in first})
     with atomic_dir(args.out) as tmp:
         (tmp / "errors.csv").write_text(_records_csv(records))
         (tmp / "summary.json").write_text(json.dumps(summaries, indent=2, sort_keys=True) + "\n")

@@ -14,6 +14,8 @@ features and taking dot products, at a fraction of the cost).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -21,15 +23,30 @@ from snapseg.geometry import Pose2
 from snapseg.tiles import Tile
 
 
-def similarity_maps(q_matching: Tensor, m_matching: Tensor, clip_negative: bool = True) -> Tensor:
+def similarity_maps(q_matching: Tensor, m_matching: Tensor, clip_negative: bool = True,
+                    map_valid: Tensor | None = None) -> Tensor:
     """Per-query-point similarity maps ``relu(q_n . M[:, i, j])`` (plain dot products if not
     ``clip_negative``).
 
     q_matching (N, Cm) query matching features; m_matching (Cm, rows, cols) map matching features
-    (both L2-normalised, 0 where invalid) -> (N, rows, cols) float32.
+    (both L2-normalised, 0 where invalid) -> (N, rows, cols) float32. With ``map_valid`` (rows, cols) bool,
+    an unobserved cell reads, for each query point, that point's mean similarity over the observed cells
+    (a constant: no gradient): no evidence either way, so a pose gains nothing and loses nothing by putting
+    points there (0 would beat every learnt negative similarity; -1 would penalise the poses, the true one
+    included, whose points see what the map did not).
     """
-    sim = torch.einsum("nc,chw->nhw", q_matching.float(), m_matching.float())
-    return torch.relu(sim) if clip_negative else sim
+    m_matching = m_matching.float()
+    if map_valid is not None:
+        valid = map_valid.to(m_matching.device)
+        m_matching = m_matching * valid  # invalid cells: similarity exactly 0 ...
+    sim = torch.einsum("nc,chw->nhw", q_matching.float(), m_matching)
+    if clip_negative:
+        sim = torch.relu(sim)
+    if map_valid is not None and not bool(valid.all()):
+        with torch.no_grad():
+            mean = sim.sum((1, 2)) / valid.sum().clamp(min=1)
+        sim = sim + (~valid)[None] * mean[:, None, None]  # ... then the neutral value (an add: cheap backward)
+    return sim
 
 
 def _pixel_coords(poses: Pose2, pts: Tensor, tile: Tile) -> tuple[Tensor, Tensor]:
@@ -62,32 +79,48 @@ def _bilinear(flat: Tensor, base: Tensor | int, x: Tensor, y: Tensor, rows: int,
     return torch.lerp(top, bottom, wy)
 
 
+def footprint_valid(map_valid: Tensor, uv: Tensor) -> Tensor:
+    """Whether every map cell with a non-zero bilinear weight at grid coordinates uv (..., 2) (u=col,
+    v=row, cell centres at half-integers) is valid, and uv lies on the map -> (...) bool."""
+    rows, cols = map_valid.shape
+    x, y = uv[..., 0] - 0.5, uv[..., 1] - 0.5
+    inside = (x >= -0.5) & (x < cols - 0.5) & (y >= -0.5) & (y < rows - 0.5)
+    flat = map_valid.to(torch.float32).reshape(-1)
+    return inside & (_bilinear(flat, 0, x.clone(), y.clone(), rows, cols) >= 1 - 1e-4)
+
+
 def _score_chunk(sim_flat: Tensor, base: Tensor, weight: Tensor, x: Tensor, y: Tensor, rows: int, cols: int,
-                 valid_flat: Tensor | None) -> Tensor:
+                 valid_flat: Tensor | None, off_map: Tensor | None) -> Tensor:
     """Sum over points of weight[n] * bilinear(sim[n], (x, y)[s, n]) for one chunk of poses -> (S,).
 
-    base (V,) offsets of each point's map in ``sim_flat``; valid_flat (rows*cols,) float map validity or None.
+    base (V,) offsets of each point's map in ``sim_flat``; valid_flat (rows*cols,) float map validity or None;
+    off_map (V,) the values of points that fall off the map, or None (border clamp).
     """
     e = _bilinear(sim_flat, base, x, y, rows, cols)
-    if valid_flat is None:
+    if valid_flat is None and off_map is None:
         return e @ weight
     inside = (x >= -0.5) & (x < cols - 0.5) & (y >= -0.5) & (y < rows - 0.5)
-    footprint = _bilinear(valid_flat, 0, x, y, rows, cols) >= 1 - 1e-4  # corners with non-zero weight valid
-    return (e * (inside & footprint)) @ weight
+    if valid_flat is not None:
+        footprint = _bilinear(valid_flat, 0, x, y, rows, cols) >= 1 - 1e-4  # corners with non-zero weight valid
+        e = e * (inside & footprint)
+    if off_map is not None:
+        e = torch.where(inside, e, off_map)
+    return e @ weight
 
 
 def score_poses(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile_T_q: Pose2, tile: Tile,
-                chunk: int = 1024, map_valid: Tensor | None = None) -> Tensor:
+                chunk: int = 1024, map_valid: Tensor | None = None, off_map: Tensor | None = None) -> Tensor:
     """Featuremetric pose score E(T) = mean over valid query points n of bilinear(sim[n], grid(T p_n)).
 
     sim (N, rows, cols) per-point similarity maps (any scaling, e.g. times exp(tau)); q_points (N, 2)
     query gravity-frame xy (m); q_valid (N,) bool; tile_T_q Pose2 of batch (S,) (or ()) mapping query xy
     to tile xy -> (S,) scores (or () for an unbatched pose). Bilinear with border clamp (points outside
-    the map read the clamped border, as the paper). With ``map_valid`` (rows, cols) bool, a point instead
-    contributes 0 unless it lies inside the map and every map cell of its bilinear footprint (non-zero
-    weight) is valid; the mean still divides by the number of valid query points, so poses that push
-    points off the map are penalised. Differentiable w.r.t. ``sim``; chunked over poses (``chunk`` poses
-    at a time bound the (chunk, N) int64 index tensors).
+    the map read the clamped border, as the paper), unless ``off_map`` (N,) gives each point's value off
+    the map (e.g. its mean similarity: no evidence either way). With ``map_valid`` (rows, cols) bool, a
+    point instead contributes 0 unless it lies inside the map and every map cell of its bilinear footprint
+    (non-zero weight) is valid; the mean still divides by the number of valid query points, so poses that
+    push points off the map are penalised. Differentiable w.r.t. ``sim``; chunked over poses (``chunk``
+    poses at a time bound the (chunk, N) int64 index tensors).
     """
     n, rows, cols = sim.shape
     single = tile_T_q.angle.dim() == 0
@@ -101,10 +134,12 @@ def score_poses(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile_T_q: Pose2,
     valid_flat = None
     if map_valid is not None:
         valid_flat = map_valid.to(device=sim.device, dtype=sim.dtype).reshape(-1)
+    if off_map is not None:
+        off_map = off_map.to(device=sim.device, dtype=sim.dtype)[idx]
     out = []
     for s in range(0, poses.shape[0], chunk):
         x, y = _pixel_coords(poses[s:s + chunk], pts, tile)  # (S_c, V) each
-        out.append(_score_chunk(sim_flat, base, weight, x, y, rows, cols, valid_flat))
+        out.append(_score_chunk(sim_flat, base, weight, x, y, rows, cols, valid_flat, off_map))
     scores = torch.cat(out) if out else sim.new_zeros(0)
     return scores[0] if single else scores
 
@@ -126,24 +161,25 @@ def kabsch_2d(q: Tensor, m: Tensor) -> Pose2:
     return Pose2(angle, mu_m - rot_mu_q)
 
 
-def sample_correspondences(sim: Tensor, q_valid: Tensor, num: int,
+def sample_correspondences(logits: Tensor, q_valid: Tensor, num: int,
                            generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-    """Draw ``num`` iid (query point, map cell) pairs from p(n, cell) = 1/|V| * softmax_cells(sim[n]).
+    """Draw ``num`` iid (query point, map cell) pairs from p(n, cell) = 1/|V| * softmax_cells(logits[n]).
 
-    Two-stage exact sampling: n uniform over the VALID query points, then the cell from row n's softmax
-    (never an invalid query point). sim (N, rows, cols) logits -> (n (num,), cell (num,)) int64, cell
-    flat over rows*cols. Draws of the same row share one ``torch.multinomial`` call, so the categorical
-    never exceeds rows*cols categories.
+    Two-stage exact sampling: n uniform over the usable query points V (valid, with at least one finite
+    logit; cells at -inf are never drawn), then the cell from row n's softmax. logits (N, rows, cols) ->
+    (n (num,), cell (num,)) int64, cell flat over rows*cols. Draws of the same row share one
+    ``torch.multinomial`` call, so the categorical never exceeds rows*cols categories.
     """
-    n_pts, rows, cols = sim.shape
-    valid_idx = torch.nonzero(q_valid.to(sim.device), as_tuple=True)[0]
+    n_pts, rows, cols = logits.shape
+    usable = q_valid.to(logits.device) & (logits.reshape(n_pts, -1).amax(1) > -math.inf)
+    valid_idx = torch.nonzero(usable, as_tuple=True)[0]
     if valid_idx.numel() == 0:
         raise ValueError("cannot sample correspondences: the query has no valid points")
-    dev = sim.device
+    dev = logits.device
     pick = torch.randint(valid_idx.numel(), (num,), generator=generator, device=dev)
     counts = torch.bincount(pick, minlength=valid_idx.numel())
     rows_used = torch.nonzero(counts, as_tuple=True)[0]
-    probs = torch.softmax(sim[valid_idx[rows_used]].reshape(rows_used.numel(), -1).float(), -1)
+    probs = torch.softmax(logits[valid_idx[rows_used]].reshape(rows_used.numel(), -1).float(), -1)
     cells = torch.multinomial(probs, int(counts.max()), replacement=True, generator=generator)  # (U, max)
     slot = torch.full_like(counts, -1)
     slot[rows_used] = torch.arange(rows_used.numel(), device=dev)
@@ -158,8 +194,8 @@ def sample_poses_ransac(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile: Ti
                         retries: int = 8, generator: torch.Generator | None = None) -> Pose2:
     """RANSAC-style pose hypotheses from 2-point minimal sets drawn from the similarity softmax.
 
-    sim (N, rows, cols) logits (already temperature-scaled); q_points (N, 2) query gravity-frame xy (m);
-    q_valid (N,) bool. Draws num_poses x retries x 2 correspondences (``sample_correspondences``); map
+    sim (N, rows, cols) logits (already temperature-scaled; cells at -inf are never drawn); q_points
+    (N, 2) query gravity-frame xy (m); q_valid (N,) bool. Draws num_poses x retries x 2 correspondences (``sample_correspondences``); map
     points are the tile-frame centres of the drawn cells. Of the ``retries`` pairs of each pose it keeps
     the most distance-preserving one (ratio max(dq/dm, dm/dq) closest to 1; pairs that repeat a point
     or a cell count as worst) and solves it with

@@ -7,9 +7,10 @@ writing its documented outputs under DIR; a stage whose outputs are complete is 
     DIR/pretrain              mapper run (mapper.safetensors + mapper.json, checkpoints, metrics)
     DIR/localize              localization evaluation (summary.json per solver/modality)
     DIR/finetune-pretrained   semantic head on the frozen pretrained mapper
-    DIR/finetune-scratch      the same head + a fresh mapper trained end to end
+    DIR/finetune-random       the control: the same head on a frozen, freshly initialised mapper, same steps
+    DIR/finetune-scratch      the baseline: the same head + a fresh mapper trained end to end, at least as long
     DIR/report/index.html     one static page with tables and figures
-    DIR/summary.json          stage wall times, localization summary, both fine-tuning reports
+    DIR/summary.json          stage wall times, pretraining curve, localization summary, fine-tuning reports
 """
 
 from __future__ import annotations
@@ -31,6 +32,25 @@ class Stage:
     done: Callable[[Path], bool]  # are the stage's outputs complete?
     argv: Callable[[argparse.Namespace, Path, float], list[str]]  # (args, out, minutes) -> snapseg argv
     share: float  # share of the time budget
+    at_least_as_long_as: str | None = None  # a stage whose wall time is this stage's minimum budget
+
+
+def _steps_of(run: Path) -> str:
+    """The optimizer steps a finished fine-tuning run trained for (its report.json)."""
+    return str(json.loads((run / "report.json").read_text())["steps"])
+
+
+def _finetune(name: str, *extra: str) -> Callable[[argparse.Namespace, Path, float], list[str]]:
+    def argv(a: argparse.Namespace, o: Path, m: float) -> list[str]:
+        return ["finetune", "--data", str(o / "data"), "--mapper", str(o / "pretrain"), "--out", str(o / name),
+                "--train-fraction", str(a.train_fraction), *extra, *_finetune_budget(name, a, o, m)]
+    return argv
+
+
+def _finetune_budget(name: str, a: argparse.Namespace, o: Path, m: float) -> list[str]:
+    if name == "finetune-random":  # the control trains exactly as many head steps as the pretrained head
+        return ["--max-steps", _steps_of(o / "finetune-pretrained")]
+    return ["--max-minutes", f"{m:.2f}", *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else [])]
 
 
 def _stages() -> list[Stage]:
@@ -48,21 +68,17 @@ def _stages() -> list[Stage]:
         Stage("localize", lambda o: (o / "localize" / "summary.json").is_file(),
               lambda a, o, m: ["localize", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
                                "--out", str(o / "localize"), "--solver", "ransac,voting",
-                               "--modalities", "multi,streetview,aerial",
+                               "--modalities", "multi,streetview,aerial", "--random-control",
                                # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
                                # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
                                "--num-poses", "5000", "--coarse-to-fine", "--num-rotations", "36",
                                *(["--max-queries", str(a.max_queries)] if a.max_queries else [])], 0.08),
         Stage("finetune-pretrained", lambda o: (o / "finetune-pretrained" / "report.json").is_file(),
-              lambda a, o, m: ["finetune", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
-                               "--out", str(o / "finetune-pretrained"), "--max-minutes", f"{m:.2f}",
-                               "--train-fraction", str(a.train_fraction),
-                               *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else [])], 0.15),
+              _finetune("finetune-pretrained"), 0.11),
+        Stage("finetune-random", lambda o: (o / "finetune-random" / "report.json").is_file(),
+              _finetune("finetune-random", "--random-init"), 0.10),
         Stage("finetune-scratch", lambda o: (o / "finetune-scratch" / "report.json").is_file(),
-              lambda a, o, m: ["finetune", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
-                               "--from-scratch", "--out", str(o / "finetune-scratch"), "--max-minutes", f"{m:.2f}",
-                               "--train-fraction", str(a.train_fraction),
-                               *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else [])], 0.12),
+              _finetune("finetune-scratch", "--from-scratch"), 0.12, at_least_as_long_as="finetune-pretrained"),
     ]
 
 
@@ -100,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
         left = budget_s - (time.time() - t_start)
         remaining_share = sum(s.share for s in stages[i - 1:])
         minutes = max(0.5, left * st.share / remaining_share / 60)
+        if st.at_least_as_long_as:  # a fair budget: at least the wall time of the stage it is compared with
+            minutes = max(minutes, times.get(st.at_least_as_long_as, 0.0) / 60)
         argv = st.argv(args, out, minutes)
         print(f"[{i}/{len(stages) + 1}] {st.name}: snapseg {' '.join(argv)}", flush=True)
         t0 = time.time()
@@ -126,30 +144,50 @@ def _load(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+FINETUNE_RUNS = {"pretrained": "finetune-pretrained", "random": "finetune-random", "scratch": "finetune-scratch"}
+
+
+def _pretrain_curve(run: Path) -> list[dict]:
+    """The validation rows of a pretraining run's last metrics.csv: step, loss, chance level, recall, rank."""
+    import csv
+
+    logs = sorted((run / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1]))
+    rows = []
+    for path in logs:
+        with open(path, newline="") as f:
+            for r in csv.DictReader(f):
+                if r.get("val/loss"):
+                    rows.append({k.split("/", 1)[1]: round(float(r[k]), 4) for k in r
+                                 if k.startswith("val/") and r[k]} | {"step": int(r["step"])})
+    return rows
+
+
 def _summary(out: Path, times: dict[str, float]) -> dict:
     return {
         "stage_seconds": times,
+        "pretrain": {"validation": _pretrain_curve(out / "pretrain")},
         "localization": _load(out / "localize" / "summary.json"),
-        "finetune": {
-            "pretrained": _load(out / "finetune-pretrained" / "report.json"),
-            "scratch": _load(out / "finetune-scratch" / "report.json"),
-        },
+        "finetune": {mode: _load(out / run / "report.json") for mode, run in FINETUNE_RUNS.items()},
     }
 
 
 def _print_summary(summary: dict) -> None:
     from .classes import CLASSES
 
-    pre, scr = summary["finetune"]["pretrained"], summary["finetune"]["scratch"]
+    runs = summary["finetune"]
     fmt = lambda v: "   -  " if v is None else f"{v:6.3f}"  # noqa: E731
-    print("\nper-class recall      pretrained  scratch   support")
+    print("\nper-class recall     " + "".join(f"{m:>12}" for m in runs) + "   support")
     for c in CLASSES:
-        p = pre["classes"][c] if pre else {}
-        s = scr["classes"][c] if scr else {}
-        print(f"  {c:<18} {fmt(p.get('recall'))}    {fmt(s.get('recall'))}   {p.get('support', '-')}")
-    print(f"  {'mean':<18} {fmt(pre and pre.get('mean_recall'))}    {fmt(scr and scr.get('mean_recall'))}")
+        vals = [(r or {}).get("classes", {}).get(c, {}) for r in runs.values()]
+        print(f"  {c:<18} " + "".join(f"      {fmt(v.get('recall'))}" for v in vals)
+              + f"   {vals[0].get('support', '-')}")
+    print(f"  {'mean':<18} " + "".join(f"      {fmt((r or {}).get('mean_recall'))}" for r in runs.values()))
+    curve = summary.get("pretrain", {}).get("validation") or []
+    if curve:
+        last = curve[-1]
+        print(f"\npretraining: val loss {last.get('loss')} (chance {last.get('loss_chance')}) at step {last['step']}")
     print("\nlocalization recall in % (1m/2deg, 2.5m/5deg, 5m/10deg) and AUC 2.5m/5deg:")
     for name, s in sorted((summary.get("localization") or {}).items()):
         r = s["recall"]
-        print(f"  {name:<20} {fmt(r['1m_2deg'])} {fmt(r['2.5m_5deg'])} {fmt(r['5m_10deg'])}   {fmt(s['auc']['2.5m_5deg'])}")
+        print(f"  {name:<27} {fmt(r['1m_2deg'])} {fmt(r['2.5m_5deg'])} {fmt(r['5m_10deg'])}   {fmt(s['auc']['2.5m_5deg'])}")
     sys.stdout.flush()

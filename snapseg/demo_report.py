@@ -14,7 +14,8 @@ from .html_report import Section, Table, write_page
 FIGURE_SOURCES = (  # (stage folder, section title)
     ("localize", "Localization"),
     ("finetune-pretrained", "Fine-tuning on the frozen pretrained mapper"),
-    ("finetune-scratch", "Fine-tuning from scratch"),
+    ("finetune-random", "Control: fine-tuning on a frozen, randomly initialised mapper"),
+    ("finetune-scratch", "Baseline: fine-tuning from scratch"),
 )
 
 
@@ -32,15 +33,26 @@ def _copy_figures(out: Path, stage: str, dest: Path) -> list[tuple[str, str]]:
 
 
 def _class_table(summary: dict) -> Table:
-    pre = summary["finetune"].get("pretrained") or {"classes": {}}
-    scr = summary["finetune"].get("scratch") or {"classes": {}}
+    runs = {m: r or {"classes": {}} for m, r in summary["finetune"].items()}
     rows = []
     for c in CLASSES:
-        p, s = pre["classes"].get(c, {}), scr["classes"].get(c, {})
-        rows.append([c, p.get("recall"), s.get("recall"), p.get("iou"), s.get("iou"), p.get("support")])
-    rows.append(["mean", pre.get("mean_recall"), scr.get("mean_recall"), pre.get("mean_iou"), scr.get("mean_iou"), None])
-    return Table(["class", "recall (pretrained)", "recall (scratch)", "IoU (pretrained)", "IoU (scratch)",
-                  "support (cells)"], rows, "Per-class semantic metrics on the test split (accumulated over all test tiles)")
+        cells = [r["classes"].get(c, {}) for r in runs.values()]
+        rows.append([c, *(x.get("recall") for x in cells), *(x.get("iou") for x in cells), cells[0].get("support")])
+    rows.append(["mean", *(r.get("mean_recall") for r in runs.values()), *(r.get("mean_iou") for r in runs.values()), None])
+    rows.append(["head steps", *(r.get("steps") for r in runs.values()), *([None] * len(runs)), None])
+    return Table(["class", *(f"recall ({m})" for m in runs), *(f"IoU ({m})" for m in runs), "support (cells)"], rows,
+                 "Per-class semantic metrics on the test split (accumulated over all test tiles): the pretrained "
+                 "mapper, the frozen random-init control (same head steps) and the scratch baseline")
+
+
+def _pretrain_table(summary: dict) -> list[Table]:
+    curve = (summary.get("pretrain") or {}).get("validation") or []
+    keys = ("loss", "loss_chance", "point_rank", "recall_1m_2deg", "recall_2m_5deg", "recall_5m_10deg", "err_t")
+    rows = [[r["step"], *(r.get(k) for k in keys)] for r in curve]
+    if not rows:
+        return []
+    return [Table(["step", *keys], rows, "Pretraining validation curve (val split; point_rank 0.5 = chance, 0 = "
+                                         "every query cell's GT location is its best match)")]
 
 
 def _localization_tables(loc: dict | None) -> list[Table]:
@@ -79,6 +91,7 @@ def write_demo_report(out: Path, summary: dict) -> Path:
     sections.append(Section("Pipeline", "Synthetic city -> rasters -> pretraining -> localization -> fine-tuning.",
                             [Table(["stage", "seconds"], [[k, v] for k, v in times.items()], "Wall time per stage")],
                             data_figs))
+    sections.append(Section("Pretraining", tables=_pretrain_table(summary)))
     sections.append(Section("Semantic mapping", tables=[_class_table(summary)]))
     for stage, title in FIGURE_SOURCES:
         tables = _localization_tables(summary.get("localization")) if stage == "localize" else []

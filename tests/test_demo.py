@@ -16,7 +16,7 @@ from snapseg.cli import main
 pytestmark = pytest.mark.slow
 
 ARGS = ["--preset", "tiny", "--segments", "3", "--pretrain-preset", "tiny", "--budget-minutes", "4",
-        "--pretrain-steps", "6", "--finetune-steps", "6", "--max-queries", "2", "--workers", "1"]
+        "--pretrain-steps", "10", "--finetune-steps", "6", "--max-queries", "2", "--workers", "1"]
 
 
 @pytest.fixture(scope="module")
@@ -29,22 +29,25 @@ def demo(tmp_path_factory):
 def test_every_output_exists(demo):
     for rel in ("data/dataset.json", "data/queries.jsonl", "pretrain/mapper.json", "pretrain/mapper.safetensors",
                 "pretrain/objective.json", "localize/summary.json", "localize/errors.csv",
-                "finetune-pretrained/report.json", "finetune-scratch/report.json", "report/index.html",
-                "summary.json"):
+                "finetune-pretrained/report.json", "finetune-random/report.json", "finetune-scratch/report.json",
+                "report/index.html", "summary.json"):
         assert (demo / rel).is_file(), rel
     assert len(list((demo / "data" / "rasters").rglob("*.npz"))) == 6  # 3 segments x 2 tiles
-    for run in ("finetune-pretrained", "finetune-scratch"):
+    for run in ("finetune-pretrained", "finetune-random", "finetune-scratch"):
         assert sorted(p.stem for p in (demo / run / "predictions").glob("*.npz")) == ["s0002__left", "s0002__right"]
 
 
 def test_summary_matches_stage_outputs(demo):
     summary = json.loads((demo / "summary.json").read_text())
     assert set(summary["stage_seconds"]) >= {"synth", "rasterize", "pretrain", "localize", "finetune-pretrained",
-                                             "finetune-scratch", "report"}
+                                             "finetune-random", "finetune-scratch", "report"}
     assert summary["localization"] == json.loads((demo / "localize" / "summary.json").read_text())
-    assert set(summary["localization"]) == {f"{s}-{m}" for s in ("ransac", "voting")
-                                            for m in ("multi", "streetview", "aerial")}
-    for mode in ("pretrained", "scratch"):
+    variants = ("multi", "streetview", "aerial")
+    assert set(summary["localization"]) == ({f"{s}-{m}" for s in ("ransac", "voting") for m in variants}
+                                            | {f"random-ransac-{m}" for m in variants} | {"chance"})
+    curve = summary["pretrain"]["validation"]
+    assert curve and all({"step", "loss", "loss_chance", "point_rank"} <= set(r) for r in curve)
+    for mode in ("pretrained", "random", "scratch"):
         report = summary["finetune"][mode]
         assert report == json.loads((demo / f"finetune-{mode}" / "report.json").read_text())
         again = recompute(demo / f"finetune-{mode}" / "predictions")
@@ -52,13 +55,19 @@ def test_summary_matches_stage_outputs(demo):
         for name in CLASSES:
             for key in ("recall", "precision", "iou", "support"):
                 assert report["classes"][name][key] == pytest.approx(again[name][key]), (mode, name, key)
+    # the control: the run's mapper config, other (fresh) weights, the same number of head steps
+    pre, rnd = summary["finetune"]["pretrained"], summary["finetune"]["random"]
+    assert rnd["mapper_weights"].startswith("fresh") and pre["mapper_weights"] == "pretrained"
+    assert rnd["mapper_digest"] != pre["mapper_digest"] and rnd["steps"] == pre["steps"]
+    page = (demo / "report" / "index.html").read_text()
+    assert "recall (random)" in page and "random-ransac-multi" in page and "chance" in page
 
 
 def test_rerun_resumes_without_recomputing(demo, capsys):
     before = (demo / "pretrain" / "mapper.safetensors").stat().st_mtime_ns
     assert main(["demo", "--out", str(demo), *ARGS]) == 0
     printed = capsys.readouterr().out
-    assert printed.count("done already, skipped") == 5  # all but rasterize (which skips its tiles itself)
+    assert printed.count("done already, skipped") == 6  # all but rasterize (which skips its tiles itself)
     assert (demo / "pretrain" / "mapper.safetensors").stat().st_mtime_ns == before
 
 

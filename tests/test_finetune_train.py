@@ -108,10 +108,10 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path):
         save_npz(tmp_path / "features" / "test" / f"{t.key}.npz", features=t.features, valid=t.valid,
                  surface=t.surface, objects=t.objects, observed=t.observed, tile=t.tile.to_array(),
                  key=np.array(t.key), segment=np.array(t.segment), tile_id=np.array(t.tile_id))
-    write_report(tmp_path, report, baseline=report, tsne_per_class=8)
+    write_report(tmp_path, report, [{**report, "mode": "random"}, {**report, "mode": "scratch"}], tsne_per_class=8)
     doc = json.loads((tmp_path / "report.json").read_text())
     assert set(doc["classes"]) == set(CLASSES)
     md = (tmp_path / "report.md").read_text()
-    assert all(c in md for c in CLASSES) and "baseline" in md
+    assert all(c in md for c in CLASSES) and "| class | pretrained | random | scratch |" in md
     for name in ("recall", "rasters", "neural_maps", "tsne"):
         assert (tmp_path / "figures" / f"{name}.png").stat().st_size > 1000

@@ -154,7 +154,8 @@ def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch)
                "--num-rotations", "72", "--refine-range", "0.6", "5", "--log-temperature", "3", "--figures", "1"])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary) == {"ransac-multi", "voting-multi", "ransac-aerial", "voting-aerial"}
+    assert set(summary) == {"ransac-multi", "voting-multi", "ransac-aerial", "voting-aerial", "chance"}
+    assert summary["chance"]["queries"] == 3 and summary["chance"]["recall"]["1m_2deg"] < 1.0
     one = json.loads((out / "voting-aerial" / "summary.json").read_text())
     assert one == summary["voting-aerial"]
     assert set(one) == {"queries", "seconds_per_query", "recall", "auc", "splits"}
@@ -165,6 +166,20 @@ def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch)
     assert len(rows) == 12 and {"err_m", "err_deg", "closest_view_m", "gap_days", "platform"} <= set(rows[0])
     assert (out / "figures" / "recall_2.5m_5deg.png").stat().st_size > 0
     assert (out / "figures" / "map_seg0_t0.png").stat().st_size > 0
+
+
+def test_chance_row_is_the_expected_recall_of_uniform_poses():
+    """GT at the centre of a 10 x 10 m tile: P(error < 1 m and < 36 deg) = (pi 1^2 / 100) * (72 / 360)."""
+    from pretrain.localize import QueryRecord, chance_errors
+    from pretrain.metrics import recall
+
+    rec = QueryRecord("q", "s", "t", "ransac", "multi", 0.0, 0.0, 3.0, 10.0, "car", 0.0, 0.0, 0.1, 0.1,
+                      0.0, 0.0, 0.0, 0.0, 0.0, 20.0)
+    tiles = {("s", "t"): Tile(0.0, 0.0, 0.4, length=10.0, width=10.0, cell=0.5)}
+    c = chance_errors([rec, rec], tiles, draws=400_000, seed=1)  # one distinct query
+    assert len(c["err_m"]) == 400_000 and bool((c["closest_view_m"] == 3.0).all())
+    assert recall(c["err_m"], c["err_deg"], 1.0, 36.0) == pytest.approx(100 * math.pi / 100 * 0.2, rel=0.05)
+    assert float(c["err_deg"].max()) <= 180.0
 
 
 def test_cli_rejects_unknown_solver(dataset, tmp_path, capsys):
@@ -194,11 +209,13 @@ def test_real_mapper_on_tiny_synthetic_city(tmp_path_factory):
     split = next(s for s, ids in reader.splits.items() if any(q.segment in ids for q in reader.queries()))
     rc = main(["localize", "--data", str(data), "--mapper", str(run), "--out", str(out), "--split", split,
                "--solver", "ransac,voting", "--num-poses", "200", "--num-rotations", "36", "--coarse-to-fine",
-               "--max-queries", "2", "--figures", "1"])
+               "--max-queries", "2", "--figures", "1", "--random-control"])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert {k.split("-")[0] for k in summary} == {"ransac", "voting"}
-    for s in summary.values():
-        assert s["queries"] == 2 and s["seconds_per_query"] > 0
+    variants = ("multi", "streetview", "aerial")
+    assert set(summary) == ({f"{s}-{v}" for s in ("ransac", "voting") for v in variants}
+                            | {f"random-ransac-{v}" for v in variants} | {"chance"})
+    for k, s in summary.items():
+        assert s["queries"] == 2 and (k == "chance" or s["seconds_per_query"] > 0)
     rows = list(csv.DictReader((out / "errors.csv").open()))
     assert all(math.isfinite(float(r["err_m"])) and 0 <= float(r["err_deg"]) <= 180 for r in rows)

@@ -127,8 +127,27 @@ def test_sample_north_up_matches_brute_force():
             np.testing.assert_allclose(out[:, n].numpy(), _bilinear_ref(img.numpy(), u, v), atol=1e-9)
 
 
+def test_aerial_encoder_sees_the_orthophoto_at_the_mapper_cell_whatever_the_tile_cell():
+    """Training maps may be coarser than the mapper's cell: the aerial CNN's input stays at config.cell."""
+    seen = []
+
+    class Spy(torch.nn.Module):
+        def forward(self, x):
+            seen.append(tuple(x.shape[-2:]))
+            return x
+
+    mapper = NeuralMapper(MapperConfig.preset("tiny", cell=0.25))
+    mapper.aerial.encoder = Spy()
+    for cell in (0.25, 0.5, 1.0):
+        tile = Tile(10.0, 5.0, 0.0, length=8.0, width=4.0, cell=cell)
+        feats, _ = mapper.aerial(tile, aerial_for(tile, gsd=0.25, seed=3))
+        assert feats.shape[1:] == tile.shape
+    # (8 + 2 * 4 margin) x (4 + 2 * 4) m at 0.25 m, every time
+    assert seen == [(48, 64)] * 3
+
+
 def test_aerial_branch_resamples_a_rotated_tile():
-    mapper = NeuralMapper(MapperConfig.preset("tiny"))
+    mapper = NeuralMapper(MapperConfig.preset("tiny", cell=0.25))
     mapper.aerial.encoder = torch.nn.Identity()  # features = the north-up crop itself
     tile = Tile(10.0, 5.0, 0.7, length=8.0, width=4.0, cell=0.25)
     aerial = aerial_for(tile, gsd=0.25, seed=3)

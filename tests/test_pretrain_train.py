@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from pretrain.config import PretrainConfig
-from pretrain.data import PairDataset
+from pretrain.data import MapDataset
 from pretrain.module import PretrainModule
 from pretrain_scene import write_dataset
 from snapseg.cli import main
@@ -32,7 +32,7 @@ def test_a_few_steps_lower_the_loss(dataset):
     torch.manual_seed(0)
     cfg = PretrainConfig.preset("tiny", lr=3e-3)
     module = PretrainModule(cfg)
-    ds = PairDataset(dataset, "train", cfg, train=False)  # fixed views and heights
+    ds = MapDataset(dataset, "train", cfg, train=False)  # fixed views and heights
     examples = [ds[i] for i in range(2)]
     opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
 

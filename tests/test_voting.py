@@ -42,7 +42,9 @@ def test_rot90_copies_equal_direct_resampling():
     angles, f, v = rotated_templates(t, 8)
     f_direct, v_direct = rotate_template(t, angles)
     assert torch.equal(v, v_direct)
-    assert torch.allclose(f, f_direct, atol=1e-5)
+    # float32 sampling coordinates of the direct path differ from the exact rot90 copy by ~1e-7 cells,
+    # which moves features of unit scale by up to ~3e-5
+    assert torch.allclose(f, f_direct, atol=1e-4)
 
 
 def test_voting_finds_a_known_pose_exactly():

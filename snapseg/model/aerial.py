@@ -29,22 +29,27 @@ def sample_north_up(raster: Tensor, origin: tuple[float, float], gsd: float, xy:
 
 
 class AerialBranch(nn.Module):
-    """tile + orthophoto -> features (C, rows, cols) (0 where invalid) and validity (rows, cols)."""
+    """tile + orthophoto -> features (C, rows, cols) (0 where invalid) and validity (rows, cols).
+
+    The encoder always sees the orthophoto at the mapper's cell size (config.cell), whatever the tile's
+    cell, so its receptive field in metres is fixed; its features are then resampled at the tile's cells.
+    """
 
     def __init__(self, config: MapperConfig, margin: float = 4.0):
         super().__init__()
         self.encoder = AerialEncoder(config.aerial_blocks, config.aerial_width, config.feature_dim,
                                      config.checkpoint_backbones)
         self.margin = margin  # metres of context encoded around the tile's bounding box
+        self.cell = config.cell
 
     def forward(self, tile: Tile, aerial: AerialTensor) -> tuple[Tensor, Tensor]:
         image = aerial.image
         dev = image.device
-        cell = tile.cell
+        cell = self.cell
         hl, hw = tile.length / 2 + self.margin, tile.width / 2 + self.margin
         corners = tile.tile_to_world(np.array([[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]], np.float64))
         x0, y0 = aerial.origin
-        # a north-up crop at the tile's cell size, snapped to the orthophoto's pixel grid
+        # a north-up crop at the mapper's cell size, snapped to the orthophoto's pixel grid
         xmin = x0 + math.floor((corners[:, 0].min() - x0) / cell) * cell
         ymax = y0 - math.floor((y0 - corners[:, 1].max()) / cell) * cell
         ncols = math.ceil((corners[:, 0].max() - xmin) / cell)

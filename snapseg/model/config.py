@@ -35,8 +35,13 @@ class MapperConfig:
     z_below: float = 4.0  # the column starts this far below the (median) camera height
     z_height: float = 12.0  # column height in metres (plane spacing = z_height / height_planes)
     views_per_point: int = 4  # closest visible views kept per 3D point
+    fusion_variance: bool = True  # feed the across-view feature variance to the fusion MLP (paper: yes)
+    # pooling of a column's points: "max" (the paper: channel-wise max over the valid points) or "depth"
+    # (a mean weighted by the softmax over the column of each point's best depth score: visible surfaces)
+    column_pooling: str = "max"
     max_view_distance: float | None = None  # metres; points farther from every kept view are invalid
-    chunk_cells: int = 1024  # BEV columns per gradient-checkpointed chunk
+    chunk_cells: int = 1024  # BEV columns per lifting chunk
+    checkpoint_lifting: bool = True  # gradient-checkpoint each chunk (memory for compute)
     checkpoint_backbones: bool = True  # gradient-checkpoint every ResNet unit (memory for compute)
     encoder_chunk: int = 4  # views per gradient-checkpointed image-encoder call (0: one call, no checkpoint)
     # --- map / query
@@ -58,6 +63,8 @@ class MapperConfig:
             raise ValueError("backbone_blocks and aerial_blocks need at least one stage of >= 1 unit")
         if self.query_cell < self.cell - 1e-9:
             raise ValueError("query_cell must be >= cell")
+        if self.column_pooling not in ("max", "depth"):
+            raise ValueError(f"column_pooling must be 'max' or 'depth', got {self.column_pooling!r}")
         if not 0 <= self.modality_dropout < 1:
             raise ValueError("modality_dropout must be in [0, 1)")
         if self.depth_bins < 2 or self.depth_min <= 0 or self.depth_max <= self.depth_min:
@@ -98,7 +105,8 @@ PRESETS: dict[str, dict] = {
         backbone_blocks=[1, 1, 1], backbone_width=16, image_scale=0.5,
         aerial_blocks=[1, 1, 1], aerial_width=8,
         feature_dim=48, matching_dim=32, fusion_hidden=64,
-        depth_bins=16, height_planes=12, views_per_point=2, chunk_cells=4096, checkpoint_backbones=False, encoder_chunk=0,
+        depth_bins=16, height_planes=12, views_per_point=2, chunk_cells=8192, checkpoint_lifting=False,
+        checkpoint_backbones=False, encoder_chunk=0,
         query_cell=0.8,  # 0.8 m query grid (~290 cells): 2x faster steps than 0.4 m on 2 cores
     ),
     "tiny": dict(

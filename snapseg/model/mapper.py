@@ -66,6 +66,14 @@ class NeuralMapper(nn.Module):
         nn.init.trunc_normal_(self.matching_head.weight, std=std, a=-2 * std, b=2 * std)
         nn.init.zeros_(self.matching_head.bias)
 
+    @classmethod
+    def fresh(cls, config: MapperConfig, seed: int) -> NeuralMapper:
+        """A mapper of ``config`` with freshly initialised weights drawn from ``seed`` (the random-init
+        control of pretraining); the global torch RNG is left as it was."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return cls(config)
+
     @property
     def device(self) -> torch.device:
         return self.matching_head.weight.device

@@ -4,8 +4,8 @@ For every 3D point of a column: project into the views (feature-map cameras), ke
 ``views_per_point`` views that see it, read C features (bilinear) and D depth-bin scores (bilinear
 in the image, linear in log-depth: trilinear), pool across views with softmax(score) weights into
 [mean (C), variance (C), max score (1)], apply an MLP, then take the max over the valid points of
-the column. Columns are processed in chunks under gradient checkpointing, so no tensor of size
-columns x K x C exists beyond one chunk.
+the column. Columns are processed in chunks, under gradient checkpointing unless
+``checkpoint_lifting`` is off, so no tensor of size columns x K x C exists beyond one chunk.
 """
 
 from __future__ import annotations
@@ -62,7 +62,8 @@ class ColumnLifter(nn.Module):
         super().__init__()
         c = config.feature_dim
         self.config = config
-        self.mlp = nn.Sequential(nn.Linear(2 * c + 1, config.fusion_hidden), nn.ReLU(), nn.Linear(config.fusion_hidden, c))
+        n_in = (2 if config.fusion_variance else 1) * c + 1
+        self.mlp = nn.Sequential(nn.Linear(n_in, config.fusion_hidden), nn.ReLU(), nn.Linear(config.fusion_hidden, c))
         for layer in (self.mlp[0], self.mlp[2]):
             nn.init.xavier_uniform_(layer.weight)
             nn.init.zeros_(layer.bias)
@@ -79,7 +80,7 @@ class ColumnLifter(nn.Module):
         outs, valids = [], []
         for s in range(0, xy.shape[0], n):
             args = (xy[s : s + n], z, table, (h, w), cameras, cam_T_F, F_T_cam.t)
-            if torch.is_grad_enabled() and table.requires_grad:
+            if self.config.checkpoint_lifting and torch.is_grad_enabled() and table.requires_grad:
                 f, m = checkpoint(self._chunk, *args, use_reentrant=False)
             else:
                 f, m = self._chunk(*args)
@@ -116,11 +117,18 @@ class ColumnLifter(nn.Module):
         s = depth_score(sampled[..., c:].float(), depth.float(), cfg.depth_min, cfg.depth_max)
         wts = torch.softmax(s.masked_fill(~vis, -math.inf), 1)
         mean = (wts[..., None] * f).sum(1)
-        var = (wts[..., None] * (f - mean[:, None]) ** 2).sum(1)
         smax = s.masked_fill(~vis, -math.inf).amax(1)
-        x = torch.cat([mean, var, smax[:, None].to(mean.dtype)], -1)
+        parts = [mean]
+        if cfg.fusion_variance:
+            parts.append((wts[..., None] * (f - mean[:, None]) ** 2).sum(1))
+        x = torch.cat([*parts, smax[:, None].to(mean.dtype)], -1)
         y = self.mlp(x).float()
+        any_valid = valid.reshape(m, k).any(1)
+        if cfg.column_pooling == "depth":  # weights: softmax over the column's points of their best depth score
+            w = torch.full((valid.shape[0],), -math.inf, dtype=y.dtype, device=y.device).index_copy(0, sel, smax.float())
+            w = torch.softmax(w.reshape(m, k), 1).nan_to_num(0.0).reshape(-1)[sel]
+            y = torch.zeros(valid.shape[0], c, dtype=y.dtype, device=y.device).index_copy(0, sel, y * w[:, None])
+            return y.reshape(m, k, c).sum(1), any_valid
         y = torch.full((valid.shape[0], c), -math.inf, dtype=y.dtype, device=y.device).index_copy(0, sel, y)
         y = y.reshape(m, k, c).amax(1)
-        any_valid = valid.reshape(m, k).any(1)
         return y.masked_fill(~any_valid[:, None], 0), any_valid

@@ -25,7 +25,7 @@ TILE_LENGTH, TILE_WIDTH, CELL = 64.0, 16.0, 0.2
 AERIAL_GSD = 0.2
 AERIAL_MARGIN = 4.0  # metres of orthophoto around the tiles
 DEPTH_SCALE = 0.001  # depth PNG: uint16 millimetres, 0 = no surface (sky) or beyond 65.535 m
-SPLIT_OF_DIGIT = ["train", "val", "test", "train", "train", "train", "train", "train", "train", "train"]
+SPLIT_OF_DIGIT = ["train", "val", "test", "train", "train", "train", "test", "train", "train", "train"]
 DISTRICT_Y = {"train": 0.0, "val": 2000.0, "test": 4000.0}  # splits live in separate districts
 BLOCK = 250.0  # metres between the centres of two segments of a district
 
