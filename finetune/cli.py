@@ -40,6 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     p.add_argument("--hidden", type=int, default=64, help="channels of the head's two 3x3 convs")
     p.add_argument("--val-every", type=int, default=250, help="steps between validations (lowest val loss kept)")
+    p.add_argument("--patience", type=int, default=None,
+                   help="stop after this many validations without a lower val loss (default: run all steps)")
     p.add_argument("--class-weighting", action=argparse.BooleanOptionalAction, default=True,
                    help="inverse class-frequency loss weights (official SNAP scheme) from the train labels")
     p.add_argument("--flips", action=argparse.BooleanOptionalAction, default=True, help="random x/y flips")
@@ -55,15 +57,16 @@ def run(args: argparse.Namespace) -> int:
 
     from .pipeline import FinetuneOptions, finetune, sweep
 
-    if args.max_steps < 1 or args.batch_size < 1 or args.val_every < 1:
-        raise InputError(None, "--max-steps, --batch-size and --val-every must be >= 1")
+    if min(args.max_steps, args.batch_size, args.val_every, 1 if args.patience is None else args.patience) < 1:
+        raise InputError(None, "--max-steps, --batch-size, --val-every and --patience must be >= 1")
     if args.max_minutes is not None and args.max_minutes <= 0:
         raise InputError(None, f"--max-minutes must be positive, got {args.max_minutes}")
     opts = FinetuneOptions(
         mode="scratch" if args.from_scratch else "random" if args.random_init else "pretrained",
         max_steps=args.max_steps, max_minutes=args.max_minutes, init_seed=args.init_seed,
         train_fraction=args.train_fraction, batch_size=args.batch_size, lr=args.lr, hidden=args.hidden,
-        class_weighting=args.class_weighting, flips=args.flips, val_every=args.val_every, seed=args.seed,
+        class_weighting=args.class_weighting, flips=args.flips, val_every=args.val_every, patience=args.patience,
+        seed=args.seed,
         splits=tuple(args.splits), accelerator=args.accelerator, progress=not args.quiet)
     if args.sweep:
         rows = sweep(args.data, args.mapper, args.out, args.sweep, opts)

@@ -47,6 +47,7 @@ class FinetuneOptions:
     class_weighting: bool = True  # official inverse-frequency weights from the train labels
     flips: bool = True  # random x/y flips of maps and labels at train time
     val_every: int = 250  # steps between validations (best val loss is kept)
+    patience: int | None = None  # stop after this many validations without a lower val loss (None: never)
     seed: int = 0  # subset choice, initialisation, sampling, flips
     init_seed: int | None = None  # seed of the fresh mapper weights in random and scratch modes (None: seed)
     splits: tuple[str, str, str] = ("train", "val", "test")  # train / val / test split names
@@ -143,9 +144,14 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool):
     import lightning as L
 
     max_time = timedelta(minutes=opts.max_minutes) if opts.max_minutes else None
+    callbacks: list = [keep]
+    if opts.patience is not None and has_val:
+        from lightning.pytorch.callbacks import EarlyStopping
+
+        callbacks.append(EarlyStopping("val/loss", patience=opts.patience, mode="min", check_finite=True))
     return L.Trainer(max_steps=opts.max_steps, max_time=max_time, accelerator=opts.accelerator, devices=1, logger=False,
                      enable_checkpointing=False, enable_progress_bar=opts.progress, enable_model_summary=False,
-                     num_sanity_val_steps=0, callbacks=[keep], limit_val_batches=1.0 if has_val else 0,
+                     num_sanity_val_steps=0, callbacks=callbacks, limit_val_batches=1.0 if has_val else 0,
                      val_check_interval=min(opts.val_every, opts.max_steps), check_val_every_n_epoch=1)
 
 

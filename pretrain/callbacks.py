@@ -19,18 +19,18 @@ def export(pl_module: L.LightningModule, folder: Path) -> None:
 
 
 class ExportMapper(L.Callback):
-    """Writes RUN/mapper.* (+ objective.json) when ``monitor`` improves (or at the end when there is
-    no monitor), and RUN/last/ the same at the end of training. Rank zero only."""
+    """Writes RUN/mapper.* (+ objective.json) when ``monitor`` (lower is better) improves or ties (or at
+    the end when there is no monitor), and RUN/last/ the same at the end of training. Rank zero only."""
 
     def __init__(self, run_dir: str | Path, monitor: str | None):
         self.run_dir, self.monitor = Path(run_dir), monitor
-        self.best = -math.inf
+        self.best = math.inf
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if self.monitor is None or trainer.sanity_checking:
             return
         value = trainer.callback_metrics.get(self.monitor)
-        if value is not None and float(value) >= self.best:  # ties go to the later, longer-trained mapper
+        if value is not None and float(value) <= self.best:  # ties go to the later, longer-trained mapper
             self.best = float(value)
             if trainer.is_global_zero:
                 export(pl_module, self.run_dir)
@@ -46,4 +46,4 @@ class ExportMapper(L.Callback):
         return {"best": self.best}
 
     def load_state_dict(self, state: dict) -> None:
-        self.best = float(state.get("best", -math.inf))
+        self.best = float(state.get("best", math.inf))

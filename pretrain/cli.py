@@ -14,7 +14,7 @@ from pathlib import Path
 
 from snapseg.errors import InputError
 
-MONITOR = "val/recall_2m_5deg"
+MONITOR = "val/loss"  # the smoothest read-out of held-out alignment (recall moves in steps of 1 query)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -92,13 +92,13 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
     dm = MapDataModule(data, config)
     has_val = dm.has_val
     L.seed_everything(config.seed, workers=True, verbose=False)
-    model = PretrainModule(config)
+    model = PretrainModule(config, time_budget_s=None if max_minutes is None else max_minutes * 60)
     if strategy == "ddp":
         from lightning.pytorch.strategies import DDPStrategy
 
         strategy = DDPStrategy(find_unused_parameters=True)
     ckpt = ModelCheckpoint(dirpath=out / "checkpoints", filename="best-{step}", monitor=MONITOR if has_val else None,
-                           mode="max", save_top_k=1, save_last=True,
+                           mode="min", save_top_k=1, save_last=True,
                            every_n_train_steps=None if has_val else config.val_every_steps)
     trainer = L.Trainer(
         default_root_dir=out, max_steps=config.max_steps,

@@ -50,6 +50,11 @@ class PretrainConfig:
     # query cell's similarity, read bilinearly at its GT location (the official code's early BEVMatcher
     # objective). 0 = the paper's objective; it gives short CPU runs a much denser learning signal.
     point_loss_weight: float = 0.0
+    # weight of a dense map-to-map term (paper: 0): each tile's ground-level plane and aerial plane (other
+    # captures, other viewpoints) are aligned cell by cell at the identity pose, -log softmax over the other
+    # plane's cells of ``cross_modal_cells`` random cells, both ways
+    cross_modal_weight: float = 0.0
+    cross_modal_cells: int = 256
     # (metres, degrees): sampled poses within both of the GT are dropped from the negatives (paper: none)
     exclude_near_gt: tuple[float, float] | None = None
     # pose-range curriculum (paper: none): at step 0 RANSAC correspondences are drawn only within this
@@ -121,9 +126,9 @@ class PretrainConfig:
 PRESETS = {
     "paper": lambda: PretrainConfig(),
     "cpu": lambda: PretrainConfig(
-        mapper=MapperConfig.preset("cpu"), lr=1e-3, lr_schedule="cosine", warmup_steps=20, max_steps=400,
-        precision="32-true", num_poses=1000, val_num_poses=2000, map_views=8, min_view_overlap=0.1,
-        queries_per_map=8, view_queries=2, train_cell=0.4, num_workers=0, point_loss_weight=1.0,
+        mapper=MapperConfig.preset("cpu"), lr=1e-3, lr_schedule="cosine", warmup_steps=20, max_steps=2000,
+        precision="32-true", num_poses=1000, val_num_poses=2000, map_views=6, min_view_overlap=0.1,
+        queries_per_map=8, view_queries=2, train_cell=0.8, num_workers=0, point_loss_weight=1.0,
         clip_negative_scores=False, exclude_near_gt=(0.5, 1.0),
         val_every_steps=100, val_examples=8, train_eval_examples=4, log_every_steps=10,
     ),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import lightning as L
 import torch
@@ -16,25 +17,52 @@ from .objective import PoseObjective
 VAL_PREFIXES = ("val", "trainval")  # validation dataloader 0: the val split; 1: train maps scored the same way
 
 
-def lr_factor(step: int, max_steps: int, schedule: str = "half-cosine", warmup: int = 0) -> float:
+def lr_factor(step: int, max_steps: int, schedule: str = "half-cosine", warmup: int = 0,
+              progress: float | None = None) -> float:
     """Learning-rate multiplier at ``step``: a linear warm-up over ``warmup`` steps, then
     ``half-cosine`` (the paper: 1 for the first half of training, cosine decay to 0 over the second) or
-    ``cosine`` (cosine decay to 0 from the end of the warm-up to ``max_steps``)."""
+    ``cosine`` (cosine decay to 0 from the end of the warm-up to the end). ``progress`` in [0, 1] is the
+    share of training done (default ``step / max_steps``; a time-budgeted run passes its share of time)."""
     if step < warmup:
         return (step + 1) / warmup
-    start = max(warmup, max_steps // 2) if schedule == "half-cosine" else warmup
-    if step < start:
+    p = min(1.0, step / max(1, max_steps) if progress is None else progress)
+    start = max(0.5 if schedule == "half-cosine" else 0.0, warmup / max(1, max_steps))
+    if p < start:
         return 1.0
-    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - start) / max(1, max_steps - start))))
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, (p - start) / max(1e-9, 1 - start))))
 
 
 class PretrainModule(L.LightningModule):
-    def __init__(self, config: PretrainConfig):
+    def __init__(self, config: PretrainConfig, time_budget_s: float | None = None):
+        """``time_budget_s``: a wall-time budget (``--max-minutes``); the schedule then ends with whichever
+        of the step and time budgets runs out first."""
         super().__init__()
         self.config = config
         self.save_hyperparameters({"config": config.to_dict()})
         self.mapper = NeuralMapper(config.mapper)
         self.objective = PoseObjective(config)
+        self.time_budget_s = time_budget_s
+        self._elapsed_before = 0.0  # training seconds of earlier attempts (from the checkpoint)
+        self._started: float | None = None
+
+    def on_train_start(self) -> None:
+        self._started = time.monotonic()
+
+    def elapsed_s(self) -> float:
+        return self._elapsed_before + (0.0 if self._started is None else time.monotonic() - self._started)
+
+    def progress(self, step: int) -> float:
+        """Share of training done at ``step``: of the step budget, or of the time budget if that is further."""
+        p = step / max(1, self.config.max_steps)
+        if self.time_budget_s:
+            p = max(p, self.elapsed_s() / self.time_budget_s)
+        return min(1.0, p)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["train_elapsed_s"] = self.elapsed_s()
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self._elapsed_before = float(checkpoint.get("train_elapsed_s", 0.0))
 
     def _step(self, batch: list[Example], train: bool, prefix: str, generator=None) -> torch.Tensor:
         losses, metrics = [], {}
@@ -64,5 +92,5 @@ class PretrainModule(L.LightningModule):
                   {"params": [self.objective.log_temperature], "lr": cfg.temperature_lr or cfg.lr}]
         opt = torch.optim.Adam(groups)
         sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda s: lr_factor(s, cfg.max_steps, cfg.lr_schedule, cfg.warmup_steps))
+            opt, lambda s: lr_factor(s, cfg.max_steps, cfg.lr_schedule, cfg.warmup_steps, self.progress(s)))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

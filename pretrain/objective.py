@@ -125,7 +125,32 @@ class PoseObjective(nn.Module):
             if k == "loss" or k.startswith("recall"):
                 metrics[f"view_{k}"] = v
         metrics["temperature"] = self.log_temperature.detach().exp()
-        return torch.stack(losses).mean(), metrics
+        total = torch.stack(losses).mean()
+        if self.config.cross_modal_weight > 0 and {"streetview", "aerial"} <= set(nm.planes):
+            cross = self.cross_modal(mapper, nm, generator)
+            metrics["cross_modal_nll"] = cross.detach()
+            total = total + self.config.cross_modal_weight * cross
+        return total, metrics
+
+    def cross_modal(self, mapper: NeuralMapper, nm: NeuralMap, generator: torch.Generator | None = None) -> Tensor:
+        """Map-to-map alignment of a tile's own ground-level and aerial planes (the pose is the identity):
+        for ``cross_modal_cells`` random cells observed by both, -log softmax over the other plane's observed
+        cells of the matching similarity (scaled by the temperature), at the same cell; both directions."""
+        (fs, vs), (fa, va) = nm.planes["streetview"], nm.planes["aerial"]
+        ms = mapper.match(fs.permute(1, 2, 0), vs).reshape(-1, mapper.config.matching_dim).float()
+        ma = mapper.match(fa.permute(1, 2, 0), va).reshape(-1, mapper.config.matching_dim).float()
+        vs, va = vs.reshape(-1), va.reshape(-1)
+        both = torch.nonzero(vs & va, as_tuple=True)[0]
+        if both.numel() == 0:
+            return ms.sum() * 0
+        pick = both[torch.randperm(both.numel(), generator=generator, device=both.device)[:self.config.cross_modal_cells]]
+        scale = self.log_temperature.float().exp()
+
+        def nll(src: Tensor, dst: Tensor, dst_valid: Tensor) -> Tensor:
+            logits = scale * src[pick] @ dst.T + (~dst_valid) * MASKED_LOGIT
+            return torch.nn.functional.cross_entropy(logits, pick)
+
+        return (nll(ms, ma, va) + nll(ma, ms, vs)) / 2
 
     def align(self, nm: NeuralMap, qb: QueryBEV, gt: Pose2, train: bool, generator: torch.Generator | None = None,
               step: int = 0) -> tuple[Tensor, dict[str, Tensor]]:

@@ -67,7 +67,7 @@ def _stages() -> list[Stage]:
                                *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else [])], 0.50),
         Stage("localize", lambda o: (o / "localize" / "summary.json").is_file(),
               lambda a, o, m: ["localize", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
-                               "--out", str(o / "localize"), "--solver", "ransac,voting",
+                               "--out", str(o / "localize"), "--solver", a.solvers,
                                "--modalities", "multi,streetview,aerial", "--random-control",
                                # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
                                # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
@@ -84,7 +84,7 @@ def _stages() -> list[Stage]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="demo-out", help="output folder (rerunning resumes where it stopped)")
-    p.add_argument("--budget-minutes", type=float, default=12.0,
+    p.add_argument("--budget-minutes", type=float, default=14.0,
                    help="wall-time budget shared by the stages (a fresh `make demo` adds ~1.5 min of set-up)")
     p.add_argument("--preset", default="default", choices=["tiny", "default", "paper"], help="synthetic city preset")
     p.add_argument("--segments", type=int, default=None, help="number of city segments (default: the preset's)")
@@ -94,7 +94,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pretrain-steps", type=int, default=None, help="cap on pretraining steps")
     p.add_argument("--finetune-steps", type=int, default=None, help="cap on fine-tuning steps")
     p.add_argument("--train-fraction", type=float, default=0.5, help="share of labelled train tiles for fine-tuning")
-    p.add_argument("--max-queries", type=int, default=12, help="cap on localization queries (evenly spread)")
+    p.add_argument("--max-queries", type=int, default=48, help="cap on localization queries (evenly spread)")
+    p.add_argument("--solvers", default="ransac",
+                   help="localization solvers (comma-separated; 'ransac,voting' adds the FFT voting baseline, ~1.3 s/query)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,7 +16,8 @@ from snapseg.cli import main
 pytestmark = pytest.mark.slow
 
 ARGS = ["--preset", "tiny", "--segments", "3", "--pretrain-preset", "tiny", "--budget-minutes", "4",
-        "--pretrain-steps", "10", "--finetune-steps", "6", "--max-queries", "2", "--workers", "1"]
+        "--pretrain-steps", "10", "--finetune-steps", "6", "--max-queries", "2", "--workers", "1",
+        "--solvers", "ransac,voting"]
 
 
 @pytest.fixture(scope="module")

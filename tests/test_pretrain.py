@@ -298,3 +298,16 @@ def test_fresh_mapper_is_seeded_and_leaves_the_global_rng_alone():
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert any(not torch.equal(sa[k], sc[k]) for k in sa if sa[k].dtype.is_floating_point and sa[k].numel() > 1)
     assert a.config == cfg
+
+
+def test_a_time_budget_drives_the_schedule_when_it_runs_out_first():
+    from pretrain.module import PretrainModule
+
+    cfg = PretrainConfig.preset("tiny", max_steps=1000, lr_schedule="cosine", warmup_steps=0)
+    module = PretrainModule(cfg, time_budget_s=100.0)
+    module._elapsed_before = 50.0  # half the time budget spent, 1% of the steps
+    assert module.progress(10) == pytest.approx(0.5, abs=1e-3)
+    assert lr_factor(10, 1000, "cosine", 0, module.progress(10)) == pytest.approx(0.5, abs=1e-2)
+    assert PretrainModule(cfg).progress(10) == pytest.approx(0.01)
+    module._elapsed_before = 500.0
+    assert module.progress(10) == 1.0 and lr_factor(10, 1000, "cosine", 0, 1.0) == pytest.approx(0.0, abs=1e-12)

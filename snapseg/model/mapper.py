@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -29,12 +29,14 @@ WEIGHTS, CONFIG = "mapper.safetensors", "mapper.json"
 
 @dataclass
 class NeuralMap:
-    """A tile's neural map: features (C, rows, cols), valid (rows, cols), matching (Cm, rows, cols)."""
+    """A tile's neural map: features (C, rows, cols), valid (rows, cols), matching (Cm, rows, cols).
+    ``planes``: each modality's own plane before fusion and dropout, {name: (features, valid)}."""
 
     features: Tensor
     valid: Tensor
     matching: Tensor
     tile: Tile
+    planes: dict[str, tuple[Tensor, Tensor]] = field(default_factory=dict)
 
 
 @dataclass
@@ -126,11 +128,12 @@ class NeuralMapper(nn.Module):
                   train: bool = False) -> NeuralMap:
         """Neural map of ``tile`` from the modalities in config.modalities that are given. At train
         time each modality is dropped with probability config.modality_dropout (never all)."""
-        planes: list[tuple[Tensor, Tensor]] = []
+        named: dict[str, tuple[Tensor, Tensor]] = {}
         if "streetview" in self.config.modalities and views is not None and len(views) > 0:
-            planes.append(self.streetview_plane(tile, views))
+            named["streetview"] = self.streetview_plane(tile, views)
         if self.aerial is not None and aerial is not None:
-            planes.append(self.aerial(tile, replace(aerial, image=aerial.image.to(self.device))))
+            named["aerial"] = self.aerial(tile, replace(aerial, image=aerial.image.to(self.device)))
+        planes = list(named.values())
         if not planes:
             raise ValueError(f"build_map needs at least one of the modalities {self.config.modalities}")
         feats = torch.stack([p[0].float() for p in planes])  # (M, C, rows, cols)
@@ -143,7 +146,7 @@ class NeuralMapper(nn.Module):
         any_valid = valid.any(0)
         fused = fused.masked_fill(~any_valid[None], 0)
         matching = self.match(fused.permute(1, 2, 0), any_valid).permute(2, 0, 1)
-        return NeuralMap(fused, any_valid, matching, tile)
+        return NeuralMap(fused, any_valid, matching, tile, named)
 
     def build_query(self, view: ViewTensors, z_offset: float = 0.0) -> QueryBEV:
         """Query BEV over the frustum grid of a single view, in its gravity frame. ``z_offset``

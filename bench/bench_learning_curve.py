@@ -1,0 +1,129 @@
+"""What pretraining buys per CPU minute: localization recall and fine-tuning recall vs pretraining time.
+
+  python bench/bench_learning_curve.py --out OUT [--data CITY] [--minutes 2,5,10,20,40] [--seed 0]
+
+For every budget M: `snapseg pretrain --preset cpu --max-minutes M` into OUT/pretrain-<M>min, then
+`snapseg localize` on the test split (RANSAC, multi/streetview/aerial, with the random-init control and
+the chance row), then `snapseg finetune` on the frozen pretrained mapper and on the frozen random-init
+control with the same number of head steps. Each budget is a separate run whose learning-rate schedule
+ends with it (the `cpu` preset's step budget is sized from the measured step time). Without --data the
+demo city (`default` preset, --seed) is generated into OUT/data. A finished budget is skipped on rerun.
+
+Writes OUT/curve.json ({"budgets": [{minutes, steps, val, localization, finetune}]}), OUT/curve.md and
+OUT/curve.png, and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from snapseg.cli import main as snapseg  # noqa: E402
+
+VARIANTS = ("multi", "streetview", "aerial")
+
+
+def _run(argv: list[str]) -> None:
+    print("+ snapseg " + " ".join(argv), flush=True)
+    if snapseg(argv) != 0:
+        raise SystemExit(f"failed: snapseg {' '.join(argv)}")
+
+
+def _json(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def budget(out: Path, data: Path, minutes: float, args) -> dict:
+    tag = f"{minutes:g}min"
+    run, loc = out / f"pretrain-{tag}", out / f"localize-{tag}"
+    t0 = time.time()
+    if not (run / "last" / "mapper.json").is_file():
+        _run(["pretrain", "--data", str(data), "--out", str(run), "--preset", "cpu", "--max-minutes", f"{minutes:g}",
+              "--max-steps", str(args.max_steps)])
+    train_s = time.time() - t0
+    if not (loc / "summary.json").is_file():
+        _run(["localize", "--data", str(data), "--mapper", str(run), "--out", str(loc), "--solver", "ransac",
+              "--modalities", ",".join(VARIANTS), "--random-control", "--num-poses", "5000", "--coarse-to-fine",
+              "--max-queries", str(args.queries), "--figures", "0"])
+    ft = {}
+    for mode, flag in (("pretrained", []), ("random", ["--random-init"])):
+        folder = out / f"finetune-{mode}-{tag}"
+        if not (folder / "report.json").is_file():
+            _run(["finetune", "--data", str(data), "--mapper", str(run), "--out", str(folder), *flag,
+                  "--max-steps", str(args.head_steps), "--train-fraction", "0.5", "--quiet"])
+        ft[mode] = _json(folder / "report.json")
+    summary = _json(loc / "summary.json")
+    steps = max((int(p.stem.split("=")[1]) for p in (run / "checkpoints").glob("best-step=*.ckpt")), default=None)
+    return {"minutes": minutes, "train_seconds": round(train_s, 1), "best_step": steps,
+            "localization": {k: {"recall": v["recall"], "auc": v["auc"], "queries": v["queries"]} for k, v in summary.items()},
+            "finetune": {m: {"mean_recall": r["mean_recall"], "steps": r["steps"],
+                             "recall": {c: v["recall"] for c, v in r["classes"].items()}} for m, r in ft.items()}}
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| minutes | R@2.5m/5° multi | streetview | aerial | random-init multi | chance | "
+            "fine-tune mean recall: pretrained | random-init | difference |")
+    lines = [head, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        loc = r["localization"]
+        rec = lambda k: loc.get(k, {}).get("recall", {}).get("2.5m_5deg")  # noqa: E731
+        pre, rnd = r["finetune"]["pretrained"]["mean_recall"], r["finetune"]["random"]["mean_recall"]
+        cells = [rec("ransac-multi"), rec("ransac-streetview"), rec("ransac-aerial"), rec("random-ransac-multi"),
+                 rec("chance")]
+        lines.append(f"| {r['minutes']:g} | " + " | ".join("n/a" if c is None else f"{c:.1f}%" for c in cells)
+                     + f" | {pre:.3f} | {rnd:.3f} | {pre - rnd:+.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(rows: list[dict], path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    ax1, ax2 = fig.subplots(1, 2)
+    t = [r["minutes"] for r in rows]
+    for key, label in (("ransac-multi", "multi"), ("ransac-streetview", "streetview"), ("ransac-aerial", "aerial"),
+                       ("random-ransac-multi", "random-init mapper (multi)"), ("chance", "chance")):
+        ax1.plot(t, [r["localization"].get(key, {}).get("recall", {}).get("2.5m_5deg") for r in rows], "o-", label=label)
+    ax1.set(xscale="log", xlabel="pretraining minutes (2 CPU cores)", ylabel="recall at 2.5 m / 5° (%)",
+            title="held-out single-image localization")
+    ax1.legend(fontsize=8)
+    for mode in ("pretrained", "random"):
+        ax2.plot(t, [r["finetune"][mode]["mean_recall"] for r in rows], "o-", label=f"frozen {mode} mapper")
+    ax2.set(xscale="log", xlabel="pretraining minutes (2 CPU cores)", ylabel="mean per-class recall",
+            title="semantic fine-tuning (same head, same steps)")
+    ax2.legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--data", type=Path, default=None, help="dataset folder with rasters (default: generate the demo city)")
+    p.add_argument("--minutes", default="2,5,10,20,40", help="pretraining budgets, comma-separated")
+    p.add_argument("--seed", type=int, default=0, help="city seed when --data is not given")
+    p.add_argument("--max-steps", type=int, default=100_000, help="step cap (the time budget normally ends a run)")
+    p.add_argument("--queries", type=int, default=64, help="test queries localized per budget")
+    p.add_argument("--head-steps", type=int, default=600, help="fine-tuning head steps (both mappers)")
+    args = p.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    data = args.data
+    if data is None:
+        data = args.out / "data"
+        if not (data / "dataset.json").is_file():
+            _run(["synth", "--out", str(data), "--preset", "default", "--seed", str(args.seed)])
+        _run(["rasterize", "--dataset", str(data)])
+    rows = [budget(args.out, data, float(m), args) for m in args.minutes.split(",") if m.strip()]
+    (args.out / "curve.json").write_text(json.dumps({"data": str(data), "budgets": rows}, indent=2) + "\n")
+    md = table(rows)
+    (args.out / "curve.md").write_text(md)
+    figure(rows, args.out / "curve.png")
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
