@@ -17,6 +17,8 @@ labelled tiles of one split and caches, per tile, ``CACHE/<split>/<key>.npz`` (s
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -150,18 +152,48 @@ def _cache_is_fresh(path: Path, mapper_digest: str, raster_digest: str) -> bool:
         return False
 
 
-def tile_inputs(reader: DatasetReader, segment: str):
-    """The mapper inputs of a segment: (ViewTensors of its map views or None, AerialTensor or None)."""
+@dataclass(frozen=True)
+class ViewChoice:
+    """Which of a segment's views map a tile (``snapseg.views.views_for_tile``): cameras within ``margin``
+    metres of the tile whose ground frustum has at least ``min_overlap`` of its area on it. The default
+    takes every view; :meth:`of_run` takes the pretraining run's own choice, so the frozen mapper sees the
+    kind of maps it was trained on."""
+
+    margin: float = math.inf
+    min_overlap: float = 0.0
+
+    @classmethod
+    def of_run(cls, mapper_json: Path) -> ViewChoice:
+        """From ``pretrain.json`` beside a mapper (keys ``view_margin``, ``min_view_overlap``), else all views."""
+        path = Path(mapper_json).parent / "pretrain.json"
+        if not path.is_file():
+            return cls()
+        try:
+            d = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise InputError(path, f"not valid JSON: {e}") from None
+        return cls(float(d.get("view_margin", math.inf)), float(d.get("min_view_overlap", 0.0)))
+
+    @property
+    def tag(self) -> str:
+        return f"views(margin={self.margin:g}, min_overlap={self.min_overlap:g})"
+
+
+def tile_inputs(reader: DatasetReader, segment: str, tile_id: str, choice: ViewChoice = ViewChoice()):
+    """The mapper inputs of one tile: (ViewTensors of its map views or None, AerialTensor or None)."""
     from snapseg.data import load_aerial, load_views
+    from snapseg.views import views_for_tile
 
     seg = reader.segment(segment)
-    views = load_views(reader, seg.views, f"segment {segment}") if seg.views else None
+    picks = views_for_tile(seg, seg.tile(tile_id).tile, choice.margin, choice.min_overlap)
+    views = load_views(reader, [seg.views[i] for i in picks], f"segment {segment}") if picks else None
     aerial = load_aerial(reader, seg.aerial[0]) if seg.aerial else None
     return views, aerial
 
 
 def extract_split(reader: DatasetReader, mapper: torch.nn.Module, split: str, cache_dir: Path,
-                  progress: bool = True, items: list[tuple[str, str]] | None = None) -> list[Path]:
+                  progress: bool = True, items: list[tuple[str, str]] | None = None,
+                  views: ViewChoice = ViewChoice()) -> list[Path]:
     """Cache the frozen neural maps of every labelled tile of ``split`` (or of ``items``, (segment, tile)
     pairs) under ``cache_dir/split``.
 
@@ -171,11 +203,11 @@ def extract_split(reader: DatasetReader, mapper: torch.nn.Module, split: str, ca
     from tqdm.auto import tqdm
 
     items = labelled_tiles(reader, split) if items is None else items
-    digest = module_digest(mapper)
+    digest = module_digest(mapper) + "+" + views.tag  # a cached map depends on the mapper and its inputs
     was_training = mapper.training
     mapper.eval()
     paths = []
-    inputs: dict[str, tuple] = {}
+
     try:
         for seg_id, tile_id in tqdm(items, desc=f"neural maps ({split})", disable=not progress or not items):
             key = tile_key(seg_id, tile_id)
@@ -187,10 +219,8 @@ def extract_split(reader: DatasetReader, mapper: torch.nn.Module, split: str, ca
                 continue
             tile = reader.segment(seg_id).tile(tile_id).tile
             labels = load_raster(raster_path, tile)
-            if seg_id not in inputs:
-                inputs = {seg_id: tile_inputs(reader, seg_id)}  # tiles come grouped by segment
             with torch.no_grad():
-                nm = mapper.build_map(tile, *inputs[seg_id], train=False)
+                nm = mapper.build_map(tile, *tile_inputs(reader, seg_id, tile_id, views), train=False)
             feats, valid = nm.features, nm.valid
             if tuple(valid.shape) != labels.surface.shape:
                 raise InputError(raster_path, f"raster shape {labels.surface.shape} differs from the neural map "

@@ -26,7 +26,7 @@ from torch.utils.data import DataLoader, Dataset, RandomSampler
 from snapseg.classes import NO_SURFACE
 from snapseg.dataset import DatasetReader
 
-from .features import CachedTile, load_cached, load_raster, tile_inputs, tile_key
+from .features import CachedTile, ViewChoice, load_cached, load_raster, tile_inputs, tile_key
 from .head import ClassWeights, SemanticHead, flip_maps, label_frequencies, random_flips, semantic_losses
 
 
@@ -79,12 +79,12 @@ class CachedTileDataset(Dataset):
 
 
 class RawTileDataset(Dataset):
-    """Labelled tiles as mapper inputs + GT (map validity is applied in the step). A segment's images
-    are decoded once and kept (a few MB per segment at the CPU preset's image size)."""
+    """Labelled tiles as mapper inputs + GT (map validity is applied in the step). A tile's images are
+    decoded once and kept (a few MB per tile at the CPU preset's image size)."""
 
-    def __init__(self, reader: DatasetReader, items: list[tuple[str, str]]):
-        self.reader, self.items = reader, items
-        self._inputs: dict[str, tuple] = {}
+    def __init__(self, reader: DatasetReader, items: list[tuple[str, str]], views: ViewChoice = ViewChoice()):
+        self.reader, self.items, self.views = reader, items, views
+        self._inputs: dict[tuple[str, str], tuple] = {}
 
     def __len__(self) -> int:
         return len(self.items)
@@ -99,9 +99,9 @@ class RawTileDataset(Dataset):
         seg_id, tile_id = self.items[i]
         tile = self.reader.segment(seg_id).tile(tile_id).tile
         item = self.labels(i)
-        if seg_id not in self._inputs:
-            self._inputs[seg_id] = tile_inputs(self.reader, seg_id)
-        item.update(key=tile_key(seg_id, tile_id), inputs=(tile, *self._inputs[seg_id]))
+        if (seg_id, tile_id) not in self._inputs:
+            self._inputs[(seg_id, tile_id)] = tile_inputs(self.reader, seg_id, tile_id, self.views)
+        item.update(key=tile_key(seg_id, tile_id), inputs=(tile, *self._inputs[(seg_id, tile_id)]))
         return item
 
 

@@ -19,7 +19,7 @@ from snapseg.classes import NO_SURFACE
 from snapseg.dataset import DatasetReader
 from snapseg.errors import InputError
 
-from .features import extract_split, labelled_tiles, load_raster, module_digest, tile_key
+from .features import ViewChoice, extract_split, labelled_tiles, load_raster, module_digest, tile_key
 from .head import ClassWeights, HeadConfig, SemanticHead
 from .metrics import AGGREGATION, SemanticMetrics
 from .module import (CachedTileDataset, KeepBest, RawTileDataset, SemanticDataModule, SemanticModule,
@@ -189,15 +189,17 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     init_seed = opts.seed if opts.init_seed is None else opts.init_seed
     mapper = _load_mapper(cfg, fresh=opts.mode != "pretrained", seed=init_seed)
     pretrained_digest = None if scratch else module_digest(mapper)
+    views = ViewChoice.of_run(cfg)
     if scratch:
-        train_set = RawTileDataset(reader, train_items)
-        val_set = RawTileDataset(reader, items[val_split])
+        train_set = RawTileDataset(reader, train_items, views)
+        val_set = RawTileDataset(reader, items[val_split], views)
     else:
         mapper.requires_grad_(False)
         mapper.eval()
         train_set = CachedTileDataset.from_files(extract_split(reader, mapper, train_split, features_dir,
-                                                               opts.progress, train_items))
-        val_set = CachedTileDataset.from_files(extract_split(reader, mapper, val_split, features_dir, opts.progress))
+                                                               opts.progress, train_items, views))
+        val_set = CachedTileDataset.from_files(extract_split(reader, mapper, val_split, features_dir, opts.progress,
+                                                             views=views))
 
     weights = ClassWeights.from_frequencies(*dataset_frequencies(train_set)) if opts.class_weighting \
         else ClassWeights.uniform()
@@ -219,7 +221,8 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
 
     # test maps: the frozen mapper's cache, or the trained scratch mapper's own maps
     test_cache = features_dir if not scratch else out / "features"
-    test_set = CachedTileDataset.from_files(extract_split(reader, mapper, test_split, test_cache, opts.progress))
+    test_set = CachedTileDataset.from_files(extract_split(reader, mapper, test_split, test_cache, opts.progress,
+                                                          views=views))
     metrics = write_predictions(head, test_set, out / "predictions")
 
     with atomic_path(out / "head.safetensors") as tmp:
@@ -235,7 +238,8 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
         "best_val_loss": keep.best if keep.state is not None else None, "val_history": keep.history,
     })
     report = build_report(metrics, mode=opts.mode, data=str(reader.root), mapper=str(cfg),
-                          mapper_weights=mapper_weights, mapper_digest=module_digest(mapper), split=test_split,
+                          mapper_weights=mapper_weights, mapper_digest=module_digest(mapper), map_inputs=views.tag,
+                          split=test_split,
                           num_test_tiles=len(test_set), num_train_tiles=len(chosen),
                           num_labelled_train_tiles=len(items[train_split]), train_fraction=opts.train_fraction,
                           steps=int(trainer.global_step), best_step=keep.best_step,

@@ -127,9 +127,9 @@ PRESETS = {
     "paper": lambda: PretrainConfig(),
     "cpu": lambda: PretrainConfig(
         mapper=MapperConfig.preset("cpu"), lr=1e-3, lr_schedule="cosine", warmup_steps=20, max_steps=2000,
-        precision="32-true", num_poses=1000, val_num_poses=2000, map_views=6, min_view_overlap=0.1,
-        queries_per_map=8, view_queries=2, train_cell=0.8, num_workers=0, point_loss_weight=1.0,
-        clip_negative_scores=False, exclude_near_gt=(0.5, 1.0),
+        temperature_lr=3e-2, precision="32-true", num_poses=1000, val_num_poses=2000, map_views=6,
+        min_view_overlap=0.1, queries_per_map=8, view_queries=2, train_cell=0.8, num_workers=0,
+        point_loss_weight=1.0, clip_negative_scores=False, exclude_near_gt=(0.5, 1.0),
         val_every_steps=100, val_examples=8, train_eval_examples=4, log_every_steps=10,
     ),
     "tiny": lambda: PretrainConfig(

@@ -3,7 +3,8 @@
 OUT/ (replaced atomically as a whole):
   errors.csv                    one row per (query, solver, modality, mapper) (columns: pretrain.localize.QueryRecord)
   summary.json                  {"<solver>-<modality>": summary, ...}, with --random-control also
-                                "random-<solver>-<modality>" (frozen random-init mapper), and "chance" (poses
+                                "random-<solver>-<modality>" (frozen random-init mapper, first solver and
+                                modality), and "chance" (poses
                                 drawn uniformly on the tile: expected recall and AUC)
   <solver>-<modality>/summary.json   {"queries", "seconds_per_query", "recall", "auc", "splits"} (percent)
   <solver>-<modality>/errors.csv     that variant's rows
@@ -57,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-queries", type=int, default=None, help="evaluate an evenly spread subset")
     p.add_argument("--random-control", action="store_true",
                    help="also localize with a frozen mapper of the run's config and fresh weights (seed --seed), "
-                        "first solver only: rows random-<solver>-<modality>")
+                        "first solver and first modality only: row random-<solver>-<modality>")
     p.add_argument("--chance-draws", type=int, default=1000,
                    help="poses drawn uniformly on the tile per query for the chance-level row 'chance' (0: none)")
     p.add_argument("--figures", type=int, default=3, help="maps drawn with their queries (0: none)")
@@ -233,8 +234,8 @@ def run(args: argparse.Namespace) -> int:
         fresh = NeuralMapper.fresh(mapper.config, args.seed).to(device).eval()
         untrained = replace(configs[0], log_temperature=settings.get("init_log_temperature", 2.0))
         with tqdm(total=n, desc="localize (random-init control)", unit="query") as bar:
-            records.extend(evaluate(reader, fresh, replace(plan, solvers=[untrained]), progress=bar.update,
-                                    mapper_name="random"))
+            records.extend(evaluate(reader, fresh, replace(plan, solvers=[untrained], variants=variants[:1]),
+                                    progress=bar.update, mapper_name="random"))
 
     by_name: dict[str, list[QueryRecord]] = {}
     for r in records:

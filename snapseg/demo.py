@@ -58,13 +58,13 @@ def _stages() -> list[Stage]:
         Stage("synth", lambda o: (o / "data" / "dataset.json").is_file(),
               lambda a, o, m: ["synth", "--out", str(o / "data"), "--preset", a.preset, "--seed", str(a.seed),
                                *(["--segments", str(a.segments)] if a.segments else []),
-                               "--workers", str(a.workers)], 0.08),
+                               "--workers", str(a.workers)], 0.05),
         Stage("rasterize", lambda o: False,  # cheap, and skips the tiles already done
               lambda a, o, m: ["rasterize", "--dataset", str(o / "data"), "--workers", str(a.workers)], 0.01),
         Stage("pretrain", lambda o: (o / "pretrain" / "last" / "mapper.json").is_file(),  # written when training ends
               lambda a, o, m: ["pretrain", "--data", str(o / "data"), "--out", str(o / "pretrain"),
                                "--preset", a.pretrain_preset, "--max-minutes", f"{m:.2f}",
-                               *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else [])], 0.50),
+                               *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else [])], 0.42),
         Stage("localize", lambda o: (o / "localize" / "summary.json").is_file(),
               lambda a, o, m: ["localize", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
                                "--out", str(o / "localize"), "--solver", a.solvers,
@@ -74,11 +74,11 @@ def _stages() -> list[Stage]:
                                "--num-poses", "5000", "--coarse-to-fine", "--num-rotations", "36",
                                *(["--max-queries", str(a.max_queries)] if a.max_queries else [])], 0.08),
         Stage("finetune-pretrained", lambda o: (o / "finetune-pretrained" / "report.json").is_file(),
-              _finetune("finetune-pretrained"), 0.11),
+              _finetune("finetune-pretrained"), 0.12),
         Stage("finetune-random", lambda o: (o / "finetune-random" / "report.json").is_file(),
-              _finetune("finetune-random", "--random-init"), 0.10),
+              _finetune("finetune-random", "--random-init"), 0.12),
         Stage("finetune-scratch", lambda o: (o / "finetune-scratch" / "report.json").is_file(),
-              _finetune("finetune-scratch", "--from-scratch"), 0.12, at_least_as_long_as="finetune-pretrained"),
+              _finetune("finetune-scratch", "--from-scratch"), 0.14, at_least_as_long_as="finetune-pretrained"),
     ]
 
 

@@ -45,7 +45,7 @@ def test_summary_matches_stage_outputs(demo):
     assert summary["localization"] == json.loads((demo / "localize" / "summary.json").read_text())
     variants = ("multi", "streetview", "aerial")
     assert set(summary["localization"]) == ({f"{s}-{m}" for s in ("ransac", "voting") for m in variants}
-                                            | {f"random-ransac-{m}" for m in variants} | {"chance"})
+                                            | {"random-ransac-multi", "chance"})
     curve = summary["pretrain"]["validation"]
     assert curve and all({"step", "loss", "loss_chance", "point_rank"} <= set(r) for r in curve)
     for mode in ("pretrained", "random", "scratch"):

@@ -214,7 +214,7 @@ def test_real_mapper_on_tiny_synthetic_city(tmp_path_factory):
     summary = json.loads((out / "summary.json").read_text())
     variants = ("multi", "streetview", "aerial")
     assert set(summary) == ({f"{s}-{v}" for s in ("ransac", "voting") for v in variants}
-                            | {f"random-ransac-{v}" for v in variants} | {"chance"})
+                            | {"random-ransac-multi", "chance"})
     for k, s in summary.items():
         assert s["queries"] == 2 and (k == "chance" or s["seconds_per_query"] > 0)
     rows = list(csv.DictReader((out / "errors.csv").open()))
