@@ -34,6 +34,40 @@ def city(tmp_path_factory):
     return data, root / "mapper"
 
 
+def test_random_init_control_has_the_run_config_fresh_weights_and_stays_frozen(city, tmp_path, monkeypatch):
+    import finetune.pipeline as pipeline
+    from finetune.features import module_digest
+    from snapseg.model import NeuralMapper
+
+    data, mapper_dir = city
+    seen = {}
+    load = pipeline._load_mapper
+
+    def spy(*a, **kw):
+        seen["mapper"] = m = load(*a, **kw)
+        seen["digest"] = module_digest(m)
+        return m
+
+    monkeypatch.setattr(pipeline, "_load_mapper", spy)
+    out = tmp_path / "random"
+    assert main(["finetune", "--data", str(data), "--mapper", str(mapper_dir), "--out", str(out), "--random-init",
+                 "--init-seed", "5", *FAST]) == 0
+    trained = NeuralMapper.load(mapper_dir)
+    m = seen["mapper"]
+    assert m.config == trained.config
+    assert seen["digest"] != module_digest(trained)
+    assert seen["digest"] == module_digest(NeuralMapper.fresh(trained.config, 5))
+    assert module_digest(m) == seen["digest"]  # frozen: unchanged by training
+    assert all(p.grad is None and not p.requires_grad for p in m.parameters())
+    report = json.loads((out / "report.json").read_text())
+    assert (report["mode"], report["mapper_weights"], report["mapper_digest"]) == ("random", "fresh (seed 5)",
+                                                                                   seen["digest"])
+    z = np.load(out / "features" / "test" / "s0002__left.npz", allow_pickle=False)
+    assert str(z["mapper_digest"]).startswith(seen["digest"])
+    head = json.loads((out / "head.json").read_text())
+    assert head["steps"] == 4
+
+
 def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, monkeypatch):
     import finetune.pipeline as pipeline
     from finetune.features import module_digest
