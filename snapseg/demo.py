@@ -40,17 +40,17 @@ def _steps_of(run: Path) -> str:
     return str(json.loads((run / "report.json").read_text())["steps"])
 
 
-def _finetune(name: str, *extra: str) -> Callable[[argparse.Namespace, Path, float], list[str]]:
+def _finetune(name: str, *extra: str, same_steps_as: str | None = None
+              ) -> Callable[[argparse.Namespace, Path, float], list[str]]:
+    """argv of a fine-tuning stage: time-budgeted, or exactly as many head steps as ``same_steps_as``."""
     def argv(a: argparse.Namespace, o: Path, m: float) -> list[str]:
+        if same_steps_as:
+            budget = ["--max-steps", _steps_of(o / same_steps_as)]
+        else:
+            budget = ["--max-minutes", f"{m:.2f}", *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else [])]
         return ["finetune", "--data", str(o / "data"), "--mapper", str(o / "pretrain"), "--out", str(o / name),
-                "--train-fraction", str(a.train_fraction), *extra, *_finetune_budget(name, a, o, m)]
+                "--train-fraction", str(a.train_fraction), *extra, *budget]
     return argv
-
-
-def _finetune_budget(name: str, a: argparse.Namespace, o: Path, m: float) -> list[str]:
-    if name == "finetune-random":  # the control trains exactly as many head steps as the pretrained head
-        return ["--max-steps", _steps_of(o / "finetune-pretrained")]
-    return ["--max-minutes", f"{m:.2f}", *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else [])]
 
 
 def _stages() -> list[Stage]:
@@ -76,7 +76,7 @@ def _stages() -> list[Stage]:
         Stage("finetune-pretrained", lambda o: (o / "finetune-pretrained" / "report.json").is_file(),
               _finetune("finetune-pretrained"), 0.12),
         Stage("finetune-random", lambda o: (o / "finetune-random" / "report.json").is_file(),
-              _finetune("finetune-random", "--random-init"), 0.12),
+              _finetune("finetune-random", "--random-init", same_steps_as="finetune-pretrained"), 0.12),
         Stage("finetune-scratch", lambda o: (o / "finetune-scratch" / "report.json").is_file(),
               _finetune("finetune-scratch", "--from-scratch"), 0.14, at_least_as_long_as="finetune-pretrained"),
     ]
