@@ -31,7 +31,8 @@ class Stage:
     name: str
     done: Callable[[Path], bool]  # are the stage's outputs complete?
     argv: Callable[[argparse.Namespace, Path, float], list[str]]  # (args, out, minutes) -> snapseg argv
-    share: float  # share of the time budget
+    share: float  # share of the budget left for training, once the fixed costs are set aside
+    fixed_s: float  # expected wall time the stage spends outside its training budget (start-up, maps, predictions)
     at_least_as_long_as: str | None = None  # a stage whose wall time is this stage's minimum budget
 
 
@@ -58,13 +59,13 @@ def _stages() -> list[Stage]:
         Stage("synth", lambda o: (o / "data" / "dataset.json").is_file(),
               lambda a, o, m: ["synth", "--out", str(o / "data"), "--preset", a.preset, "--seed", str(a.seed),
                                *(["--segments", str(a.segments)] if a.segments else []),
-                               "--workers", str(a.workers)], 0.05),
+                               "--workers", str(a.workers)], 0.0, 30.0),
         Stage("rasterize", lambda o: False,  # cheap, and skips the tiles already done
-              lambda a, o, m: ["rasterize", "--dataset", str(o / "data"), "--workers", str(a.workers)], 0.01),
+              lambda a, o, m: ["rasterize", "--dataset", str(o / "data"), "--workers", str(a.workers)], 0.0, 2.0),
         Stage("pretrain", lambda o: (o / "pretrain" / "last" / "mapper.json").is_file(),  # written when training ends
               lambda a, o, m: ["pretrain", "--data", str(o / "data"), "--out", str(o / "pretrain"),
                                "--preset", a.pretrain_preset, "--max-minutes", f"{m:.2f}",
-                               *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else [])], 0.42),
+                               *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else [])], 0.58, 40.0),
         Stage("localize", lambda o: (o / "localize" / "summary.json").is_file(),
               lambda a, o, m: ["localize", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
                                "--out", str(o / "localize"), "--solver", a.solvers,
@@ -72,14 +73,29 @@ def _stages() -> list[Stage]:
                                # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
                                # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
                                "--num-poses", "5000", "--coarse-to-fine", "--num-rotations", "36",
-                               *(["--max-queries", str(a.max_queries)] if a.max_queries else [])], 0.08),
+                               *(["--max-queries", str(a.max_queries)] if a.max_queries else [])], 0.0, 70.0),
         Stage("finetune-pretrained", lambda o: (o / "finetune-pretrained" / "report.json").is_file(),
-              _finetune("finetune-pretrained"), 0.12),
+              _finetune("finetune-pretrained"), 0.14, 50.0),
         Stage("finetune-random", lambda o: (o / "finetune-random" / "report.json").is_file(),
-              _finetune("finetune-random", "--random-init", same_steps_as="finetune-pretrained"), 0.12),
+              _finetune("finetune-random", "--random-init", same_steps_as="finetune-pretrained"), 0.14, 50.0),
         Stage("finetune-scratch", lambda o: (o / "finetune-scratch" / "report.json").is_file(),
-              _finetune("finetune-scratch", "--from-scratch"), 0.14, at_least_as_long_as="finetune-pretrained"),
+              _finetune("finetune-scratch", "--from-scratch"), 0.14, 25.0, at_least_as_long_as="finetune-pretrained"),
     ]
+
+
+def stage_minutes(stages: list[Stage], i: int, left_s: float, times: dict[str, float]) -> float:
+    """Training minutes of ``stages[i]``: its share of the ``left_s`` seconds left once the fixed costs of
+    ``stages[i:]`` are set aside (so a stage that ran over its plan shrinks the later ones), at least 0.5,
+    and at least the wall time of the stage it is compared with (``at_least_as_long_as``, from ``times``).
+    A stage held to another's wall time trains that stage's fixed cost longer, so it counts as fixed too."""
+    fixed = {s.name: s.fixed_s for s in stages}
+    rest = stages[i:]
+    trainable = left_s - sum(s.fixed_s + fixed.get(s.at_least_as_long_as or "", 0.0) for s in rest)
+    st = rest[0]
+    minutes = max(0.5, trainable * st.share / max(sum(s.share for s in rest), 1e-9) / 60)
+    if st.at_least_as_long_as:
+        minutes = max(minutes, times.get(st.at_least_as_long_as, 0.0) / 60)
+    return minutes
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -114,12 +130,7 @@ def run(args: argparse.Namespace) -> int:
         if st.done(out):
             print(f"[{i}/{len(stages) + 1}] {st.name}: done already, skipped", flush=True)
             continue
-        # Give the stage its share, plus what earlier stages left unused.
-        left = budget_s - (time.time() - t_start)
-        remaining_share = sum(s.share for s in stages[i - 1:])
-        minutes = max(0.5, left * st.share / remaining_share / 60)
-        if st.at_least_as_long_as:  # a fair budget: at least the wall time of the stage it is compared with
-            minutes = max(minutes, times.get(st.at_least_as_long_as, 0.0) / 60)
+        minutes = stage_minutes(stages, i - 1, budget_s - (time.time() - t_start), times)
         argv = st.argv(args, out, minutes)
         print(f"[{i}/{len(stages) + 1}] {st.name}: snapseg {' '.join(argv)}", flush=True)
         t0 = time.time()
