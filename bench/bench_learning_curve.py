@@ -9,16 +9,16 @@ control with the same number of head steps. Each budget is a separate run whose 
 ends with it (the `cpu` preset's step budget is sized from the measured step time). Without --data the
 demo city (`default` preset, --seed) is generated into OUT/data. A finished budget is skipped on rerun.
 
-Writes OUT/curve.json ({"budgets": [{minutes, steps, val, localization, finetune}]}), OUT/curve.md and
+Writes OUT/curve.json ({"budgets": [{minutes, steps, best_step, val, localization, finetune}]}), OUT/curve.md and
 OUT/curve.png, and prints the table.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -41,11 +41,9 @@ def _json(path: Path) -> dict:
 def budget(out: Path, data: Path, minutes: float, args) -> dict:
     tag = f"{minutes:g}min"
     run, loc = out / f"pretrain-{tag}", out / f"localize-{tag}"
-    t0 = time.time()
     if not (run / "last" / "mapper.json").is_file():
         _run(["pretrain", "--data", str(data), "--out", str(run), "--preset", "cpu", "--max-minutes", f"{minutes:g}",
               "--max-steps", str(args.max_steps)])
-    train_s = time.time() - t0
     if not (loc / "summary.json").is_file():
         _run(["localize", "--data", str(data), "--mapper", str(run), "--out", str(loc), "--solver", "ransac",
               "--modalities", ",".join(VARIANTS), "--random-control", "--num-poses", "5000", "--coarse-to-fine",
@@ -58,24 +56,37 @@ def budget(out: Path, data: Path, minutes: float, args) -> dict:
                   "--max-steps", str(args.head_steps), "--train-fraction", "0.5", "--quiet"])
         ft[mode] = _json(folder / "report.json")
     summary = _json(loc / "summary.json")
-    steps = max((int(p.stem.split("=")[1]) for p in (run / "checkpoints").glob("best-step=*.ckpt")), default=None)
-    return {"minutes": minutes, "train_seconds": round(train_s, 1), "best_step": steps,
+    best = max((int(p.stem.split("=")[1]) for p in (run / "checkpoints").glob("best-step=*.ckpt")), default=None)
+    steps, val = _training_log(run)
+    return {"minutes": minutes, "steps": steps, "best_step": best, "val": val,
             "localization": {k: {"recall": v["recall"], "auc": v["auc"], "queries": v["queries"]} for k, v in summary.items()},
             "finetune": {m: {"mean_recall": r["mean_recall"], "steps": r["steps"],
                              "recall": {c: v["recall"] for c, v in r["classes"].items()}} for m, r in ft.items()}}
 
 
+def _training_log(run: Path) -> tuple[int | None, dict]:
+    """(last logged optimizer step, the validation row with the lowest val/loss) of a pretraining run."""
+    rows = [r for path in sorted((run / "logs").glob("version_*/metrics.csv")) for r in csv.DictReader(path.open())]
+    steps = [int(r["step"]) for r in rows if r.get("step")]
+    vals = [r for r in rows if r.get("val/loss")]
+    best = min(vals, key=lambda r: float(r["val/loss"]), default={})
+    return max(steps, default=None), {k.split("/", 1)[1]: round(float(best[k]), 4)
+                                       for k in ("val/loss", "val/loss_chance", "val/point_rank") if best.get(k)}
+
+
 def table(rows: list[dict]) -> str:
-    head = ("| minutes | R@2.5m/5° multi | streetview | aerial | random-init multi | chance | "
+    head = ("| minutes | steps (best) | best val loss (chance) | val point rank | R@2.5m/5° multi | streetview | aerial | random-init multi | chance | "
             "fine-tune mean recall: pretrained | random-init | difference |")
-    lines = [head, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [head, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         loc = r["localization"]
         rec = lambda k: loc.get(k, {}).get("recall", {}).get("2.5m_5deg")  # noqa: E731
         pre, rnd = r["finetune"]["pretrained"]["mean_recall"], r["finetune"]["random"]["mean_recall"]
         cells = [rec("ransac-multi"), rec("ransac-streetview"), rec("ransac-aerial"), rec("random-ransac-multi"),
                  rec("chance")]
-        lines.append(f"| {r['minutes']:g} | " + " | ".join("n/a" if c is None else f"{c:.1f}%" for c in cells)
+        v = r["val"]
+        lines.append(f"| {r['minutes']:g} | {r['steps']} ({r['best_step']}) | {v.get('loss')} ({v.get('loss_chance')}) | "
+                     f"{v.get('point_rank')} | " + " | ".join("n/a" if c is None else f"{c:.2f}%" for c in cells)
                      + f" | {pre:.3f} | {rnd:.3f} | {pre - rnd:+.3f} |")
     return "\n".join(lines) + "\n"
 
@@ -97,6 +108,9 @@ def figure(rows: list[dict], path: Path) -> None:
     ax2.set(xscale="log", xlabel="pretraining minutes (2 CPU cores)", ylabel="mean per-class recall",
             title="semantic fine-tuning (same head, same steps)")
     ax2.legend(fontsize=8)
+    for ax in (ax1, ax2):
+        ax.set_xticks(t, [f"{m:g}" for m in t])
+        ax.minorticks_off()
     fig.savefig(path, dpi=110)
 
 
