@@ -81,7 +81,7 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
 
     from snapseg.atomic import write_text
 
-    from .callbacks import ExportMapper
+    from .callbacks import ExportMapper, FinalCheckpoint
     from .data import MapDataModule
     from .module import PretrainModule
 
@@ -106,7 +106,8 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
         accelerator=accelerator, devices=devices,
         num_nodes=num_nodes, strategy=strategy, precision=config.precision, gradient_clip_val=config.grad_clip,
         logger=[CSVLogger(out, name="logs"), TensorBoardLogger(out, name="tensorboard", version="")],
-        callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None), *(callbacks or [])],
+        callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None),
+                   FinalCheckpoint(out / "checkpoints" / "last.ckpt"), *(callbacks or [])],
         val_check_interval=config.val_every_steps if has_val else None, check_val_every_n_epoch=None,
         limit_val_batches=None if has_val else 0, num_sanity_val_steps=0,
         log_every_n_steps=config.log_every_steps, enable_progress_bar=progress, enable_model_summary=False,

@@ -127,7 +127,8 @@ class NeuralMapper(nn.Module):
     def build_map(self, tile: Tile, views: ViewTensors | None, aerial: AerialTensor | None,
                   train: bool = False) -> NeuralMap:
         """Neural map of ``tile`` from the modalities in config.modalities that are given. At train
-        time each modality is dropped with probability config.modality_dropout (never all)."""
+        time each modality is dropped with probability config.modality_dropout (never all, and never so
+        that no valid cell is left)."""
         named: dict[str, tuple[Tensor, Tensor]] = {}
         if "streetview" in self.config.modalities and views is not None and len(views) > 0:
             named["streetview"] = self.streetview_plane(tile, views)
@@ -140,8 +141,9 @@ class NeuralMapper(nn.Module):
         valid = torch.stack([p[1] for p in planes])  # (M, rows, cols)
         if train and len(planes) > 1 and self.config.modality_dropout > 0:
             keep = torch.rand(len(planes), device=valid.device) >= self.config.modality_dropout
-            if keep.any():
-                valid = valid & keep[:, None, None]
+            kept = valid & keep[:, None, None]
+            if kept.any():  # never all modalities, nor the only ones with valid cells
+                valid = kept
         fused = feats.masked_fill(~valid[:, None], -math.inf).amax(0)
         any_valid = valid.any(0)
         fused = fused.masked_fill(~any_valid[None], 0)
