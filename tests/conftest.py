@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +12,13 @@ from hypothesis import settings
 
 # --- hypothesis ---------------------------------------------------------------------------------
 # No per-example deadline: the first torch call of a test and a busy shared CPU make timings noisy.
-settings.register_profile("snapseg", deadline=None)
-settings.load_profile("snapseg")
+# "ci" (the default, so CI and `make test` are reproducible): derandomized, i.e. the examples are a
+# fixed function of each test, and no example database, so a failure recurs on every run and machine.
+# "explore": fresh random examples on each run (HYPOTHESIS_PROFILE=explore), to hunt for new failures;
+# the reproduce blob of a failure is printed either way.
+settings.register_profile("ci", derandomize=True, deadline=None, database=None, print_blob=True)
+settings.register_profile("explore", deadline=None, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 # --- a tiny hand-made dataset folder ---------------------------------------------------------------

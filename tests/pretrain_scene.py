@@ -74,3 +74,26 @@ def write_dataset(root: Path, segments: dict[str, str] | None = None, queries_pe
     writer.write_queries(queries)
     writer.write_index(splits)
     return root
+
+
+def seeded_per_example(forward):
+    """Wrap PoseObjective.forward so that a training example's random draws (modality dropout, RANSAC
+    negatives) are a fixed function of (its map and queries, the global step), whichever process, batch
+    position or attempt computes it. Runs that see the same examples at the same steps are then
+    comparable number for number; the library's own seeding is left as it is everywhere else."""
+    import zlib
+
+    import torch
+
+    def wrapped(self, mapper, ex, train, generator=None, step=0):
+        if train:
+            key = "|".join([ex.map_id, *(q.id for q in ex.queries)])
+            torch.manual_seed(zlib.crc32(key.encode()) + 1_000_003 * int(step))
+        return forward(self, mapper, ex, train, generator, step)
+
+    return wrapped
+
+
+# No draw in MapDataset.__getitem__ either: every view of the tile is a map view (6 per segment, all in
+# view_margin), no height jitter, no held-out view queries, no photometric jitter.
+DETERMINISTIC_DATA = dict(map_views=6, query_z_jitter=0.0, view_queries=0, photometric_jitter=0.0)

@@ -11,6 +11,7 @@ import torch
 from snapseg.classes import CLASSES, NO_SURFACE, NUM_SURFACE
 from snapseg.cli import main
 
+from figure_check import FigureSpy, check_report_figures
 from semantic_check import recompute
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
@@ -83,6 +84,10 @@ def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, monke
         return m
 
     monkeypatch.setattr(pipeline, "_load_mapper", spy)
+    import finetune.report as report_mod
+
+    figs = FigureSpy(report_mod.save_figure)
+    monkeypatch.setattr(report_mod, "save_figure", figs)
     weights_before = (mapper_dir / "mapper.safetensors").read_bytes()
     out = tmp_path / "run"
     assert main(["finetune", "--data", str(data), "--mapper", str(mapper_dir), "--out", str(out), *FAST]) == 0
@@ -94,8 +99,8 @@ def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, monke
 
     for f in ("report.json", "report.md", "head.safetensors", "head.json"):
         assert (out / f).is_file(), f
-    for f in ("recall", "rasters", "neural_maps", "tsne"):
-        assert (out / "figures" / f"{f}.png").is_file(), f
+    # 2 test tiles, this run only; 4 head steps need not teach the head more than one class
+    check_report_figures(out / "figures", figs.figures, num_tiles=2, num_reports=1, trained=False)
     for split, seg in (("train", "s0000"), ("val", "s0001"), ("test", "s0002")):
         for tile in ("left", "right"):
             z = np.load(out / "features" / split / f"{seg}__{tile}.npz", allow_pickle=False)
@@ -119,7 +124,11 @@ def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, monke
     assert report["mean_iou"] == sum(ious) / len(ious)
 
     head = json.loads((out / "head.json").read_text())
-    assert head["steps"] == 4 and head["best_step"] in (2, 4) and len(head["val_history"]) == 2
+    # validation at steps 2 and 4; the kept head is the one of the lowest validation loss (the first on a tie)
+    hist = head["val_history"]
+    assert head["steps"] == 4 and [h["step"] for h in hist] == [2, 4]
+    best = min(hist, key=lambda h: h["val_loss"])
+    assert head["best_step"] == best["step"] and head["best_val_loss"] == best["val_loss"]
     assert head["train_tiles"] == ["s0000__left", "s0000__right"]
     from safetensors.torch import load_file
 
@@ -130,9 +139,11 @@ def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, monke
     # `snapseg report` rebuilds tables and figures from the saved outputs, numbers unchanged
     (out / "figures" / "tsne.png").unlink()
     (out / "report.md").unlink()
+    figs.figures.clear()
     assert main(["report", "--run", str(out), "--baseline", str(out), "--tsne-per-class", "10"]) == 0
     assert json.loads((out / "report.json").read_text()) == report
-    assert (out / "figures" / "tsne.png").is_file() and "baseline" in (out / "report.md").read_text()
+    assert "baseline" in (out / "report.md").read_text()
+    check_report_figures(out / "figures", figs.figures, num_tiles=2, num_reports=2, trained=False)
 
 
 def test_scratch_run_trains_a_fresh_mapper(city, tmp_path):
@@ -166,6 +177,18 @@ def test_sweep_and_label_efficiency(city, tmp_path):
     assert [(r.fraction, r.num_train_tiles) for r in rows] == [(0.5, 1), (1.0, 2)]
     doc = json.loads((tmp_path / "sw" / "sweep.json").read_text())
     assert [r["run"] for r in doc["rows"]] == ["pretrained_f0.5", "pretrained_f1"]
+    # every row is its run's report.json, whose recalls are recomputed from that run's predictions
+    subsets = []
+    for r in doc["rows"]:
+        run = tmp_path / "sw" / r["run"]
+        rep = json.loads((run / "report.json").read_text())
+        assert (r["mode"], r["fraction"], r["num_train_tiles"], r["mean_recall"], r["mean_iou"]) == (
+            rep["mode"], rep["train_fraction"], rep["num_train_tiles"], rep["mean_recall"], rep["mean_iou"])
+        again = recompute(run / "predictions")
+        assert r["recall"] == {c: again[c]["recall"] for c in CLASSES}
+        subsets.append(set(json.loads((run / "head.json").read_text())["train_tiles"]))
+    # the labelled subsets are nested, of the sizes reported
+    assert [len(t) for t in subsets] == [1, 2] and subsets[0] < subsets[1]
     assert (tmp_path / "sw" / "figures" / "label_efficiency.png").is_file()
     assert (tmp_path / "sw" / "sweep.md").is_file()
     assert main(["report", "--run", str(tmp_path / "sw")]) == 0

@@ -16,6 +16,8 @@ from finetune.report import write_report
 from snapseg.classes import CLASSES
 from snapseg.tiles import Tile
 
+from figure_check import FigureSpy, check_report_figures
+
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 C, R, W = 10, 16, 32
@@ -63,7 +65,7 @@ def test_dataset_items_mask_unscored_cells(tiles):
     assert sf.sum().item() == pytest.approx(1.0) and (of > 0).all()
 
 
-def test_training_learns_keeps_best_and_reports(tiles, tmp_path):
+def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     torch.manual_seed(0)
     train, val, test = CachedTileDataset(tiles[:8]), CachedTileDataset(tiles[8:10]), CachedTileDataset(tiles[10:])
     head = SemanticHead(HeadConfig(in_dim=C, hidden=32))
@@ -108,10 +110,13 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path):
         save_npz(tmp_path / "features" / "test" / f"{t.key}.npz", features=t.features, valid=t.valid,
                  surface=t.surface, objects=t.objects, observed=t.observed, tile=t.tile.to_array(),
                  key=np.array(t.key), segment=np.array(t.segment), tile_id=np.array(t.tile_id))
+    import finetune.report as report_mod
+
+    spy = FigureSpy(report_mod.save_figure)
+    monkeypatch.setattr(report_mod, "save_figure", spy)
     write_report(tmp_path, report, [{**report, "mode": "random"}, {**report, "mode": "scratch"}], tsne_per_class=8)
     doc = json.loads((tmp_path / "report.json").read_text())
     assert set(doc["classes"]) == set(CLASSES)
     md = (tmp_path / "report.md").read_text()
     assert all(c in md for c in CLASSES) and "| class | pretrained | random | scratch |" in md
-    for name in ("recall", "rasters", "neural_maps", "tsne"):
-        assert (tmp_path / "figures" / f"{name}.png").stat().st_size > 1000
+    check_report_figures(tmp_path / "figures", spy.figures, num_tiles=2, num_reports=3, trained=True)

@@ -23,6 +23,9 @@ from snapseg.geometry import Pose3, gravity_frame
 from snapseg.model import NeuralMap, QueryBEV, query_grid
 from snapseg.tiles import Tile
 
+from figure_check import colours, has_colour, legend_pixels, panel_pixels, tab_colour
+from score_ref import reference_score
+
 
 class TextureMapper(nn.Module):
     """Matching features = normalised sums of random sinusoids of world xy (wavelengths 1.5-4 m)."""
@@ -129,25 +132,53 @@ def test_map_to_map_alignment_recovers_relative_tile_pose():
     assert dt < 0.15 and dr < 0.3
 
 
-def test_align_refinement_does_not_lower_the_score():
+@pytest.mark.parametrize("cfg", [
+    SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0),
+    SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0, coarse_to_fine=True, xy_step=0.1, deg_step=0.125),
+    SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0, clip_negative_scores=False),
+    SolverConfig(num_poses=300, refine=False),
+    SolverConfig("voting", num_rotations=36, xy_range=0.6, deg_range=1.0, mask_invalid_cells=False),
+], ids=["grid", "coarse-to-fine", "no-clip", "no-refine", "voting-unmasked"])
+def test_align_returns_the_score_of_its_pose_and_refinement_does_not_lower_it(cfg):
+    """res.score is E(res.pose), recomputed from its definition (tests/score_ref.py) with the config's clip
+    and masking settings; refinement never lowers E of the coarse pose; without refinement pose = coarse."""
     from pretrain.localize import synthetic_pair
-    from pretrain.poses import score_poses, similarity_maps
     from snapseg.geometry import Pose2
 
-    pair = synthetic_pair(TILE, Pose2.from_xy_angle(1.0, 0.5, 0.7), dim=8, noise=0.3,
+    pair = synthetic_pair(TILE, Pose2.from_xy_angle(1.0, 0.5, 0.7), dim=8, noise=0.3, map_invalid=0.2,
                           query_points=query_grid(8.0, 72.0, 0.2), generator=torch.Generator().manual_seed(0))
-    res = align(pair.query, pair.nmap, SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0),
-                torch.Generator().manual_seed(1))
-    sim = similarity_maps(pair.query.matching, pair.nmap.matching)
-    coarse = float(score_poses(sim, pair.query.points, pair.query.valid, res.coarse, TILE))
-    assert res.score >= coarse - 1e-6
+    res = align(pair.query, pair.nmap, cfg, torch.Generator().manual_seed(1))
+    kw = dict(clip_negative=cfg.clip_negative_scores, mask_invalid_cells=cfg.mask_invalid_cells)
+    assert res.score == pytest.approx(reference_score(pair.query, pair.nmap, res.pose, **kw), abs=2e-6)
+    coarse = reference_score(pair.query, pair.nmap, res.coarse, **kw)
+    assert res.score >= coarse - 2e-6
+    if not cfg.refine:
+        assert torch.equal(res.pose.angle, res.coarse.angle) and torch.equal(res.pose.t, res.coarse.t)
+    dt, dr = res.pose.error(pair.tile_T_q)
+    assert dt < 0.5 and dr < 3.0  # an easy pair: the score is of a pose near the truth, not of any pose
+
+
+class _Spy:
+    """Wraps a figure factory: every figure it returns is kept, in call order."""
+
+    def __init__(self, make):
+        self.make, self.figures = make, []
+
+    def __call__(self, *args, **kwargs):
+        fig = self.make(*args, **kwargs)
+        self.figures.append(fig)
+        return fig
 
 
 def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch):
+    import pretrain.localize_cli as cli
     import snapseg.model
     from snapseg.cli import main
 
     monkeypatch.setattr(snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: TextureMapper()))
+    recall_spy, map_spy = _Spy(cli.recall_figure), _Spy(cli.map_figure)
+    monkeypatch.setattr(cli, "recall_figure", recall_spy)
+    monkeypatch.setattr(cli, "map_figure", map_spy)
     out = tmp_path / "loc"
     rc = main(["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(out),
                "--solver", "ransac,voting", "--modalities", "multi,aerial", "--num-poses", "500",
@@ -164,8 +195,73 @@ def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch)
     assert one["recall"]["1m_2deg"] == 100.0
     rows = list(csv.DictReader((out / "errors.csv").open()))
     assert len(rows) == 12 and {"err_m", "err_deg", "closest_view_m", "gap_days", "platform"} <= set(rows[0])
-    assert (out / "figures" / "recall_2.5m_5deg.png").stat().st_size > 0
-    assert (out / "figures" / "map_seg0_t0.png").stat().st_size > 0
+    # figures: one recall figure per AUC threshold pair, one map (--figures 1), each drawn with its data
+    from pretrain.metrics import AUC_THRESHOLDS, threshold_key
+
+    names = sorted(p.name for p in (out / "figures").glob("*.png"))
+    assert names == sorted([f"recall_{threshold_key(m, d)}.png" for m, d in AUC_THRESHOLDS] + ["map_seg0_t0.png"])
+    assert len(recall_spy.figures) == len(AUC_THRESHOLDS) and len(map_spy.figures) == 1
+    for (m, d), fig in zip(AUC_THRESHOLDS, recall_spy.figures):
+        assert len(fig.axes) == 1
+        ax = fig.axes[0]
+        assert [t.get_text() for t in ax.get_legend().get_texts()] == ["ransac-multi", "voting-multi",
+                                                                       "ransac-aerial", "voting-aerial"]
+        (plot,) = panel_pixels(out / "figures" / f"recall_{threshold_key(m, d)}.png", fig, dpi=120, inset=0.02)
+        # every localization here is right, so the 4 curves coincide at 100 %: the last one drawn (C3) covers
+        # the others; it must be drawn outside the legend, and every curve's colour shows in the legend
+        assert has_colour(plot, tab_colour(3), min_pixels=50)
+        legend = legend_pixels(out / "figures" / f"recall_{threshold_key(m, d)}.png", ax)
+        assert all(has_colour(legend, tab_colour(i)) for i in range(4))
+    fig = map_spy.figures[0]
+    assert len(fig.axes) == 1 and len(fig.axes[0].images) == 1
+    (panel,) = panel_pixels(out / "figures" / "map_seg0_t0.png", fig, dpi=110, inset=0.1)
+    assert colours(panel) > 200  # the PCA-to-RGB map of a smooth random field: many colours
+    assert has_colour(panel, (255, 0, 0)) and has_colour(panel, (0, 255, 0))  # predicted (red), GT (lime) marks
+
+
+def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_path, monkeypatch, capsys):
+    """A run folder with clip_negative_scores=false and a trained log temperature (pretrain.json +
+    objective.json, as `snapseg pretrain` writes them): localize uses both without flags; the random-init
+    control uses the run's initial temperature; --log-temperature overrides the trained one."""
+    import pretrain.localize as loc
+    import snapseg.model
+    from pretrain.config import PretrainConfig
+    from snapseg.cli import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = PretrainConfig.preset("tiny", clip_negative_scores=False, init_log_temperature=1.25)
+    (run / "pretrain.json").write_text(cfg.to_json())
+    (run / "objective.json").write_text(json.dumps({"log_temperature": 3.5, "clip_negative_scores": False}))
+    monkeypatch.setattr(snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: TextureMapper()))
+    monkeypatch.setattr(snapseg.model.NeuralMapper, "fresh", classmethod(lambda cls, config, seed: TextureMapper(seed=9)))
+    seen: list[tuple[str, float, bool]] = []
+    real_align = loc.align
+
+    def spy(query, nmap, config, generator=None):
+        seen.append((config.solver, config.log_temperature, config.clip_negative_scores))
+        res = real_align(query, nmap, config, generator)
+        # and the score it reports is E of its pose under that setting
+        ref = reference_score(query, nmap, res.pose, clip_negative=config.clip_negative_scores)
+        assert res.score == pytest.approx(ref, abs=2e-6)
+        return res
+
+    monkeypatch.setattr(loc, "align", spy)
+    base = ["localize", "--data", str(dataset), "--mapper", str(run), "--solver", "ransac", "--modalities", "multi",
+            "--num-poses", "200", "--refine-range", "0.4", "2", "--figures", "0", "--chance-draws", "0"]
+    assert main([*base, "--out", str(tmp_path / "a"), "--random-control"]) == 0
+    assert "sampling log temperature 3.500" in capsys.readouterr().out
+    # 3 queries with the trained mapper, then 3 with the random-init control
+    assert seen == [("ransac", 3.5, False)] * 3 + [("ransac", 1.25, False)] * 3
+    seen.clear()
+    assert main([*base, "--out", str(tmp_path / "b"), "--log-temperature", "2.75"]) == 0
+    assert seen == [("ransac", 2.75, False)] * 3
+    # without the run's files: the paper's defaults
+    (run / "pretrain.json").unlink()
+    (run / "objective.json").unlink()
+    seen.clear()
+    assert main([*base, "--out", str(tmp_path / "c")]) == 0
+    assert seen == [("ransac", 2.0, True)] * 3
 
 
 def test_chance_row_is_the_expected_recall_of_uniform_poses():
@@ -194,7 +290,7 @@ def test_cli_rejects_unknown_solver(dataset, tmp_path, capsys):
 @pytest.mark.slow
 def test_real_mapper_on_tiny_synthetic_city(tmp_path_factory):
     """End to end with an untrained NeuralMapper (tiny preset) on the synthetic city: bookkeeping only."""
-    synth = pytest.importorskip("snapseg.synth")
+    from snapseg import synth
     from snapseg.cli import main
     from snapseg.model import MapperConfig, NeuralMapper
 

@@ -191,6 +191,81 @@ def test_modality_dropout_only_at_train_time():
     assert seen == {"both", "sv", "aerial"}
 
 
+class _Plane(torch.nn.Module):
+    """A modality branch stub that returns a fixed (features, valid) plane."""
+
+    def __init__(self, feats: torch.Tensor, valid: torch.Tensor):
+        super().__init__()
+        self.feats, self.valid = feats, valid
+
+    def forward(self, tile, *_):
+        return self.feats, self.valid
+
+
+def _combination_counts(p: float, draws: int) -> dict[str, int]:
+    """Train-time maps of a mapper with modality_dropout ``p`` whose two branches return fixed planes: street
+    view 2.0 on the left half, aerial 1.0 everywhere. Each map is recognised by its validity and values."""
+    torch.manual_seed(0)
+    mapper = NeuralMapper(MapperConfig.preset("tiny", modality_dropout=p))
+    c, rows, cols = mapper.config.feature_dim, 4, 6
+    left = torch.zeros(rows, cols, dtype=torch.bool)
+    left[:, :3] = True
+    mapper.streetview_plane = _Plane(torch.full((c, rows, cols), 2.0), left).forward  # instance attribute
+    mapper.aerial = _Plane(torch.full((c, rows, cols), 1.0), torch.ones(rows, cols, dtype=torch.bool))
+    tile = Tile(10.0, 5.0, 0.0, length=3.0, width=2.0, cell=0.5)
+    aerial = aerial_for(tile)
+    counts = {"both": 0, "sv": 0, "aerial": 0}
+    with torch.no_grad():
+        for _ in range(draws):
+            nm = mapper.build_map(tile, [None], aerial, train=True)
+            if not nm.valid[:, 3:].any():
+                assert nm.valid[:, :3].all() and (nm.features[:, :, :3] == 2).all()
+                counts["sv"] += 1
+            elif (nm.features[:, :, :3] == 1).all():
+                assert nm.valid.all() and (nm.features == 1).all()
+                counts["aerial"] += 1
+            else:
+                assert nm.valid.all() and (nm.features[:, :, :3] == 2).all() and (nm.features[:, :, 3:] == 1).all()
+                counts["both"] += 1
+    return counts
+
+
+@pytest.mark.parametrize("p", [0.5, 0.3])
+def test_modality_dropout_rates_pass_a_chi2_test(p):
+    """Each modality is dropped with probability p, independently; if both are dropped both are kept:
+    P(both) = (1-p)^2 + p^2, P(street view only) = P(aerial only) = p (1-p). 4000 seeded draws, chi^2 with
+    2 degrees of freedom at the 0.1 % level (a wrong rate, e.g. 0.5 for 0.3, gives chi^2 > 200)."""
+    from scipy.stats import chisquare
+
+    n = 4000
+    counts = _combination_counts(p, n)
+    expected = {"both": (1 - p) ** 2 + p ** 2, "sv": p * (1 - p), "aerial": p * (1 - p)}
+    obs = [counts[k] for k in expected]
+    exp = [n * v for v in expected.values()]
+    stat, pvalue = chisquare(obs, exp)
+    assert stat == pytest.approx(sum((o - e) ** 2 / e for o, e in zip(obs, exp)))
+    assert pvalue > 1e-3, (counts, stat)
+
+
+def test_no_modality_dropout_at_rate_zero():
+    assert _combination_counts(0.0, 500) == {"both": 500, "sv": 0, "aerial": 0}
+
+
+def test_modality_dropout_never_leaves_a_map_without_valid_cells():
+    """A tile no map view sees (street-view plane all invalid) but the orthophoto covers: a train-time map
+    must still have valid cells; dropping the aerial plane leaves nothing to align to."""
+    torch.manual_seed(0)
+    mapper = NeuralMapper(MapperConfig.preset("tiny", modality_dropout=0.5))
+    c, rows, cols = mapper.config.feature_dim, 4, 6
+    mapper.streetview_plane = _Plane(torch.zeros(c, rows, cols), torch.zeros(rows, cols, dtype=torch.bool)).forward
+    mapper.aerial = _Plane(torch.ones(c, rows, cols), torch.ones(rows, cols, dtype=torch.bool))
+    tile = Tile(10.0, 5.0, 0.0, length=3.0, width=2.0, cell=0.5)
+    aerial = aerial_for(tile)
+    with torch.no_grad():
+        empty = sum(not mapper.build_map(tile, [None], aerial, train=True).valid.any() for _ in range(100))
+    assert empty == 0
+
+
 def test_matching_features_are_unit_or_zero():
     mapper = NeuralMapper(MapperConfig.preset("tiny"))
     tile, views = scene()

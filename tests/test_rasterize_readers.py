@@ -97,6 +97,57 @@ def test_asprs_map_on_real_las():
     assert hits(ids) == {"building"} and (ids == CLASS_IDS["building"]).sum() == 246753
 
 
+# --- LAS / LAZ written here with laspy (a fresh clone has no ../shared real data) ------------------
+LAS_SCALES, LAS_OFFSETS = np.array([0.01, 0.01, 0.001]), np.array([674000.0, 1206000.0, 10.0])
+
+
+@pytest.fixture(scope="module")
+def las_files(tmp_path_factory):
+    """The same 2000 points as LAS (point format 3) and LAZ (format 6, lazrs): integer coordinates X, Y, Z,
+    ASPRS classes drawn from {1, 2, 5, 6, 9, 11, 17}. Returns (folder, X (N, 3) int, classes (N,))."""
+    import laspy
+
+    root = tmp_path_factory.mktemp("las")
+    rng = np.random.default_rng(4)
+    n = 2000
+    X = np.stack([rng.integers(-50_000, 50_000, n), rng.integers(-20_000, 20_000, n), rng.integers(0, 30_000, n)], 1)
+    cls = rng.choice(np.array([1, 2, 5, 6, 9, 11, 17], np.uint8), n)
+    for name, fmt, compressor in (("a.las", 3, laspy.LazBackend.Lazrs), ("a.laz", 6, laspy.LazBackend.Lazrs)):
+        header = laspy.LasHeader(point_format=fmt, version="1.4" if fmt >= 6 else "1.2")
+        header.scales, header.offsets = LAS_SCALES, LAS_OFFSETS
+        las = laspy.LasData(header)
+        las.X, las.Y, las.Z = X[:, 0], X[:, 1], X[:, 2]
+        las.classification = cls
+        las.write(str(root / name), laz_backend=compressor if name.endswith(".laz") else None)
+    return root, X, cls
+
+
+@pytest.mark.parametrize("name", ["a.las", "a.laz"])
+def test_las_and_laz_files_written_by_laspy(las_files, name):
+    root, X, cls = las_files
+    path = root / name
+    raw = path.read_bytes()
+    # LAS header: "LASF", point data format id at byte 104; LAZ sets its compression bit (0x80)
+    assert raw[:4] == b"LASF" and bool(raw[104] & 0x80) == (name == "a.laz")
+    xyz, labels = read_points(path)
+    assert detect_format(path) == name[-3:]
+    assert xyz.dtype == np.float64 and xyz.shape == (len(X), 3)
+    np.testing.assert_allclose(xyz, X * LAS_SCALES + LAS_OFFSETS, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(labels, cls)
+    ids = get_class_map("asprs").apply(labels)
+    assert np.array_equal(ids == CLASS_IDS["building"], cls == 6) and np.array_equal(ids == CLASS_IDS["road"], cls == 11)
+    assert np.array_equal(ids == CLASS_IDS["tree"], cls == 5) and np.array_equal(ids == -1, np.isin(cls, [1, 2, 9, 17]))
+
+
+def test_truncated_laz_names_the_file(las_files, tmp_path):
+    root, _, _ = las_files
+    bad = tmp_path / "cut.laz"
+    bad.write_bytes((root / "a.laz").read_bytes()[:400])
+    with pytest.raises(InputError, match="not a readable LAS/LAZ file") as e:
+        read_points(bad)
+    assert "cut.laz" in str(e.value)
+
+
 def test_ply_pcd_npz_readers(tmp_path):
     import open3d as o3d
 

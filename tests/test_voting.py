@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 
 from pretrain.localize import SolverConfig, align, synthetic_pair
@@ -9,6 +10,8 @@ from pretrain.voting import exhaustive_voting, query_template, rotate_template, 
 from snapseg.geometry import Pose2
 from snapseg.model import query_grid
 from snapseg.tiles import Tile
+
+from score_ref import reference_score
 
 TILE = Tile(3.0, -2.0, 0.4, length=32.0, width=12.8, cell=0.2)  # 64 x 160 cells
 POINTS = query_grid(10.0, 72.0, 0.2)
@@ -59,22 +62,42 @@ def test_voting_finds_a_known_pose_exactly():
     assert res.rotation_scores.shape == (72,) and res.score == res.rotation_scores.max()
 
 
+# Accuracy bounds of a refined pose, derived from the refinement lattice (xy_step 0.2 m, deg_step 0.25 deg):
+# the lattice holds a pose within e = xy_step / sqrt(2) in translation and deg_step / 2 in angle of the truth;
+# a translation off by e is best compensated (least squares over the query points p) by a rotation of at
+# most e |mean p| / mean |p|^2, and an angle off by deg_step / 2 by a translation of at most that angle
+# times |mean p|. Margins on top for the estimation noise (noise=0.2, 10 % invalid cells), chosen over the
+# pair seeds 0-19 (RANSAC seed 0): the largest errors were 0.118 m and 1.117 deg (voting: 0.063 m, 0.97
+# deg), at most 0.08 deg above the lattice bound; the margins (0.1 m, 0.5 deg) are 6x that excess. The
+# coarse voting pose (5 deg bins) is 1.78 deg off, so a skipped refinement fails the angle bound.
+XY_STEP, DEG_STEP = 0.2, 0.25
+_P = POINTS.double()
+_LEVER = float(_P.mean(0).norm() / (_P ** 2).sum(1).mean())  # |mean p| / mean |p|^2 (1/m)
+T_BOUND = XY_STEP / math.sqrt(2) + math.radians(DEG_STEP / 2) * float(_P.mean(0).norm()) + 0.1
+R_BOUND = DEG_STEP / 2 + math.degrees(XY_STEP / math.sqrt(2) * _LEVER) + 0.5
+
+
 def test_voting_and_ransac_agree_on_an_easy_pair():
     g = torch.Generator().manual_seed(1)
     T = Pose2.from_xy_angle(5.13, -0.71, -2.3)  # off both grids
     pair = synthetic_pair(TILE, T, dim=8, noise=0.2, query_points=POINTS, map_invalid=0.1, generator=g)
-    vote = align(pair.query, pair.nmap, SolverConfig("voting", num_rotations=72, refine=True, xy_range=1.0,
-                                                     deg_range=3.0))
-    ransac = align(pair.query, pair.nmap, SolverConfig("ransac", num_poses=2000, log_temperature=3.0,
-                                                       xy_range=1.0, deg_range=3.0),
+    steps = dict(xy_range=1.0, deg_range=3.0, xy_step=XY_STEP, deg_step=DEG_STEP)
+    vote = align(pair.query, pair.nmap, SolverConfig("voting", num_rotations=72, refine=True, **steps))
+    ransac = align(pair.query, pair.nmap, SolverConfig("ransac", num_poses=2000, log_temperature=3.0, **steps),
                    torch.Generator().manual_seed(0))
+    assert 1.0 < R_BOUND < 1.78 and 0.2 < T_BOUND < 0.3  # the derivation above, evaluated
     for res in (vote, ransac):
         dt, dr = res.pose.error(T)
-        assert dt < 0.25 and dr < 0.5
+        assert dt < T_BOUND and dr < R_BOUND
     dt, dr = vote.pose.error(ransac.pose)
-    assert dt < 0.25 and dr < 0.5
-    # refinement never lowers the score of the coarse pose
-    assert vote.score >= 0 and ransac.score >= 0
+    assert dt < 2 * T_BOUND and dr < 2 * R_BOUND  # triangle inequality
+    for res in (vote, ransac):
+        # the returned score is E of the returned pose (recomputed from its definition), and refinement
+        # never lowers the score of the coarse pose
+        assert res.score == pytest.approx(reference_score(pair.query, pair.nmap, res.pose), abs=2e-6)
+        assert res.score >= reference_score(pair.query, pair.nmap, res.coarse) - 2e-6
+    # voting refined away from its 5-degree bin: the score rose strictly
+    assert vote.score > reference_score(pair.query, pair.nmap, vote.coarse) + 1e-4
 
 
 def test_voting_masks_translations_without_overlap():
