@@ -5,6 +5,7 @@ loads in headless Chromium with no console errors and every image present."""
 import json
 import os
 import shutil
+from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
@@ -62,6 +63,51 @@ def test_summary_matches_stage_outputs(demo):
     assert rnd["mapper_digest"] != pre["mapper_digest"] and rnd["steps"] == pre["steps"]
     page = (demo / "report" / "index.html").read_text()
     assert "recall (random)" in page and "random-ransac-multi" in page and "chance" in page
+
+
+class _Rows(HTMLParser):
+    """The text cells of every table row of a page, in order."""
+
+    def __init__(self):
+        super().__init__(convert_charrefs=True)
+        self.rows: list[list[str]] = []
+        self._cell: list[str] | None = None
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "tr":
+            self.rows.append([])
+        elif tag in ("td", "th"):
+            self._cell = []
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th") and self._cell is not None:
+            self.rows[-1].append("".join(self._cell).strip())
+            self._cell = None
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell.append(data)
+
+
+def test_report_page_numbers_equal_summary(demo):
+    """Every per-class recall/IoU cell and every localization recall on the page is summary.json's value."""
+    summary = json.loads((demo / "summary.json").read_text())
+    parser = _Rows()
+    parser.feed((demo / "report" / "index.html").read_text())
+    rows: dict[str, list[str]] = {}
+    for r in parser.rows:  # the first row of each name: the class table, then the main localization table
+        if r:
+            rows.setdefault(r[0], r[1:])
+    modes = ("pretrained", "random", "scratch")
+    fmt = lambda v: "\u2014" if v is None else f"{v:.3f}"  # noqa: E731  (the page's number format)
+    for name in CLASSES:
+        runs = [summary["finetune"][m]["classes"][name] for m in modes]
+        assert rows[name][:6] == [fmt(r["recall"]) for r in runs] + [fmt(r["iou"]) for r in runs], name
+    assert rows["mean"][:3] == [fmt(summary["finetune"][m]["mean_recall"]) for m in modes]
+    for variant, s in summary["localization"].items():
+        cells = rows[variant]
+        for key in ("1m_2deg", "2.5m_5deg", "5m_10deg"):
+            assert fmt(s["recall"][key]) in cells, (variant, key)
 
 
 def test_rerun_resumes_without_recomputing(demo, capsys):
