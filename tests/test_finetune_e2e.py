@@ -35,12 +35,12 @@ def city(tmp_path_factory):
     return data, root / "mapper"
 
 
-def test_random_init_control_has_the_run_config_fresh_weights_and_stays_frozen(city, tmp_path, monkeypatch):
+@pytest.fixture
+def loaded_mapper(monkeypatch):
+    """Records the mapper finetune loads ("mapper") and its digest at load time ("digest")."""
     import finetune.pipeline as pipeline
     from finetune.features import module_digest
-    from snapseg.model import NeuralMapper
 
-    data, mapper_dir = city
     seen = {}
     load = pipeline._load_mapper
 
@@ -50,6 +50,15 @@ def test_random_init_control_has_the_run_config_fresh_weights_and_stays_frozen(c
         return m
 
     monkeypatch.setattr(pipeline, "_load_mapper", spy)
+    return seen
+
+
+def test_random_init_control_has_the_run_config_fresh_weights_and_stays_frozen(city, tmp_path, loaded_mapper):
+    from finetune.features import module_digest
+    from snapseg.model import NeuralMapper
+
+    data, mapper_dir = city
+    seen = loaded_mapper
     out = tmp_path / "random"
     assert main(["finetune", "--data", str(data), "--mapper", str(mapper_dir), "--out", str(out), "--random-init",
                  "--init-seed", "5", *FAST]) == 0
@@ -69,21 +78,12 @@ def test_random_init_control_has_the_run_config_fresh_weights_and_stays_frozen(c
     assert head["steps"] == 4
 
 
-def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, monkeypatch):
-    import finetune.pipeline as pipeline
+def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, loaded_mapper, monkeypatch):
     from finetune.features import module_digest
     from snapseg.model import NeuralMapper
 
     data, mapper_dir = city
-    seen = {}
-    load = pipeline._load_mapper
-
-    def spy(*a, **kw):
-        seen["mapper"] = m = load(*a, **kw)
-        seen["digest"] = module_digest(m)
-        return m
-
-    monkeypatch.setattr(pipeline, "_load_mapper", spy)
+    seen = loaded_mapper
     import finetune.report as report_mod
 
     figs = FigureSpy(report_mod.save_figure)

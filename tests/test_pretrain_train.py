@@ -83,10 +83,10 @@ def test_cli_run_folder_and_resume(dataset, tmp_path, capsys):
     # the same config resumes from last.ckpt in a new log version (a resume after an interruption is checked
     # against an uninterrupted run below). The run finished at step 3, which is not a validation step
     # (every 2): last.ckpt must still hold step 3, so the rerun trains nothing and leaves the weights alone
-    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 3
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 3
     assert main(args) == 0
     assert (run / "logs" / "version_1").is_dir()
-    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 3
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 3
     again = load_file(run / "last" / "mapper.safetensors")
     assert all(torch.equal(final[k], again[k]) for k in final)
 
@@ -138,7 +138,7 @@ def test_resume_after_an_interruption_matches_an_uninterrupted_run(one_map_datas
     assert full.global_step == 6
     with pytest.raises(RuntimeError, match="simulated crash"):
         train(one_map_dataset, tmp_path / "cut", cfg, callbacks=[_Crash(3)], progress=False)
-    at3 = torch.load(tmp_path / "cut" / "checkpoints" / "last.ckpt", weights_only=False)
+    at3 = torch.load(tmp_path / "cut" / "checkpoints" / "last.ckpt", weights_only=True)
     assert at3["global_step"] == 3
     steps = _Steps()
     resumed = train(one_map_dataset, tmp_path / "cut", cfg, callbacks=[steps], progress=False)
@@ -221,7 +221,7 @@ def test_ddp_two_processes_match_one_process_with_twice_the_batch(two_map_datase
     assert [s for s, _ in seen0] == [s for s, _ in seen1] == [s for s, _ in seen] == [0, 1]
     for (_, a), (_, b), (_, both) in zip(seen0, seen1, seen):
         assert len(a) == len(b) == 1 and {a[0], b[0]} == maps and set(both) == maps
-    w0, w1, w = (torch.load(tmp_path / d / f"weights_rank{r}.pt", weights_only=False)
+    w0, w1, w = (torch.load(tmp_path / d / f"weights_rank{r}.pt", weights_only=True)
                  for d, r in (("ddp", 0), ("ddp", 1), ("one", 0)))
     init = w["init"]
     assert all(torch.equal(init[k], w0["init"][k]) for k in init)  # the same seeded initial weights
