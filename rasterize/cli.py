@@ -56,6 +56,11 @@ def _warn(lines: list[str]) -> None:
         print(f"snapseg rasterize: warning: {line}", file=sys.stderr)
 
 
+def output_folder(args: argparse.Namespace) -> Path | None:
+    """What this run writes, for the run lock: DATASET/rasters in dataset mode, else the output file."""
+    return args.dataset / "rasters" if args.dataset is not None else args.out
+
+
 def run(args: argparse.Namespace) -> int:
     if args.dataset is not None:
         return _run_dataset(args)

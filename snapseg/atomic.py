@@ -1,63 +1,129 @@
-"""Atomic file output: write to a temporary sibling, then rename, so a crash never leaves half a file."""
+"""Atomic, durable file output: write a temporary sibling, fsync it, rename it onto the target, fsync the
+folder. A crash (kill -9, power loss) leaves either the old file or the new one, never half a file.
+
+Temporary names start with ``.`` and end in ``.tmp<suffix>``; :func:`remove_temporaries` clears the ones a
+killed process left. Write failures of the disk (full, file-size limit, read-only) become a one-line
+:class:`snapseg.errors.OutputError` naming the target. Nothing here touches the process umask: temporary
+files and folders are created with the usual 0o666 / 0o777 modes, which the kernel masks.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import io
 import json
 import os
+import secrets
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
-# mkstemp/mkdtemp create owner-only entries; outputs get the usual umask-based modes instead.
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+from .errors import OutputError
+
+# write failures that are the disk's, not the program's: reported as OutputError naming the target
+DISK_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EACCES}
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.parent / f".{path.stem}.{secrets.token_hex(4)}.tmp{path.suffix}"
+
+
+def fsync_dir(folder: str | os.PathLike) -> None:
+    """Make a rename or a new entry in ``folder`` durable."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def disk_errors(target: str | os.PathLike) -> Iterator[None]:
+    """Turn a disk's write failure (see DISK_ERRNOS) into an OutputError naming ``target``."""
+    try:
+        yield
+    except OSError as e:
+        if e.errno in DISK_ERRNOS:
+            raise OutputError(target, f"could not be written: {os.strerror(e.errno)}") from None
+        raise
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success rename it onto ``path``, on error delete it.
+    """Yield a temporary path beside ``path``; on success fsync it and rename it onto ``path``, on error
+    delete it (the previous ``path``, if any, stays as it was).
 
     The temporary name keeps the suffix of ``path`` so that libraries which dispatch on it
     (open3d, cv2, np.savez) write the right format.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with disk_errors(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = _tmp_name(path)
+        os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+        try:
+            yield tmp
+            _fsync_file(tmp)
+            os.replace(tmp, path)
+            fsync_dir(path.parent)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
 
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary folder beside ``path``; on success it replaces ``path`` as a whole."""
+    """Yield a temporary folder beside ``path``; on success its files are fsynced and it replaces ``path``
+    as a whole (the old folder is renamed aside first and deleted only once the new one is in place)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
-        yield tmp
-        os.chmod(tmp, 0o777 & ~_UMASK)
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with disk_errors(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = _tmp_name(path)
+        os.mkdir(tmp, 0o777)
+        try:
+            yield tmp
+            for root, _, files in os.walk(tmp):
+                for name in files:
+                    _fsync_file(Path(root) / name)
+                fsync_dir(root)
+            old = None
+            if path.exists():
+                old = path.parent / f".{path.name}.{secrets.token_hex(4)}.old.tmp"
+                os.replace(path, old)
+            os.replace(tmp, path)
+            fsync_dir(path.parent)
+            if old is not None:
+                shutil.rmtree(old)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+
+
+def remove_temporaries(folder: str | os.PathLike) -> int:
+    """Delete the temporary files and folders that killed writers left in ``folder`` (not recursive);
+    returns how many. Call it only while no other process writes there (under :mod:`snapseg.runlock`)."""
+    n = 0
+    for p in Path(folder).glob(".*.tmp*"):
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        n += 1
+    return n
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
+        with disk_errors(path), open(tmp, "wb") as f:
+            f.write(data)
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:
@@ -73,11 +139,18 @@ def write_jsonl(path: str | os.PathLike, records: list[dict]) -> None:
     write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
 
 
+def copy_file(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Copy ``src`` onto ``dst`` atomically."""
+    with atomic_path(dst) as tmp:
+        with disk_errors(dst):
+            shutil.copyfile(src, tmp)
+
+
 def save_npz(path: str | os.PathLike, compressed: bool = True, **arrays: np.ndarray) -> None:
     """Save arrays to ``path`` atomically (no object arrays: loadable with allow_pickle=False)."""
     for name, a in arrays.items():
         if np.asarray(a).dtype == object:
             raise TypeError(f"array {name!r} has dtype object; refusing to pickle")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            (np.savez_compressed if compressed else np.savez)(f, **arrays)
+    buf = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    write_bytes(path, buf.getvalue())

@@ -1,13 +1,17 @@
 """The `snapseg` command line. Start-up stays light: a subcommand's module is imported only when it
 runs (or when its --help is asked for), so `snapseg --help` never imports torch or Lightning.
 
-Each command module exposes ``add_arguments(parser)`` and ``run(args) -> int``. Bad input raises
-:class:`snapseg.errors.InputError`, printed as one line with exit status 2.
+Each command module exposes ``add_arguments(parser)`` and ``run(args) -> int``, and may expose
+``output_folder(args) -> Path | None`` (default: ``args.out``): the folder the run holds a lock on
+(:mod:`snapseg.runlock`), so that a second process writing there is refused. Bad input raises
+:class:`snapseg.errors.InputError`, printed as one line with exit status 2; an output that cannot be written
+(disk full, folder locked) raises :class:`snapseg.errors.OutputError`, one line with exit status 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
 
@@ -45,8 +49,15 @@ def _version() -> str:
         return "unknown"
 
 
+def _output_folder(module, args: argparse.Namespace):
+    pick = getattr(module, "output_folder", None)
+    return pick(args) if pick is not None else getattr(args, "out", None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    from .errors import InputError
+    from .atomic import DISK_ERRNOS
+    from .errors import SnapsegError
+    from .runlock import locked
 
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
@@ -56,11 +67,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     module = importlib.import_module(COMMANDS[args.command][0])
+    folder = _output_folder(module, args)
     try:
-        return int(module.run(args) or 0)
-    except InputError as e:
+        with locked(folder, " ".join(["snapseg", *argv])) if folder is not None else contextlib.nullcontext():
+            return int(module.run(args) or 0)
+    except SnapsegError as e:
         print(f"snapseg {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return e.exit_status
+    except OSError as e:
+        if e.errno not in DISK_ERRNOS:
+            raise
+        print(f"snapseg {args.command}: error: {e.filename or folder}: could not be written: {e.strerror}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
