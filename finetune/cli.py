@@ -49,6 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="dataset split names")
     p.add_argument("--seed", type=int, default=0, help="seed of the subset, init, sampling and flips")
     p.add_argument("--accelerator", default="cpu", help="Lightning accelerator")
+    p.add_argument("--workers", type=int, default=0, help="data-loader worker processes")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -59,6 +60,8 @@ def run(args: argparse.Namespace) -> int:
 
     if min(args.max_steps, args.batch_size, args.val_every, 1 if args.patience is None else args.patience) < 1:
         raise InputError(None, "--max-steps, --batch-size, --val-every and --patience must be >= 1")
+    if args.workers < 0:
+        raise InputError(None, f"--workers must be >= 0, got {args.workers}")
     if args.max_minutes is not None and args.max_minutes <= 0:
         raise InputError(None, f"--max-minutes must be positive, got {args.max_minutes}")
     opts = FinetuneOptions(
@@ -67,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         train_fraction=args.train_fraction, batch_size=args.batch_size, lr=args.lr, hidden=args.hidden,
         class_weighting=args.class_weighting, flips=args.flips, val_every=args.val_every, patience=args.patience,
         seed=args.seed,
-        splits=tuple(args.splits), accelerator=args.accelerator, progress=not args.quiet)
+        splits=tuple(args.splits), accelerator=args.accelerator, workers=args.workers, progress=not args.quiet)
     if args.sweep:
         rows = sweep(args.data, args.mapper, args.out, args.sweep, opts)
         for r in rows:

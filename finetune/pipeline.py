@@ -52,6 +52,7 @@ class FinetuneOptions:
     init_seed: int | None = None  # seed of the fresh mapper weights in random and scratch modes (None: seed)
     splits: tuple[str, str, str] = ("train", "val", "test")  # train / val / test split names
     accelerator: str = "cpu"  # Lightning accelerator
+    workers: int = 0  # DataLoader worker processes for the train/val tiles
     progress: bool = True  # tqdm / Lightning progress bars
 
     def to_json(self) -> dict:
@@ -209,7 +210,8 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     module = SemanticModule(head, weights, opts.lr, mapper if scratch else None, opts.flips, opts.seed)
     shapes = {reader.segment(s).tile(t).tile.shape for s, t in train_items}
     batch_size = opts.batch_size if len(shapes) == 1 else 1  # tiles of different sizes do not stack
-    dm = SemanticDataModule(train_set, val_set if len(val_set) else None, batch_size, opts.max_steps, opts.seed)
+    dm = SemanticDataModule(train_set, val_set if len(val_set) else None, batch_size, opts.max_steps, opts.seed,
+                            opts.workers)
     keep = KeepBest()
     trainer = _trainer(opts, keep, has_val=len(val_set) > 0)
     trainer.fit(module, datamodule=dm)

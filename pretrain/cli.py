@@ -1,15 +1,15 @@
 """`snapseg pretrain`: contrastive pretraining of the neural mapper on a dataset folder.
 
-RUN/ holds: pretrain.json (the full config; a resume must match it), mapper.safetensors + mapper.json
-(the best-validated mapper, or the final one when there is no validation), last/mapper.* (the final
-mapper), checkpoints/ (Lightning: best-*.ckpt and last.ckpt), logs/version_N/metrics.csv (one per
-attempt: a resume starts version N+1), tensorboard/.
+RUN/ holds: pretrain.json (the full config; a resume must match it but for its runtime keys),
+mapper.safetensors + mapper.json (the best-validated mapper, or the final one when there is no validation),
+last/mapper.* (the final mapper), checkpoints/ (Lightning: best-*.ckpt and last.ckpt, written atomically),
+logs/version_N/metrics.csv (one per attempt: a resume starts version N+1), tensorboard/. How a folder is
+reused (fresh, resumed, refused) is :mod:`pretrain.run_folder`'s.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from snapseg.errors import InputError
@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None, help="data-loader workers (default: the preset's)")
     p.add_argument("--max-minutes", type=float, default=None,
                    help="stop training after this wall time (a run-time limit, not part of the config)")
+    p.add_argument("--seed", type=int, default=None, help="seed of initialisation and sampling (default: the preset's)")
+    p.add_argument("--fallback-checkpoint", action="store_true",
+                   help="if checkpoints/last.ckpt is unreadable, resume from the newest readable checkpoint")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -42,7 +45,8 @@ def config_from_args(args: argparse.Namespace):
 
     cfg = PretrainConfig.preset(args.preset)
     over = {k: v for k, v in (("max_steps", args.max_steps), ("lr", args.lr), ("precision", args.precision),
-                              ("val_every_steps", args.val_every), ("num_workers", args.workers)) if v is not None}
+                              ("val_every_steps", args.val_every), ("num_workers", args.workers),
+                              ("seed", args.seed)) if v is not None}
     if over.get("max_steps", 1) < 1:
         raise InputError(None, "--max-steps must be >= 1")
     cfg = replace(cfg, **over)
@@ -55,42 +59,33 @@ def config_from_args(args: argparse.Namespace):
     return cfg
 
 
-def check_resume(out: Path, config) -> Path | None:
-    """Refuse a run folder made with another config; return its last checkpoint to resume, if any."""
-    saved = out / "pretrain.json"
-    if saved.exists():
-        try:
-            old = json.loads(saved.read_text())
-        except json.JSONDecodeError as e:
-            raise InputError(saved, f"not valid JSON: {e}") from None
-        if old != json.loads(config.to_json()):
-            diff = sorted(k for k in set(old) | set(config.to_dict()) if old.get(k) != json.loads(config.to_json()).get(k))
-            raise InputError(saved, f"the run folder was made with another config (differs in {diff}); "
-                                    "use a new --out or the same options")
-    last = out / "checkpoints" / "last.ckpt"
-    return last if last.is_file() else None
-
-
 def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto", accelerator: str = "auto",
           num_nodes: int = 1, callbacks: list | None = None, progress: bool = True,
-          max_minutes: float | None = None):
-    """Fit (or resume) a run; returns the Trainer. Lightning is imported here, not at CLI start-up."""
+          max_minutes: float | None = None, fallback: bool = False):
+    """Fit (or resume) a run; returns the Trainer. Lightning is imported here, not at CLI start-up.
+    ``fallback``: resume from the newest readable checkpoint when last.ckpt is unreadable."""
     import lightning as L
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
     from snapseg.atomic import write_text
+    from snapseg.runlock import is_launching_rank
 
     from .callbacks import ExportMapper, FinalCheckpoint
     from .data import MapDataModule
     from .module import PretrainModule
+    from .run_folder import AtomicCheckpointIO, plan_resume, prepare
 
     out = Path(out)
     if not (Path(data) / "dataset.json").is_file():
         raise InputError(data, "not a dataset folder (no dataset.json)")
-    resume = check_resume(out, config)
+    plan = plan_resume(out, config, fallback)
     dm = MapDataModule(data, config)
-    has_val = dm.has_val
+    has_val = dm.has_val  # the dataset is checked before the folder is touched
+    if is_launching_rank():  # DDP ranks re-run this function: only the launcher changes the folder
+        prepare(out, plan)
+        for note in plan.notes:
+            print(f"note: {note}", flush=True)
     L.seed_everything(config.seed, workers=True, verbose=False)
     model = PretrainModule(config, time_budget_s=None if max_minutes is None else max_minutes * 60)
     if strategy == "ddp":
@@ -111,10 +106,11 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
         val_check_interval=config.val_every_steps if has_val else None, check_val_every_n_epoch=None,
         limit_val_batches=None if has_val else 0, num_sanity_val_steps=0,
         log_every_n_steps=config.log_every_steps, enable_progress_bar=progress, enable_model_summary=False,
+        plugins=[AtomicCheckpointIO()],
     )
     if trainer.is_global_zero:
         write_text(out / "pretrain.json", config.to_json())
-    trainer.fit(model, datamodule=dm, ckpt_path=resume)
+    trainer.fit(model, datamodule=dm, ckpt_path=plan.checkpoint)
     return trainer
 
 
@@ -123,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
     if args.max_minutes is not None and args.max_minutes <= 0:
         raise InputError(None, "--max-minutes must be positive")
     train(args.data, args.out, config, devices=args.devices, strategy=args.strategy,
-          accelerator=args.accelerator, num_nodes=args.num_nodes, max_minutes=args.max_minutes)
+          accelerator=args.accelerator, num_nodes=args.num_nodes, max_minutes=args.max_minutes,
+          fallback=args.fallback_checkpoint)
     print(f"mapper written to {args.out / 'mapper.json'}")
     return 0

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -82,19 +83,42 @@ def rotate_template(t: Template, angles: Tensor) -> tuple[Tensor, Tensor]:
     return feats, valid
 
 
-def rotated_templates(t: Template, num_rotations: int) -> tuple[Tensor, Tensor, Tensor]:
-    """All ``num_rotations`` templates at angles 2 pi k / R -> (angles (R,), features (R, Cm, S, S),
-    valid (R, S, S)). With R divisible by 4, only the first quarter is resampled; the rest are exact
-    rot90 copies (a square template turned by 90 degrees about its centre)."""
+def rotated_chunks(t: Template, num_rotations: int, chunk: int) -> Iterator[tuple[Tensor, Tensor, Tensor]]:
+    """The ``num_rotations`` templates at angles 2 pi k / R, ``chunk`` at a time (at most ``chunk``
+    resampled angles live at once) -> per chunk: angle indices (k,) into that order, features
+    (k, Cm, S, S), valid (k, S, S), k <= ``chunk``.
+
+    With R divisible by 4, each chunk of the first quarter of angles is resampled once and yielded with its
+    three exact rot90 copies (a square template turned by 90 degrees about its centre): indices i, i + R/4,
+    i + R/2, i + 3R/4. Otherwise every angle is resampled. Every index in [0, R) is yielded exactly once.
+    """
+    if chunk < 1:
+        raise ValueError("chunk must be >= 1")
     angles = torch.arange(num_rotations, dtype=torch.float64) * (2 * math.pi / num_rotations)
     if num_rotations % 4:
-        feats, valid = rotate_template(t, angles)
-        return angles, feats, valid
+        for s in range(0, num_rotations, chunk):
+            idx = torch.arange(s, min(s + chunk, num_rotations))
+            yield (idx, *rotate_template(t, angles[idx]))
+        return
     q = num_rotations // 4
-    f0, v0 = rotate_template(t, angles[:q])
-    # torch.rot90(k=1, dims=(row, col)) turns (x=col, y=row) clockwise; k=-1 is +90 deg counter-clockwise
-    feats = torch.cat([torch.rot90(f0, -k, dims=(-2, -1)) for k in range(4)])
-    valid = torch.cat([torch.rot90(v0, -k, dims=(-2, -1)) for k in range(4)])
+    for s in range(0, q, chunk):
+        idx = torch.arange(s, min(s + chunk, q))
+        f0, v0 = rotate_template(t, angles[idx])
+        # torch.rot90(k=1, dims=(row, col)) turns (x=col, y=row) clockwise; k=-1 is +90 deg counter-clockwise
+        for k in range(4):
+            yield idx + k * q, torch.rot90(f0, -k, dims=(-2, -1)), torch.rot90(v0, -k, dims=(-2, -1))
+
+
+def rotated_templates(t: Template, num_rotations: int) -> tuple[Tensor, Tensor, Tensor]:
+    """All ``num_rotations`` templates at once (memory R x Cm x S x S; for inspection and tests,
+    ``exhaustive_voting`` streams ``rotated_chunks``) -> angles (R,) = 2 pi k / R, features (R, Cm, S, S),
+    valid (R, S, S)."""
+    angles = torch.arange(num_rotations, dtype=torch.float64) * (2 * math.pi / num_rotations)
+    cm, size, _ = t.features.shape
+    feats = t.features.new_empty(num_rotations, cm, size, size)
+    valid = torch.empty(num_rotations, size, size, dtype=torch.bool, device=t.features.device)
+    for idx, f, v in rotated_chunks(t, num_rotations, num_rotations):
+        feats[idx], valid[idx] = f, v
     return angles, feats, valid
 
 
@@ -123,25 +147,38 @@ def _fft_size(n: int) -> int:
     return best
 
 
+CHUNK = 8  # rotations per correlation batch of exhaustive_voting (bench/bench_voting_memory.py)
+
+
 def exhaustive_voting(q_points: Tensor, q_matching: Tensor, q_valid: Tensor, m_matching: Tensor,
                       m_valid: Tensor, tile: Tile, num_rotations: int = 360, min_overlap: float = 0.3,
-                      chunk: int = 8) -> VotingResult:
+                      chunk: int = CHUNK) -> VotingResult:
     """Exhaustive search over R rotations x all translations at the map cell size.
 
     q_points (N, 2) gravity-frame xy (m), q_matching (N, Cm), q_valid (N,); m_matching (Cm, rows, cols),
     m_valid (rows, cols) in the tile frame. A translation of a rotated template counts only if the
     template's valid cells overlap at least ``min_overlap`` x (its valid cell count) valid map cells.
     Score = sum over channels and cells of template x map / valid template cells. Translations lie on
-    cell corners (the camera is at the template's centre corner). ``chunk`` rotations are correlated at
-    a time.
+    cell corners (the camera is at the template's centre corner).
+
+    Templates are resampled and correlated ``chunk`` rotations at a time (``rotated_chunks``), so peak
+    memory is independent of R: with S the template size, (ph, pw) the FFT size (>= rows + S - 1,
+    cols + S - 1) and pw' = pw // 2 + 1, it is about
+    - fixed: the map spectra (Cm + 1) x ph x pw' complex64 (8 bytes each);
+    - per chunk: the zero-padded templates chunk x Cm x ph x pw float32, their spectra and the
+      map x template products chunk x Cm x ph x pw' complex64 each (the three dominate: about
+      chunk x Cm x ph x pw x 12 bytes), the resampled templates chunk x (Cm + 1) x S x S float32 (a few
+      copies), and the correlation / overlap surfaces chunk x ph x pw float32 (a few copies);
+    - the outputs: R scores and R indices.
+    The paper's tile (80 x 320 cells) with a 16 m query (S = 202, ph x pw = 288 x 540), Cm = 32 and
+    chunk = 8 needs about 0.5 GB above the process, for any R.
     """
     with torch.no_grad():
         t = query_template(q_points, q_matching, q_valid, tile.cell)
-        angles, feats, valid = rotated_templates(t, num_rotations)
         rows, cols = m_valid.shape
         size = t.valid.shape[0]
         ph, pw = _fft_size(rows + size - 1), _fft_size(cols + size - 1)
-        m_feat = (m_matching.float() * m_valid).to(feats.device)
+        m_feat = (m_matching.float() * m_valid).to(t.features.device)
         fm = torch.fft.rfft2(m_feat, s=(ph, pw))  # (Cm, ph, pw//2+1)
         fmv = torch.fft.rfft2(m_valid.float(), s=(ph, pw))
         # shift (di, dj) in [-(size-1), rows-1] x [-(size-1), cols-1] lives at index (di mod ph, dj mod pw)
@@ -150,17 +187,17 @@ def exhaustive_voting(q_points: Tensor, q_matching: Tensor, q_valid: Tensor, m_m
         ii, jj = di % ph, dj % pw
         best_score = torch.full((num_rotations,), -math.inf)
         best_idx = torch.zeros(num_rotations, dtype=torch.long)
-        for s in range(0, num_rotations, chunk):
-            f, v = feats[s:s + chunk], valid[s:s + chunk].float()
+        for r_idx, f, v in rotated_chunks(t, num_rotations, chunk):
+            v = v.float()
             ft = torch.fft.rfft2(f, s=(ph, pw))  # (k, Cm, ph, pw//2+1)
             corr = torch.fft.irfft2((fm[None] * ft.conj()).sum(1), s=(ph, pw))[:, ii][:, :, jj]
             overlap = torch.fft.irfft2(fmv[None] * torch.fft.rfft2(v, s=(ph, pw)).conj(), s=(ph, pw))[:, ii][:, :, jj]
             n_valid = v.sum((-2, -1)).clamp(min=1)[:, None, None]
             score = (corr / n_valid).masked_fill(overlap < min_overlap * n_valid - 0.5, -math.inf)
-            sc, idx = score.flatten(1).max(1)
-            best_score[s:s + chunk], best_idx[s:s + chunk] = sc, idx
+            best_score[r_idx], best_idx[r_idx] = score.flatten(1).max(1)
         r = int(best_score.argmax())
         i, j = divmod(int(best_idx[r]), len(dj))
         uv = torch.tensor([size / 2 + float(dj[j]), size / 2 + float(di[i])], dtype=torch.float64)
-        pose = Pose2(angles[r].float(), tile.grid_to_tile(uv).float())
+        angle = torch.tensor(r * (2 * math.pi / num_rotations), dtype=torch.float64)  # = rotated_chunks' angle r
+        pose = Pose2(angle.float(), tile.grid_to_tile(uv).float())
         return VotingResult(pose, float(best_score[r]), best_score)

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from pretrain.cli import check_resume
 from pretrain.config import PretrainConfig
 from pretrain.data import MapDataModule, MapDataset, photometric_jitter
 from pretrain.module import lr_factor
@@ -128,18 +127,6 @@ def test_pose_metrics_thresholds():
     assert float(m["samples_near_1m_2deg"]) == 0.25
     assert float(m["samples_near_5m_10deg"]) == 0.5
     assert float(m["err_t"]) == pytest.approx(1.5) and float(m["err_r"]) == pytest.approx(3.0, abs=1e-4)
-
-
-def test_resume_refuses_a_changed_config(tmp_path):
-    cfg = PretrainConfig.preset("tiny")
-    assert check_resume(tmp_path, cfg) is None
-    (tmp_path / "pretrain.json").write_text(cfg.to_json())
-    assert check_resume(tmp_path, cfg) is None
-    (tmp_path / "checkpoints").mkdir()
-    (tmp_path / "checkpoints" / "last.ckpt").write_bytes(b"x")
-    assert check_resume(tmp_path, cfg) == tmp_path / "checkpoints" / "last.ckpt"
-    with pytest.raises(InputError, match="lr"):
-        check_resume(tmp_path, PretrainConfig.preset("tiny", lr=1.0))
 
 
 TILE = Tile(0.0, 0.0, 0.0, length=2.0, width=1.0, cell=0.5)  # 2 x 4 cells

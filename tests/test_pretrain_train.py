@@ -75,9 +75,9 @@ def test_cli_run_folder_and_resume(dataset, tmp_path, capsys):
     assert "train/loss" in header and "val/recall_2m_5deg" in header and "train/temperature" in header
     mapper = NeuralMapper.load(run)
     assert mapper.config == PretrainConfig.preset("tiny").mapper
-    # a changed config is refused (and leaves the run folder alone)
+    # a changed model or objective key is refused (and leaves the run folder alone)
     final = load_file(run / "last" / "mapper.safetensors")
-    assert main(args[:-4] + ["--max-steps", "5", "--val-every", "2"]) == 2
+    assert main(args + ["--lr", "0.5"]) == 2
     assert "another config" in capsys.readouterr().err
     assert not (run / "logs" / "version_1").exists()
     # the same config resumes from last.ckpt in a new log version (a resume after an interruption is checked
@@ -89,6 +89,11 @@ def test_cli_run_folder_and_resume(dataset, tmp_path, capsys):
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 3
     again = load_file(run / "last" / "mapper.safetensors")
     assert all(torch.equal(final[k], again[k]) for k in final)
+    # a runtime key may change: more steps extend the run from step 3, and pretrain.json records them
+    assert main(args[:-4] + ["--max-steps", "5", "--val-every", "2"]) == 0
+    assert "max_steps 3 -> 5" in capsys.readouterr().out
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 5
+    assert json.loads((run / "pretrain.json").read_text())["max_steps"] == 5
 
 
 class _Crash(L.Callback):
