@@ -127,15 +127,13 @@ def plan_resume(out: Path, config, fallback: bool = False) -> Resume:
 
 def prepare(out: Path, resume: Resume) -> None:
     """Apply a plan (call it while holding the folder's lock): clear a not-started folder's by-products and
-    every folder's temporaries of killed writers."""
+    the temporaries of killed writers."""
     out = Path(out)
     if resume.checkpoint is None:
         for name in BY_PRODUCTS:
             p = out / name
             shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
-    for folder in (out, out / "checkpoints", out / "last"):
-        if folder.is_dir():
-            remove_temporaries(folder)
+    remove_temporaries(out)
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):

@@ -1,8 +1,8 @@
 """Atomic, durable file output: write a temporary sibling, fsync it, rename it onto the target, fsync the
 folder. A crash (kill -9, power loss) leaves either the old file or the new one, never half a file.
 
-Temporary names start with ``.`` and end in ``.tmp<suffix>``; :func:`remove_temporaries` clears the ones a
-killed process left. Write failures of the disk (full, file-size limit, read-only) become a one-line
+Temporary names are ``.<stem>.<8 hex>.tmp<suffix>``; :func:`remove_temporaries` clears the ones a killed
+process left (the CLI does it for a stage's output folder once it holds the folder's lock). Write failures of the disk (full, file-size limit, read-only) become a one-line
 :class:`snapseg.errors.OutputError` naming the target. Nothing here touches the process umask: temporary
 files and folders are created with the usual 0o666 / 0o777 modes, which the kernel masks.
 """
@@ -14,6 +14,7 @@ import errno
 import io
 import json
 import os
+import re
 import secrets
 import shutil
 from pathlib import Path
@@ -110,14 +111,22 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
             raise
 
 
+_TEMPORARY = re.compile(r"^\..+\.[0-9a-f]{8}(\.old)?\.tmp(\.\w+)?$")
+
+
 def remove_temporaries(folder: str | os.PathLike) -> int:
-    """Delete the temporary files and folders that killed writers left in ``folder`` (not recursive);
-    returns how many. Call it only while no other process writes there (under :mod:`snapseg.runlock`)."""
-    n = 0
-    for p in Path(folder).glob(".*.tmp*"):
+    """Delete the temporary files and folders that killed writers left in and beside ``folder`` (its own
+    temporary copies), at any depth; returns how many. Call it only while no other process writes there
+    (under the folder's :mod:`snapseg.runlock`)."""
+    folder = Path(folder)
+    found = [p for p in folder.parent.glob(f".{folder.stem}.*") if _TEMPORARY.match(p.name)]
+    if folder.is_dir():
+        for root, dirs, files in os.walk(folder):
+            found += [Path(root) / n for n in dirs + files if _TEMPORARY.match(n)]
+            dirs[:] = [d for d in dirs if not _TEMPORARY.match(d)]
+    for p in found:
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-        n += 1
-    return n
+    return len(found)
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:

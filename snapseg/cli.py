@@ -55,7 +55,7 @@ def _output_folder(module, args: argparse.Namespace):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .atomic import DISK_ERRNOS
+    from .atomic import DISK_ERRNOS, remove_temporaries
     from .errors import SnapsegError
     from .runlock import locked
 
@@ -70,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     folder = _output_folder(module, args)
     try:
         with locked(folder, " ".join(["snapseg", *argv])) if folder is not None else contextlib.nullcontext():
+            if folder is not None:
+                remove_temporaries(folder)  # half-written files of a killed run: never taken as complete
             return int(module.run(args) or 0)
     except SnapsegError as e:
         print(f"snapseg {args.command}: error: {e}", file=sys.stderr)

@@ -3,6 +3,8 @@ two processes on one output folder. Each rerun must finish with what an uninterr
 
 from __future__ import annotations
 
+import io
+import shutil
 import time
 from pathlib import Path
 
@@ -31,7 +33,7 @@ def assert_same_outputs(a: Path, b: Path, skip: tuple[str, ...] = ()) -> None:
             with np.load(pa) as za, np.load(fb[name]) as zb:
                 assert za.files == zb.files, name
                 for k in za.files:
-                    assert np.array_equal(za[k], zb[k]), (name, k)
+                    assert np.array_equal(za[k], zb[k], equal_nan=za[k].dtype.kind in "fc"), (name, k)
         else:
             assert pa.read_bytes() == fb[name].read_bytes(), name
 
@@ -143,3 +145,97 @@ def test_a_second_process_on_the_same_out_is_refused_and_a_stale_lock_is_taken_o
     assert lock.is_file()  # left behind by the killed process: stale
     assert main(_pretrain_args(one_map, out, steps=2)) == 0
     assert not lock.exists()
+
+
+# --- synth, rasterize, finetune ----------------------------------------------------------------------
+SYNTH = ["--preset", "tiny", "--segments", "3", "--seed", "0"]
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory):
+    """The uninterrupted reference: a tiny 3-segment city with its rasters, and a saved tiny mapper."""
+    from snapseg.model import MapperConfig, NeuralMapper
+
+    root = tmp_path_factory.mktemp("city")
+    assert main(["synth", "--out", str(root / "city"), *SYNTH]) == 0
+    assert main(["rasterize", "--dataset", str(root / "city")]) == 0
+    torch.manual_seed(123)
+    NeuralMapper(MapperConfig.preset("tiny")).save(root / "mapper")
+    return root / "city", root / "mapper"
+
+
+def test_kill_9_during_synth_then_rerun_gives_the_uninterrupted_files(city, tmp_path):
+    """Killed while segment 2 of 3 sits half-written in its temporary folder: the rerun removes it, keeps
+    segment 1 and writes the same bytes as an uninterrupted run."""
+    ref, _ = city
+    out = tmp_path / "city"
+    segs = out / "segments"
+    kill_when(["synth", "--out", str(out), *SYNTH],
+              lambda: (segs / "s0000" / "segment.json").is_file() and any(segs.glob(".s0001*")),
+              [("snapseg.synth.segment", "SegmentBuilder.build", 1.0)])
+    assert not (out / "dataset.json").exists() and not (segs / "s0001").exists()
+    assert main(["synth", "--out", str(out), *SYNTH]) == 0
+    assert_same_outputs(ref, out, skip=("rasters",))
+
+
+def test_kill_9_during_rasterize_then_rerun_gives_the_uninterrupted_rasters(city, tmp_path):
+    ref, _ = city
+    data = tmp_path / "city"
+    shutil.copytree(ref, data, ignore=shutil.ignore_patterns("rasters"))
+    rasters = data / "rasters"
+    kill_when(["rasterize", "--dataset", str(data)], lambda: any(rasters.glob("*/[!.]*.npz")),
+              [("rasterize.dataset_mode", "bin_points", 1.0)])
+    done = sorted(rasters.rglob("*.npz"))
+    assert 1 <= len(done) < len(list((ref / "rasters").rglob("*.npz")))
+    assert main(["rasterize", "--dataset", str(data)]) == 0
+    assert_same_outputs(ref / "rasters", rasters)
+
+
+FINETUNE = ["--max-steps", "6", "--val-every", "3", "--batch-size", "2", "--hidden", "8", "--quiet"]
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_kill_9_during_finetune_then_rerun_gives_the_uninterrupted_run(city, tmp_path):
+    """Killed during head training (the frozen maps cached): the rerun reuses the cache and writes the same
+    report, head and predictions as an uninterrupted run."""
+    data, mapper = city
+    args = lambda out: ["finetune", "--data", str(data), "--mapper", str(mapper), "--out", str(out), *FINETUNE]  # noqa: E731
+    assert main(args(tmp_path / "full")) == 0
+    cut = tmp_path / "cut"
+    kill_when(args(cut), lambda: len(list((cut / "features" / "val").glob("[!.]*.npz"))) == 2,  # 2 val tiles
+              [("finetune.module", "SemanticModule.training_step", 0.5)])
+    assert not (cut / "report.json").exists()
+    cached = {p: p.stat().st_mtime_ns for p in (cut / "features").rglob("[!.]*.npz")}
+    assert len(cached) == 4  # the train and val tiles (2 each); the test tiles are cached after training
+    assert main(args(cut)) == 0
+    assert all(p.stat().st_mtime_ns == t for p, t in cached.items())  # complete cache entries were kept
+    assert_same_outputs(tmp_path / "full", cut)
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_a_damaged_feature_cache_entry_is_detected_and_rebuilt(city, tmp_path):
+    """Three damaged cache entries (truncated, a flipped byte, an array rewritten under its old digests)
+    are each rebuilt by the rerun, which then reports what the first run reported."""
+    data, mapper = city
+    out = tmp_path / "run"
+    args = ["finetune", "--data", str(data), "--mapper", str(mapper), "--out", str(out), *FINETUNE]
+    assert main(args) == 0
+    report = (out / "report.json").read_bytes()
+    entries = sorted((out / "features").rglob("[!.]*.npz"))
+    originals = {p: p.read_bytes() for p in entries[:3]}
+    truncated, flipped, edited = entries[:3]
+    truncated.write_bytes(originals[truncated][: len(originals[truncated]) // 2])
+    raw = bytearray(originals[flipped])
+    raw[len(raw) // 2] ^= 0xFF
+    flipped.write_bytes(bytes(raw))
+    with np.load(edited) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["features"] = arrays["features"] + np.float16(1)  # digests left as they were
+    np.savez_compressed(edited, **arrays)
+    untouched = {p: p.stat().st_mtime_ns for p in entries[3:]}
+    assert main(args) == 0
+    for p, before in originals.items():
+        with np.load(p) as z, np.load(io.BytesIO(before)) as zb:
+            assert all(np.array_equal(z[k], zb[k]) for k in zb.files), p
+    assert all(p.stat().st_mtime_ns == t for p, t in untouched.items())
+    assert (out / "report.json").read_bytes() == report

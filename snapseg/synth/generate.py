@@ -5,12 +5,11 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_dir
+from ..atomic import atomic_dir, remove_temporaries
 from ..classes import SYNTH_EXTRA_IDS
 from ..dataset import SPLITS, CameraSpec, DatasetReader, DatasetWriter, Query, View
 from ..errors import InputError
@@ -59,8 +58,7 @@ def generate(out: str | Path, preset: str = "tiny", segments: int | None = None,
     out = Path(out)
     seg_root = out / "segments"
     seg_root.mkdir(parents=True, exist_ok=True)
-    for stale in seg_root.glob(".*.tmp"):
-        shutil.rmtree(stale, ignore_errors=True)
+    remove_temporaries(seg_root)
     todo = [i for i in range(n) if not _segment_done(out, i, seed, preset)]
     nthreads = max(1, (os.cpu_count() or 1) // workers)
     jobs = [(str(out), i, seed, preset, nthreads) for i in todo]
