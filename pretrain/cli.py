@@ -100,7 +100,8 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
         max_time=None if max_minutes is None else {"seconds": max(1, round(max_minutes * 60))},
         accelerator=accelerator, devices=devices,
         num_nodes=num_nodes, strategy=strategy, precision=config.precision, gradient_clip_val=config.grad_clip,
-        logger=[CSVLogger(out, name="logs"), TensorBoardLogger(out, name="tensorboard", version="")],
+        logger=[CSVLogger(out, name="logs", flush_logs_every_n_steps=config.log_every_steps),  # a kill loses little
+                TensorBoardLogger(out, name="tensorboard", version="")],
         callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None),
                    FinalCheckpoint(out / "checkpoints" / "last.ckpt"), *(callbacks or [])],
         val_check_interval=config.val_every_steps if has_val else None, check_val_every_n_epoch=None,

@@ -161,18 +161,20 @@ FINETUNE_RUNS = {"pretrained": "finetune-pretrained", "random": "finetune-random
 
 
 def _pretrain_curve(run: Path) -> list[dict]:
-    """The validation rows of a pretraining run's last metrics.csv: step, loss, chance level, recall, rank."""
+    """The validation rows of a pretraining run's metrics.csv files (one per attempt): step, loss, chance
+    level, recall, rank. A step logged by several attempts (a killed one trained past its last checkpoint)
+    keeps the later attempt's row; a row cut short by a kill is skipped."""
     import csv
 
     logs = sorted((run / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1]))
-    rows = []
+    rows: dict[int, dict] = {}
     for path in logs:
         with open(path, newline="") as f:
             for r in csv.DictReader(f):
-                if r.get("val/loss"):
-                    rows.append({k.split("/", 1)[1]: round(float(r[k]), 4) for k in r
-                                 if k.startswith("val/") and r[k]} | {"step": int(r["step"])})
-    return rows
+                if r.get("val/loss") and None not in r.values():
+                    rows[int(r["step"])] = {k.split("/", 1)[1]: round(float(r[k]), 4) for k in r
+                                            if k.startswith("val/") and r[k]} | {"step": int(r["step"])}
+    return [rows[k] for k in sorted(rows)]
 
 
 def _summary(out: Path, times: dict[str, float]) -> dict:

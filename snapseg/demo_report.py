@@ -1,6 +1,8 @@
 """The demo's static report page, DIR/report/index.html, from the stages' saved outputs.
 
-Figures are copied into DIR/report/figures/ so the folder can be moved or shared as a whole.
+Figures are copied into DIR/report/figures/ so the folder can be moved or shared as a whole. The folder is
+built beside its place and swapped in whole (snapseg.atomic.atomic_dir): a killed run leaves the previous
+report or the new one, never a mix.
 """
 
 from __future__ import annotations
@@ -8,6 +10,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from .atomic import atomic_dir
 from .classes import CLASSES
 from .html_report import Section, Table, write_page
 
@@ -27,7 +30,7 @@ def _copy_figures(out: Path, stage: str, dest: Path) -> list[tuple[str, str]]:
         rel = png.relative_to(out / stage)
         target = dest / stage / rel
         target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(png, target)
+        shutil.copyfile(png, target)  # into the report's temporary folder
         figs.append((str(target.relative_to(dest.parent)), f"{stage}: {rel.with_suffix('')}"))
     return figs
 
@@ -74,26 +77,24 @@ def _localization_tables(loc: dict | None) -> list[Table]:
 
 
 def write_demo_report(out: Path, summary: dict) -> Path:
-    report = out / "report"
-    figs_dir = report / "figures"
-    if figs_dir.exists():
-        shutil.rmtree(figs_dir)
-    figs_dir.mkdir(parents=True)
-    sections = []
-    sheets = sorted((out / "data" / "segments").glob("*/contact_sheet.png"))[:2]
-    data_figs = []
-    for sheet in sheets:
-        target = figs_dir / "data" / f"{sheet.parent.name}_contact_sheet.png"
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(sheet, target)
-        data_figs.append((str(target.relative_to(report)), f"contact sheet of segment {sheet.parent.name}"))
-    times = summary.get("stage_seconds", {})
-    sections.append(Section("Pipeline", "Synthetic city -> rasters -> pretraining -> localization -> fine-tuning.",
+    """Write DIR/report/ (index.html + figures/) as a whole; returns the page's path."""
+    with atomic_dir(out / "report") as report:
+        figs_dir = report / "figures"
+        sheets = sorted((out / "data" / "segments").glob("*/contact_sheet.png"))[:2]
+        data_figs = []
+        for sheet in sheets:
+            target = figs_dir / "data" / f"{sheet.parent.name}_contact_sheet.png"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(sheet, target)
+            data_figs.append((str(target.relative_to(report)), f"contact sheet of segment {sheet.parent.name}"))
+        times = summary.get("stage_seconds", {})
+        sections = [Section("Pipeline", "Synthetic city -> rasters -> pretraining -> localization -> fine-tuning.",
                             [Table(["stage", "seconds"], [[k, v] for k, v in times.items()], "Wall time per stage")],
-                            data_figs))
-    sections.append(Section("Pretraining", tables=_pretrain_table(summary)))
-    sections.append(Section("Semantic mapping", tables=[_class_table(summary)]))
-    for stage, title in FIGURE_SOURCES:
-        tables = _localization_tables(summary.get("localization")) if stage == "localize" else []
-        sections.append(Section(title, tables=tables, figures=_copy_figures(out, stage, figs_dir)))
-    return write_page(report / "index.html", "snapseg demo report", sections)
+                            data_figs),
+                    Section("Pretraining", tables=_pretrain_table(summary)),
+                    Section("Semantic mapping", tables=[_class_table(summary)])]
+        for stage, title in FIGURE_SOURCES:
+            tables = _localization_tables(summary.get("localization")) if stage == "localize" else []
+            sections.append(Section(title, tables=tables, figures=_copy_figures(out, stage, figs_dir)))
+        write_page(report / "index.html", "snapseg demo report", sections)
+    return out / "report" / "index.html"

@@ -153,3 +153,30 @@ def test_report_page_loads_in_headless_chromium(demo):
     assert len(images) >= 4
     for src, loaded in images:
         assert (page.parent / src).is_file() and loaded, src
+
+
+def test_kill_9_during_the_demo_then_rerun_completes_with_the_same_data(demo, tmp_path):
+    """SIGKILL mid-pretraining (its first checkpoint on disk): the rerun keeps the finished stages, resumes
+    pretraining from that checkpoint and completes; the deterministic stages' files (dataset, rasters)
+    equal the uninterrupted demo's byte for byte. (Pretraining's steps depend on the time left in the
+    demo's budget, so they are not compared with the uninterrupted demo's.)"""
+    import torch
+
+    from fault_run import kill_when
+    from test_faults import assert_same_outputs
+
+    out = tmp_path / "out"
+    ckpt = out / "pretrain" / "checkpoints" / "last.ckpt"
+    kill_when(["demo", "--out", str(out), *ARGS], ckpt.is_file,
+              [("pretrain.module", "PretrainModule.training_step", 0.5)])
+    assert not (out / "summary.json").exists()
+    killed_at = torch.load(ckpt, weights_only=True)["global_step"]
+    synth_mtime = (out / "data" / "dataset.json").stat().st_mtime_ns
+    assert main(["demo", "--out", str(out), *ARGS]) == 0
+    assert (out / "data" / "dataset.json").stat().st_mtime_ns == synth_mtime  # done stages were not redone
+    assert_same_outputs(demo / "data", out / "data")
+    assert (out / "pretrain" / "logs" / "version_1").is_dir()  # a resumed attempt, not a restart
+    assert torch.load(ckpt, weights_only=True)["global_step"] >= killed_at >= 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["finetune"]) == {"pretrained", "random", "scratch"} and all(summary["finetune"].values())
+    assert not list(out.rglob(".*.tmp*"))
