@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import pickle
 from pathlib import Path
 
 import cv2
@@ -15,7 +16,7 @@ import torch
 from snapseg.atomic import atomic_dir, atomic_path, save_npz, write_json
 from snapseg.data import QueryDataset, SegmentDataset, write_image
 from snapseg.dataset import DatasetReader, DatasetWriter, Segment, TileRecord
-from snapseg.errors import InputError
+from snapseg.errors import InputError, OutputError
 from snapseg.pointio import read_labelled_points
 from snapseg.tiles import Tile
 
@@ -284,6 +285,32 @@ def test_input_error_is_one_line():
     assert str(InputError(None, "no file")) == "no file"
 
 
+class _BrokenItems(torch.utils.data.Dataset):
+    """Item 3 is a missing image: its InputError is raised inside a DataLoader worker."""
+
+    def __len__(self) -> int:
+        return 6
+
+    def __getitem__(self, i: int) -> int:
+        if i == 3:
+            raise InputError("segments/s0/v3.png", "image file does not exist\n(mid-epoch)")
+        return i
+
+
+@pytest.mark.parametrize("cls", [InputError, OutputError])
+def test_project_errors_survive_pickling(cls):
+    e = pickle.loads(pickle.dumps(cls("a/b.json", "bad\nvalue")))
+    assert type(e) is cls and e.path == "a/b.json" and e.problem == "bad value" and str(e) == "a/b.json: bad value"
+    assert e.exit_status == (2 if cls is InputError else 1)
+
+
+def test_an_input_error_in_a_dataloader_worker_reaches_the_caller_as_the_same_line():
+    loader = torch.utils.data.DataLoader(_BrokenItems(), num_workers=2)
+    with pytest.raises(InputError) as err:
+        list(loader)
+    assert str(err.value) == "segments/s0/v3.png: image file does not exist (mid-epoch)"
+
+
 # --- atomic writes ---------------------------------------------------------------------------------
 def test_failure_inside_atomic_path_leaves_nothing(tmp_path):
     target = tmp_path / "out" / "raster.npz"
@@ -309,6 +336,36 @@ def test_atomic_path_success_keeps_suffix_and_normal_permissions(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert target.stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def test_atomic_writes_follow_the_umask_without_changing_it(tmp_path):
+    old = os.umask(0o027)
+    try:
+        write_json(tmp_path / "a.json", {"a": 1})
+        with atomic_dir(tmp_path / "d") as tmp:
+            (tmp / "x").write_text("x")
+        assert os.umask(0o027) == 0o027  # still the caller's
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640
+    assert (tmp_path / "d").stat().st_mode & 0o777 == 0o750
+
+
+def test_remove_temporaries_takes_only_what_killed_writers_leave(tmp_path):
+    from snapseg.atomic import remove_temporaries
+
+    out = tmp_path / "out"
+    (out / "sub").mkdir(parents=True)
+    left = [out / ".raster.0a1b2c3d.tmp.npz", out / "sub" / ".seg.deadbeef.tmp", tmp_path / ".out.12345678.tmp",
+            tmp_path / ".out.12345678.old.tmp"]
+    kept = [out / "raster.npz", out / ".hidden", out / "sub" / "notes.tmp", tmp_path / ".other.12345678.tmp"]
+    for p in left[:1] + kept:
+        p.write_text("x")
+    for p in left[1:]:
+        p.mkdir()
+        (p / "f").write_text("x")
+    assert remove_temporaries(out) == len(left)
+    assert not any(p.exists() for p in left) and all(p.exists() for p in kept)
 
 
 def test_atomic_dir(tmp_path):
