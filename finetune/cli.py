@@ -50,6 +50,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the subset, init, sampling and flips")
     p.add_argument("--accelerator", default="cpu", help="Lightning accelerator")
     p.add_argument("--workers", type=int, default=0, help="data-loader worker processes")
+    p.add_argument("--fallback-checkpoint", action="store_true",
+                   help="if OUT/checkpoints/last.ckpt is unreadable, train afresh instead of stopping")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -78,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{r.mode:10s} fraction {r.fraction:<5g} tiles {r.num_train_tiles:4d} mean recall {mr}")
         print(f"sweep written to {args.out}/sweep.json")
         return 0
-    report = finetune(args.data, args.mapper, args.out, opts)
+    report = finetune(args.data, args.mapper, args.out, opts, fallback=args.fallback_checkpoint)
     mr = "n/a" if report["mean_recall"] is None else f"{report['mean_recall']:.3f}"
     print(f"{opts.mode}: mean recall {mr} over {report['num_test_tiles']} test tiles; report in {args.out}/report.md")
     return 0

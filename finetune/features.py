@@ -12,6 +12,7 @@ labelled tiles of one split and caches, per tile, ``CACHE/<split>/<key>.npz`` (s
     tile     (6,) float64        [cx, cy, yaw, L, W, cell]
     segment, tile_id             unicode scalars
     mapper_digest, raster_digest unicode scalars (sha256): a cache entry is reused only if both match
+    content_digest               unicode scalar: sha256 of all the arrays above; a damaged entry is rebuilt
 """
 
 from __future__ import annotations
@@ -142,13 +143,28 @@ def load_cached(path: Path) -> CachedTile:
         raise InputError(path, f"not a readable feature cache file: {e}") from None
 
 
+def content_digest(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 over arrays' names, dtypes, shapes and bytes (in name order)."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def _cache_is_fresh(path: Path, mapper_digest: str, raster_digest: str) -> bool:
+    """True if ``path`` is a complete cache entry of this mapper and raster whose arrays still hash to its
+    ``content_digest``; a truncated, corrupt or stale entry is False (and rebuilt)."""
     if not path.is_file():
         return False
     try:
         with np.load(path, allow_pickle=False) as z:
-            return str(z["mapper_digest"]) == mapper_digest and str(z["raster_digest"]) == raster_digest
-    except (OSError, ValueError, KeyError):
+            a = {k: z[k] for k in z.files}
+        stored = str(a.pop("content_digest"))
+        return (str(a["mapper_digest"]) == mapper_digest and str(a["raster_digest"]) == raster_digest
+                and stored == content_digest(a))
+    except Exception:  # noqa: BLE001 -- np.load raises zipfile, EOF, OS and value errors on damaged files
         return False
 
 
@@ -157,10 +173,11 @@ class ViewChoice:
     """Which of a segment's views map a tile (``snapseg.views.views_for_tile``): cameras within ``margin``
     metres of the tile whose ground frustum has at least ``min_overlap`` of its area on it. The default
     takes every view; :meth:`of_run` takes the pretraining run's own choice, so the frozen mapper sees the
-    kind of maps it was trained on."""
+    kind of maps it was trained on. ``modalities``: the inputs the mapper reads (its config's)."""
 
     margin: float = math.inf
     min_overlap: float = 0.0
+    modalities: tuple[str, ...] = ("streetview", "aerial")
 
     @classmethod
     def of_run(cls, mapper_json: Path) -> ViewChoice:
@@ -180,14 +197,20 @@ class ViewChoice:
 
 
 def tile_inputs(reader: DatasetReader, segment: str, tile_id: str, choice: ViewChoice = ViewChoice()):
-    """The mapper inputs of one tile: (ViewTensors of its map views or None, AerialTensor or None)."""
+    """The mapper inputs of one tile: (ViewTensors of its map views or None, AerialTensor or None), of the
+    modalities in ``choice``; InputError naming the segment if the tile has none of them."""
     from snapseg.data import load_aerial, load_views
     from snapseg.views import views_for_tile
 
     seg = reader.segment(segment)
-    picks = views_for_tile(seg, seg.tile(tile_id).tile, choice.margin, choice.min_overlap)
+    use_views, use_aerial = "streetview" in choice.modalities, "aerial" in choice.modalities
+    picks = views_for_tile(seg, seg.tile(tile_id).tile, choice.margin, choice.min_overlap) if use_views else []
+    if not picks and not (use_aerial and seg.aerial):
+        within = f" within {choice.margin:g} m" if math.isfinite(choice.margin) else ""
+        missing = ([f"no view sees it{within}"] if use_views else []) + (["no aerial image"] if use_aerial else [])
+        raise InputError(reader.path(f"segments/{segment}/segment.json"), f"tile {tile_id}: {' and '.join(missing)}")
     views = load_views(reader, [seg.views[i] for i in picks], f"segment {segment}") if picks else None
-    aerial = load_aerial(reader, seg.aerial[0]) if seg.aerial else None
+    aerial = load_aerial(reader, seg.aerial[0]) if use_aerial and seg.aerial else None
     return views, aerial
 
 
@@ -225,10 +248,12 @@ def extract_split(reader: DatasetReader, mapper: torch.nn.Module, split: str, ca
             if tuple(valid.shape) != labels.surface.shape:
                 raise InputError(raster_path, f"raster shape {labels.surface.shape} differs from the neural map "
                                  f"{tuple(valid.shape)}")
-            save_npz(out, features=feats.detach().cpu().to(torch.float16).numpy(),
-                     valid=valid.cpu().numpy().astype(bool), surface=labels.surface, objects=labels.objects,
-                     observed=labels.observed, tile=tile.to_array(), key=np.array(key), segment=np.array(seg_id),
-                     tile_id=np.array(tile_id), mapper_digest=np.array(digest), raster_digest=np.array(raster_digest))
+            arrays = dict(features=feats.detach().cpu().to(torch.float16).numpy(),
+                          valid=valid.cpu().numpy().astype(bool), surface=labels.surface, objects=labels.objects,
+                          observed=labels.observed, tile=tile.to_array(), key=np.array(key),
+                          segment=np.array(seg_id), tile_id=np.array(tile_id), mapper_digest=np.array(digest),
+                          raster_digest=np.array(raster_digest))
+            save_npz(out, content_digest=np.array(content_digest(arrays)), **arrays)
     finally:
         mapper.train(was_training)
     return paths

@@ -21,8 +21,9 @@ import lightning as L
 import numpy as np
 import torch
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset, RandomSampler
+from torch.utils.data import DataLoader, Dataset
 
+from snapseg.checkpoints import rng_states, set_rng_states
 from snapseg.classes import NO_SURFACE
 from snapseg.dataset import DatasetReader
 
@@ -126,24 +127,37 @@ def dataset_frequencies(dataset: CachedTileDataset | RawTileDataset) -> tuple[Te
 
 
 class SemanticDataModule(L.LightningDataModule):
-    """Train (sampled with replacement, ``steps * batch_size`` items per epoch) and val loaders."""
+    """Train and val loaders. The train items are one fixed draw with replacement of ``steps * batch_size``
+    tiles (a function of ``seed``), served ``epoch_steps`` steps per epoch: an epoch is one validation
+    interval, ended by a checkpoint, and a run resumed from it continues the same draw (the loader is
+    rebuilt every epoch from the trainer's global step)."""
 
     def __init__(self, train: Dataset, val: Dataset | None, batch_size: int = 4, steps: int = 5000,
-                 seed: int = 0, num_workers: int = 0):
+                 seed: int = 0, num_workers: int = 0, epoch_steps: int | None = None):
         super().__init__()
         self.train_set, self.val_set = train, val
         self.batch_size = min(batch_size, max(1, len(train)))
         self.steps, self.seed, self.num_workers = steps, seed, num_workers
+        self.epoch_steps = epoch_steps or steps
+
+    def train_order(self) -> Tensor:
+        """(steps * batch_size,) item indices of the whole run."""
+        g = torch.Generator().manual_seed(self.seed)
+        return torch.randint(len(self.train_set), (self.steps * self.batch_size,), generator=g)
 
     def train_dataloader(self) -> DataLoader:
-        g = torch.Generator().manual_seed(self.seed)
-        sampler = RandomSampler(self.train_set, replacement=True, num_samples=self.steps * self.batch_size, generator=g)
-        return DataLoader(self.train_set, batch_size=self.batch_size, sampler=sampler, collate_fn=collate,
-                          num_workers=self.num_workers)
+        done = self.trainer.global_step if self.trainer is not None else 0
+        bs = self.batch_size
+        block = self.train_order()[done * bs:(done + self.epoch_steps) * bs].tolist()
+        return DataLoader(self.train_set, batch_size=bs, sampler=block, collate_fn=collate,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 
     def val_dataloader(self) -> DataLoader:
+        # persistent workers: a validation reuses the workers (and the tiles they decoded) of the last one, and
+        # Lightning shuts them down when fitting ends or fails (a worker's error would otherwise leave them to the
+        # garbage collector, whose teardown of the queues can wait 5 s per worker)
         return DataLoader(self.val_set if self.val_set is not None else [], batch_size=1, collate_fn=collate,
-                          num_workers=self.num_workers)
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 
     def transfer_batch_to_device(self, batch: dict, device: torch.device, dataloader_idx: int) -> dict:
         """Move the batch's tensors; mapper inputs (tiles, views, aerial) stay put: the mapper moves them."""
@@ -164,6 +178,14 @@ class SemanticModule(L.LightningModule):
         self.weights = weights or ClassWeights.uniform()
         self.lr, self.flips = lr, flips
         self.flip_generator = torch.Generator().manual_seed(seed)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["flip_generator"] = self.flip_generator.get_state()
+        checkpoint["rng_states"] = rng_states()  # modality dropout of a trained-from-scratch mapper
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.flip_generator.set_state(checkpoint["flip_generator"])
+        set_rng_states(checkpoint["rng_states"])
 
     def neural_maps(self, batch: dict) -> tuple[Tensor, Tensor]:
         """(B, C, R, W) features and (B, R, W) validity of a batch (cached, or built by the mapper)."""
@@ -199,8 +221,8 @@ class SemanticModule(L.LightningModule):
 
 
 class KeepBest(L.Callback):
-    """Keeps (in memory, no pickle) the trainable state with the lowest ``val/loss``; :meth:`restore` loads it.
-    Without validation, the last state is kept."""
+    """Keeps (in memory, and in checkpoints) the trainable state with the lowest ``val/loss``; :meth:`restore`
+    loads it. Without validation, the last state is kept."""
 
     def __init__(self, monitor: str = "val/loss"):
         self.monitor = monitor
@@ -217,6 +239,13 @@ class KeepBest(L.Callback):
         if value < self.best:
             self.best, self.best_step = value, int(trainer.global_step)
             self.state = copy.deepcopy(module.state_dict())
+
+    def state_dict(self) -> dict:
+        return {"best": self.best, "best_step": self.best_step, "state": self.state, "history": self.history}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.best, self.best_step, self.state, self.history = (state["best"], state["best_step"], state["state"],
+                                                               state["history"])
 
     def restore(self, module: L.LightningModule, trainer: L.Trainer) -> None:
         if self.state is None:

@@ -7,6 +7,7 @@ and from-scratch models at several train fractions and tabulates recall against 
 from __future__ import annotations
 
 import json
+import logging
 import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -19,7 +20,8 @@ from snapseg.classes import NO_SURFACE
 from snapseg.dataset import DatasetReader
 from snapseg.errors import InputError
 
-from .features import ViewChoice, extract_split, labelled_tiles, load_raster, module_digest, tile_key
+from .features import (ViewChoice, extract_split, file_digest, labelled_tiles, load_raster, module_digest,
+                       tile_key)
 from .head import ClassWeights, HeadConfig, SemanticHead
 from .metrics import AGGREGATION, SemanticMetrics
 from .module import (CachedTileDataset, KeepBest, RawTileDataset, SemanticDataModule, SemanticModule,
@@ -139,29 +141,83 @@ def build_report(metrics: SemanticMetrics, **info) -> dict:
 # --------------------------------------------------------------------------------------------
 # one run
 # --------------------------------------------------------------------------------------------
-def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool):
+def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Path):
+    """One epoch per validation interval, checkpointed at its end into ``ckpt_dir/last.ckpt`` (atomically)."""
     from datetime import timedelta
 
     import lightning as L
 
+    from snapseg.checkpoints import AtomicCheckpointIO, LastCheckpoint
+
+    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)  # errors stay one line; no start-up banner
     max_time = timedelta(minutes=opts.max_minutes) if opts.max_minutes else None
-    callbacks: list = [keep]
+    callbacks: list = [keep, LastCheckpoint(ckpt_dir / "last.ckpt", at_epoch_end=True)]
     if opts.patience is not None and has_val:
         from lightning.pytorch.callbacks import EarlyStopping
 
         callbacks.append(EarlyStopping("val/loss", patience=opts.patience, mode="min", check_finite=True))
-    return L.Trainer(max_steps=opts.max_steps, max_time=max_time, accelerator=opts.accelerator, devices=1, logger=False,
-                     enable_checkpointing=False, enable_progress_bar=opts.progress, enable_model_summary=False,
+    return L.Trainer(max_steps=opts.max_steps, max_epochs=-1, max_time=max_time, accelerator=opts.accelerator,
+                     devices=1, logger=False, default_root_dir=ckpt_dir.parent, enable_checkpointing=False,
+                     plugins=[AtomicCheckpointIO()], enable_progress_bar=opts.progress, enable_model_summary=False,
                      num_sanity_val_steps=0, callbacks=callbacks, limit_val_batches=1.0 if has_val else 0,
-                     val_check_interval=min(opts.val_every, opts.max_steps), check_val_every_n_epoch=1)
+                     reload_dataloaders_every_n_epochs=1, check_val_every_n_epoch=1)
+
+
+# options that change how long or where a run trains, not what one step does: they may differ on resume
+RUNTIME_OPTIONS = ("max_steps", "max_minutes", "val_every", "patience", "workers", "accelerator", "progress")
+
+
+def resume_point(ckpt_dir: Path, identity: dict, fallback: bool = False) -> Path | None:
+    """``ckpt_dir/last.ckpt`` if it belongs to a run with this ``identity`` (``ckpt_dir/run.json``: the
+    options but the runtime ones, the mapper's digest and the train/val rasters' digests), else None after
+    clearing ``ckpt_dir`` (a note is printed if a checkpoint is dropped). An unreadable last.ckpt is an
+    InputError naming it, unless ``fallback`` (then: train afresh)."""
+    import shutil
+
+    from snapseg.checkpoints import read_checkpoint
+
+    last = ckpt_dir / "last.ckpt"
+    resume = None
+    if last.is_file():
+        try:
+            same = json.loads((ckpt_dir / "run.json").read_text()) == identity
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            same = False
+        if not same:
+            print(f"note: {last} is of other options, mapper or rasters: training afresh", flush=True)
+        else:
+            try:
+                read_checkpoint(last)
+                resume = last
+            except InputError as e:
+                if not fallback:
+                    raise InputError(last, f"{e.problem}; rerun with --fallback-checkpoint to train afresh") from None
+                print(f"note: {last} is unreadable: training afresh", flush=True)
+    if resume is None:
+        shutil.rmtree(ckpt_dir, ignore_errors=True)
+        write_json(ckpt_dir / "run.json", identity)
+    return resume
+
+
+def _discard_if_not_started(out: Path, created: bool) -> None:
+    """After a failed training: without a checkpoint to resume, remove the checkpoint folder (and ``out``
+    itself if this run created it and nothing else is there), so a failure leaves no partial output."""
+    import shutil
+
+    if not (out / "checkpoints" / "last.ckpt").is_file():
+        shutil.rmtree(out / "checkpoints", ignore_errors=True)
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
 
 
 def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
-             features_dir: Path | None = None) -> dict:
+             features_dir: Path | None = None, fallback: bool = False) -> dict:
     """Train and evaluate one head; write the run folder ``out``; return the report dict.
 
     ``features_dir``: where cached frozen neural maps live (default ``out/features``; a sweep shares one).
-    Inputs are checked before anything is written.
+    Inputs are checked before anything is written. A run killed during training resumes from
+    ``out/checkpoints/last.ckpt`` (the last validation) when rerun with the same options (:func:`resume_point`;
+    ``fallback``: train afresh if that checkpoint is unreadable).
     """
     from safetensors.torch import save_file
 
@@ -172,6 +228,7 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     if not 0 < opts.train_fraction <= 1:
         raise InputError(None, f"--train-fraction must be in (0, 1], got {opts.train_fraction}")
     out = Path(out)
+    created = not out.exists()
     features_dir = Path(features_dir) if features_dir is not None else out / "features"
     reader = DatasetReader(data)
     cfg = check_mapper_run(mapper_run)
@@ -190,7 +247,7 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     init_seed = opts.seed if opts.init_seed is None else opts.init_seed
     mapper = _load_mapper(cfg, fresh=opts.mode != "pretrained", seed=init_seed)
     pretrained_digest = None if scratch else module_digest(mapper)
-    views = ViewChoice.of_run(cfg)
+    views = replace(ViewChoice.of_run(cfg), modalities=tuple(mapper.config.modalities))
     if scratch:
         train_set = RawTileDataset(reader, train_items, views)
         val_set = RawTileDataset(reader, items[val_split], views)
@@ -211,10 +268,18 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     shapes = {reader.segment(s).tile(t).tile.shape for s, t in train_items}
     batch_size = opts.batch_size if len(shapes) == 1 else 1  # tiles of different sizes do not stack
     dm = SemanticDataModule(train_set, val_set if len(val_set) else None, batch_size, opts.max_steps, opts.seed,
-                            opts.workers)
+                            opts.workers, epoch_steps=opts.val_every)
     keep = KeepBest()
-    trainer = _trainer(opts, keep, has_val=len(val_set) > 0)
-    trainer.fit(module, datamodule=dm)
+    identity = {"options": {k: v for k, v in opts.to_json().items() if k not in RUNTIME_OPTIONS},
+                "mapper_digest": module_digest(mapper), "train_tiles": sorted(chosen),
+                "rasters": {tile_key(*i): file_digest(reader.raster_path(*i)) for i in train_items + items[val_split]}}
+    ckpt = resume_point(out / "checkpoints", identity, fallback)
+    trainer = _trainer(opts, keep, len(val_set) > 0, out / "checkpoints")
+    try:
+        trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
+    except BaseException:
+        _discard_if_not_started(out, created)
+        raise
     keep.restore(module, trainer)
     module.cpu().eval()
     if not scratch and module_digest(mapper) != pretrained_digest:

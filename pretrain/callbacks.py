@@ -47,16 +47,3 @@ class ExportMapper(L.Callback):
 
     def load_state_dict(self, state: dict) -> None:
         self.best = float(state.get("best", math.inf))
-
-
-class FinalCheckpoint(L.Callback):
-    """Writes ``path`` (the run's last.ckpt) when training ends, so a finished run resumes as finished.
-
-    ModelCheckpoint writes last.ckpt only when it checkpoints (at validations), so a run whose last step is
-    not a validation step would otherwise train its tail again on a rerun. Called on every rank (DDP)."""
-
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-
-    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        trainer.save_checkpoint(self.path)

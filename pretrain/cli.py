@@ -10,6 +10,7 @@ reused (fresh, resumed, refused) is :mod:`pretrain.run_folder`'s.
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 from snapseg.errors import InputError
@@ -69,14 +70,17 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
     from snapseg.atomic import write_text
+    from snapseg.checkpoints import AtomicCheckpointIO, LastCheckpoint
     from snapseg.runlock import is_launching_rank
 
-    from .callbacks import ExportMapper, FinalCheckpoint
+    from .callbacks import ExportMapper
     from .data import MapDataModule
     from .module import PretrainModule
-    from .run_folder import AtomicCheckpointIO, plan_resume, prepare
+    from .run_folder import discard_if_not_started, plan_resume, prepare
 
+    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)  # errors stay one line; no start-up banner
     out = Path(out)
+    created = not out.exists()
     if not (Path(data) / "dataset.json").is_file():
         raise InputError(data, "not a dataset folder (no dataset.json)")
     plan = plan_resume(out, config, fallback)
@@ -94,7 +98,8 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
         strategy = DDPStrategy(find_unused_parameters=True)
     ckpt = ModelCheckpoint(dirpath=out / "checkpoints", filename="best-{step}", monitor=MONITOR if has_val else None,
                            mode="min", save_top_k=1, save_last=True,
-                           every_n_train_steps=None if has_val else config.val_every_steps)
+                           every_n_train_steps=None if has_val else config.val_every_steps,
+                           enable_version_counter=False)  # last.ckpt is rewritten, never last-v1.ckpt
     trainer = L.Trainer(
         default_root_dir=out, max_steps=config.max_steps,
         max_time=None if max_minutes is None else {"seconds": max(1, round(max_minutes * 60))},
@@ -103,7 +108,7 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
         logger=[CSVLogger(out, name="logs", flush_logs_every_n_steps=config.log_every_steps),  # a kill loses little
                 TensorBoardLogger(out, name="tensorboard", version="")],
         callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None),
-                   FinalCheckpoint(out / "checkpoints" / "last.ckpt"), *(callbacks or [])],
+                   LastCheckpoint(out / "checkpoints" / "last.ckpt"), *(callbacks or [])],
         val_check_interval=config.val_every_steps if has_val else None, check_val_every_n_epoch=None,
         limit_val_batches=None if has_val else 0, num_sanity_val_steps=0,
         log_every_n_steps=config.log_every_steps, enable_progress_bar=progress, enable_model_summary=False,
@@ -111,7 +116,12 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
     )
     if trainer.is_global_zero:
         write_text(out / "pretrain.json", config.to_json())
-    trainer.fit(model, datamodule=dm, ckpt_path=plan.checkpoint)
+    try:
+        trainer.fit(model, datamodule=dm, ckpt_path=plan.checkpoint)
+    except BaseException:
+        if is_launching_rank():
+            discard_if_not_started(out, created)
+        raise
     return trainer
 
 

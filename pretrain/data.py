@@ -107,8 +107,19 @@ class MapDataset(Dataset):
         for it in self.items:
             if (it.segment, it.tile) not in self._views:
                 seg = self.reader.segment(it.segment)
-                self._views[(it.segment, it.tile)] = views_for_tile(seg, seg.tile(it.tile).tile, config.view_margin,
-                                                                    config.min_view_overlap)
+                near = views_for_tile(seg, seg.tile(it.tile).tile, config.view_margin, config.min_view_overlap)
+                self._check_inputs(seg, it.tile, near)
+                self._views[(it.segment, it.tile)] = near
+
+    def _check_inputs(self, seg: Segment, tile_id: str, near: list[int]) -> None:
+        """InputError (when the dataset is opened, not in a loader worker mid-epoch) if the tile has nothing
+        to map it from in the mapper's modalities."""
+        mods = self.config.mapper.modalities
+        if (near and "streetview" in mods) or (seg.aerial and "aerial" in mods):
+            return
+        missing = ([f"no view sees it within {self.config.view_margin} m"] if "streetview" in mods else []) \
+            + (["no aerial image"] if "aerial" in mods else [])
+        raise InputError(self.reader.path(f"segments/{seg.id}/segment.json"), f"tile {tile_id}: {' and '.join(missing)}")
 
     @property
     def num_queries(self) -> int:
@@ -143,10 +154,7 @@ class MapDataset(Dataset):
         it = self.items[i]
         seg: Segment = self.reader.segment(it.segment)
         tile = seg.tile(it.tile).tile
-        near = self._views[(it.segment, it.tile)]
-        if not near and "streetview" in self.config.mapper.modalities and not seg.aerial:
-            raise InputError(self.reader.path(f"segments/{seg.id}/segment.json"),
-                             f"tile {it.tile}: no view sees it within {self.config.view_margin} m and no aerial image")
+        near = self._views[(it.segment, it.tile)]  # a tile with nothing to map it from was refused in __init__
         picks, held = self._split_views(near)
         views = self._load([seg.views[j] for j in picks], f"segment {seg.id}") if picks else None
         aerial = load_aerial(self.reader, seg.aerial[0]) if seg.aerial else None
@@ -180,6 +188,8 @@ class MapDataModule(L.LightningDataModule):
         if self.train_set is not None:
             return
         self.train_set = MapDataset(self.root, "train", self.config, train=True)
+        if not self.train_set.reader.splits.get("train"):
+            raise InputError(self.root / "dataset.json", "split 'train' lists no segment: nothing to train on")
         if len(self.train_set) == 0:
             raise InputError(self.root / "queries.jsonl", "no query of a train-split segment: nothing to train on")
         val = evenly(MapDataset(self.root, "val", self.config, train=False), self.config.val_examples)

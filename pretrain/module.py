@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import math
-import random
 import time
 
 import lightning as L
-import numpy as np
 import torch
 
+from snapseg.checkpoints import rng_states, set_rng_states
 from snapseg.model import NeuralMapper
 
 from .config import PretrainConfig
@@ -32,26 +31,6 @@ def lr_factor(step: int, max_steps: int, schedule: str = "half-cosine", warmup: 
     if p < start:
         return 1.0
     return 0.5 * (1 + math.cos(math.pi * min(1.0, (p - start) / max(1e-9, 1 - start))))
-
-
-def rng_states() -> dict:
-    """The process's random states (torch CPU and CUDA, numpy, Python), in types that
-    ``torch.load(weights_only=True)`` accepts."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    return {"torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-            "numpy": [kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached],
-            "python": random.getstate()}
-
-
-def set_rng_states(states: dict) -> None:
-    """Restore what :func:`rng_states` saved (a resumed run draws what the interrupted one would have)."""
-    torch.set_rng_state(states["torch"])
-    if states["cuda"] and torch.cuda.is_available() and len(states["cuda"]) == torch.cuda.device_count():
-        torch.cuda.set_rng_state_all(states["cuda"])
-    kind, keys, pos, has_gauss, cached = states["numpy"]
-    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
-    version, internal, gauss = states["python"]
-    random.setstate((version, tuple(internal), gauss))
 
 
 class PretrainModule(L.LightningModule):

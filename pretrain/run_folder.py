@@ -9,16 +9,13 @@ objective config equal the new one; the runtime keys (:data:`RUNTIME_KEYS`) may 
 
 from __future__ import annotations
 
-import io
 import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-from lightning.pytorch.plugins.io import TorchCheckpointIO
-
-from snapseg.atomic import remove_temporaries, write_bytes
+from snapseg.atomic import remove_temporaries
+from snapseg.checkpoints import read_checkpoint
 from snapseg.errors import InputError
 
 # settings that shape how long and how observably a run trains, not what it learns per step
@@ -35,17 +32,6 @@ class Resume:
 
     checkpoint: Path | None
     notes: list[str]
-
-
-def read_checkpoint(path: Path) -> dict:
-    """Load a Lightning checkpoint on the CPU; InputError naming it if it is truncated, empty or not one."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # zip/pickle/EOF errors of torch.load have no common type
-        raise InputError(path, f"unreadable checkpoint ({type(e).__name__}: {e})") from None
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "global_step" not in ckpt:
-        raise InputError(path, "not a Lightning checkpoint (no state_dict / global_step)")
-    return ckpt
 
 
 def _readable(paths: list[Path]) -> list[tuple[int, Path]]:
@@ -136,12 +122,14 @@ def prepare(out: Path, resume: Resume) -> None:
     remove_temporaries(out)
 
 
-class AtomicCheckpointIO(TorchCheckpointIO):
-    """Checkpoints written like every other output: serialised in memory, then a temporary file, fsync,
-    rename, fsync of the folder. A failed write (disk full: OutputError naming the file) leaves the previous
-    checkpoint of that name intact."""
-
-    def save_checkpoint(self, checkpoint: dict, path, storage_options=None) -> None:
-        buf = io.BytesIO()
-        torch.save(checkpoint, buf)
-        write_bytes(path, buf.getvalue())
+def discard_if_not_started(out: Path, created: bool) -> None:
+    """After a failed attempt: if ``out`` holds no readable checkpoint, remove the attempt's by-products (and
+    ``out`` itself if this attempt ``created`` it and nothing else is there), so that a failure before the
+    first checkpoint leaves no partial output."""
+    out = Path(out)
+    ckpts = sorted((out / "checkpoints").glob("[!.]*.ckpt")) if (out / "checkpoints").is_dir() else []
+    if _readable(ckpts):
+        return
+    prepare(out, Resume(None, []))
+    if created and out.is_dir() and not any(out.iterdir()):
+        out.rmdir()

@@ -36,37 +36,33 @@ class _Job:
     params: RasterParams
 
 
-def _run_job(job: _Job) -> tuple[list[Path], list[str], tuple[str | None, str] | None]:
-    """Rasterize one segment's pending tiles -> (written, warnings, error as (path, problem) or None).
-
-    Errors travel back as plain values: InputError does not survive pickling between processes."""
-    try:
-        reader = DatasetReader(job.root)
-        seg = reader.segment(job.segment)
-        sources = []
-        for rec in seg.points:
-            if rec.kind != job.kind:
-                continue
-            path = reader.path(rec.file)
-            try:
-                name = rec.class_map
-                cmap = get_class_map(reader.path(name) if name.endswith(".json") else name)
-            except InputError as e:
-                raise InputError(path, f"class map of points {rec.id!r}: {e.problem}") from None
-            sources.append(PointSource(path, cmap, "auto", rec.label_attribute))
-        points = load_sources(sources)
-        written, warns, nonfinite = [], [], False
-        for tile_id in job.tiles:
-            result = bin_points(points.xyz, points.ids, seg.tile(tile_id).tile, job.params)
-            out = reader.raster_path(job.segment, tile_id)
-            warns += [f"{out}: {w}" for w in result_warnings(result) if "non-finite" not in w]
-            written.append(result.save(out))
-            nonfinite |= result.num_nonfinite > 0
-        if nonfinite:
-            warns += [f"{f}: dropped {n} points with non-finite coordinates" for f, n in points.nonfinite_by_file().items()]
-        return written, warns, None
-    except InputError as e:
-        return [], [], (e.path, e.problem)
+def _run_job(job: _Job) -> tuple[list[Path], list[str]]:
+    """Rasterize one segment's pending tiles -> (written, warnings). An InputError (picklable) reaches the
+    caller from a worker process as it is."""
+    reader = DatasetReader(job.root)
+    seg = reader.segment(job.segment)
+    sources = []
+    for rec in seg.points:
+        if rec.kind != job.kind:
+            continue
+        path = reader.path(rec.file)
+        try:
+            name = rec.class_map
+            cmap = get_class_map(reader.path(name) if name.endswith(".json") else name)
+        except InputError as e:
+            raise InputError(path, f"class map of points {rec.id!r}: {e.problem}") from None
+        sources.append(PointSource(path, cmap, "auto", rec.label_attribute))
+    points = load_sources(sources)
+    written, warns, nonfinite = [], [], False
+    for tile_id in job.tiles:
+        result = bin_points(points.xyz, points.ids, seg.tile(tile_id).tile, job.params)
+        out = reader.raster_path(job.segment, tile_id)
+        warns += [f"{out}: {w}" for w in result_warnings(result) if "non-finite" not in w]
+        written.append(result.save(out))
+        nonfinite |= result.num_nonfinite > 0
+    if nonfinite:
+        warns += [f"{f}: dropped {n} points with non-finite coordinates" for f, n in points.nonfinite_by_file().items()]
+    return written, warns
 
 
 def rasterize_dataset(
@@ -109,9 +105,7 @@ def rasterize_dataset(
                disable=None if progress else True)  # None: only on a terminal
 
     def collect(outcome):
-        written, warns, error = outcome
-        if error is not None:
-            raise InputError(*error)
+        written, warns = outcome
         summary.written += written
         summary.warnings += warns
         bar.update(len(written))

@@ -14,6 +14,7 @@ import argparse
 import contextlib
 import importlib
 import sys
+import warnings
 
 # name -> (module, one-line help). Stage packages are dispatched to lazily, never imported here.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -66,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    # torch's pytree deprecation, triggered inside Lightning at every fit: not the user's concern
+    warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
     module = importlib.import_module(COMMANDS[args.command][0])
     folder = _output_folder(module, args)
     try:

@@ -155,28 +155,26 @@ def test_report_page_loads_in_headless_chromium(demo):
         assert (page.parent / src).is_file() and loaded, src
 
 
-def test_kill_9_during_the_demo_then_rerun_completes_with_the_same_data(demo, tmp_path):
-    """SIGKILL mid-pretraining (its first checkpoint on disk): the rerun keeps the finished stages, resumes
-    pretraining from that checkpoint and completes; the deterministic stages' files (dataset, rasters)
-    equal the uninterrupted demo's byte for byte. (Pretraining's steps depend on the time left in the
-    demo's budget, so they are not compared with the uninterrupted demo's.)"""
-    import torch
-
+def test_kill_9_during_the_demo_then_rerun_completes_with_the_same_data(demo, tmp_path, capsys):
+    """SIGKILL mid-pretraining (two steps logged, before its first checkpoint at the last step): the rerun
+    keeps the finished stages, recognises the pretraining folder as not started, trains it afresh and
+    completes; the deterministic stages' files (dataset, rasters) equal the uninterrupted demo's byte for
+    byte. (Resuming from a checkpoint after a kill is tests/test_faults.py's.)"""
     from fault_run import kill_when
     from test_faults import assert_same_outputs
 
     out = tmp_path / "out"
-    ckpt = out / "pretrain" / "checkpoints" / "last.ckpt"
-    kill_when(["demo", "--out", str(out), *ARGS], ckpt.is_file,
+    metrics = out / "pretrain" / "logs" / "version_0" / "metrics.csv"
+    kill_when(["demo", "--out", str(out), *ARGS], lambda: metrics.is_file() and len(metrics.read_text().splitlines()) > 2,
               [("pretrain.module", "PretrainModule.training_step", 0.5)])
-    assert not (out / "summary.json").exists()
-    killed_at = torch.load(ckpt, weights_only=True)["global_step"]
+    assert not (out / "summary.json").exists() and not (out / "pretrain" / "checkpoints" / "last.ckpt").exists()
     synth_mtime = (out / "data" / "dataset.json").stat().st_mtime_ns
+    capsys.readouterr()
     assert main(["demo", "--out", str(out), *ARGS]) == 0
+    assert "held no checkpoint" in capsys.readouterr().out
     assert (out / "data" / "dataset.json").stat().st_mtime_ns == synth_mtime  # done stages were not redone
     assert_same_outputs(demo / "data", out / "data")
-    assert (out / "pretrain" / "logs" / "version_1").is_dir()  # a resumed attempt, not a restart
-    assert torch.load(ckpt, weights_only=True)["global_step"] >= killed_at >= 1
+    assert sorted(p.name for p in (out / "pretrain" / "logs").iterdir()) == ["version_0"]  # the dead attempt's went
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["finetune"]) == {"pretrained", "random", "scratch"} and all(summary["finetune"].values())
     assert not list(out.rglob(".*.tmp*"))

@@ -4,6 +4,7 @@ two processes on one output folder. Each rerun must finish with what an uninterr
 from __future__ import annotations
 
 import io
+import json
 import shutil
 import time
 from pathlib import Path
@@ -196,20 +197,24 @@ FINETUNE = ["--max-steps", "6", "--val-every", "3", "--batch-size", "2", "--hidd
 
 @pytest.mark.usefixtures("one_thread")
 def test_kill_9_during_finetune_then_rerun_gives_the_uninterrupted_run(city, tmp_path):
-    """Killed during head training (the frozen maps cached): the rerun reuses the cache and writes the same
-    report, head and predictions as an uninterrupted run."""
+    """Killed during head training, after the checkpoint of its first validation (step 3 of 6): the rerun
+    reuses the cached maps, resumes from that checkpoint (head, Adam, flip generator, best state, data
+    order) and writes the same report, head and predictions as an uninterrupted run, byte for byte."""
     data, mapper = city
     args = lambda out: ["finetune", "--data", str(data), "--mapper", str(mapper), "--out", str(out), *FINETUNE]  # noqa: E731
     assert main(args(tmp_path / "full")) == 0
     cut = tmp_path / "cut"
-    kill_when(args(cut), lambda: len(list((cut / "features" / "val").glob("[!.]*.npz"))) == 2,  # 2 val tiles
-              [("finetune.module", "SemanticModule.training_step", 0.5)])
-    assert not (cut / "report.json").exists()
+    last = cut / "checkpoints" / "last.ckpt"
+    kill_when(args(cut), last.is_file, [("finetune.module", "SemanticModule.training_step", 0.5)])
+    assert not (cut / "report.json").exists() and _step(last) == 3
     cached = {p: p.stat().st_mtime_ns for p in (cut / "features").rglob("[!.]*.npz")}
     assert len(cached) == 4  # the train and val tiles (2 each); the test tiles are cached after training
     assert main(args(cut)) == 0
     assert all(p.stat().st_mtime_ns == t for p, t in cached.items())  # complete cache entries were kept
-    assert_same_outputs(tmp_path / "full", cut)
+    head = json.loads((cut / "head.json").read_text())
+    assert head["steps"] == 6 and [h["step"] for h in head["val_history"]] == [3, 6]
+    assert_same_outputs(tmp_path / "full", cut, skip=("checkpoints",))
+    assert _step(last) == _step(tmp_path / "full" / "checkpoints" / "last.ckpt") == 6
 
 
 @pytest.mark.usefixtures("one_thread")

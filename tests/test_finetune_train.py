@@ -73,8 +73,9 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     module = SemanticModule(head, w, lr=1e-2)
     opts = FinetuneOptions(max_steps=200, val_every=50, progress=False)
     keep = KeepBest()
-    trainer = _trainer(opts, keep, has_val=True)
-    trainer.fit(module, datamodule=SemanticDataModule(train, val, batch_size=2, steps=opts.max_steps))
+    trainer = _trainer(opts, keep, True, tmp_path / "checkpoints")
+    trainer.fit(module, datamodule=SemanticDataModule(train, val, batch_size=2, steps=opts.max_steps,
+                                                      epoch_steps=opts.val_every))
     assert trainer.global_step == 200
     assert [h["step"] for h in keep.history] == [50, 100, 150, 200]
     best = min(keep.history, key=lambda h: h["val_loss"])

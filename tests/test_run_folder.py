@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from pretrain.config import PretrainConfig
-from pretrain.run_folder import BY_PRODUCTS, AtomicCheckpointIO, plan_resume, prepare, read_checkpoint
+from pretrain.run_folder import BY_PRODUCTS, plan_resume, prepare
+from snapseg.checkpoints import AtomicCheckpointIO, read_checkpoint
 from snapseg.errors import InputError
 
 CFG = PretrainConfig.preset("tiny")

@@ -173,7 +173,7 @@ def test_resume_redoes_missing_segment_only(tiny, tmp_path):
     before = _hashes(copy)
     kept = {p: p.stat().st_mtime_ns for p in (copy / "segments" / "s0000").rglob("*") if p.is_file()}
     shutil.rmtree(copy / "segments" / "s0001")
-    stale = copy / "segments" / ".s0001.crashed.tmp"
+    stale = copy / "segments" / ".s0001.0badc0de.tmp"  # what atomic_dir names a half-built segment
     stale.mkdir()
     (stale / "half.png").write_bytes(b"\x89PNG half")
     (copy / "queries.jsonl").unlink()

@@ -200,7 +200,15 @@ class NeuralMapper(nn.Module):
             state = load_file(str(weights))
         except (SafetensorError, OSError) as e:
             raise InputError(weights, f"unreadable safetensors file: {e}") from None
-        missing, unexpected = model.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise InputError(weights, f"weights do not match the config: missing {missing[:3]}, unexpected {unexpected[:3]}")
+        expected = model.state_dict()
+        missing = [k for k in expected if k not in state]
+        unexpected = [k for k in state if k not in expected]
+        shapes = [f"{k} {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in expected.items()
+                  if k in state and state[k].shape != v.shape]
+        if missing or unexpected or shapes:
+            raise InputError(weights, f"weights do not match the config {cfg_path.name}: "
+                             + ", ".join(f"{what} {names[:3]}" for what, names in
+                                         (("missing", missing), ("unexpected", unexpected), ("shape saved vs config", shapes))
+                                         if names))
+        model.load_state_dict(state)
         return model
