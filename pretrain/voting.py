@@ -2,7 +2,8 @@
 
 The query BEV is scattered onto a square template grid centred on the camera (template cell = map cell),
 rotated into R templates (bilinear resampling; the rot90 trick computes only a quarter of them), and each
-template is correlated with the map over ALL translations by FFT, summed over channels. Translations whose
+template is correlated with the map over ALL translations by FFT, summed over channels; templates are
+made and correlated a chunk of rotations at a time, so memory does not grow with R. Translations whose
 template overlaps too few valid map cells are masked (validity masks correlated the same way); scores are
 divided by the number of valid template cells. The best (yaw, x, y) gives ``tile_T_q``.
 
@@ -147,7 +148,7 @@ def _fft_size(n: int) -> int:
     return best
 
 
-CHUNK = 8  # rotations per correlation batch of exhaustive_voting (bench/bench_voting_memory.py)
+CHUNK = 8  # rotations per correlation batch: ~0.7 GB on the paper tile, as fast as 4-32 (bench_voting_memory)
 
 
 def exhaustive_voting(q_points: Tensor, q_matching: Tensor, q_valid: Tensor, m_matching: Tensor,
@@ -162,16 +163,16 @@ def exhaustive_voting(q_points: Tensor, q_matching: Tensor, q_valid: Tensor, m_m
     cell corners (the camera is at the template's centre corner).
 
     Templates are resampled and correlated ``chunk`` rotations at a time (``rotated_chunks``), so peak
-    memory is independent of R: with S the template size, (ph, pw) the FFT size (>= rows + S - 1,
-    cols + S - 1) and pw' = pw // 2 + 1, it is about
-    - fixed: the map spectra (Cm + 1) x ph x pw' complex64 (8 bytes each);
-    - per chunk: the zero-padded templates chunk x Cm x ph x pw float32, their spectra and the
-      map x template products chunk x Cm x ph x pw' complex64 each (the three dominate: about
-      chunk x Cm x ph x pw x 12 bytes), the resampled templates chunk x (Cm + 1) x S x S float32 (a few
-      copies), and the correlation / overlap surfaces chunk x ph x pw float32 (a few copies);
-    - the outputs: R scores and R indices.
-    The paper's tile (80 x 320 cells) with a 16 m query (S = 202, ph x pw = 288 x 540), Cm = 32 and
-    chunk = 8 needs about 0.5 GB above the process, for any R.
+    memory does not depend on R. With S the template size and (ph, pw) the FFT size (>= rows + S - 1,
+    cols + S - 1) it is about
+    - per chunk: chunk x Cm x ph x pw x 12 bytes (the zero-padded templates in float32, their spectra and
+      the map x template products in complex64, ph x (pw // 2 + 1) each) + a few copies of the resampled
+      templates chunk x (Cm + 1) x S x S float32 + the correlation and overlap surfaces (chunk x ph x pw);
+    - fixed: the map spectra (Cm + 1) x ph x (pw // 2 + 1) complex64, the template, R scores and indices.
+    The paper's tile (80 x 320 cells) with SNAP's 16 m query (S = 202, ph x pw = 288 x 540) and Cm = 32
+    needs ~75 MB per rotation of the chunk: 0.68 GB above the process at chunk 8, at 360 or 1440 rotations
+    (bench/bench_voting_memory.py; the former all-at-once templates took 4.3 GB at 360, ~17 GB at 1440).
+    ``chunk`` changes the scores only through the batched FFT's float rounding (~1e-7 relative).
     """
     with torch.no_grad():
         t = query_template(q_points, q_matching, q_valid, tile.cell)
