@@ -7,7 +7,6 @@ and from-scratch models at several train fractions and tabulates recall against 
 from __future__ import annotations
 
 import json
-import logging
 import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -147,9 +146,9 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Pat
 
     import lightning as L
 
-    from snapseg.checkpoints import AtomicCheckpointIO, LastCheckpoint
+    from snapseg.checkpoints import AtomicCheckpointIO, LastCheckpoint, quiet_lightning_logs
 
-    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)  # errors stay one line; no start-up banner
+    quiet_lightning_logs()
     max_time = timedelta(minutes=opts.max_minutes) if opts.max_minutes else None
     callbacks: list = [keep, LastCheckpoint(ckpt_dir / "last.ckpt", at_epoch_end=True)]
     if opts.patience is not None and has_val:

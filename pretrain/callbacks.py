@@ -1,13 +1,17 @@
-"""Run-folder exports: the mapper (safetensors + JSON) at each new best validation and at the end."""
+"""Run-folder exports: the mapper (safetensors + JSON) at each new best validation and at the end; the
+sharing of a DDP rank's error."""
 
 from __future__ import annotations
 
+import json
 import math
+import signal
 from pathlib import Path
 
 import lightning as L
 
 from snapseg.atomic import write_json
+from snapseg.errors import InputError, OutputError, SnapsegError
 
 
 def export(pl_module: L.LightningModule, folder: Path) -> None:
@@ -47,3 +51,36 @@ class ExportMapper(L.Callback):
 
     def load_state_dict(self, state: dict) -> None:
         self.best = float(state.get("best", math.inf))
+
+
+class ShareErrors(L.Callback):
+    """DDP: a project error (``SnapsegError``) raised on any rank reaches the user as that rank's one line.
+
+    The failing rank records it in ``folder/rank<N>.json`` before it exits; the other ranks then fail in
+    their next collective (or the launcher kills them), and :meth:`recorded` gives every rank the first
+    recorded error to raise instead of its own consequence. Rank 0 ends the ranks it launched as soon as it
+    fails, so none is left waiting in a collective."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+
+    def on_exception(self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException) -> None:
+        if trainer.world_size < 2:
+            return
+        if isinstance(exception, SnapsegError):
+            write_json(self.folder / f"rank{trainer.global_rank}.json",
+                       {"kind": type(exception).__name__, "path": exception.path, "problem": exception.problem})
+        launcher = trainer.strategy.launcher
+        if trainer.global_rank == 0 and hasattr(launcher, "procs"):  # the subprocess launcher's children
+            launcher.kill(signal.SIGKILL)
+
+    def recorded(self) -> SnapsegError | None:
+        """The error of the lowest rank that recorded one, or None."""
+        kinds = {c.__name__: c for c in (InputError, OutputError)}
+        for path in sorted(self.folder.glob("rank*.json"), key=lambda p: int(p.stem[4:])):
+            try:
+                d = json.loads(path.read_text())
+                return kinds.get(d["kind"], InputError)(d["path"], d["problem"])
+            except (OSError, ValueError, KeyError):
+                continue
+        return None

@@ -10,7 +10,7 @@ reused (fresh, resumed, refused) is :mod:`pretrain.run_folder`'s.
 from __future__ import annotations
 
 import argparse
-import logging
+import shutil
 from pathlib import Path
 
 from snapseg.errors import InputError
@@ -70,15 +70,15 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
     from snapseg.atomic import write_text
-    from snapseg.checkpoints import AtomicCheckpointIO, LastCheckpoint
+    from snapseg.checkpoints import AtomicCheckpointIO, LastCheckpoint, quiet_lightning_logs
     from snapseg.runlock import is_launching_rank
 
-    from .callbacks import ExportMapper
+    from .callbacks import ExportMapper, ShareErrors
     from .data import MapDataModule
     from .module import PretrainModule
     from .run_folder import discard_if_not_started, plan_resume, prepare
 
-    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)  # errors stay one line; no start-up banner
+    quiet_lightning_logs()
     out = Path(out)
     created = not out.exists()
     if not (Path(data) / "dataset.json").is_file():
@@ -86,8 +86,10 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
     plan = plan_resume(out, config, fallback)
     dm = MapDataModule(data, config)
     has_val = dm.has_val  # the dataset is checked before the folder is touched
+    share = ShareErrors(out / ".rank-errors")
     if is_launching_rank():  # DDP ranks re-run this function: only the launcher changes the folder
         prepare(out, plan)
+        shutil.rmtree(share.folder, ignore_errors=True)
         for note in plan.notes:
             print(f"note: {note}", flush=True)
     L.seed_everything(config.seed, workers=True, verbose=False)
@@ -107,7 +109,7 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
         num_nodes=num_nodes, strategy=strategy, precision=config.precision, gradient_clip_val=config.grad_clip,
         logger=[CSVLogger(out, name="logs", flush_logs_every_n_steps=config.log_every_steps),  # a kill loses little
                 TensorBoardLogger(out, name="tensorboard", version="")],
-        callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None),
+        callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None), share,
                    LastCheckpoint(out / "checkpoints" / "last.ckpt"), *(callbacks or [])],
         val_check_interval=config.val_every_steps if has_val else None, check_val_every_n_epoch=None,
         limit_val_batches=None if has_val else 0, num_sanity_val_steps=0,
@@ -119,8 +121,12 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
     try:
         trainer.fit(model, datamodule=dm, ckpt_path=plan.checkpoint)
     except BaseException:
+        shared = share.recorded()  # DDP: the failing rank's own line, not this rank's broken collective
         if is_launching_rank():
+            shutil.rmtree(share.folder, ignore_errors=True)
             discard_if_not_started(out, created)
+        if shared is not None:
+            raise shared from None
         raise
     return trainer
 

@@ -1,4 +1,5 @@
-"""Checkpoint helpers shared by the training stages (Lightning is imported by whoever imports this module).
+"""Lightning helpers shared by the training stages: checkpoints, RNG states, quiet logs (Lightning is
+imported by whoever imports this module).
 
 :class:`AtomicCheckpointIO` writes Lightning checkpoints like every other output; :func:`rng_states` /
 :func:`set_rng_states` carry the process's random states through a checkpoint; :func:`read_checkpoint`
@@ -9,6 +10,7 @@ current.
 from __future__ import annotations
 
 import io
+import logging
 import random
 from pathlib import Path
 
@@ -19,6 +21,13 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from .atomic import write_bytes
 from .errors import InputError
+
+
+def quiet_lightning_logs() -> None:
+    """Lightning's info lines (accelerators, tips, distributed set-up) off stderr: a run's stderr holds
+    warnings and, on failure, the one error line."""
+    for name in ("lightning.pytorch", "lightning.fabric"):
+        logging.getLogger(name).setLevel(logging.WARNING)
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):

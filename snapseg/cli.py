@@ -58,7 +58,7 @@ def _output_folder(module, args: argparse.Namespace):
 def main(argv: list[str] | None = None) -> int:
     from .atomic import DISK_ERRNOS, remove_temporaries
     from .errors import SnapsegError
-    from .runlock import locked
+    from .runlock import is_launching_rank, locked
 
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
                 remove_temporaries(folder)  # half-written files of a killed run: never taken as complete
             return int(module.run(args) or 0)
     except SnapsegError as e:
-        print(f"snapseg {args.command}: error: {e}", file=sys.stderr)
+        if is_launching_rank():  # DDP ranks share one error line: the launching process prints it
+            print(f"snapseg {args.command}: error: {e}", file=sys.stderr)
         return e.exit_status
     except OSError as e:
         if e.errno not in DISK_ERRNOS:

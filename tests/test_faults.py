@@ -6,6 +6,8 @@ from __future__ import annotations
 import io
 import json
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -244,3 +246,27 @@ def test_a_damaged_feature_cache_entry_is_detected_and_rebuilt(city, tmp_path):
             assert all(np.array_equal(z[k], zb[k]) for k in zb.files), p
     assert all(p.stat().st_mtime_ns == t for p, t in untouched.items())
     assert (out / "report.json").read_bytes() == report
+
+
+# --- DDP ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("segment", ["s0", "s1"])  # the ranks see one map each: one case per rank
+def test_a_bad_image_met_by_one_ddp_rank_ends_the_run_with_its_one_line(tmp_path, segment):
+    """2 gloo processes, each loading one of the 2 train maps: a truncated query image of one map fails
+    the rank that loads it; the run (both ranks) ends with exit 2 and that rank's one line, naming the
+    image, on stderr; no traceback from either rank and nothing left in --out."""
+    from fault_run import ROOT, _env
+
+    data = write_dataset(tmp_path / "ds", {"s0": "train", "s1": "train"}, queries_per_segment=2)
+    bad = data / "segments" / segment / "q0.png"
+    bad.write_bytes(bad.read_bytes()[:200])
+    out = tmp_path / "run"
+    res = subprocess.run([sys.executable, "-m", "snapseg", *_pretrain_args(data, out, steps=2), "--devices", "2",
+                          "--strategy", "ddp", "--accelerator", "cpu"], cwd=ROOT, env=_env(), capture_output=True,
+                         text=True, timeout=300)
+    lines = res.stderr.strip().splitlines()
+    errors = [ln for ln in lines if "error" in ln.lower()]
+    assert res.returncode == 2, res.stderr[-3000:]
+    # stderr may also hold torch's C++ DDP notice on unused-parameter search (a warning of rank 0's step)
+    assert len(errors) == 1 and errors[0] == lines[-1] and "Traceback" not in res.stderr, res.stderr[-3000:]
+    assert lines[-1].startswith("snapseg pretrain: error: ") and str(bad) in lines[-1] and "truncated PNG" in lines[-1]
+    assert not out.exists()
