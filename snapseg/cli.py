@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     folder = _output_folder(module, args)
     try:
         with locked(folder, " ".join(["snapseg", *argv])) if folder is not None else contextlib.nullcontext():
-            if folder is not None:
+            if folder is not None and is_launching_rank():
                 remove_temporaries(folder)  # half-written files of a killed run: never taken as complete
             return int(module.run(args) or 0)
     except SnapsegError as e:
