@@ -286,10 +286,10 @@ def test_input_error_is_one_line():
 
 
 class _BrokenItems(torch.utils.data.Dataset):
-    """Item 3 is a missing image: its InputError is raised inside a DataLoader worker."""
+    """Item 3, the last, is a missing image: its InputError is raised inside a DataLoader worker."""
 
     def __len__(self) -> int:
-        return 6
+        return 4
 
     def __getitem__(self, i: int) -> int:
         if i == 3:
