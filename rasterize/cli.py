@@ -2,6 +2,9 @@
 
 File mode:    snapseg rasterize INPUT... --classes NAME|FILE.json --tile CX,CY,YAW --out OUT.npz
 Dataset mode: snapseg rasterize --dataset DIR [--kind lidar|sfm] [--workers N]
+Tiles mode:   snapseg rasterize INPUT... --classes NAME|FILE.json --tiles TILES.(csv|geojson) --out DIR
+              [--workers N] [--scheduler local|ADDRESS] [--chunk-points N] [--geotiff]
+              (or --tiles-from-line LINE.geojson --spacing M: tiles along lines, listed in DIR/tiles.csv)
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="*", metavar="INPUT", help="labelled point files (file mode)")
     p.add_argument("--classes", help="class map: a name (snapseg, semantickitti, asprs) or a JSON file")
     p.add_argument("--tile", metavar="CX,CY,YAW", help="tile centre (world m) and yaw (radians, CCW from world +x)")
-    p.add_argument("--out", type=Path, help="output raster .npz")
+    p.add_argument("--out", type=Path, help="output raster .npz (file mode) or folder (tiles mode)")
     p.add_argument("--format", default="auto", choices=FORMATS, help="input format (auto: from the suffix)")
     p.add_argument("--label-attribute", default="labels", help="PLY/PCD point attribute holding the labels")
     p.add_argument("--length", type=float, default=64.0, help="tile length L along its +x (m)")
@@ -36,8 +39,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d = p.add_argument_group("dataset mode")
     d.add_argument("--dataset", type=Path, help="dataset folder: rasterize every segment's tiles into DIR/rasters")
     d.add_argument("--kind", default="lidar", choices=("lidar", "sfm"), help="which point files to rasterize")
-    d.add_argument("--workers", type=int, default=1, help="processes (one segment each at a time)")
+    d.add_argument("--workers", type=int, help="processes (dataset mode: one segment each, default 1; "
+                                                "tiles mode: default all CPUs)")
     d.add_argument("--overwrite", action="store_true", help="redo tiles whose raster already exists")
+    m = p.add_argument_group("tiles mode (many tiles in one streaming pass)")
+    m.add_argument("--tiles", type=Path, help="tile list: CSV id,cx,cy,yaw[,length,width,cell] or GeoJSON rectangles")
+    m.add_argument("--tiles-from-line", type=Path, metavar="LINE",
+                   help="GeoJSON LineString(s): tiles every --spacing m along them (written to OUT/tiles.csv)")
+    m.add_argument("--spacing", type=float, default=16.0, help="metres between tiles along --tiles-from-line")
+    m.add_argument("--chunk-points", type=int, default=1_000_000, help="points read and binned at a time")
+    m.add_argument("--scheduler", help="dask: 'local' (a LocalCluster of --workers processes) or a scheduler address")
+    m.add_argument("--geotiff", action="store_true", help="also write OUT/<id>.tif (surface + object bands)")
 
 
 def _numbers(text: str | None, n: int, flag: str, names: str) -> list[float]:
@@ -64,6 +76,8 @@ def output_folder(args: argparse.Namespace) -> Path | None:
 def run(args: argparse.Namespace) -> int:
     if args.dataset is not None:
         return _run_dataset(args)
+    if args.tiles is not None or args.tiles_from_line is not None:
+        return _run_tiles(args)
     return _run_files(args)
 
 
@@ -72,9 +86,49 @@ def _run_dataset(args: argparse.Namespace) -> int:
 
     if args.inputs:
         raise InputError(args.inputs[0], "give either INPUT files or --dataset, not both")
-    summary = rasterize_dataset(args.dataset, args.kind, args.workers, _params(args), args.overwrite)
+    summary = rasterize_dataset(args.dataset, args.kind, args.workers or 1, _params(args), args.overwrite)
     _warn(summary.warnings)
     print(f"{args.dataset}: wrote {len(summary.written)} rasters, {len(summary.skipped)} already done")
+    return 0
+
+
+def _run_tiles(args: argparse.Namespace) -> int:
+    from snapseg.classes import get_class_map
+
+    from .stream import default_workers, rasterize_tiles
+    from .tiles_list import TileDefaults, read_tiles, tiles_along_lines, write_tiles_csv
+
+    if args.tiles is not None and args.tiles_from_line is not None:
+        raise InputError("--tiles", "give either --tiles or --tiles-from-line, not both")
+    for flag, value in (("--tile", args.tile), ("--poses", args.poses), ("--preview", args.preview)):
+        if value is not None:
+            raise InputError(flag, "not available with --tiles / --tiles-from-line")
+    if args.out is None:
+        raise InputError("--out", "required: the output folder")
+    if args.out.suffix.lower() == ".npz" or args.out.is_file():
+        raise InputError(args.out, "with --tiles, --out is a folder (one <id>.npz per tile)")
+    if args.inputs and args.classes is None:
+        raise InputError("--classes", "required with INPUT files")
+    z_min, z_max = _numbers(args.z_range, 2, "--z-range", "ZMIN,ZMAX") if args.z_range else (None, None)
+    defaults = TileDefaults(args.length, args.width, args.cell, z_min, z_max)
+    params = _params(args)
+    if args.tiles is not None:
+        tiles, tiles_crs = read_tiles(args.tiles, defaults)
+    else:
+        tiles, tiles_crs = tiles_along_lines(args.tiles_from_line, args.spacing, defaults), None
+        write_tiles_csv(args.out / "tiles.csv", tiles)
+        if not args.inputs:
+            print(f"{args.out / 'tiles.csv'}: {len(tiles)} tiles along {args.tiles_from_line}")
+            return 0
+    if not args.inputs:
+        raise InputError(None, "no INPUT files")
+    summary = rasterize_tiles(args.inputs, tiles, get_class_map(args.classes), args.out, params=params,
+                              fmt=args.format, label_attribute=args.label_attribute,
+                              workers=args.workers or default_workers(), scheduler=args.scheduler,
+                              chunk_points=args.chunk_points, geotiff=args.geotiff, tiles_crs=tiles_crs)
+    _warn(summary.warnings)
+    print(f"{args.out}: wrote {len(summary.written)} tiles from {summary.points} points, "
+          f"{len(summary.skipped)} already done")
     return 0
 
 

@@ -31,7 +31,7 @@ from snapseg.classes import CLASSES, IGNORED, NO_SURFACE, NUM_SURFACE, OBJECT_CL
 from snapseg.errors import InputError
 from snapseg.tiles import Tile
 
-_SLOTS = len(CLASSES) + 1  # slot 0 = ignored label, slot 1 + c = class c
+SLOTS = len(CLASSES) + 1  # slot 0 = ignored label, slot 1 + c = class c
 
 
 class RasterizeWarning(UserWarning):
@@ -200,21 +200,41 @@ def bin_points(xyz: np.ndarray, ids: np.ndarray, tile: Tile, params: RasterParam
         raise ValueError(f"xyz has {np.asarray(xyz).shape[0]} points but ids has {n}")
     if n and (ids.min() < IGNORED or ids.max() >= len(CLASSES)):
         raise ValueError(f"class ids must be in [-1, {len(CLASSES) - 1}], got [{ids.min()}, {ids.max()}]")
+    hist, num_in, nonfinite = cell_histogram(xyz, ids, tile)
+    return finalize(hist, tile, params, n, num_in, nonfinite)
+
+
+def cell_histogram(xyz: np.ndarray, ids: np.ndarray, tile: Tile) -> tuple[np.ndarray, int, int]:
+    """One bincount of the points over the tile's cells and label slots (ids unchecked, see bin_points).
+
+    Returns (hist (rows * cols * 11,) int64 indexed ``cell * 11 + slot`` with slot 0 = ignored and
+    1 + c = class c, number of points kept, number with a non-finite coordinate). Histograms of
+    disjoint point sets add up to the histogram of their union.
+    """
     rows, cols = tile.shape
     key, keep, nonfinite = _cell_keys(xyz, tile)
-    key *= _SLOTS
+    key *= SLOTS
     key += ids  # ids + 1 is the slot; the +1 is folded into the offset below
     key += 1
-    hist = np.bincount(key, minlength=(rows * cols + 1) * _SLOTS)[: rows * cols * _SLOTS]
-    hist = hist.reshape(rows, cols, _SLOTS)
+    hist = np.bincount(key, minlength=(rows * cols + 1) * SLOTS)[: rows * cols * SLOTS]
+    return hist, int(np.count_nonzero(keep)), nonfinite
+
+
+def finalize(hist: np.ndarray, tile: Tile, params: RasterParams = RasterParams(), num_points: int = 0,
+             num_in_tile: int | None = None, num_nonfinite: int = 0) -> RasterResult:
+    """Rasters of a tile from its (summed) histogram ``hist`` (rows * cols * 11,) of :func:`cell_histogram`
+    (any integer dtype): counts, observed, surface argmax and object thresholds. ``num_in_tile``
+    defaults to the histogram's total."""
+    rows, cols = tile.shape
+    hist = hist.reshape(rows, cols, SLOTS)
     counts = hist[..., 1:].astype(np.uint32)
     observed = hist.any(axis=-1)
     surf = counts[..., :NUM_SURFACE]
     surface = np.argmax(surf, axis=-1).astype(np.uint8)  # ties go to the earlier class
     surface[surf.sum(axis=-1, dtype=np.int64) < params.min_surface_points] = NO_SURFACE
     objects = counts[..., NUM_SURFACE:] >= params.object_min_points
-    num_in = int(np.count_nonzero(keep))
-    return RasterResult(surface, objects, counts, observed, tile, params, n, num_in, nonfinite)
+    num_in = int(hist.sum(dtype=np.int64)) if num_in_tile is None else num_in_tile
+    return RasterResult(surface, objects, counts, observed, tile, params, num_points, num_in, num_nonfinite)
 
 
 def rasterize(

@@ -1,0 +1,279 @@
+"""City-scale rasterization: `snapseg rasterize INPUT... --tiles` on a LAZ collection against bare LAZ decoding.
+
+    python bench/bench_rasterize_city.py [--points 50000000] [--small 10000000] [--tiles 1000] [--work DIR]
+
+Generates (once, cached under --work) a LAZ collection per size: a 2 x 2 km city with a street grid rotated
+by 0.3 rad, 16 files as 4 x 4 spatial blocks (points in random order inside a file: every chunk touches
+every tile of its block), ASPRS classes (11 road on the streets, 6 building blocks, 5 trees, 2 ground), and
+--tiles 64 x 16 m tiles along the streets (one tile list for both sizes). Measures, each in its own
+subprocess (peak RSS = the largest process, from getrusage(RUSAGE_CHILDREN); tree = sum over the process
+and its workers, sampled every 0.2 s):
+  - bare decode: laspy + lazrs chunked reads of x, y, z, classification of every file, one process;
+  - the CLI end to end with --workers 1 and 2 (ratio to the bare decode's points/s);
+  - at --small: --scheduler local (dask LocalCluster, 2 workers) against --workers 2 (same output,
+    overhead), and 5 tiles checked cell for cell against bin_points on all points.
+Targets (issue 15): end to end >= 0.7x bare decode; peak RSS <= 1.5 GB at 50M and flat from 10M to 50M.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SIDE, BLOCKS, STREET_EVERY, ROT = 2000.0, 4, 250.0, 0.3
+X0, Y0 = 150_000.0, 450_000.0  # somewhere in EPSG:28992 (Amersfoort / RD New)
+
+
+def _rot(xy: np.ndarray) -> np.ndarray:
+    c, s = math.cos(ROT), math.sin(ROT)
+    return np.column_stack([c * xy[:, 0] - s * xy[:, 1], s * xy[:, 0] + c * xy[:, 1]])
+
+
+def street_lines() -> list[np.ndarray]:
+    """Street centrelines (world xy (2, 2) each): a grid every STREET_EVERY m, rotated about the centre."""
+    h = SIDE / 2
+    lines = []
+    for a in np.arange(-h + STREET_EVERY / 2, h, STREET_EVERY):
+        for seg in (np.array([[-h, a], [h, a]]), np.array([[a, -h], [a, h]])):
+            lines.append(_rot(seg * 0.8) + [X0 + h, Y0 + h])  # inside the city, away from its edge
+    return lines
+
+
+def write_tiles(path: Path, n: int) -> None:
+    from rasterize.tiles_list import tiles_along_lines, write_tiles_csv
+
+    lines = street_lines()
+    total = sum(float(np.hypot(*(ln[1] - ln[0]))) for ln in lines)
+    geo = path.with_suffix(".geojson")
+    geo.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {}, "geometry": {"type": "LineString", "coordinates": ln.tolist()}}
+        for ln in lines]}))
+    tiles = tiles_along_lines(geo, total / n * 0.999)[:n]
+    write_tiles_csv(path, tiles)
+
+
+def _points(rng: np.random.Generator, n: int, bx: int, by: int) -> tuple[np.ndarray, np.ndarray]:
+    """n labelled points of block (bx, by): half near streets (road), the rest ground / building / tree."""
+    size = SIDE / BLOCKS
+    lo = np.array([X0 + bx * size, Y0 + by * size])
+    xy = lo + rng.uniform(0, size, (n, 2))
+    # street frame coordinates (unrotated city frame centred on the city)
+    c, s = math.cos(ROT), math.sin(ROT)
+    d = xy - [X0 + SIDE / 2, Y0 + SIDE / 2]
+    u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    pick = rng.random(n) < 0.5  # half the points are pulled onto the nearest street (within 8 m)
+    along_u = rng.random(n) < 0.5
+    snap = lambda w: (np.round((w - STREET_EVERY / 2) / STREET_EVERY) * STREET_EVERY + STREET_EVERY / 2  # noqa: E731
+                      + rng.uniform(-8, 8, n))
+    v = np.where(pick & along_u, snap(v), v)
+    u = np.where(pick & ~along_u, snap(u), u)
+    xy = np.column_stack([c * u - s * v, s * u + c * v]) + [X0 + SIDE / 2, Y0 + SIDE / 2]
+    xy = np.clip(xy, lo, lo + size - 1e-3)
+    cls = np.where(pick, 11, rng.choice(np.array([2, 6, 6, 5, 5, 1], np.uint8), n)).astype(np.uint8)
+    z = np.where(cls == 6, rng.uniform(3, 20, n), np.where(cls == 5, rng.uniform(1, 12, n), rng.normal(0, 0.05, n)))
+    return np.column_stack([xy, z]), cls
+
+
+def make_collection(folder: Path, n: int) -> list[Path]:
+    """16 LAZ files (4 x 4 blocks) of n points together, written in 1M-point batches."""
+    import laspy
+    import pyproj
+
+    done = folder / "done.json"
+    files = [folder / f"block_{bx}_{by}.laz" for by in range(BLOCKS) for bx in range(BLOCKS)]
+    if done.exists() and json.loads(done.read_text()).get("points") == n:
+        return files
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    per = n // len(files)
+    for f in files:
+        bx, by = map(int, f.stem.split("_")[1:])
+        h = laspy.LasHeader(point_format=6, version="1.4")
+        h.scales, h.offsets = [0.001] * 3, [X0, Y0, 0.0]
+        h.add_crs(pyproj.CRS("EPSG:28992"))
+        with laspy.open(f, mode="w", header=h) as w:
+            left = per + (n - per * len(files) if f == files[-1] else 0)
+            while left:
+                m = min(left, 1_000_000)
+                xyz, cls = _points(rng, m, bx, by)
+                rec = laspy.ScaleAwarePointRecord.zeros(m, header=h)
+                rec.x, rec.y, rec.z, rec.classification = xyz[:, 0], xyz[:, 1], xyz[:, 2], cls
+                w.write_points(rec)
+                left -= m
+    done.write_text(json.dumps({"points": n}))
+    return files
+
+
+# --- measurements in subprocesses ----------------------------------------------------------------------
+BARE = r"""
+import sys, time, laspy, numpy as np
+t = time.perf_counter(); n = 0
+for path in sys.argv[1:]:
+    with laspy.open(path) as f:
+        for p in f.chunk_iterator(1_000_000):
+            x, y, z, c = np.asarray(p.x), np.asarray(p.y), np.asarray(p.z), np.asarray(p.classification)
+            n += len(x)
+print(n, time.perf_counter() - t)
+"""
+
+RUNNER = r"""
+import json, resource, subprocess, sys, time
+t = time.perf_counter()
+proc = subprocess.run(json.loads(sys.argv[1]), capture_output=True, text=True)
+wall = time.perf_counter() - t
+kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+print(json.dumps({"rc": proc.returncode, "wall": wall, "maxrss_mb": kb / 1024, "out": proc.stdout[-2000:],
+                  "err": proc.stderr[-2000:]}))
+"""
+
+
+def _tree_rss_mb(root: int) -> float:
+    """Summed RSS (MB) of process ``root`` and all its descendants (from /proc)."""
+    kids: dict[int, list[int]] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d))
+    total, todo = 0, [root]
+    while todo:
+        pid = todo.pop()
+        todo += kids.get(pid, [])
+        try:
+            for line in open(f"/proc/{pid}/status"):
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+        except OSError:
+            pass
+    return total / 1024
+
+
+def measure(cmd: list[str]) -> dict:
+    """Run ``cmd`` as the child of a fresh runner process: wall time, peak RSS of its largest process
+    (RUSAGE_CHILDREN of the runner) and the peak summed RSS of the whole tree (sampled)."""
+    proc = subprocess.Popen([sys.executable, "-c", RUNNER, json.dumps(cmd)], stdout=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1"))
+    peak = [0.0]
+
+    def sample():
+        while proc.poll() is None:
+            peak[0] = max(peak[0], _tree_rss_mb(proc.pid))
+            time.sleep(0.2)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    out, _ = proc.communicate()
+    th.join()
+    res = json.loads(out)
+    res["tree_mb"] = peak[0]
+    if res["rc"] != 0:
+        raise SystemExit(f"{cmd} failed ({res['rc']}):\n{res['err']}")
+    return res
+
+
+def cli(files: list[Path], tiles: Path, out: Path, *extra: str) -> list[str]:
+    shutil.rmtree(out, ignore_errors=True)
+    return [sys.executable, "-m", "snapseg", "rasterize", *map(str, files), "--classes", "asprs", "--tiles",
+            str(tiles), "--out", str(out), *extra]
+
+
+def same_outputs(a: Path, b: Path) -> bool:
+    from rasterize import RasterResult
+
+    names = sorted(p.name for p in a.glob("*.npz"))
+    if names != sorted(p.name for p in b.glob("*.npz")):
+        return False
+    for name in names:
+        ra, rb = RasterResult.load(a / name), RasterResult.load(b / name)
+        if not all(np.array_equal(getattr(ra, k), getattr(rb, k)) for k in ("surface", "objects", "counts", "observed")):
+            return False
+    return (a / "index.geojson").read_text() == (b / "index.geojson").read_text()
+
+
+def exact_sample(files: list[Path], tiles_csv: Path, out: Path, k: int = 5) -> bool:
+    """k tiles (the most populated) cell-exact against bin_points on all points of all files."""
+    from rasterize import RasterResult, bin_points
+    from rasterize.sources import PointSource, load_sources
+    from rasterize.tiles_list import read_tiles
+    from snapseg.classes import get_class_map
+
+    tiles, _ = read_tiles(tiles_csv)
+    index = json.loads((out / "index.geojson").read_text())["features"]
+    top = {f["properties"]["id"] for f in sorted(index, key=lambda f: -f["properties"]["points"])[:k]}
+    pts = load_sources([PointSource(p, get_class_map("asprs")) for p in files])
+    for t in tiles:
+        if t.id in top:
+            e, g = bin_points(pts.xyz, pts.ids, t.tile), RasterResult.load(out / f"{t.id}.npz")
+            if not all(np.array_equal(getattr(e, n), getattr(g, n)) for n in ("surface", "objects", "counts", "observed")):
+                return False
+    return True
+
+
+def run_size(work: Path, n: int, tiles: Path, dask: bool) -> dict:
+    files = make_collection(work / f"laz_{n}", n)
+    size_mb = sum(f.stat().st_size for f in files) / 2**20
+    bare = measure([sys.executable, "-c", BARE, *map(str, files)])
+    npts, decode_s = map(float, bare["out"].split())
+    row = {"points": int(npts), "laz_mb": size_mb, "bare_pts_s": npts / decode_s, "bare_rss_mb": bare["maxrss_mb"]}
+    for w in (1, 2):
+        r = measure(cli(files, tiles, work / f"out_{n}_w{w}", "--workers", str(w)))
+        row[f"w{w}"] = {"wall": r["wall"], "pts_s": npts / r["wall"], "ratio": npts / r["wall"] / row["bare_pts_s"],
+                        "maxrss_mb": r["maxrss_mb"], "tree_mb": r["tree_mb"]}
+    row["w1_w2_same"] = same_outputs(work / f"out_{n}_w1", work / f"out_{n}_w2")
+    if dask:
+        r = measure(cli(files, tiles, work / f"out_{n}_dask", "--workers", "2", "--scheduler", "local"))
+        row["dask"] = {"wall": r["wall"], "overhead_s": r["wall"] - row["w2"]["wall"], "tree_mb": r["tree_mb"],
+                       "same": same_outputs(work / f"out_{n}_w2", work / f"out_{n}_dask")}
+        row["exact_vs_bin_points"] = exact_sample(files, tiles, work / f"out_{n}_w1")
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--points", type=int, default=50_000_000)
+    ap.add_argument("--small", type=int, default=10_000_000, help="second size (RSS flatness, dask, exactness)")
+    ap.add_argument("--tiles", type=int, default=1000)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/snapseg-bench-city"))
+    args = ap.parse_args()
+    need = (args.points + args.small) * 12  # ~8 bytes per LAZ point, with margin
+    free = shutil.disk_usage(args.work.parent if not args.work.exists() else args.work).free
+    if free < need:
+        raise SystemExit(f"{args.work}: needs ~{need / 2**30:.1f} GiB free, has {free / 2**30:.1f} GiB")
+    args.work.mkdir(parents=True, exist_ok=True)
+    tiles = args.work / "tiles.csv"
+    write_tiles(tiles, args.tiles)
+    rows = {}
+    for n in sorted({args.small, args.points}):
+        t = time.perf_counter()
+        rows[n] = run_size(args.work, n, tiles, dask=n == args.small)
+        rows[n]["bench_s"] = time.perf_counter() - t
+        print(json.dumps({str(n): rows[n]}, indent=1), flush=True)
+    print(f"\n{'points':>11} {'bare Mpt/s':>10} {'w1 Mpt/s':>9} {'ratio':>6} {'w2 Mpt/s':>9} {'ratio':>6} "
+          f"{'w1 RSS MB':>9} {'w2 RSS MB':>9} {'w2 tree MB':>10}")
+    for n, r in rows.items():
+        print(f"{r['points']:>11} {r['bare_pts_s'] / 1e6:>10.2f} {r['w1']['pts_s'] / 1e6:>9.2f} {r['w1']['ratio']:>6.2f} "
+              f"{r['w2']['pts_s'] / 1e6:>9.2f} {r['w2']['ratio']:>6.2f} {r['w1']['maxrss_mb']:>9.0f} "
+              f"{r['w2']['maxrss_mb']:>9.0f} {r['w2']['tree_mb']:>10.0f}")
+    small = rows[args.small]
+    if "dask" in small:
+        d = small["dask"]
+        print(f"dask LocalCluster (2 workers) at {args.small}: {d['wall']:.1f} s vs pool {small['w2']['wall']:.1f} s "
+              f"(overhead {d['overhead_s']:+.1f} s), same output: {d['same']}; "
+              f"5 tiles exact vs bin_points: {small['exact_vs_bin_points']}")
+
+
+if __name__ == "__main__":
+    main()
