@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from snapseg.atomic import atomic_path
-from snapseg.classes import CLASS_COLORS, NO_LABEL_COLOR, NO_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.classes import CLASS_COLORS, NO_LABEL_COLOR, OBJECT_CLASSES, SURFACE_CLASSES
 
 from .core import RasterResult
 

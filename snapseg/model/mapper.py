@@ -16,7 +16,7 @@ from ..atomic import atomic_path, write_text
 from ..camera import Camera
 from ..data import AerialTensor, ViewTensors
 from ..errors import InputError
-from ..geometry import Pose3, gravity_frame
+from ..geometry import gravity_frame
 from ..tiles import Tile
 from .aerial import AerialBranch
 from .config import MapperConfig
