@@ -245,7 +245,7 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     scratch = opts.mode == "scratch"
     init_seed = opts.seed if opts.init_seed is None else opts.init_seed
     mapper = _load_mapper(cfg, fresh=opts.mode != "pretrained", seed=init_seed)
-    pretrained_digest = None if scratch else module_digest(mapper)
+    init_digest = module_digest(mapper)  # the weights training starts from (and, frozen, must keep)
     views = replace(ViewChoice.of_run(cfg), modalities=tuple(mapper.config.modalities))
     if scratch:
         train_set = RawTileDataset(reader, train_items, views)
@@ -270,7 +270,7 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
                             opts.workers, epoch_steps=opts.val_every)
     keep = KeepBest()
     identity = {"options": {k: v for k, v in opts.to_json().items() if k not in RUNTIME_OPTIONS},
-                "mapper_digest": module_digest(mapper), "train_tiles": sorted(chosen),
+                "mapper_digest": init_digest, "train_tiles": sorted(chosen),
                 "rasters": {tile_key(*i): file_digest(reader.raster_path(*i)) for i in train_items + items[val_split]}}
     ckpt = resume_point(out / "checkpoints", identity, fallback)
     trainer = _trainer(opts, keep, len(val_set) > 0, out / "checkpoints")
@@ -281,7 +281,7 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
         raise
     keep.restore(module, trainer)
     module.cpu().eval()
-    if not scratch and module_digest(mapper) != pretrained_digest:
+    if not scratch and module_digest(mapper) != init_digest:
         raise RuntimeError("the frozen mapper changed during fine-tuning")
     mapper_weights = "pretrained" if opts.mode == "pretrained" else f"fresh (seed {init_seed})"
 

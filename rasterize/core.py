@@ -212,12 +212,19 @@ def cell_histogram(xyz: np.ndarray, ids: np.ndarray, tile: Tile) -> tuple[np.nda
     disjoint point sets add up to the histogram of their union.
     """
     rows, cols = tile.shape
-    key, keep, nonfinite = _cell_keys(xyz, tile)
-    key *= SLOTS
-    key += ids  # ids + 1 is the slot; the +1 is folded into the offset below
-    key += 1
+    key, keep, nonfinite = slot_keys(xyz, ids, tile)
     hist = np.bincount(key, minlength=(rows * cols + 1) * SLOTS)[: rows * cols * SLOTS]
     return hist, int(np.count_nonzero(keep)), nonfinite
+
+
+def slot_keys(xyz: np.ndarray, ids: np.ndarray, tile: Tile) -> tuple[np.ndarray, np.ndarray, int]:
+    """Per point its flat histogram index ``cell * 11 + slot`` (slot 0 = ignored, 1 + c = class c; points
+    outside the tile index past the last cell), the keep mask (N,) and the number of non-finite points."""
+    key, keep, nonfinite = _cell_keys(xyz, tile)
+    key *= SLOTS
+    key += ids  # ids + 1 is the slot
+    key += 1
+    return key, keep, nonfinite
 
 
 def finalize(hist: np.ndarray, tile: Tile, params: RasterParams = RasterParams(), num_points: int = 0,

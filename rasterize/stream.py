@@ -30,7 +30,7 @@ from snapseg.classes import ClassMap
 from snapseg.errors import InputError
 from snapseg.tiles import Tile
 
-from .core import SLOTS, RasterParams, RasterResult, _cell_keys, count_nonfinite, finalize
+from .core import SLOTS, RasterParams, RasterResult, count_nonfinite, finalize, slot_keys
 from .readers import detect_format, read_points
 from .tiles_list import NamedTile
 
@@ -260,10 +260,7 @@ def run_task(job: Job, task: Task) -> Partial:
         except TypeError as e:
             raise InputError(f.path, str(e)) from None
         for t, idx in job.grid.candidates(xyz).items():
-            key, keep, _ = _cell_keys(xyz[idx], job.tiles[t])
-            key *= SLOTS
-            key += ids[idx]
-            key += 1
+            key, keep, _ = slot_keys(xyz[idx], ids[idx], job.tiles[t])
             key = key[keep]
             if len(key):
                 if t not in planned:  # tiles are assigned to files by header bounds: this point would be lost

@@ -2,9 +2,10 @@
 folder. A crash (kill -9, power loss) leaves either the old file or the new one, never half a file.
 
 Temporary names are ``.<stem>.<8 hex>.tmp<suffix>``; :func:`remove_temporaries` clears the ones a killed
-process left (the CLI does it for a stage's output folder once it holds the folder's lock). Write failures of the disk (full, file-size limit, read-only) become a one-line
-:class:`snapseg.errors.OutputError` naming the target. Nothing here touches the process umask: temporary
-files and folders are created with the usual 0o666 / 0o777 modes, which the kernel masks.
+process left (the CLI does it for a stage's output folder once it holds the folder's lock). Write failures
+of the disk (full, file-size limit, read-only) become a one-line :class:`snapseg.errors.OutputError` naming
+the target. Nothing here touches the process umask: temporary files and folders are created with the usual
+0o666 / 0o777 modes, which the kernel masks.
 """
 
 from __future__ import annotations
@@ -32,16 +33,8 @@ def _tmp_name(path: Path) -> Path:
     return path.parent / f".{path.stem}.{secrets.token_hex(4)}.tmp{path.suffix}"
 
 
-def fsync_dir(folder: str | os.PathLike) -> None:
-    """Make a rename or a new entry in ``folder`` durable."""
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
+def _fsync(path: str | os.PathLike) -> None:
+    """Make a file's data, or a folder's new entries and renames, durable."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -75,9 +68,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
         try:
             yield tmp
-            _fsync_file(tmp)
+            _fsync(tmp)
             os.replace(tmp, path)
-            fsync_dir(path.parent)
+            _fsync(path.parent)
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
@@ -96,14 +89,14 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
             yield tmp
             for root, _, files in os.walk(tmp):
                 for name in files:
-                    _fsync_file(Path(root) / name)
-                fsync_dir(root)
+                    _fsync(Path(root) / name)
+                _fsync(root)
             old = None
             if path.exists():
                 old = path.parent / f".{path.name}.{secrets.token_hex(4)}.old.tmp"
                 os.replace(path, old)
             os.replace(tmp, path)
-            fsync_dir(path.parent)
+            _fsync(path.parent)
             if old is not None:
                 shutil.rmtree(old)
         except BaseException:
@@ -131,7 +124,7 @@ def remove_temporaries(folder: str | os.PathLike) -> int:
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:
     with atomic_path(path) as tmp:
-        with disk_errors(path), open(tmp, "wb") as f:
+        with open(tmp, "wb") as f:  # a disk error here becomes atomic_path's OutputError
             f.write(data)
 
 
@@ -146,13 +139,6 @@ def write_json(path: str | os.PathLike, obj: Any) -> None:
 
 def write_jsonl(path: str | os.PathLike, records: list[dict]) -> None:
     write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
-
-
-def copy_file(src: str | os.PathLike, dst: str | os.PathLike) -> None:
-    """Copy ``src`` onto ``dst`` atomically."""
-    with atomic_path(dst) as tmp:
-        with disk_errors(dst):
-            shutil.copyfile(src, tmp)
 
 
 def save_npz(path: str | os.PathLike, compressed: bool = True, **arrays: np.ndarray) -> None:
