@@ -8,6 +8,9 @@ OUT/ (replaced atomically as a whole):
                                 drawn uniformly on the tile: expected recall and AUC)
   <solver>-<modality>/summary.json   {"queries", "seconds_per_query", "recall", "auc", "splits"} (percent)
   <solver>-<modality>/errors.csv     that variant's rows
+  poses_crs.csv                 only for a georeferenced dataset (dataset.json "crs"): every row's predicted
+                                and ground-truth pose as easting, northing (CRS metres) and heading (degrees
+                                clockwise from grid north)
   figures/recall_<auc key>.png  joint recall curves of every solver/modality
   figures/map_<segment>_<tile>.png   queries drawn over the PCA-to-RGB neural map (GT and predictions)
 """
@@ -104,6 +107,24 @@ def _records_csv(records: list[QueryRecord]) -> str:
     w.writeheader()
     for r in records:
         w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.to_row().items()})
+    return buf.getvalue()
+
+
+def _poses_crs_csv(records: list[QueryRecord], reader) -> str:
+    """Predicted and GT poses of every record in the dataset's CRS (tile frame -> local -> CRS)."""
+    g = reader.georef
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["query", "solver", "modality", "mapper", "easting", "northing", "heading_deg",
+                "gt_easting", "gt_northing", "gt_heading_deg"])
+    for r in records:
+        tile = reader.segment(r.segment).tile(r.tile).tile
+        row = [r.query, r.solver, r.modality, r.mapper]
+        for x, y, yaw_deg in ((r.pred_x, r.pred_y, r.pred_yaw_deg), (r.gt_x, r.gt_y, r.gt_yaw_deg)):
+            e, n = g.to_crs(tile.tile_to_world(np.array([[x, y]], np.float64)))[0]
+            heading = (90.0 - (yaw_deg + math.degrees(tile.yaw))) % 360.0  # CCW from east -> CW from north
+            row += [f"{e:.3f}", f"{n:.3f}", f"{heading:.3f}"]
+        w.writerow(row)
     return buf.getvalue()
 
 
@@ -251,6 +272,8 @@ def run(args: argparse.Namespace) -> int:
     with atomic_dir(args.out) as tmp:
         (tmp / "errors.csv").write_text(_records_csv(records))
         (tmp / "summary.json").write_text(json.dumps(summaries, indent=2, sort_keys=True) + "\n")
+        if reader.georef.crs is not None:
+            (tmp / "poses_crs.csv").write_text(_poses_crs_csv(records, reader))
         for k, recs in by_name.items():
             (tmp / k).mkdir()
             (tmp / k / "errors.csv").write_text(_records_csv(recs))

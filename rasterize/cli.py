@@ -146,7 +146,7 @@ def _run_files(args: argparse.Namespace) -> int:
     from snapseg.tiles import Tile
 
     from .core import bin_points, result_warnings
-    from .kitti import read_calib, read_poses, world_T_scans
+    from snapseg.kitti import read_calib, read_poses, world_T_scans
     from .sources import PointSource, load_sources
 
     if not args.inputs:

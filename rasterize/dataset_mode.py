@@ -51,7 +51,8 @@ def _run_job(job: _Job) -> tuple[list[Path], list[str]]:
             cmap = get_class_map(reader.path(name) if name.endswith(".json") else name)
         except InputError as e:
             raise InputError(path, f"class map of points {rec.id!r}: {e.problem}") from None
-        sources.append(PointSource(path, cmap, "auto", rec.label_attribute))
+        origin = _las_origin(path, reader) if path.suffix.lower() in (".las", ".laz") else None
+        sources.append(PointSource(path, cmap, "auto", rec.label_attribute, origin))
     points = load_sources(sources)
     written, warns, nonfinite = [], [], False
     for tile_id in job.tiles:
@@ -63,6 +64,22 @@ def _run_job(job: _Job) -> tuple[list[Path], list[str]]:
     if nonfinite:
         warns += [f"{f}: dropped {n} points with non-finite coordinates" for f, n in points.nonfinite_by_file().items()]
     return written, warns
+
+
+def _las_origin(path: Path, reader: DatasetReader) -> tuple[float, float, float]:
+    """LAS/LAZ files of a dataset hold CRS coordinates: check the header's CRS against the dataset's and
+    return the dataset origin to subtract (docs/format.md, Points)."""
+    from .stream import inspect_file
+
+    crs, georef = inspect_file(path).crs, reader.georef
+    if crs is not None and georef.crs is not None:
+        from snapseg.georef import same_crs
+
+        want = georef.pyproj_crs()
+        if not same_crs(crs, want):
+            raise InputError(path, f"its CRS {crs.name!r} differs from the dataset's {want.name!r} "
+                                   f"({reader.root / 'dataset.json'}); reproject the file first")
+    return georef.origin
 
 
 def rasterize_dataset(

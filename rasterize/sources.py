@@ -15,7 +15,7 @@ from snapseg.classes import ClassMap
 from snapseg.errors import InputError
 
 from .core import count_nonfinite
-from .kitti import scan_index, transform_points
+from snapseg.kitti import scan_index, transform_points
 from .readers import read_points
 
 
@@ -27,6 +27,7 @@ class PointSource:
     class_map: ClassMap
     fmt: str = "auto"
     label_attribute: str = "labels"
+    origin: tuple[float, float, float] | None = None  # subtracted from the file's coordinates (CRS -> local)
 
 
 @dataclass
@@ -59,6 +60,8 @@ def load_sources(sources: list[PointSource], world_T_scans: np.ndarray | None = 
             if i >= len(world_T_scans):
                 raise InputError(src.path, f"scan {i} has no pose (the poses file has {len(world_T_scans)} lines)")
             xyz = transform_points(world_T_scans[i], xyz)
+        if src.origin is not None:
+            xyz = xyz - np.asarray(src.origin, np.float64)
         try:
             ids = src.class_map.apply(labels)
         except TypeError as e:

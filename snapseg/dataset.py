@@ -26,6 +26,7 @@ from .atomic import write_json, write_jsonl
 from .camera import MODELS, Camera
 from .classes import class_map_names
 from .errors import InputError
+from .georef import Georef, parse_georef
 from .geometry import Pose3, is_rotation
 from .tiles import Tile
 
@@ -391,6 +392,7 @@ class DatasetReader:
                 _check_name(ctx, i, f"dataset.splits.{s}")
             self.splits[s] = list(ids)
         _unique(ctx, [i for ids in self.splits.values() for i in ids], "dataset.splits")
+        self.georef: Georef = parse_georef(meta, meta_path)
         self.meta = meta
         self._segments: dict[str, Segment] = {}
         self._queries: list[Query] | None = None
@@ -505,7 +507,10 @@ class DatasetWriter:
     def write_queries(self, queries: list[Query]) -> None:
         write_jsonl(self.root / "queries.jsonl", [q.to_json() for q in queries])
 
-    def write_index(self, splits: dict[str, list[str]], extra: dict | None = None) -> None:
+    def write_index(self, splits: dict[str, list[str]], extra: dict | None = None,
+                    georef: Georef | None = None) -> None:
         meta = {"format": FORMAT, "version": VERSION, "name": self.name, "splits": splits}
+        if georef is not None and (georef.crs is not None or any(georef.origin)):
+            meta.update(georef.to_json())
         meta.update(extra or {})
         write_json(self.root / "dataset.json", meta)

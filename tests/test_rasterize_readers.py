@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rasterize import bin_points, read_points
-from rasterize.kitti import read_calib, read_poses, world_T_scans
+from snapseg.kitti import read_calib, read_poses, world_T_scans
 from rasterize.readers import detect_format, read_semantickitti
 from rasterize.sources import PointSource, load_sources
 from snapseg.classes import CLASS_IDS, get_class_map

@@ -1,0 +1,60 @@
+"""`snapseg import colmap|opensfm|kitti|orthophoto ...`: bring a capture into a snapseg dataset.
+
+A capture import builds the whole dataset in a temporary folder beside ``--out`` and swaps it in only when
+it is complete and valid (an existing non-empty ``--out`` is refused unless ``--overwrite``). It then lays
+the capture out into tiles and splits (:mod:`snapseg.layout`, the same options as ``snapseg layout``),
+validates the result and prints a summary. ``import orthophoto`` adds an orthophoto to an existing dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from pathlib import Path
+
+# importer -> (module, one-line help); modules are imported only when used.
+IMPORTERS: dict[str, tuple[str, str]] = {
+    "colmap": ("snapseg.importers.colmap", "a COLMAP (or hloc) sparse model, text or binary, with its images"),
+    "opensfm": ("snapseg.importers.opensfm", "an OpenSfM reconstruction.json with its images"),
+    "kitti": ("snapseg.importers.kitti", "a KITTI odometry sequence: images, poses, calibration, LiDAR"),
+    "orthophoto": ("snapseg.importers.orthophoto", "a GeoTIFF or world-file orthophoto, attached to every segment"),
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..layout import add_layout_arguments
+
+    sub = p.add_subparsers(dest="importer", metavar="SOURCE", required=True)
+    for name, (module, help_) in IMPORTERS.items():  # importer modules keep heavy imports inside functions
+        q = sub.add_parser(name, help=help_, description=help_, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        importlib.import_module(module).add_arguments(q)
+        if name != "orthophoto":
+            q.add_argument("--out", type=Path, required=True, help="dataset folder to write")
+            q.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
+            add_layout_arguments(q)
+
+
+def output_folder(args: argparse.Namespace) -> Path | None:
+    return getattr(args, "out", None) or getattr(args, "data", None)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import InputError
+
+    module = importlib.import_module(IMPORTERS[args.importer][0])
+    if args.importer == "orthophoto":
+        return int(module.run(args) or 0)
+    out: Path = args.out
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
+        raise InputError(out, "exists and is not empty; pass --overwrite to replace it")
+    from ..atomic import atomic_dir
+    from ..capture import write_capture
+    from ..layout import LayoutOptions, lay_out, summary
+
+    with atomic_dir(out) as tmp:
+        capture = module.read(args, tmp)
+        write_capture(tmp, capture)
+        reader = lay_out(tmp, capture, LayoutOptions.from_args(args))
+        text = summary(reader, capture)
+    print(text.replace(str(tmp), str(out)))
+    return 0

@@ -1,0 +1,26 @@
+"""`snapseg layout DATASET`: redo the tile layout of an imported dataset (see snapseg.layout)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from .layout import add_layout_arguments
+
+    p.add_argument("data", type=Path, help="dataset folder written by `snapseg import` (holds capture.json)")
+    add_layout_arguments(p)
+
+
+def output_folder(args: argparse.Namespace) -> Path:
+    return args.data
+
+
+def run(args: argparse.Namespace) -> int:
+    from .capture import read_capture
+    from .layout import LayoutOptions, lay_out, summary
+
+    capture = read_capture(args.data)
+    print(summary(lay_out(args.data, capture, LayoutOptions.from_args(args)), capture))
+    return 0
