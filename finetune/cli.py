@@ -48,7 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--splits", nargs=3, default=["train", "val", "test"], metavar=("TRAIN", "VAL", "TEST"),
                    help="dataset split names")
     p.add_argument("--seed", type=int, default=0, help="seed of the subset, init, sampling and flips")
-    p.add_argument("--accelerator", default="cpu", help="Lightning accelerator")
+    p.add_argument("--accelerator", default="auto", help="Lightning accelerator: auto, cpu, gpu, ...")
+    p.add_argument("--devices", type=int, default=1, help="devices (processes) per node; > 1 trains with DDP")
+    p.add_argument("--strategy", default="auto", help="Lightning strategy (ddp for --devices > 1)")
     p.add_argument("--workers", type=int, default=0, help="data-loader worker processes")
     p.add_argument("--fallback-checkpoint", action="store_true",
                    help="if OUT/checkpoints/last.ckpt is unreadable, train afresh instead of stopping")
@@ -62,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
 
     if min(args.max_steps, args.batch_size, args.val_every, 1 if args.patience is None else args.patience) < 1:
         raise InputError(None, "--max-steps, --batch-size, --val-every and --patience must be >= 1")
+    if args.devices < 1 or (args.sweep and args.devices > 1):
+        raise InputError(None, f"--devices must be >= 1 (and 1 with --sweep), got {args.devices}")
     if args.workers < 0:
         raise InputError(None, f"--workers must be >= 0, got {args.workers}")
     if args.max_minutes is not None and args.max_minutes <= 0:
@@ -72,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
         train_fraction=args.train_fraction, batch_size=args.batch_size, lr=args.lr, hidden=args.hidden,
         class_weighting=args.class_weighting, flips=args.flips, val_every=args.val_every, patience=args.patience,
         seed=args.seed,
-        splits=tuple(args.splits), accelerator=args.accelerator, workers=args.workers, progress=not args.quiet)
+        splits=tuple(args.splits), accelerator=args.accelerator, devices=args.devices, strategy=args.strategy,
+        workers=args.workers, progress=not args.quiet)
     if args.sweep:
         rows = sweep(args.data, args.mapper, args.out, args.sweep, opts)
         for r in rows:
@@ -81,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"sweep written to {args.out}/sweep.json")
         return 0
     report = finetune(args.data, args.mapper, args.out, opts, fallback=args.fallback_checkpoint)
+    if not report:  # a DDP rank other than 0
+        return 0
     mr = "n/a" if report["mean_recall"] is None else f"{report['mean_recall']:.3f}"
     print(f"{opts.mode}: mean recall {mr} over {report['num_test_tiles']} test tiles; report in {args.out}/report.md")
     return 0

@@ -130,25 +130,31 @@ class SemanticDataModule(L.LightningDataModule):
     """Train and val loaders. The train items are one fixed draw with replacement of ``steps * batch_size``
     tiles (a function of ``seed``), served ``epoch_steps`` steps per epoch: an epoch is one validation
     interval, ended by a checkpoint, and a run resumed from it continues the same draw (the loader is
-    rebuilt every epoch from the trainer's global step)."""
+    rebuilt every epoch from the trainer's global step). With ``ranks`` DDP processes, the draw holds
+    ``ranks`` batches per step and each rank takes its own (rank 0's are those of a one-process run).
+    Validation is not sharded: every rank scores all val tiles (the logged val loss is their mean)."""
 
     def __init__(self, train: Dataset, val: Dataset | None, batch_size: int = 4, steps: int = 5000,
-                 seed: int = 0, num_workers: int = 0, epoch_steps: int | None = None):
+                 seed: int = 0, num_workers: int = 0, epoch_steps: int | None = None, ranks: int = 1):
         super().__init__()
         self.train_set, self.val_set = train, val
         self.batch_size = min(batch_size, max(1, len(train)))
-        self.steps, self.seed, self.num_workers = steps, seed, num_workers
+        self.steps, self.seed, self.num_workers, self.ranks = steps, seed, num_workers, ranks
         self.epoch_steps = epoch_steps or steps
 
     def train_order(self) -> Tensor:
-        """(steps * batch_size,) item indices of the whole run."""
+        """(steps, ranks, batch_size) item indices of the whole run."""
         g = torch.Generator().manual_seed(self.seed)
-        return torch.randint(len(self.train_set), (self.steps * self.batch_size,), generator=g)
+        order = torch.randint(len(self.train_set), (self.steps * self.batch_size,), generator=g)
+        extra = torch.randint(len(self.train_set), (self.steps * self.batch_size * (self.ranks - 1),), generator=g)
+        bs = self.batch_size
+        return torch.cat([order.view(self.steps, 1, bs), extra.view(self.steps, self.ranks - 1, bs)], 1)
 
     def train_dataloader(self) -> DataLoader:
         done = self.trainer.global_step if self.trainer is not None else 0
+        rank = self.trainer.global_rank if self.trainer is not None else 0
         bs = self.batch_size
-        block = self.train_order()[done * bs:(done + self.epoch_steps) * bs].tolist()
+        block = self.train_order()[done:done + self.epoch_steps, rank].flatten().tolist()
         return DataLoader(self.train_set, batch_size=bs, sampler=block, collate_fn=collate,
                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 
@@ -214,7 +220,8 @@ class SemanticModule(L.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         losses = self.step(batch, False)
         for k, v in losses.items():
-            self.log(f"val/{k if k != 'total' else 'loss'}", v, batch_size=len(batch["key"]), prog_bar=k == "total")
+            self.log(f"val/{k if k != 'total' else 'loss'}", v, batch_size=len(batch["key"]), prog_bar=k == "total",
+                     sync_dist=True)
 
     def configure_optimizers(self):
         return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.lr)

@@ -52,7 +52,9 @@ class FinetuneOptions:
     seed: int = 0  # subset choice, initialisation, sampling, flips
     init_seed: int | None = None  # seed of the fresh mapper weights in random and scratch modes (None: seed)
     splits: tuple[str, str, str] = ("train", "val", "test")  # train / val / test split names
-    accelerator: str = "cpu"  # Lightning accelerator
+    accelerator: str = "auto"  # Lightning accelerator ("auto": a GPU when there is one)
+    devices: int = 1  # devices (processes) per node; > 1 trains with DDP, each rank drawing its own batches
+    strategy: str = "auto"  # Lightning strategy ("ddp" is chosen for devices > 1)
     workers: int = 0  # DataLoader worker processes for the train/val tiles
     progress: bool = True  # tqdm / Lightning progress bars
 
@@ -141,10 +143,12 @@ def build_report(metrics: SemanticMetrics, **info) -> dict:
 # one run
 # --------------------------------------------------------------------------------------------
 def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Path):
-    """One epoch per validation interval, checkpointed at its end into ``ckpt_dir/last.ckpt`` (atomically)."""
+    """One epoch per validation interval, checkpointed at its end into ``ckpt_dir/last.ckpt`` (atomically);
+    curves in ``OUT/logs/metrics.csv`` and ``OUT/tensorboard/``."""
     from datetime import timedelta
 
     import lightning as L
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
     from snapseg.checkpoints import AtomicCheckpointIO, LastCheckpoint, quiet_lightning_logs
 
@@ -155,15 +159,26 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Pat
         from lightning.pytorch.callbacks import EarlyStopping
 
         callbacks.append(EarlyStopping("val/loss", patience=opts.patience, mode="min", check_finite=True))
+    out = ckpt_dir.parent
+    log_every = max(1, min(50, opts.val_every))
+    strategy = opts.strategy
+    if opts.devices > 1 and strategy in ("auto", "ddp"):
+        from lightning.pytorch.strategies import DDPStrategy
+
+        strategy = DDPStrategy(find_unused_parameters=False)
     return L.Trainer(max_steps=opts.max_steps, max_epochs=-1, max_time=max_time, accelerator=opts.accelerator,
-                     devices=1, logger=False, default_root_dir=ckpt_dir.parent, enable_checkpointing=False,
+                     devices=opts.devices, strategy=strategy, use_distributed_sampler=False,
+                     logger=[CSVLogger(out, name="logs", version="", flush_logs_every_n_steps=log_every),
+                             TensorBoardLogger(out, name="tensorboard", version="")],
+                     log_every_n_steps=log_every, default_root_dir=out, enable_checkpointing=False,
                      plugins=[AtomicCheckpointIO()], enable_progress_bar=opts.progress, enable_model_summary=False,
                      num_sanity_val_steps=0, callbacks=callbacks, limit_val_batches=1.0 if has_val else 0,
                      reload_dataloaders_every_n_epochs=1, check_val_every_n_epoch=1)
 
 
 # options that change how long or where a run trains, not what one step does: they may differ on resume
-RUNTIME_OPTIONS = ("max_steps", "max_minutes", "val_every", "patience", "workers", "accelerator", "progress")
+RUNTIME_OPTIONS = ("max_steps", "max_minutes", "val_every", "patience", "workers", "accelerator", "devices",
+                   "strategy", "progress")
 
 
 def resume_point(ckpt_dir: Path, identity: dict, fallback: bool = False) -> Path | None:
@@ -267,7 +282,7 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     shapes = {reader.segment(s).tile(t).tile.shape for s, t in train_items}
     batch_size = opts.batch_size if len(shapes) == 1 else 1  # tiles of different sizes do not stack
     dm = SemanticDataModule(train_set, val_set if len(val_set) else None, batch_size, opts.max_steps, opts.seed,
-                            opts.workers, epoch_steps=opts.val_every)
+                            opts.workers, epoch_steps=opts.val_every, ranks=opts.devices)
     keep = KeepBest()
     identity = {"options": {k: v for k, v in opts.to_json().items() if k not in RUNTIME_OPTIONS},
                 "mapper_digest": init_digest, "train_tiles": sorted(chosen),
@@ -279,6 +294,8 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     except BaseException:
         _discard_if_not_started(out, created)
         raise
+    if trainer.global_rank != 0:  # DDP: the other ranks only train; rank 0 evaluates and writes
+        return {}
     keep.restore(module, trainer)
     module.cpu().eval()
     if not scratch and module_digest(mapper) != init_digest:

@@ -78,6 +78,12 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
                                                       epoch_steps=opts.val_every))
     assert trainer.global_step == 200
     assert [h["step"] for h in keep.history] == [50, 100, 150, 200]
+    import csv
+
+    rows = list(csv.DictReader((tmp_path / "logs" / "metrics.csv").open()))  # the training and validation curves
+    assert [int(r["step"]) for r in rows if r.get("val/loss")] == [49, 99, 149, 199]
+    assert sum(1 for r in rows if r.get("train/total")) == 4 * (50 // 50)  # every min(50, val_every) steps
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
     best = min(keep.history, key=lambda h: h["val_loss"])
     assert keep.best_step == best["step"] and keep.best == best["val_loss"]
     keep.restore(module, trainer)
@@ -121,3 +127,66 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     md = (tmp_path / "report.md").read_text()
     assert all(c in md for c in CLASSES) and "| class | pretrained | random | scratch |" in md
     check_report_figures(tmp_path / "figures", spy.figures, num_tiles=2, num_reports=3, trained=True)
+
+
+def test_data_module_draw_per_rank():
+    """Rank 0 of a DDP run sees the batches of a one-process run; every other rank has its own."""
+    one = SemanticDataModule(list(range(50)), None, batch_size=3, steps=20, seed=5)
+    two = SemanticDataModule(list(range(50)), None, batch_size=3, steps=20, seed=5, ranks=2)
+    g = torch.Generator().manual_seed(5)
+    expect = torch.randint(50, (60,), generator=g)
+    assert torch.equal(one.train_order().flatten(), expect)
+    assert torch.equal(two.train_order()[:, 0].flatten(), expect)
+    assert not torch.equal(two.train_order()[:, 1], two.train_order()[:, 0])
+
+
+DDP_SCRIPT = """
+import sys, json, torch
+sys.path.insert(0, {tests!r})
+import numpy as np
+from test_finetune_train import synthetic_tile, C
+from finetune.head import ClassWeights, HeadConfig, SemanticHead
+from finetune.module import CachedTileDataset, KeepBest, SemanticDataModule, SemanticModule
+from finetune.pipeline import FinetuneOptions, _trainer
+import lightning as L
+
+class Seen(L.Callback):
+    def __init__(self): self.keys = []
+    def on_train_batch_start(self, trainer, module, batch, i): self.keys += list(batch["key"])
+
+rng = np.random.default_rng(0)
+tiles = [synthetic_tile(i, rng) for i in range(6)]
+torch.manual_seed(0)
+module = SemanticModule(SemanticHead(HeadConfig(in_dim=C, hidden=8)), ClassWeights.uniform(), lr=1e-2)
+opts = FinetuneOptions(max_steps=6, val_every=3, progress=False, accelerator="cpu", devices=2)
+seen = Seen()
+trainer = _trainer(opts, KeepBest(), True, __import__("pathlib").Path({out!r}) / "checkpoints")
+trainer.callbacks.append(seen)
+trainer.fit(module, datamodule=SemanticDataModule(CachedTileDataset(tiles[:4]), CachedTileDataset(tiles[4:]),
+            batch_size=1, steps=6, epoch_steps=3, ranks=2))
+w = float(sum(p.double().sum() for p in module.parameters()))
+json.dump({{"keys": seen.keys, "step": trainer.global_step, "weights": w}},
+          open({out!r} + f"/rank{{trainer.global_rank}}.json", "w"))
+"""
+
+
+@pytest.mark.slow
+def test_two_ddp_ranks_train_one_model_on_different_batches(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tests = str(Path(__file__).parent)
+    script = tmp_path / "ddp.py"
+    script.write_text(DDP_SCRIPT.format(tests=tests, out=str(tmp_path)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PL_DISABLE_FORK": "1"}
+    res = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
+    assert r0["step"] == r1["step"] == 6 and len(r0["keys"]) == len(r1["keys"]) == 6
+    assert r0["keys"] != r1["keys"]  # each rank drew its own batches
+    one = SemanticDataModule(list(range(4)), None, batch_size=1, steps=6, seed=0)
+    assert r0["keys"] == [f"seg{i}__t0" for i in one.train_order().flatten().tolist()]
+    assert r0["weights"] == pytest.approx(r1["weights"], rel=1e-6)  # gradients were all-reduced
