@@ -144,7 +144,7 @@ def build_report(metrics: SemanticMetrics, **info) -> dict:
 # --------------------------------------------------------------------------------------------
 def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Path):
     """One epoch per validation interval, checkpointed at its end into ``ckpt_dir/last.ckpt`` (atomically);
-    curves in ``OUT/logs/metrics.csv`` and ``OUT/tensorboard/``."""
+    curves in ``OUT/logs/version_<attempt>/metrics.csv`` and ``OUT/tensorboard/``."""
     from datetime import timedelta
 
     import lightning as L
@@ -168,7 +168,7 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Pat
         strategy = DDPStrategy(find_unused_parameters=False)
     return L.Trainer(max_steps=opts.max_steps, max_epochs=-1, max_time=max_time, accelerator=opts.accelerator,
                      devices=opts.devices, strategy=strategy, use_distributed_sampler=False,
-                     logger=[CSVLogger(out, name="logs", version="", flush_logs_every_n_steps=log_every),
+                     logger=[CSVLogger(out, name="logs", flush_logs_every_n_steps=log_every),  # a resume: version_1
                              TensorBoardLogger(out, name="tensorboard", version="")],
                      log_every_n_steps=log_every, default_root_dir=out, enable_checkpointing=False,
                      plugins=[AtomicCheckpointIO()], enable_progress_bar=opts.progress, enable_model_summary=False,
@@ -208,7 +208,8 @@ def resume_point(ckpt_dir: Path, identity: dict, fallback: bool = False) -> Path
                     raise InputError(last, f"{e.problem}; rerun with --fallback-checkpoint to train afresh") from None
                 print(f"note: {last} is unreadable: training afresh", flush=True)
     if resume is None:
-        shutil.rmtree(ckpt_dir, ignore_errors=True)
+        for old in (ckpt_dir, ckpt_dir.parent / "logs", ckpt_dir.parent / "tensorboard"):
+            shutil.rmtree(old, ignore_errors=True)
         write_json(ckpt_dir / "run.json", identity)
     return resume
 
@@ -219,7 +220,8 @@ def _discard_if_not_started(out: Path, created: bool) -> None:
     import shutil
 
     if not (out / "checkpoints" / "last.ckpt").is_file():
-        shutil.rmtree(out / "checkpoints", ignore_errors=True)
+        for name in ("checkpoints", "logs", "tensorboard"):
+            shutil.rmtree(out / name, ignore_errors=True)
         if created and out.is_dir() and not any(out.iterdir()):
             out.rmdir()
 

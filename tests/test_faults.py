@@ -215,7 +215,9 @@ def test_kill_9_during_finetune_then_rerun_gives_the_uninterrupted_run(city, tmp
     assert all(p.stat().st_mtime_ns == t for p, t in cached.items())  # complete cache entries were kept
     head = json.loads((cut / "head.json").read_text())
     assert head["steps"] == 6 and [h["step"] for h in head["val_history"]] == [3, 6]
-    assert_same_outputs(tmp_path / "full", cut, skip=("checkpoints",))
+    assert_same_outputs(tmp_path / "full", cut, skip=("checkpoints", "logs", "tensorboard"))
+    resumed = (cut / "logs" / "version_1" / "metrics.csv").read_text()  # the resumed attempt's curves
+    assert "val/loss" in resumed.splitlines()[0] and (cut / "logs" / "version_0" / "metrics.csv").is_file()
     assert _step(last) == _step(tmp_path / "full" / "checkpoints" / "last.ckpt") == 6
 
 

@@ -80,7 +80,7 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     assert [h["step"] for h in keep.history] == [50, 100, 150, 200]
     import csv
 
-    rows = list(csv.DictReader((tmp_path / "logs" / "metrics.csv").open()))  # the training and validation curves
+    rows = list(csv.DictReader((tmp_path / "logs" / "version_0" / "metrics.csv").open()))  # the training and validation curves
     assert [int(r["step"]) for r in rows if r.get("val/loss")] == [49, 99, 149, 199]
     assert sum(1 for r in rows if r.get("train/total")) == 4 * (50 // 50)  # every min(50, val_every) steps
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
