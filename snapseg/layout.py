@@ -274,7 +274,7 @@ def build_segments(capture: Capture, blocks: list[_Block], opt: LayoutOptions) -
         for i in (i for i, qb in query_of.items() if qb == bi):
             ins = [k for k in range(len(b.tiles)) if inside[bi][k, i] == 0]
             k = min(ins, key=lambda k: math.hypot(b.tiles[k].cx - centres[i, 0], b.tiles[k].cy - centres[i, 1]))
-            queries.append(Query(f"{sid}-{views[i].id}", sid, tiles[k].id, views[i]))
+            queries.append(Query(f"{sid}-{views[i].id}".replace("/", "_"), sid, tiles[k].id, views[i]))
     return segments, queries
 
 

@@ -22,11 +22,12 @@ IMPORTERS: dict[str, tuple[str, str]] = {
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..cli import HelpFormatter
     from ..layout import add_layout_arguments
 
     sub = p.add_subparsers(dest="importer", metavar="SOURCE", required=True)
     for name, (module, help_) in IMPORTERS.items():  # importer modules keep heavy imports inside functions
-        q = sub.add_parser(name, help=help_, description=help_, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        q = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
         importlib.import_module(module).add_arguments(q)
         if name != "orthophoto":
             q.add_argument("--out", type=Path, required=True, help="dataset folder to write")
