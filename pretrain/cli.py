@@ -18,45 +18,50 @@ from snapseg.errors import InputError
 MONITOR = "val/loss"  # the smoothest read-out of held-out alignment (recall moves in steps of 1 query)
 
 
+# PretrainConfig field -> flag, where the flag uses the name every subcommand shares
+FLAG_NAMES = {"num_workers": "workers", "val_every_steps": "val_every", "log_every_steps": "log_every"}
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from snapseg.config import add_settings_arguments
+
+    from .config import PRESETS, PretrainConfig
+
     p.add_argument("--data", required=True, type=Path, help="dataset folder (snapseg format)")
     p.add_argument("--out", required=True, type=Path, help="run folder (created; an existing one is resumed)")
-    p.add_argument("--preset", default="cpu", choices=["cpu", "paper", "tiny"], help="configuration preset")
-    p.add_argument("--max-steps", type=int, default=None, help="optimizer steps (default: the preset's)")
-    p.add_argument("--devices", type=int, default=1, help="devices (processes) per node")
-    p.add_argument("--num-nodes", type=int, default=1, help="nodes (multi-node through Lightning's launcher)")
-    p.add_argument("--strategy", default="auto", help="Lightning strategy, e.g. ddp")
-    p.add_argument("--accelerator", default="auto", help="Lightning accelerator: auto, cpu, gpu")
-    p.add_argument("--modalities", default=None, help="map modalities, comma-separated subset of streetview,aerial")
-    p.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
-    p.add_argument("--precision", default=None, help="Lightning precision, e.g. 32-true, bf16-mixed (default: the preset's)")
-    p.add_argument("--val-every", type=int, default=None, help="validate every N steps (default: the preset's)")
-    p.add_argument("--workers", type=int, default=None, help="data-loader workers (default: the preset's)")
-    p.add_argument("--max-minutes", type=float, default=None,
-                   help="stop training after this wall time (a run-time limit, not part of the config)")
-    p.add_argument("--seed", type=int, default=None, help="seed of initialisation and sampling (default: the preset's)")
-    p.add_argument("--fallback-checkpoint", action="store_true",
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
+                   help="settings every other source overrides: cpu (2 cores, minutes), paper (SNAP's recipe, GPU), tiny (tests)")
+    p.add_argument("--modalities", default=None,
+                   help="map modalities, comma-separated subset of streetview,aerial (= --set mapper.modalities=[...])")
+    r = p.add_argument_group("run (not part of the settings; may change on resume)")
+    r.add_argument("--devices", type=int, default=1, help="devices (processes) per node")
+    r.add_argument("--num-nodes", type=int, default=1, help="nodes (multi-node through Lightning's launcher)")
+    r.add_argument("--strategy", default="auto", help="Lightning strategy, e.g. ddp")
+    r.add_argument("--accelerator", default="auto", help="Lightning accelerator: auto, cpu, gpu")
+    r.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
+    r.add_argument("--fallback-checkpoint", action="store_true",
                    help="if checkpoints/last.ckpt is unreadable, resume from the newest readable checkpoint")
+    add_settings_arguments(p, PretrainConfig, PretrainConfig.preset("cpu"), FLAG_NAMES, exclude=("mapper",),
+                           base_name="the cpu preset")
 
 
-def config_from_args(args: argparse.Namespace):
+def settings(args: argparse.Namespace):
+    """The run's PretrainConfig: --preset < --config (e.g. a run's pretrain.json) < flags < --set."""
     from dataclasses import replace
+
+    from snapseg import config as settings_io
 
     from .config import PretrainConfig
 
-    cfg = PretrainConfig.preset(args.preset)
-    over = {k: v for k, v in (("max_steps", args.max_steps), ("lr", args.lr), ("precision", args.precision),
-                              ("val_every_steps", args.val_every), ("num_workers", args.workers),
-                              ("seed", args.seed)) if v is not None}
-    if over.get("max_steps", 1) < 1:
-        raise InputError(None, "--max-steps must be >= 1")
-    cfg = replace(cfg, **over)
+    cfg = settings_io.resolve(PretrainConfig, args, PretrainConfig.preset(args.preset))
     if args.modalities:
         mods = [m.strip() for m in args.modalities.split(",") if m.strip()]
         try:
             cfg = replace(cfg, mapper=replace(cfg.mapper, modalities=mods))
         except ValueError as e:
-            raise InputError(None, f"--modalities: {e}") from None
+            raise InputError("--modalities", str(e)) from None
+    if cfg.max_steps < 1:
+        raise InputError("--max-steps", "must be >= 1")
     return cfg
 
 
@@ -132,7 +137,7 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
 
 
 def run(args: argparse.Namespace) -> int:
-    config = config_from_args(args)
+    config = settings(args)
     if args.max_minutes is not None and args.max_minutes <= 0:
         raise InputError(None, "--max-minutes must be positive")
     train(args.data, args.out, config, devices=args.devices, strategy=args.strategy,

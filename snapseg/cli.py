@@ -2,7 +2,9 @@
 runs (or when its --help is asked for), so `snapseg --help` never imports torch or Lightning.
 
 Each command module exposes ``add_arguments(parser)`` and ``run(args) -> int``, and may expose
-``output_folder(args) -> Path | None`` (default: ``args.out``): the folder the run holds a lock on
+``settings(args)``: the stage's resolved settings dataclass (:mod:`snapseg.config`), printed as YAML by
+``--print-config`` (which needs none of the required flags), and ``output_folder(args) -> Path | None``
+(default: ``args.out``): the folder the run holds a lock on
 (:mod:`snapseg.runlock`), so that a second process writing there is refused. Bad input raises
 :class:`snapseg.errors.InputError`, printed as one line with exit status 2; an output that cannot be written
 (disk full, folder locked) raises :class:`snapseg.errors.OutputError`, one line with exit status 1.
@@ -31,13 +33,23 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a default only where there is one to show and the help does not state it already."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        help_ = action.help or ""
+        if "(default" in help_ or action.default in (None, False, [], argparse.SUPPRESS) or action.required:
+            return help_
+        return super()._get_help_string(action)
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="snapseg", description="SNAP neural maps: pretrain, rasterize, fine-tune.")
     parser.add_argument("--version", action="version", version=f"snapseg {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_,
-                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                           formatter_class=HelpFormatter)
         if name == command:
             importlib.import_module(module).add_arguments(p)
     return parser
@@ -57,6 +69,15 @@ def _output_folder(module, args: argparse.Namespace):
     return pick(args) if pick is not None else getattr(args, "out", None)
 
 
+def _relax_required(parser: argparse.ArgumentParser) -> None:
+    """--print-config resolves settings only: no required flag (--data, --out, ...) is needed."""
+    for action in parser._actions:
+        action.required = False
+        for sub in getattr(action, "choices", None) or {}:
+            if isinstance(action.choices, dict):
+                _relax_required(action.choices[sub])
+
+
 def main(argv: list[str] | None = None) -> int:
     from .atomic import DISK_ERRNOS, remove_temporaries
     from .errors import SnapsegError
@@ -65,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(command if command in COMMANDS else None)
+    if "--print-config" in argv:
+        _relax_required(parser)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
@@ -72,6 +95,15 @@ def main(argv: list[str] | None = None) -> int:
     # torch's pytree deprecation, triggered inside Lightning at every fit: not the user's concern
     warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
     module = importlib.import_module(COMMANDS[args.command][0])
+    if getattr(args, "print_config", False):
+        from .config import dump
+
+        try:
+            print(dump(module.settings(args)), end="")
+        except SnapsegError as e:
+            print(f"snapseg {args.command}: error: {e}", file=sys.stderr)
+            return e.exit_status
+        return 0
     folder = _output_folder(module, args)
     try:
         with locked(folder, " ".join(["snapseg", *argv])) if folder is not None else contextlib.nullcontext():

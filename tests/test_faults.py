@@ -75,7 +75,7 @@ def test_kill_9_during_pretraining_resumes_from_the_checkpoint(one_map, tmp_path
     """SIGKILL once the first checkpoint (step 2) is on disk; rerunning resumes from it (its weights,
     optimizer and RNG states are in it), trains steps 2-5 only and ends with the step count and config of
     an uninterrupted run. The rerun is the command's own function, `pretrain.cli.train`, with a step probe."""
-    from pretrain.cli import config_from_args, train
+    from pretrain.cli import settings, train
     from snapseg.cli import build_parser
 
     full, cut = tmp_path / "full", tmp_path / "cut"
@@ -87,7 +87,7 @@ def test_kill_9_during_pretraining_resumes_from_the_checkpoint(one_map, tmp_path
     assert {"optimizer_states", "lr_schedulers", "rng_states"} <= set(killed_at)
     capsys.readouterr()
     probe = _Steps()
-    config = config_from_args(build_parser("pretrain").parse_args(_pretrain_args(one_map, cut)))
+    config = settings(build_parser("pretrain").parse_args(_pretrain_args(one_map, cut)))
     train(one_map, cut, config, callbacks=[probe], progress=False)
     assert "held no checkpoint" not in capsys.readouterr().out
     assert probe.steps == [2, 3, 4, 5]

@@ -171,7 +171,7 @@ class _Spy:
 
 
 def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch):
-    import pretrain.localize_cli as cli
+    import pretrain.localize_figures as cli
     import snapseg.model
     from snapseg.cli import main
 
@@ -182,7 +182,7 @@ def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch)
     out = tmp_path / "loc"
     rc = main(["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(out),
                "--solver", "ransac,voting", "--modalities", "multi,aerial", "--num-poses", "500",
-               "--num-rotations", "72", "--refine-range", "0.6", "5", "--log-temperature", "3", "--figures", "1"])
+               "--num-rotations", "72", "--refine-range", "0.6,5", "--log-temperature", "3", "--figures", "1"])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"ransac-multi", "voting-multi", "ransac-aerial", "voting-aerial", "chance"}
@@ -248,7 +248,7 @@ def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_pat
 
     monkeypatch.setattr(loc, "align", spy)
     base = ["localize", "--data", str(dataset), "--mapper", str(run), "--solver", "ransac", "--modalities", "multi",
-            "--num-poses", "200", "--refine-range", "0.4", "2", "--figures", "0", "--chance-draws", "0"]
+            "--num-poses", "200", "--refine-range", "0.4,2", "--figures", "0", "--chance-draws", "0"]
     assert main([*base, "--out", str(tmp_path / "a"), "--random-control"]) == 0
     assert "sampling log temperature 3.500" in capsys.readouterr().out
     # 3 queries with the trained mapper, then 3 with the random-init control
@@ -283,7 +283,8 @@ def test_cli_rejects_unknown_solver(dataset, tmp_path, capsys):
 
     rc = main(["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(tmp_path / "o"),
                "--solver", "magic"])
-    assert rc == 2 and "--solver" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert rc == 2 and "solvers: unknown value(s) ['magic']" in err
     assert not (tmp_path / "o").exists()
 
 
