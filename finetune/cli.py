@@ -38,7 +38,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="label-efficiency sweep: train pretrained, random and scratch at each fraction into OUT/<mode>_f<F>/")
     p.add_argument("--fallback-checkpoint", action="store_true",
                    help="if OUT/checkpoints/last.ckpt is unreadable, train afresh instead of stopping")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_settings_arguments(p, FinetuneOptions, FinetuneOptions(), exclude=("progress",))
 
 
@@ -52,7 +51,7 @@ def settings(args: argparse.Namespace):
     from .pipeline import MODES, FinetuneOptions
 
     opts = settings_io.resolve(FinetuneOptions, args, FinetuneOptions(), file_key="options")
-    opts = replace(opts, progress=opts.progress and not args.quiet)
+    opts = replace(opts, progress=opts.progress and not getattr(args, "quiet", False))
     if opts.mode not in MODES:
         raise InputError("--mode", f"must be one of {', '.join(MODES)}, got {opts.mode!r}")
     if min(opts.max_steps, opts.batch_size, opts.val_every, 1 if opts.patience is None else opts.patience) < 1:

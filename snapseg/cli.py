@@ -52,6 +52,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                            formatter_class=HelpFormatter)
         if name == command:
             importlib.import_module(module).add_arguments(p)
+        noise = p.add_mutually_exclusive_group()
+        noise.add_argument("-v", "--verbose", action="count", default=0, help="more messages (debug)")
+        noise.add_argument("-q", "--quiet", action="store_true", help="warnings and results only, no progress bars")
     return parser
 
 
@@ -94,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     # torch's pytree deprecation, triggered inside Lightning at every fit: not the user's concern
     warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
+    from .progress import configure
+
+    configure(-1 if args.quiet else args.verbose)
     module = importlib.import_module(COMMANDS[args.command][0])
     if getattr(args, "print_config", False):
         from .config import dump

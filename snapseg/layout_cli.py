@@ -1,4 +1,4 @@
-"""`snapseg layout DATASET`: redo the tile layout of an imported dataset (see snapseg.layout)."""
+"""`snapseg layout --data DATASET`: redo the tile layout of an imported dataset (see snapseg.layout)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from .layout import add_layout_arguments
 
-    p.add_argument("data", type=Path, help="dataset folder written by `snapseg import` (holds capture.json)")
+    p.add_argument("--data", type=Path, required=True, help="dataset folder written by `snapseg import` (holds capture.json)")
     add_layout_arguments(p)
 
 

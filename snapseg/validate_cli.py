@@ -1,4 +1,4 @@
-"""`snapseg validate DIR`: parse every record of a dataset and check every referenced file."""
+"""`snapseg validate --data DIR`: parse every record of a dataset and check every referenced file."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("data", help="dataset folder")
+    p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--images", action="store_true", help="also decode every image and check its size")
 
 

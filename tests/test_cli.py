@@ -52,7 +52,7 @@ def test_validate_help(capsys):
 
 
 def test_validate_good_dataset_exits_0(tiny_dataset, capsys):
-    assert main(["validate", str(tiny_dataset), "--images"]) == 0
+    assert main(["validate", "--data", str(tiny_dataset), "--images"]) == 0
     out = capsys.readouterr().out
     assert "ok (1 segments, 2 queries" in out
 
@@ -82,7 +82,7 @@ def _truncate_index(root):
 ])
 def test_validate_bad_dataset_exits_2_with_one_line(tiny_dataset, capsys, make_bad, expect):
     bad_file = make_bad(tiny_dataset)
-    assert main(["validate", str(tiny_dataset)]) == 2
+    assert main(["validate", "--data", str(tiny_dataset)]) == 2
     cap = capsys.readouterr()
     assert cap.out == ""
     lines = cap.err.splitlines()
@@ -93,12 +93,12 @@ def test_validate_bad_dataset_exits_2_with_one_line(tiny_dataset, capsys, make_b
 
 def test_validate_images_checks_decoded_size(tiny_dataset, capsys):
     write_image(tiny_dataset / "images" / "v0.png", np.zeros((5, 5, 3), np.uint8))
-    assert main(["validate", str(tiny_dataset)]) == 0  # sizes are only checked with --images
-    assert main(["validate", str(tiny_dataset), "--images"]) == 2
+    assert main(["validate", "--data", str(tiny_dataset)]) == 0  # sizes are only checked with --images
+    assert main(["validate", "--data", str(tiny_dataset), "--images"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.endswith("v0.png: size 5x5 differs from its camera") and "\n" not in err
 
 
 def test_validate_missing_folder(tmp_path, capsys):
-    assert main(["validate", str(tmp_path / "absent")]) == 2
+    assert main(["validate", "--data", str(tmp_path / "absent")]) == 2
     assert "dataset folder does not exist" in capsys.readouterr().err

@@ -108,11 +108,11 @@ def test_single_capture_holds_out_every_nth_frame(tmp_path):
 def test_layout_cli_relays_out_and_removes_stale_rasters(tmp_path, capsys):
     views = [_view(f"f{i:03d}", 2.0 * i, 0.0, 0.0, float(i)) for i in range(300)]
     write_capture(tmp_path, _capture(tmp_path, views))
-    assert main(["layout", str(tmp_path)]) == 0
+    assert main(["layout", "--data", str(tmp_path)]) == 0
     first = DatasetReader(tmp_path)
     n1 = sum(len(s.tiles) for s in first.segments())
     (tmp_path / "rasters" / "x").mkdir(parents=True)
-    assert main(["layout", str(tmp_path), "--spacing", "16", "--block", "100"]) == 0
+    assert main(["layout", "--data", str(tmp_path), "--spacing", "16", "--block", "100"]) == 0
     out = capsys.readouterr().out
     assert "old rasters removed" in out and "CRS EPSG:32633" in out
     second = DatasetReader(tmp_path)
@@ -121,10 +121,10 @@ def test_layout_cli_relays_out_and_removes_stale_rasters(tmp_path, capsys):
 
 
 def test_layout_refuses_bad_options_and_missing_capture(tmp_path, capsys):
-    assert main(["layout", str(tmp_path)]) == 2
+    assert main(["layout", "--data", str(tmp_path)]) == 2
     assert "capture.json" in capsys.readouterr().err
     write_capture(tmp_path, _capture(tmp_path, [_view("a", 0, 0, 0, 0)]))
-    assert main(["layout", str(tmp_path), "--tile-length", "64.1"]) == 2
+    assert main(["layout", "--data", str(tmp_path), "--tile-length", "64.1"]) == 2
     assert "whole number" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        main(["layout", str(tmp_path), "--fractions", "1,2"])
+        main(["layout", "--data", str(tmp_path), "--fractions", "1,2"])

@@ -1,0 +1,103 @@
+"""Progress and messages: bars on a terminal, plain lines elsewhere, levels from ``-v`` / ``-q``.
+
+On a terminal, tqdm bars. Where stderr is not a terminal (a log file, CI), the same bar is written as one
+plain line every :data:`LINE_SECONDS` seconds and at its end, never as carriage-return redraws. ``-q``
+turns bars and notes off; ``-v`` adds debug messages. Notes go through :mod:`logging` (logger
+``snapseg``) to stderr; a command's result lines go to stdout.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from typing import Any, Iterable
+
+LINE_SECONDS = 10.0
+log = logging.getLogger("snapseg")
+_state = {"bars": True}
+
+
+def configure(verbosity: int = 0) -> None:
+    """``verbosity``: -1 (``-q``: warnings only, no bars), 0 (notes), 1+ (``-v``: debug)."""
+    level = logging.WARNING if verbosity < 0 else logging.DEBUG if verbosity > 0 else logging.INFO
+    log.setLevel(level)
+    if not any(getattr(h, "_snapseg", False) for h in log.handlers):
+        h = logging.StreamHandler()  # sys.stderr at emit time (pytest's capture swaps it)
+        h.setFormatter(logging.Formatter("%(message)s"))
+        h._snapseg = True  # type: ignore[attr-defined]
+        log.addHandler(h)
+        log.propagate = False
+    _state["bars"] = verbosity >= 0
+
+
+def bars_enabled() -> bool:
+    return _state["bars"]
+
+
+def _plain_class():
+    from tqdm.auto import tqdm
+
+    class PlainBar(tqdm):
+        """tqdm that prints its status as a whole line at most every LINE_SECONDS, and once when it ends."""
+
+        def __init__(self, *args: Any, **kw: Any):
+            kw.setdefault("mininterval", LINE_SECONDS)
+            kw.setdefault("ascii", True)
+            self._last_line = 0.0
+            super().__init__(*args, **kw)
+
+        def display(self, msg: str | None = None, pos: int | None = None) -> bool:
+            now = time.monotonic()
+            final = self.total is not None and self.n >= self.total
+            if (now - self._last_line >= LINE_SECONDS or final) and self.n:
+                self._last_line = now
+                self.fp.write(self.format_meter(**self.format_dict) + "\n")
+                self.fp.flush()
+            return True
+
+        def close(self) -> None:
+            if not self.disable and self.n and self.total is not None and self.n < self.total:
+                self._last_line = 0.0
+                self.display()
+            self.leave = False  # no trailing redraw
+            super().close()
+
+    return PlainBar
+
+
+def bar(iterable: Iterable | None = None, *, enabled: bool = True, **kw: Any):
+    """A progress bar (tqdm's arguments); off when ``enabled`` is False or after ``-q``."""
+    from tqdm.auto import tqdm
+
+    if not (enabled and bars_enabled()):
+        return tqdm(iterable, disable=True, **kw)
+    if sys.stderr.isatty():
+        return tqdm(iterable, **kw)
+    return _plain_class()(iterable, **kw)
+
+
+def trainer_progress(enabled: bool) -> tuple[bool, list]:
+    """(Lightning's enable_progress_bar, extra callbacks): its bar on a terminal, else a line every
+    LINE_SECONDS with the step and the logged losses."""
+    if not (enabled and bars_enabled()):
+        return False, []
+    if sys.stderr.isatty():
+        return True, []
+    import lightning as L
+
+    class StepLines(L.Callback):
+        def __init__(self) -> None:
+            self.last = 0.0
+
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+            now = time.monotonic()
+            if now - self.last < LINE_SECONDS and trainer.global_step < (trainer.max_steps or -1):
+                return
+            self.last = now
+            vals = {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
+            shown = ", ".join(f"{k} {v:.4g}" for k, v in sorted(vals.items()))
+            print(f"step {trainer.global_step}/{trainer.max_steps}" + (f": {shown}" if shown else ""),
+                  file=sys.stderr, flush=True)
+
+    return False, [StepLines()]
