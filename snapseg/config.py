@@ -287,7 +287,7 @@ def resolve(cls: type, args: argparse.Namespace, base: Any, file_key: str | None
         d = _merge(d, loaded)
         where: object = args.config
     else:
-        where = "settings"
+        where = None
     d = _merge(d, given_flags(args))
     d = _merge(d, dotted(getattr(args, "set", []) or []))
     return from_dict(cls, d, where)

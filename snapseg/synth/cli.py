@@ -3,21 +3,43 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 
 from .presets import PRESETS
 
 
+@dataclass
+class SynthOptions:
+    preset: str = "default"  # size preset: tiny, default, paper (see docs/synth.md)
+    segments: int | None = None  # number of segments (None: the preset's)
+    seed: int = 0  # random seed: same seed + preset = identical files
+    workers: int = 1  # parallel processes, one segment each
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
+        if self.workers < 1 or (self.segments is not None and self.segments < 1):
+            raise ValueError("workers and segments must be >= 1")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..config import add_settings_arguments
+
     p.add_argument("--out", required=True, help="output dataset folder (a rerun completes it)")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="default", help="size preset (see docs/synth.md)")
-    p.add_argument("--segments", type=int, default=None, help="number of segments (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0, help="random seed: same seed + preset = identical files")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes, one segment each")
+    add_settings_arguments(p, SynthOptions, SynthOptions())
+
+
+def settings(args: argparse.Namespace) -> SynthOptions:
+    from .. import config as settings_io
+
+    return settings_io.resolve(SynthOptions, args, SynthOptions())
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..progress import bars_enabled
     from .generate import generate
 
-    out = generate(args.out, args.preset, args.segments, args.seed, args.workers, progress=True)
+    o = settings(args)
+    out = generate(args.out, o.preset, o.segments, o.seed, o.workers, progress=bars_enabled())
     print(f"wrote {out} (contact sheets: {out}/segments/*/contact_sheet.png)")
     return 0
