@@ -14,6 +14,7 @@ import shutil
 from pathlib import Path
 
 from snapseg.errors import InputError
+from snapseg.progress import log
 
 MONITOR = "val/loss"  # the smoothest read-out of held-out alignment (recall moves in steps of 1 query)
 
@@ -96,7 +97,7 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
         prepare(out, plan)
         shutil.rmtree(share.folder, ignore_errors=True)
         for note in plan.notes:
-            print(f"note: {note}", flush=True)
+            log.info(f"note: {note}")
     L.seed_everything(config.seed, workers=True, verbose=False)
     model = PretrainModule(config, time_budget_s=None if max_minutes is None else max_minutes * 60)
     if strategy == "ddp":

@@ -19,6 +19,7 @@ from snapseg.errors import InputError
 from .config import PretrainConfig
 from .localize import SOLVERS, VARIANTS, EvalPlan, QueryRecord, SolverConfig
 from .metrics import AUC_THRESHOLDS, summarize, threshold_key
+from snapseg.progress import log
 
 
 @dataclass
@@ -146,7 +147,7 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeOptions, pr
     run = read_run(Path(mapper_path))
     plan = eval_plan(opts, run)
     source = "--log-temperature" if opts.log_temperature is not None else run.log_temperature_source
-    print(f"sampling log temperature {plan.solvers[0].log_temperature:.3f} ({source})")
+    log.info(f"sampling log temperature {plan.solvers[0].log_temperature:.3f} ({source})")
     n = len(select_queries(reader, plan.split, plan.max_queries))
     if n == 0:
         raise InputError(Path(data) / "queries.jsonl", f"no query of a {opts.split!r}-split segment")

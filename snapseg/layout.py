@@ -33,6 +33,7 @@ from .capture import Capture
 from .dataset import SPLITS, DatasetReader, DatasetWriter, Query, Segment, TileRecord, View
 from .errors import InputError
 from .tiles import Tile
+from .progress import log
 
 
 @dataclass(frozen=True)
@@ -295,7 +296,7 @@ def lay_out(root: str | Path, capture: Capture, opt: LayoutOptions) -> DatasetRe
     with atomic_dir(root / "segments") as tmp:
         for seg in segments:
             (tmp / seg.id).mkdir()
-            write_json(tmp / seg.id / "segment.json", seg.to_json())
+            write_json(tmp / seg.id / "segment.json", seg.to_dict())
     if (root / "rasters").exists():
         shutil.rmtree(root / "rasters")
         notes.append("old rasters removed (they belonged to the previous tiles)")
@@ -304,7 +305,7 @@ def lay_out(root: str | Path, capture: Capture, opt: LayoutOptions) -> DatasetRe
     writer.write_index({s: ids for s, ids in splits.items() if ids},
                        {"source": capture.source, "layout": asdict(opt)}, georef=capture.georef)
     for n in notes:
-        print(f"note: {n}")
+        log.info(f"note: {n}")
     reader = DatasetReader(root)
     reader.validate()
     return reader

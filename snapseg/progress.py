@@ -18,12 +18,24 @@ log = logging.getLogger("snapseg")
 _state = {"bars": True}
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is at emit time (pytest and notebooks swap it)."""
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
 def configure(verbosity: int = 0) -> None:
     """``verbosity``: -1 (``-q``: warnings only, no bars), 0 (notes), 1+ (``-v``: debug)."""
     level = logging.WARNING if verbosity < 0 else logging.DEBUG if verbosity > 0 else logging.INFO
     log.setLevel(level)
     if not any(getattr(h, "_snapseg", False) for h in log.handlers):
-        h = logging.StreamHandler()  # sys.stderr at emit time (pytest's capture swaps it)
+        h = _StderrHandler()
         h.setFormatter(logging.Formatter("%(message)s"))
         h._snapseg = True  # type: ignore[attr-defined]
         log.addHandler(h)
@@ -101,3 +113,6 @@ def trainer_progress(enabled: bool) -> tuple[bool, list]:
                   file=sys.stderr, flush=True)
 
     return False, [StepLines()]
+
+
+configure()  # notes are shown by default, also to Python API users; the CLI re-configures from -v / -q

@@ -410,8 +410,9 @@ def test_orthophoto_coverage_notes_and_refusals(tmp_path, capsys):
     tif = tmp_path / "o.tif"
     _bright_tiff(tif, "EPSG:32633", 499960.0, 5000040.0, 0.5, 160, 10, 10)  # x -40..40, y -40..40 local
     orthophoto.run(ortho_args(tif, data, "--id", "aer"))
-    out = capsys.readouterr().out
-    assert "segment far: not covered" in out and "segment edge:" in out and "% of its tiles" in out
+    cap = capsys.readouterr()
+    assert "attached to 2 of 3" in cap.out  # the result on stdout, the notes on stderr
+    assert "segment far: not covered" in cap.err and "segment edge:" in cap.err and "% of its tiles" in cap.err
     reader = DatasetReader(data)
     assert reader.segment("far").aerial == [] and reader.segment("edge").aerial[0].id == "aer"
     from snapseg.data import read_image
@@ -580,7 +581,7 @@ def test_kitti_orthophoto_and_relayout_end_to_end(tmp_path, capsys):
     write_geotiff(tmp_path / "sat.tif", None, Affine(0.5, 0, -50.0, 0, -0.5, 60.0), rgb)
     assert main(["import", "orthophoto", str(tmp_path / "sat.tif"), "--data", str(out)]) == 0
     assert json.loads((out / "capture.json").read_text())["orthophotos"][0]["id"] == "sat"
-    assert main(["layout", str(out), "--tile-length", "32", "--tile-width", "16"]) == 0, capsys.readouterr().err
+    assert main(["layout", "--data", str(out), "--tile-length", "32", "--tile-width", "16"]) == 0, capsys.readouterr().err
     reader = DatasetReader(out)
     reader.validate()
     for seg in reader.segments():

@@ -113,8 +113,8 @@ def test_layout_cli_relays_out_and_removes_stale_rasters(tmp_path, capsys):
     n1 = sum(len(s.tiles) for s in first.segments())
     (tmp_path / "rasters" / "x").mkdir(parents=True)
     assert main(["layout", "--data", str(tmp_path), "--spacing", "16", "--block", "100"]) == 0
-    out = capsys.readouterr().out
-    assert "old rasters removed" in out and "CRS EPSG:32633" in out
+    cap = capsys.readouterr()
+    assert "old rasters removed" in cap.err and "CRS EPSG:32633" in cap.out  # notes on stderr, results on stdout
     second = DatasetReader(tmp_path)
     assert sum(len(s.tiles) for s in second.segments()) > n1
     assert not (tmp_path / "rasters").exists()

@@ -250,7 +250,7 @@ def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_pat
     base = ["localize", "--data", str(dataset), "--mapper", str(run), "--solver", "ransac", "--modalities", "multi",
             "--num-poses", "200", "--refine-range", "0.4,2", "--figures", "0", "--chance-draws", "0"]
     assert main([*base, "--out", str(tmp_path / "a"), "--random-control"]) == 0
-    assert "sampling log temperature 3.500" in capsys.readouterr().out
+    assert "sampling log temperature 3.500" in capsys.readouterr().err
     # 3 queries with the trained mapper, then 3 with the random-init control
     assert seen == [("ransac", 3.5, False)] * 3 + [("ransac", 1.25, False)] * 3
     seen.clear()
@@ -269,8 +269,9 @@ def test_chance_row_is_the_expected_recall_of_uniform_poses():
     from pretrain.localize import QueryRecord, chance_errors
     from pretrain.metrics import recall
 
-    rec = QueryRecord("q", "s", "t", "ransac", "multi", 0.0, 0.0, 3.0, 10.0, "car", 0.0, 0.0, 0.1, 0.1,
-                      0.0, 0.0, 0.0, 0.0, 0.0, 20.0)
+    rec = QueryRecord(query="q", segment="s", tile="t", solver="ransac", modality="multi", err_m=0.0, err_deg=0.0,
+                      closest_view_m=3.0, closest_view_deg=10.0, platform="car", gap_days=0.0, score=0.0, seconds=0.1,
+                      map_seconds=0.1, pred_x=0.0, pred_y=0.0, pred_yaw_deg=0.0, gt_x=0.0, gt_y=0.0, gt_yaw_deg=20.0)
     tiles = {("s", "t"): Tile(0.0, 0.0, 0.4, length=10.0, width=10.0, cell=0.5)}
     c = chance_errors([rec, rec], tiles, draws=400_000, seed=1)  # one distinct query
     assert len(c["err_m"]) == 400_000 and bool((c["closest_view_m"] == 3.0).all())

@@ -42,6 +42,7 @@ from ..errors import InputError
 from ..georef import Georef
 from ..kitti import read_calib_file, read_labels, read_poses, read_scan, read_times, rectified_camera, \
     transform_points, world_T_scans
+from ..progress import log
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -169,7 +170,7 @@ def _write_points(args: argparse.Namespace, seq_dir: Path, root: Path, poses: np
 
     velo_dir, label_dir = seq_dir / "velodyne", seq_dir / "labels"
     if not velo_dir.is_dir():
-        print(f"{velo_dir}: no velodyne folder; the capture has no point clouds")
+        log.info(f"note: {velo_dir}: no velodyne folder; the capture has no point clouds")
         return []
     use_labels = label_dir.is_dir() if args.labels is None else args.labels
     if use_labels and not label_dir.is_dir():

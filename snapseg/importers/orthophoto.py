@@ -35,6 +35,7 @@ from typing import Iterator
 import numpy as np
 
 from ..errors import InputError
+from ..progress import log
 
 KINDS = ("geotiff", "worldfile")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -385,9 +386,9 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Attach FILE to every segment of --data, rewrite their segment.json and record it in capture.json."""
-    from ..atomic import write_json
+    from ..atomic import read_json, write_json
     from ..capture import FILE as CAPTURE
-    from ..dataset import DatasetReader, DatasetWriter, _read_json
+    from ..dataset import DatasetReader, DatasetWriter
 
     root: Path = args.data
     reader = DatasetReader(root)
@@ -406,11 +407,11 @@ def run(args: argparse.Namespace) -> int:
         writer.write_segment(seg)
     cap = root / CAPTURE
     if cap.is_file():
-        d = _read_json(cap)
+        d = read_json(cap)
         d["orthophotos"] = [o for o in d.get("orthophotos") or [] if o.get("id") != spec["id"]] + [spec]
         write_json(cap, d)
     for n in notes:
-        print(n)
+        log.info(n)
     gsd = done[0].aerial[-1].gsd
     print(f"{root}: orthophoto {spec['id']} ({spec['kind']}) attached to {len(done)} of {len(segments)} "
           f"segments, {gsd:.3g} m/pixel" + (f"; recorded in {CAPTURE}" if cap.is_file() else ""))
