@@ -18,7 +18,6 @@ labelled tiles of one split and caches, per tile, ``CACHE/<split>/<key>.npz`` (s
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from snapseg.atomic import save_npz
+from snapseg.atomic import read_json, save_npz
 from snapseg.classes import NO_SURFACE, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
 from snapseg.dataset import DatasetReader
 from snapseg.errors import InputError
@@ -185,10 +184,7 @@ class ViewChoice:
         path = Path(mapper_json).parent / "pretrain.json"
         if not path.is_file():
             return cls()
-        try:
-            d = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise InputError(path, f"not valid JSON: {e}") from None
+        d = read_json(path)
         return cls(float(d.get("view_margin", math.inf)), float(d.get("min_view_overlap", 0.0)))
 
     @property

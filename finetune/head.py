@@ -29,7 +29,7 @@ class HeadConfig:
     hidden: int = 64  # channels of both 3x3 conv layers
     groups: int = 8  # GroupNorm groups after each conv
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
@@ -89,7 +89,7 @@ class ClassWeights:
                    (1.0 / (fo * k)).float(),
                    (1.0 / ((1 - fo).clamp_min(EPS_FREQUENCY) * k)).float())
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         return {"surface": self.surface.tolist(), "object_pos": self.object_pos.tolist(),
                 "object_neg": self.object_neg.tolist()}
 

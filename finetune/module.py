@@ -1,173 +1,19 @@
-"""The thin Lightning layer: tile datasets, the data module, the semantic module, best-state keeping.
+"""The semantic Lightning module: the head (+ a trainable mapper in from-scratch mode) and its losses.
 
-Two kinds of input feed the same :class:`SemanticModule`:
-
-- pretrained (frozen) mode: cached neural maps (:class:`CachedTileDataset`), the head alone trains;
-- from-scratch mode: raw tiles (:class:`RawTileDataset`: views + aerial + GT); a trainable mapper builds
-  each neural map in the training step, and mapper and head train end to end on the same labels.
-
-A batch is a dict: ``surface`` (B, R, W) int64 (255 = not scored), ``objects`` (B, 5, R, W) float32,
-``object_mask`` (B, R, W) bool, ``key`` list[str], then either ``features`` (B, C, R, W) + ``valid``
-(B, R, W) or ``inputs``: a list of (tile, views, aerial) for the mapper.
+Its batches come from :mod:`finetune.data` (cached neural maps, or raw tiles for the mapper); the best
+state is kept by :class:`finetune.callbacks.KeepBest`.
 """
 
 from __future__ import annotations
 
-import copy
-import math
-from pathlib import Path
-
 import lightning as L
-import numpy as np
 import torch
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset
 
 from snapseg.checkpoints import rng_states, set_rng_states
 from snapseg.classes import NO_SURFACE
-from snapseg.dataset import DatasetReader
 
-from .features import CachedTile, ViewChoice, load_cached, load_raster, tile_inputs, tile_key
-from .head import ClassWeights, SemanticHead, flip_maps, label_frequencies, random_flips, semantic_losses
-
-
-def select_fraction(keys: list[str], fraction: float, seed: int = 0) -> list[str]:
-    """A deterministic share of ``keys``: max(1, round(fraction * n)) of them, drawn by one seeded
-    permutation of the sorted keys, so a smaller fraction's subset is contained in a larger one's."""
-    if not 0 < fraction <= 1:
-        raise ValueError(f"train fraction must be in (0, 1], got {fraction}")
-    keys = sorted(keys)
-    n = max(1, round(fraction * len(keys))) if keys else 0
-    order = np.random.default_rng(seed).permutation(len(keys))
-    return sorted(keys[i] for i in order[:n])
-
-
-def label_tensors(surface: np.ndarray, objects: np.ndarray, observed: np.ndarray,
-                  valid: np.ndarray | Tensor | None = None) -> dict[str, Tensor]:
-    """GT in raster layout -> training targets; ``valid`` (map validity) may be applied later."""
-    scored = torch.from_numpy(observed.copy())
-    if valid is not None:
-        scored &= torch.as_tensor(valid).bool()
-    s = torch.from_numpy(surface.astype(np.int64))
-    s[~scored] = NO_SURFACE
-    return {"surface": s, "objects": torch.from_numpy(objects.copy()).permute(2, 0, 1).float(),
-            "object_mask": scored}
-
-
-class CachedTileDataset(Dataset):
-    """Cached neural maps with GT (fp16 on disk and in memory, float32 per item)."""
-
-    def __init__(self, tiles: list[CachedTile]):
-        self.tiles = tiles
-
-    @classmethod
-    def from_files(cls, paths: list[Path]) -> CachedTileDataset:
-        return cls([load_cached(p) for p in paths])
-
-    def __len__(self) -> int:
-        return len(self.tiles)
-
-    def labels(self, i: int) -> dict[str, Tensor]:
-        t = self.tiles[i]
-        return label_tensors(t.surface, t.objects, t.observed, t.valid)
-
-    def __getitem__(self, i: int) -> dict:
-        t = self.tiles[i]
-        item = self.labels(i)
-        item.update(key=t.key, features=torch.from_numpy(t.features.astype(np.float32)),
-                    valid=torch.from_numpy(t.valid.copy()))
-        return item
-
-
-class RawTileDataset(Dataset):
-    """Labelled tiles as mapper inputs + GT (map validity is applied in the step). A tile's images are
-    decoded once and kept (a few MB per tile at the CPU preset's image size)."""
-
-    def __init__(self, reader: DatasetReader, items: list[tuple[str, str]], views: ViewChoice = ViewChoice()):
-        self.reader, self.items, self.views = reader, items, views
-        self._inputs: dict[tuple[str, str], tuple] = {}
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def labels(self, i: int) -> dict[str, Tensor]:
-        seg_id, tile_id = self.items[i]
-        tile = self.reader.segment(seg_id).tile(tile_id).tile
-        labels = load_raster(self.reader.raster_path(seg_id, tile_id), tile)
-        return label_tensors(labels.surface, labels.objects, labels.observed)
-
-    def __getitem__(self, i: int) -> dict:
-        seg_id, tile_id = self.items[i]
-        tile = self.reader.segment(seg_id).tile(tile_id).tile
-        item = self.labels(i)
-        if (seg_id, tile_id) not in self._inputs:
-            self._inputs[(seg_id, tile_id)] = tile_inputs(self.reader, seg_id, tile_id, self.views)
-        item.update(key=tile_key(seg_id, tile_id), inputs=(tile, *self._inputs[(seg_id, tile_id)]))
-        return item
-
-
-def collate(items: list[dict]) -> dict:
-    """Stack tensors, keep everything else (keys, mapper inputs) as lists."""
-    out = {}
-    for k in items[0]:
-        vals = [it[k] for it in items]
-        out[k] = torch.stack(vals) if isinstance(vals[0], Tensor) else vals
-    return out
-
-
-def dataset_frequencies(dataset: CachedTileDataset | RawTileDataset) -> tuple[Tensor, Tensor]:
-    """Class frequencies over the scored cells of every tile of a dataset (see head.label_frequencies)."""
-    labels = [dataset.labels(i) for i in range(len(dataset))]
-    if not labels:
-        return torch.zeros(5), torch.zeros(5)
-    s = torch.cat([t["surface"].flatten() for t in labels])
-    o = torch.cat([t["objects"].flatten(1).T for t in labels])
-    m = torch.cat([t["object_mask"].flatten() for t in labels])
-    return label_frequencies(s, o, m)
-
-
-class SemanticDataModule(L.LightningDataModule):
-    """Train and val loaders. The train items are one fixed draw with replacement of ``steps * batch_size``
-    tiles (a function of ``seed``), served ``epoch_steps`` steps per epoch: an epoch is one validation
-    interval, ended by a checkpoint, and a run resumed from it continues the same draw (the loader is
-    rebuilt every epoch from the trainer's global step). With ``ranks`` DDP processes, the draw holds
-    ``ranks`` batches per step and each rank takes its own (rank 0's are those of a one-process run).
-    Validation is not sharded: every rank scores all val tiles (the logged val loss is their mean)."""
-
-    def __init__(self, train: Dataset, val: Dataset | None, batch_size: int = 4, steps: int = 5000,
-                 seed: int = 0, num_workers: int = 0, epoch_steps: int | None = None, ranks: int = 1):
-        super().__init__()
-        self.train_set, self.val_set = train, val
-        self.batch_size = min(batch_size, max(1, len(train)))
-        self.steps, self.seed, self.num_workers, self.ranks = steps, seed, num_workers, ranks
-        self.epoch_steps = epoch_steps or steps
-
-    def train_order(self) -> Tensor:
-        """(steps, ranks, batch_size) item indices of the whole run."""
-        g = torch.Generator().manual_seed(self.seed)
-        order = torch.randint(len(self.train_set), (self.steps * self.batch_size,), generator=g)
-        extra = torch.randint(len(self.train_set), (self.steps * self.batch_size * (self.ranks - 1),), generator=g)
-        bs = self.batch_size
-        return torch.cat([order.view(self.steps, 1, bs), extra.view(self.steps, self.ranks - 1, bs)], 1)
-
-    def train_dataloader(self) -> DataLoader:
-        done = self.trainer.global_step if self.trainer is not None else 0
-        rank = self.trainer.global_rank if self.trainer is not None else 0
-        bs = self.batch_size
-        block = self.train_order()[done:done + self.epoch_steps, rank].flatten().tolist()
-        return DataLoader(self.train_set, batch_size=bs, sampler=block, collate_fn=collate,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
-
-    def val_dataloader(self) -> DataLoader:
-        # persistent workers: a validation reuses the workers (and the tiles they decoded) of the last one, and
-        # Lightning shuts them down when fitting ends or fails (a worker's error would otherwise leave them to the
-        # garbage collector, whose teardown of the queues can wait 5 s per worker)
-        return DataLoader(self.val_set if self.val_set is not None else [], batch_size=1, collate_fn=collate,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
-
-    def transfer_batch_to_device(self, batch: dict, device: torch.device, dataloader_idx: int) -> dict:
-        """Move the batch's tensors; mapper inputs (tiles, views, aerial) stay put: the mapper moves them."""
-        return {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
+from .head import ClassWeights, SemanticHead, flip_maps, random_flips, semantic_losses
 
 
 class SemanticModule(L.LightningModule):
@@ -225,37 +71,3 @@ class SemanticModule(L.LightningModule):
 
     def configure_optimizers(self):
         return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.lr)
-
-
-class KeepBest(L.Callback):
-    """Keeps (in memory, and in checkpoints) the trainable state with the lowest ``val/loss``; :meth:`restore`
-    loads it. Without validation, the last state is kept."""
-
-    def __init__(self, monitor: str = "val/loss"):
-        self.monitor = monitor
-        self.best: float = math.inf
-        self.best_step: int | None = None
-        self.state: dict | None = None
-        self.history: list[dict] = []
-
-    def on_validation_epoch_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
-        if trainer.sanity_checking or self.monitor not in trainer.callback_metrics:
-            return
-        value = float(trainer.callback_metrics[self.monitor])
-        self.history.append({"step": int(trainer.global_step), "val_loss": value})
-        if value < self.best:
-            self.best, self.best_step = value, int(trainer.global_step)
-            self.state = copy.deepcopy(module.state_dict())
-
-    def state_dict(self) -> dict:
-        return {"best": self.best, "best_step": self.best_step, "state": self.state, "history": self.history}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.best, self.best_step, self.state, self.history = (state["best"], state["best_step"], state["state"],
-                                                               state["history"])
-
-    def restore(self, module: L.LightningModule, trainer: L.Trainer) -> None:
-        if self.state is None:
-            self.best_step = int(trainer.global_step)
-            return
-        module.load_state_dict(self.state)

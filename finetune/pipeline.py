@@ -6,7 +6,6 @@ and from-scratch models at several train fractions and tabulates recall against 
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -14,17 +13,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from snapseg.atomic import atomic_dir, save_npz, write_json
+from snapseg.atomic import atomic_dir, read_json, save_npz, write_json
 from snapseg.classes import NO_SURFACE
 from snapseg.dataset import DatasetReader
 from snapseg.errors import InputError
 
+from .callbacks import KeepBest
+from .data import CachedTileDataset, RawTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
 from .features import (ViewChoice, extract_split, file_digest, labelled_tiles, load_raster, module_digest,
                        tile_key)
 from .head import ClassWeights, HeadConfig, SemanticHead
 from .metrics import AGGREGATION, SemanticMetrics
-from .module import (CachedTileDataset, KeepBest, RawTileDataset, SemanticDataModule, SemanticModule,
-                     dataset_frequencies, select_fraction)
+from .module import SemanticModule
 
 
 MODES = ("pretrained", "random", "scratch")
@@ -58,7 +58,7 @@ class FinetuneOptions:
     workers: int = 0  # DataLoader worker processes for the train/val tiles
     progress: bool = True  # tqdm / Lightning progress bars
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         d = asdict(self)
         d["splits"] = list(self.splits)
         return d
@@ -194,8 +194,8 @@ def resume_point(ckpt_dir: Path, identity: dict, fallback: bool = False) -> Path
     resume = None
     if last.is_file():
         try:
-            same = json.loads((ckpt_dir / "run.json").read_text()) == identity
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            same = read_json(ckpt_dir / "run.json") == identity
+        except InputError:
             same = False
         if not same:
             print(f"note: {last} is of other options, mapper or rasters: training afresh", flush=True)
@@ -226,29 +226,32 @@ def _discard_if_not_started(out: Path, created: bool) -> None:
             out.rmdir()
 
 
-def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
-             features_dir: Path | None = None, fallback: bool = False) -> dict:
-    """Train and evaluate one head; write the run folder ``out``; return the report dict.
+@dataclass
+class _Plan:
+    """What one run trains, validates and tests on, settled (and checked) before anything is written."""
 
-    ``features_dir``: where cached frozen neural maps live (default ``out/features``; a sweep shares one).
-    Inputs are checked before anything is written. A run killed during training resumes from
-    ``out/checkpoints/last.ckpt`` (the last validation) when rerun with the same options (:func:`resume_point`;
-    ``fallback``: train afresh if that checkpoint is unreadable).
-    """
-    from safetensors.torch import save_file
+    reader: DatasetReader
+    cfg: Path  # the mapper run's mapper.json
+    items: dict[str, list[tuple[str, str]]]  # the labelled (segment, tile) pairs of each split name
+    train_items: list[tuple[str, str]]  # the chosen share of the train split's
+    chosen: set[str]  # their tile keys
 
-    from snapseg.atomic import atomic_path
 
+def _check_options(opts: FinetuneOptions) -> None:
+    """Refuse an unknown mode or a train fraction outside (0, 1]."""
     if opts.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
     if not 0 < opts.train_fraction <= 1:
         raise InputError(None, f"--train-fraction must be in (0, 1], got {opts.train_fraction}")
-    out = Path(out)
-    created = not out.exists()
-    features_dir = Path(features_dir) if features_dir is not None else out / "features"
+
+
+def _check_inputs(data: Path, mapper_run: Path, opts: FinetuneOptions
+                  ) -> tuple[DatasetReader, Path, dict[str, list[tuple[str, str]]]]:
+    """(reader, mapper.json, labelled tiles of each split): every train/val/test raster is read once, and the
+    train and test splits must have tiles, so that bad input stops the run before it writes anything."""
     reader = DatasetReader(data)
     cfg = check_mapper_run(mapper_run)
-    train_split, val_split, test_split = opts.splits
+    train_split, _, test_split = opts.splits
     items = {s: labelled_tiles(reader, s) for s in opts.splits}
     for seg_id, tile_id in (i for v in items.values() for i in v):  # every raster checked before any output
         load_raster(reader.raster_path(seg_id, tile_id), reader.segment(seg_id).tile(tile_id).tile)
@@ -256,83 +259,163 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
         raise InputError(reader.root / "dataset.json", f"split {train_split!r} has no tiles to train on")
     if not items[test_split]:
         raise InputError(reader.root / "dataset.json", f"split {test_split!r} has no tiles to test on")
-    chosen = set(select_fraction([tile_key(*i) for i in items[train_split]], opts.train_fraction, opts.seed))
-    train_items = [i for i in items[train_split] if tile_key(*i) in chosen]
+    return reader, cfg, items
 
-    scratch = opts.mode == "scratch"
-    init_seed = opts.seed if opts.init_seed is None else opts.init_seed
-    mapper = _load_mapper(cfg, fresh=opts.mode != "pretrained", seed=init_seed)
-    init_digest = module_digest(mapper)  # the weights training starts from (and, frozen, must keep)
-    views = replace(ViewChoice.of_run(cfg), modalities=tuple(mapper.config.modalities))
-    if scratch:
-        train_set = RawTileDataset(reader, train_items, views)
-        val_set = RawTileDataset(reader, items[val_split], views)
-    else:
-        mapper.requires_grad_(False)
-        mapper.eval()
-        train_set = CachedTileDataset.from_files(extract_split(reader, mapper, train_split, features_dir,
-                                                               opts.progress, train_items, views))
-        val_set = CachedTileDataset.from_files(extract_split(reader, mapper, val_split, features_dir, opts.progress,
-                                                             views=views))
 
+def _select_train_tiles(items: dict[str, list[tuple[str, str]]], opts: FinetuneOptions
+                        ) -> tuple[list[tuple[str, str]], set[str]]:
+    """The train tiles used (``opts.train_fraction`` of the train split, :func:`select_fraction`) and their keys."""
+    train = items[opts.splits[0]]
+    chosen = set(select_fraction([tile_key(*i) for i in train], opts.train_fraction, opts.seed))
+    return [i for i in train if tile_key(*i) in chosen], chosen
+
+
+def _plan(data: Path, mapper_run: Path, opts: FinetuneOptions) -> _Plan:
+    """Checked inputs and the train selection of one run."""
+    reader, cfg, items = _check_inputs(data, mapper_run, opts)
+    train_items, chosen = _select_train_tiles(items, opts)
+    return _Plan(reader, cfg, items, train_items, chosen)
+
+
+def _datasets(plan: _Plan, mapper, views: ViewChoice, opts: FinetuneOptions, features_dir: Path
+              ) -> tuple[CachedTileDataset | RawTileDataset, CachedTileDataset | RawTileDataset]:
+    """Train and val datasets: raw tiles for the mapper in scratch mode; else the mapper is frozen and its
+    neural maps are cached in ``features_dir`` (reused when already there)."""
+    train_split, val_split, _ = opts.splits
+    if opts.mode == "scratch":
+        return (RawTileDataset(plan.reader, plan.train_items, views),
+                RawTileDataset(plan.reader, plan.items[val_split], views))
+    mapper.requires_grad_(False)
+    mapper.eval()
+    train_set = CachedTileDataset.from_files(extract_split(plan.reader, mapper, train_split, features_dir,
+                                                           opts.progress, plan.train_items, views))
+    val_set = CachedTileDataset.from_files(extract_split(plan.reader, mapper, val_split, features_dir, opts.progress,
+                                                         views=views))
+    return train_set, val_set
+
+
+def _semantic_module(mapper, train_set, opts: FinetuneOptions) -> SemanticModule:
+    """The loss weights (from the train labels' frequencies, or uniform) and a fresh head (seeded by
+    ``opts.seed``) in a :class:`SemanticModule`, which also trains the mapper in scratch mode."""
     weights = ClassWeights.from_frequencies(*dataset_frequencies(train_set)) if opts.class_weighting \
         else ClassWeights.uniform()
     torch.manual_seed(opts.seed)
-    head_cfg = HeadConfig(in_dim=mapper.config.feature_dim, hidden=opts.hidden)
-    head = SemanticHead(head_cfg)
-    module = SemanticModule(head, weights, opts.lr, mapper if scratch else None, opts.flips, opts.seed)
-    shapes = {reader.segment(s).tile(t).tile.shape for s, t in train_items}
-    batch_size = opts.batch_size if len(shapes) == 1 else 1  # tiles of different sizes do not stack
-    dm = SemanticDataModule(train_set, val_set if len(val_set) else None, batch_size, opts.max_steps, opts.seed,
-                            opts.workers, epoch_steps=opts.val_every, ranks=opts.devices)
-    keep = KeepBest()
-    identity = {"options": {k: v for k, v in opts.to_json().items() if k not in RUNTIME_OPTIONS},
-                "mapper_digest": init_digest, "train_tiles": sorted(chosen),
-                "rasters": {tile_key(*i): file_digest(reader.raster_path(*i)) for i in train_items + items[val_split]}}
+    head = SemanticHead(HeadConfig(in_dim=mapper.config.feature_dim, hidden=opts.hidden))
+    return SemanticModule(head, weights, opts.lr, mapper if opts.mode == "scratch" else None, opts.flips, opts.seed)
+
+
+def _data_module(plan: _Plan, train_set, val_set, opts: FinetuneOptions) -> SemanticDataModule:
+    """The train/val loaders (batches of one tile when the train tiles differ in size: they do not stack)."""
+    shapes = {plan.reader.segment(s).tile(t).tile.shape for s, t in plan.train_items}
+    batch_size = opts.batch_size if len(shapes) == 1 else 1
+    return SemanticDataModule(train_set, val_set if len(val_set) else None, batch_size, opts.max_steps, opts.seed,
+                              opts.workers, epoch_steps=opts.val_every, ranks=opts.devices)
+
+
+def _identity(plan: _Plan, opts: FinetuneOptions, init_digest: str) -> dict:
+    """What a checkpoint must match to be resumed (see :func:`resume_point`)."""
+    val_items = plan.items[opts.splits[1]]
+    return {"options": {k: v for k, v in opts.to_dict().items() if k not in RUNTIME_OPTIONS},
+            "mapper_digest": init_digest, "train_tiles": sorted(plan.chosen),
+            "rasters": {tile_key(*i): file_digest(plan.reader.raster_path(*i)) for i in plan.train_items + val_items}}
+
+
+def _fit(module: SemanticModule, dm: SemanticDataModule, keep: KeepBest, identity: dict, has_val: bool, out: Path,
+         created: bool, opts: FinetuneOptions, fallback: bool):
+    """Train (resuming ``out/checkpoints/last.ckpt`` when it has this ``identity``); returns the trainer. A
+    failure before the first checkpoint leaves no partial output (:func:`_discard_if_not_started`)."""
     ckpt = resume_point(out / "checkpoints", identity, fallback)
-    trainer = _trainer(opts, keep, len(val_set) > 0, out / "checkpoints")
+    trainer = _trainer(opts, keep, has_val, out / "checkpoints")
     try:
         trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
     except BaseException:
         _discard_if_not_started(out, created)
         raise
+    return trainer
+
+
+def _test(plan: _Plan, module: SemanticModule, mapper, init_digest: str, views: ViewChoice, opts: FinetuneOptions,
+          test_cache: Path, out: Path) -> tuple[CachedTileDataset, SemanticMetrics]:
+    """The test maps (the frozen mapper's cache, or the trained scratch mapper's own maps) and the metrics of
+    the predictions written to ``out/predictions``; the module must hold its kept (best) state."""
+    module.cpu().eval()
+    if opts.mode != "scratch" and module_digest(mapper) != init_digest:
+        raise RuntimeError("the frozen mapper changed during fine-tuning")
+    test_set = CachedTileDataset.from_files(extract_split(plan.reader, mapper, opts.splits[2], test_cache,
+                                                          opts.progress, views=views))
+    return test_set, write_predictions(module.head, test_set, out / "predictions")
+
+
+def _write_run(out: Path, plan: _Plan, opts: FinetuneOptions, module: SemanticModule, mapper, keep: KeepBest,
+               steps: int, init_seed: int, views: ViewChoice, test_set: CachedTileDataset, metrics: SemanticMetrics,
+               test_cache: Path) -> dict:
+    """The head (head.safetensors, head.json), the scratch mapper (mapper/), then the report (report.json last);
+    returns the report dict."""
+    from safetensors.torch import save_file
+
+    from snapseg.atomic import atomic_path
+
+    from .report import write_report
+
+    head, weights = module.head, module.weights
+    train_split, val_split, test_split = opts.splits
+    with atomic_path(out / "head.safetensors") as tmp:
+        save_file({k: v.detach().cpu().contiguous() for k, v in head.state_dict().items()}, str(tmp))
+    if opts.mode == "scratch":
+        mapper.save(out / "mapper")
+    keys = {s: [tile_key(*i) for i in v] for s, v in plan.items.items()}
+    write_json(out / "head.json", {
+        "format": HEAD_FORMAT, "version": 1, "config": head.config.to_dict(), "options": opts.to_dict(),
+        "mapper": str(plan.cfg), "mapper_digest": module_digest(mapper), "class_weights": weights.to_dict(),
+        "train_tiles": sorted(plan.chosen), "val_tiles": keys[val_split], "test_tiles": keys[test_split],
+        "steps": steps, "best_step": keep.best_step,
+        "best_val_loss": keep.best if keep.state is not None else None, "val_history": keep.history,
+    })
+    mapper_weights = "pretrained" if opts.mode == "pretrained" else f"fresh (seed {init_seed})"
+    report = build_report(metrics, mode=opts.mode, data=str(plan.reader.root), mapper=str(plan.cfg),
+                          mapper_weights=mapper_weights, mapper_digest=module_digest(mapper), map_inputs=views.tag,
+                          split=test_split,
+                          num_test_tiles=len(test_set), num_train_tiles=len(plan.chosen),
+                          num_labelled_train_tiles=len(plan.items[train_split]), train_fraction=opts.train_fraction,
+                          steps=steps, best_step=keep.best_step,
+                          features=os.path.relpath(test_cache / test_split, out))
+    write_report(out, report)
+    return report
+
+
+def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
+             features_dir: Path | None = None, fallback: bool = False) -> dict:
+    """Train and evaluate one head; write the run folder ``out``; return the report dict.
+
+    ``features_dir``: where cached frozen neural maps live (default ``out/features``; a sweep shares one).
+    Inputs are checked before anything is written. A run killed during training resumes from
+    ``out/checkpoints/last.ckpt`` (the last validation) when rerun with the same options (:func:`resume_point`;
+    ``fallback``: train afresh if that checkpoint is unreadable). With DDP, ranks other than 0 return {} after
+    training: rank 0 alone tests and writes.
+    """
+    _check_options(opts)
+    out = Path(out)
+    created = not out.exists()
+    features_dir = Path(features_dir) if features_dir is not None else out / "features"
+    plan = _plan(data, mapper_run, opts)
+
+    init_seed = opts.seed if opts.init_seed is None else opts.init_seed
+    mapper = _load_mapper(plan.cfg, fresh=opts.mode != "pretrained", seed=init_seed)
+    init_digest = module_digest(mapper)  # the weights training starts from (and, frozen, must keep)
+    views = replace(ViewChoice.of_run(plan.cfg), modalities=tuple(mapper.config.modalities))
+    train_set, val_set = _datasets(plan, mapper, views, opts, features_dir)
+    module = _semantic_module(mapper, train_set, opts)
+    dm = _data_module(plan, train_set, val_set, opts)
+    keep = KeepBest()
+    trainer = _fit(module, dm, keep, _identity(plan, opts, init_digest), len(val_set) > 0, out, created, opts,
+                   fallback)
     if trainer.global_rank != 0:  # DDP: the other ranks only train; rank 0 evaluates and writes
         return {}
     keep.restore(module, trainer)
-    module.cpu().eval()
-    if not scratch and module_digest(mapper) != init_digest:
-        raise RuntimeError("the frozen mapper changed during fine-tuning")
-    mapper_weights = "pretrained" if opts.mode == "pretrained" else f"fresh (seed {init_seed})"
-
-    # test maps: the frozen mapper's cache, or the trained scratch mapper's own maps
-    test_cache = features_dir if not scratch else out / "features"
-    test_set = CachedTileDataset.from_files(extract_split(reader, mapper, test_split, test_cache, opts.progress,
-                                                          views=views))
-    metrics = write_predictions(head, test_set, out / "predictions")
-
-    with atomic_path(out / "head.safetensors") as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in head.state_dict().items()}, str(tmp))
-    if scratch:
-        mapper.save(out / "mapper")
-    keys = {s: [tile_key(*i) for i in v] for s, v in items.items()}
-    write_json(out / "head.json", {
-        "format": HEAD_FORMAT, "version": 1, "config": head_cfg.to_json(), "options": opts.to_json(),
-        "mapper": str(cfg), "mapper_digest": module_digest(mapper), "class_weights": weights.to_json(),
-        "train_tiles": sorted(chosen), "val_tiles": keys[val_split], "test_tiles": keys[test_split],
-        "steps": int(trainer.global_step), "best_step": keep.best_step,
-        "best_val_loss": keep.best if keep.state is not None else None, "val_history": keep.history,
-    })
-    report = build_report(metrics, mode=opts.mode, data=str(reader.root), mapper=str(cfg),
-                          mapper_weights=mapper_weights, mapper_digest=module_digest(mapper), map_inputs=views.tag,
-                          split=test_split,
-                          num_test_tiles=len(test_set), num_train_tiles=len(chosen),
-                          num_labelled_train_tiles=len(items[train_split]), train_fraction=opts.train_fraction,
-                          steps=int(trainer.global_step), best_step=keep.best_step,
-                          features=os.path.relpath(test_cache / test_split, out))
-    from .report import write_report
-
-    write_report(out, report)
-    return report
+    test_cache = features_dir if opts.mode != "scratch" else out / "features"
+    test_set, metrics = _test(plan, module, mapper, init_digest, views, opts, test_cache, out)
+    return _write_run(out, plan, opts, module, mapper, keep, int(trainer.global_step), init_seed, views, test_set,
+                      metrics, test_cache)
 
 
 # --------------------------------------------------------------------------------------------
@@ -374,12 +457,3 @@ def sweep(data: Path, mapper_run: Path, out: Path, fractions: list[float], opts:
     write_json(out / "sweep.json", {"format": "snapseg.finetune.sweep", "version": 1, "rows": dicts})
     return rows
 
-
-def read_json(path: Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "file does not exist")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(path, f"not valid JSON: {e}") from None

@@ -1,6 +1,6 @@
 """Writing a run's report: figures/*.png, report.md (tables) and report.json (written last: a run folder
 without report.json is incomplete). Everything is rebuilt from files in the run folder, so
-`snapseg report` and `snapseg finetune` share this code.
+`snapseg report` (:func:`rebuild`) and `snapseg finetune` share this code.
 """
 
 from __future__ import annotations
@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.atomic import atomic_path, write_json, write_text
+from snapseg.atomic import atomic_path, read_json, write_json, write_text
 from snapseg.classes import CLASSES
 from snapseg.errors import InputError
+
 
 def _fmt(v, pct: bool = True) -> str:
     if v is None:
@@ -143,3 +144,44 @@ def write_sweep_report(out: Path, rows: list[dict]) -> None:
     out = Path(out)
     save_figure(label_efficiency(rows), out / "figures" / "label_efficiency.png")
     write_text(out / "sweep.md", sweep_markdown(rows))
+
+
+def rebuild_sweep(run_dir: Path) -> list[dict]:
+    """Rebuild a sweep folder's sweep.md and label-efficiency figure from its sub-runs' report.json files;
+    returns the rows (sweep.json's, with the sub-runs' current numbers)."""
+    run_dir = Path(run_dir)
+    sweep = read_json(run_dir / "sweep.json")
+    rows = []
+    for r in sweep.get("rows", []):
+        rep = read_json(run_dir / r["run"] / "report.json")
+        rows.append({**r, "mean_recall": rep["mean_recall"], "mean_iou": rep["mean_iou"],
+                     "recall": {k: v["recall"] for k, v in rep["classes"].items()}})
+    write_sweep_report(run_dir, rows)
+    return rows
+
+
+def rebuild(run_dir: Path, baselines: list[Path] = (), tiles: int = 3, tsne_per_class: int = 150,
+            seed: int = 0) -> dict:
+    """Rebuild a fine-tuning run's figures, report.md and report.json from its saved outputs; returns the report.
+
+    The metrics are recomputed from predictions/*.npz alone; report.json keeps its run information and gets
+    the recomputed numbers (a note is printed when they differ). ``baselines``: other run folders shown beside
+    this one. A sweep folder (sweep.json, no report.json) gets its table and figure rebuilt instead
+    (:func:`rebuild_sweep`), and the result is ``{"sweep": rows}``.
+    """
+    from .metrics import AGGREGATION
+    from .pipeline import metrics_from_predictions
+
+    run_dir = Path(run_dir)
+    if (run_dir / "sweep.json").is_file() and not (run_dir / "report.json").is_file():
+        return {"sweep": rebuild_sweep(run_dir)}
+    old = read_json(run_dir / "report.json")
+    if old.get("format") != "snapseg.finetune.report":
+        raise InputError(run_dir / "report.json", "not a snapseg fine-tuning report")
+    metrics, n = metrics_from_predictions(run_dir / "predictions")
+    report = {**old, "aggregation": AGGREGATION, "num_test_tiles": n, **metrics.compute()}
+    if any(old.get(k) != report[k] for k in ("classes", "mean_recall", "mean_iou", "num_test_tiles")):
+        print("note: report.json differed from its predictions; rewritten from predictions/")
+    reports = [read_json(Path(b) / "report.json") for b in baselines]
+    write_report(run_dir, report, reports, tiles=tiles, tsne_per_class=tsne_per_class, seed=seed)
+    return report

@@ -21,33 +21,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from snapseg.errors import InputError
-
-    from .metrics import AGGREGATION
-    from .pipeline import metrics_from_predictions, read_json
-    from .report import write_report, write_sweep_report
+    from .report import rebuild
 
     run_dir: Path = args.run
-    if (run_dir / "sweep.json").is_file() and not (run_dir / "report.json").is_file():
-        sweep = read_json(run_dir / "sweep.json")
-        rows = []
-        for r in sweep.get("rows", []):
-            rep = read_json(run_dir / r["run"] / "report.json")
-            rows.append({**r, "mean_recall": rep["mean_recall"], "mean_iou": rep["mean_iou"],
-                         "recall": {k: v["recall"] for k, v in rep["classes"].items()}})
-        write_sweep_report(run_dir, rows)
-        print(f"rebuilt {run_dir}/sweep.md and figures/label_efficiency.png ({len(rows)} runs)")
+    report = rebuild(run_dir, args.baseline, tiles=args.tiles, tsne_per_class=args.tsne_per_class, seed=args.seed)
+    if "sweep" in report:
+        print(f"rebuilt {run_dir}/sweep.md and figures/label_efficiency.png ({len(report['sweep'])} runs)")
         return 0
-    old = read_json(run_dir / "report.json")
-    if old.get("format") != "snapseg.finetune.report":
-        raise InputError(run_dir / "report.json", "not a snapseg fine-tuning report")
-    metrics, n = metrics_from_predictions(run_dir / "predictions")
-    fresh = metrics.compute()
-    report = {**old, "aggregation": AGGREGATION, "num_test_tiles": n, **fresh}
-    if any(old.get(k) != report[k] for k in ("classes", "mean_recall", "mean_iou", "num_test_tiles")):
-        print("note: report.json differed from its predictions; rewritten from predictions/")
-    baselines = [read_json(b / "report.json") for b in args.baseline]
-    write_report(run_dir, report, baselines, tiles=args.tiles, tsne_per_class=args.tsne_per_class, seed=args.seed)
     mr = "n/a" if report["mean_recall"] is None else f"{report['mean_recall']:.3f}"
     print(f"rebuilt {run_dir}/report.md, report.json and figures/ (mean recall {mr})")
     return 0

@@ -15,6 +15,7 @@ whose points are its cell centres in its own tile frame, so the same solvers giv
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -181,9 +182,9 @@ def synthetic_pair(tile: Tile, tile_T_q: Pose2, dim: int = 16, smooth: float = 1
 # --------------------------------------------------------------------------------------------
 # evaluation over a dataset
 # --------------------------------------------------------------------------------------------
-@dataclass
+@dataclass(kw_only=True)
 class QueryRecord:
-    """One localized query. Errors of the final pose; poses in the tile frame (m, deg)."""
+    """One localized query. Errors of the final pose; poses in the tile frame (m, deg). Built by keywords."""
 
     query: str
     segment: str
@@ -270,74 +271,128 @@ def chance_errors(records: list[QueryRecord], tiles: dict[tuple[str, str], Tile]
     return out
 
 
+@dataclass
+class TileMaps:
+    """The neural maps of one tile, built once for all its queries: (map, build seconds) per modality variant
+    the segment has the inputs of, and the poses (world_T_cam, batch (V,)) and times of their map views."""
+
+    maps: dict[str, tuple[NeuralMap, float]]
+    view_poses: Pose3
+    view_times: np.ndarray
+
+
+def _build_map(mapper, tile: Tile, views: ViewTensors | None, aerial, variant: str,
+               device: torch.device) -> tuple[NeuralMap, float] | None:
+    """The map of one modality variant and its build seconds; None if the segment lacks one of its inputs."""
+    need = VARIANTS[variant]
+    if ("streetview" in need and views is None) or ("aerial" in need and aerial is None):
+        return None
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        nm = mapper.build_map(tile, _to(views, device) if "streetview" in need else None,
+                              aerial if "aerial" in need else None)
+    return nm, time.perf_counter() - t0
+
+
+def tile_maps(reader: DatasetReader, mapper, plan: EvalPlan, segment_id: str, tile_id: str, device: torch.device,
+              on_map=None) -> TileMaps:
+    """Load a tile's map views (``plan.map_views`` evenly spread over those near it) and aerial image once, and
+    build the map of each of ``plan.variants`` (``on_map(segment_id, tile_id, variant, nmap)`` for each)."""
+    seg = reader.segment(segment_id)
+    tile = seg.tile(tile_id).tile
+    picks = evenly_spaced(views_for_tile(seg, tile, plan.view_margin, plan.min_view_overlap), plan.map_views)
+    views = load_views(reader, [seg.views[i] for i in picks], f"segment {seg.id}") if picks else None
+    aerial = load_aerial(reader, seg.aerial[0]) if seg.aerial else None
+    view_poses = Pose3.from_matrix(torch.as_tensor(np.stack([seg.views[i].world_T_cam for i in picks]))
+                                   if picks else torch.zeros(0, 4, 4, dtype=torch.float64))
+    view_times = np.array([seg.views[i].time for i in picks], np.float64)
+    maps: dict[str, tuple[NeuralMap, float]] = {}
+    for v in plan.variants:
+        built = _build_map(mapper, tile, views, aerial, v, device)
+        if built is None:
+            continue
+        maps[v] = built
+        if on_map is not None:
+            on_map(segment_id, tile_id, v, built[0])
+    return TileMaps(maps, view_poses, view_times)
+
+
+def _query_truth(reader: DatasetReader, q: Query, maps: TileMaps) -> tuple[ViewTensors, Pose2, dict]:
+    """A query's image tensors, its ground-truth tile_T_q and the record fields shared by all its variants and
+    solvers (closest map view, time gap to the map views' median time, or the aerial image's without views)."""
+    seg = reader.segment(q.segment)
+    qv = load_views(reader, [q.view], f"query {q.id}")
+    gt = gt_pose(seg.tile(q.tile).tile, qv)
+    dist, ang = closest_view(qv.world_T_cam.to(torch.float64)[0], maps.view_poses)
+    times = maps.view_times
+    ref_time = float(np.median(times)) if times.size else (seg.aerial[0].time if seg.aerial else q.view.time)
+    shared = dict(query=q.id, segment=q.segment, tile=q.tile, closest_view_m=dist, closest_view_deg=ang,
+                  platform=q.view.platform, gap_days=abs(q.view.time - ref_time) / 86400.0,
+                  gt_x=float(gt.t[0]), gt_y=float(gt.t[1]), gt_yaw_deg=math.degrees(float(gt.angle)))
+    return qv, gt, shared
+
+
+def _query_bev(mapper, qv: ViewTensors, device: torch.device) -> tuple[QueryBEV, float]:
+    """The query BEV and its build seconds."""
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        qb = mapper.build_query(_to(qv, device))
+    return qb, time.perf_counter() - t0
+
+
+def _solve(qb: QueryBEV, nm: NeuralMap, cfg: SolverConfig, query_index: int, gt: Pose2) -> dict:
+    """Align a query BEV in a map with one solver (seeded by ``cfg.seed + query_index``) -> its record fields."""
+    g = torch.Generator(device=nm.matching.device).manual_seed(cfg.seed + query_index)
+    res = align(qb, nm, cfg, g)
+    pose = res.pose.to("cpu")
+    dt, dr = pose.error(gt)
+    return dict(solver=cfg.solver, err_m=float(dt), err_deg=float(dr), score=res.score, solver_seconds=res.seconds,
+                pred_x=float(pose.t[0]), pred_y=float(pose.t[1]), pred_yaw_deg=math.degrees(float(pose.angle)))
+
+
+def _localize_query(reader: DatasetReader, mapper, plan: EvalPlan, q: Query, query_index: int, maps: TileMaps,
+                    device: torch.device, mapper_name: str) -> Iterator[QueryRecord]:
+    """The records of one query: its BEV (built once, if any variant has a map) aligned in the map of every
+    variant by every solver, in the order of ``plan.variants`` then ``plan.solvers``."""
+    qv, gt, shared = _query_truth(reader, q, maps)
+    bev = None
+    for v in plan.variants:
+        if v not in maps.maps:
+            continue
+        nm, map_sec = maps.maps[v]
+        if bev is None:
+            bev = _query_bev(mapper, qv, device)
+        qb, q_sec = bev
+        for cfg in plan.solvers:
+            solved = _solve(qb, nm, cfg, query_index, gt)
+            seconds = q_sec + solved.pop("solver_seconds")
+            yield QueryRecord(**shared, **solved, modality=v, seconds=seconds, map_seconds=map_sec,
+                              mapper=mapper_name)
+
+
 def evaluate(reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_map=None,
              mapper_name: str = "trained") -> Iterator[QueryRecord]:
     """Localize every selected query of ``plan.split`` with every solver and modality variant.
 
     ``mapper`` satisfies the NeuralMapper contract (``build_map(tile, views, aerial)``,
-    ``build_query(view)``, ``config.modalities``). Maps are built once per (tile, variant). Queries whose
-    segment lacks a variant's modality are skipped for that variant. ``progress`` is called once per
-    query; ``on_map(segment_id, tile_id, variant, nmap)`` once per built map. Yields records as they are
-    computed, tagged with ``mapper_name``.
+    ``build_query(view)``, ``config.modalities``). Maps are built once per (tile, variant) (:func:`tile_maps`;
+    the queries come sorted by tile), a query's BEV once per query. Queries whose segment lacks a variant's
+    modality are skipped for that variant. ``progress`` is called once per query; ``on_map(segment_id,
+    tile_id, variant, nmap)`` once per built map. Yields records as they are computed, tagged with
+    ``mapper_name``.
     """
     for v in plan.variants:
         if v not in VARIANTS:
             raise ValueError(f"unknown modality variant {v!r}; choose from {sorted(VARIANTS)}")
     queries = select_queries(reader, plan.split, plan.max_queries)
-    current: tuple[str, str] | None = None
-    maps: dict[str, tuple[NeuralMap, float]] = {}
-    map_views: Pose3 | None = None
-    map_times: np.ndarray | None = None
     device = next(iter(mapper.parameters()), torch.zeros(0)).device
-    for qi, q in enumerate(queries):
-        seg = reader.segment(q.segment)
-        tile = seg.tile(q.tile).tile
-        if current != (q.segment, q.tile):
-            current, maps = (q.segment, q.tile), {}
-            picks = evenly_spaced(views_for_tile(seg, tile, plan.view_margin, plan.min_view_overlap), plan.map_views)
-            views = load_views(reader, [seg.views[i] for i in picks], f"segment {seg.id}") if picks else None
-            aerial = load_aerial(reader, seg.aerial[0]) if seg.aerial else None
-            map_views = Pose3.from_matrix(torch.as_tensor(np.stack([seg.views[i].world_T_cam for i in picks]))
-                                          if picks else torch.zeros(0, 4, 4, dtype=torch.float64))
-            map_times = np.array([seg.views[i].time for i in picks], np.float64)
-            for v in plan.variants:
-                need = VARIANTS[v]
-                have_views = views is not None and "streetview" in need
-                have_aerial = aerial is not None and "aerial" in need
-                if ("streetview" in need and views is None) or ("aerial" in need and aerial is None):
-                    continue
-                t0 = time.perf_counter()
-                with torch.no_grad():
-                    nm = mapper.build_map(tile, _to(views, device) if have_views else None,
-                                          aerial if have_aerial else None)
-                maps[v] = (nm, time.perf_counter() - t0)
-                if on_map is not None:
-                    on_map(q.segment, q.tile, v, nm)
-        qv = load_views(reader, [q.view], f"query {q.id}")
-        gt = gt_pose(tile, qv)
-        cam = qv.world_T_cam.to(torch.float64)[0]
-        dist, ang = closest_view(cam, map_views)
-        ref_time = float(np.median(map_times)) if map_times.size else (seg.aerial[0].time if seg.aerial else q.view.time)
-        gap = abs(q.view.time - ref_time) / 86400.0
-        for v in plan.variants:
-            if v not in maps:
-                continue
-            nm, map_sec = maps[v]
-            t0 = time.perf_counter()
-            with torch.no_grad():
-                qb = mapper.build_query(_to(qv, device))
-            q_sec = time.perf_counter() - t0
-            for cfg in plan.solvers:
-                g = torch.Generator(device=nm.matching.device).manual_seed(cfg.seed + qi)
-                res = align(qb, nm, cfg, g)
-                pose = res.pose.to("cpu")
-                dt, dr = pose.error(gt)
-                yield QueryRecord(q.id, q.segment, q.tile, cfg.solver, v, float(dt), float(dr), dist, ang,
-                                  q.view.platform, gap, res.score, q_sec + res.seconds, map_sec,
-                                  float(pose.t[0]), float(pose.t[1]), math.degrees(float(pose.angle)),
-                                  float(gt.t[0]), float(gt.t[1]), math.degrees(float(gt.angle)), mapper_name)
-        if progress is not None:
-            progress()
+    by_tile = itertools.groupby(enumerate(queries), key=lambda iq: (iq[1].segment, iq[1].tile))
+    for (segment_id, tile_id), group in by_tile:
+        maps = tile_maps(reader, mapper, plan, segment_id, tile_id, device, on_map)
+        for qi, q in group:
+            yield from _localize_query(reader, mapper, plan, q, qi, maps, device, mapper_name)
+            if progress is not None:
+                progress()
 
 
 def _to(views: ViewTensors, device: torch.device) -> ViewTensors:

@@ -14,7 +14,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from snapseg.atomic import remove_temporaries
+from snapseg.atomic import read_json, remove_temporaries
 from snapseg.checkpoints import read_checkpoint
 from snapseg.errors import InputError
 
@@ -95,12 +95,9 @@ def plan_resume(out: Path, config, fallback: bool = False) -> Resume:
         return Resume(None, notes)
 
     saved = out / "pretrain.json"
-    try:
-        old = json.loads(saved.read_text())
-    except FileNotFoundError:
-        raise InputError(saved, "missing beside the run's checkpoints; use a new --out") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise InputError(saved, f"not valid JSON: {e}") from None
+    if not saved.exists():
+        raise InputError(saved, "missing beside the run's checkpoints; use a new --out")
+    old = read_json(saved)
     diff = config_diff(old, json.loads(config.to_json()))
     refused = [k for k in diff if k not in RUNTIME_KEYS]
     if refused:

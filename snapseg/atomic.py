@@ -23,7 +23,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .errors import OutputError
+from .errors import InputError, OutputError
 
 # write failures that are the disk's, not the program's: reported as OutputError naming the target
 DISK_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EACCES}
@@ -135,6 +135,22 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 def write_json(path: str | os.PathLike, obj: Any) -> None:
     """Write ``obj`` as indented, key-sorted JSON (deterministic bytes)."""
     write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """The JSON document in ``path``; an InputError naming the file and, in one line, what is wrong with it
+    (it does not exist, it cannot be read, or it is not valid JSON)."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(path, "file does not exist") from None
+    except OSError as e:
+        raise InputError(path, f"cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise InputError(path, f"cannot read: {e}") from None
+    except json.JSONDecodeError as e:
+        raise InputError(path, f"not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
 
 
 def write_jsonl(path: str | os.PathLike, records: list[dict]) -> None:

@@ -20,8 +20,8 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .atomic import atomic_path, write_json
-from .dataset import PointCloud, View, _Ctx, _parse_points, _parse_view, _read_json, _unique
+from .atomic import atomic_path, read_json, write_json
+from .dataset import PointCloud, View, _Ctx, _parse_points, _parse_view, _unique
 from .errors import InputError
 from .georef import Georef, parse_georef
 
@@ -39,15 +39,15 @@ class Capture:
     points: list[PointCloud] = field(default_factory=list)
     orthophotos: list[dict] = field(default_factory=list)
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         return {"format": FORMAT, "version": VERSION, "name": self.name, "source": self.source,
-                **self.georef.to_json(), "views": [v.to_json() for v in self.views],
-                "points": [p.to_json() for p in self.points], "orthophotos": list(self.orthophotos)}
+                **self.georef.to_dict(), "views": [v.to_dict() for v in self.views],
+                "points": [p.to_dict() for p in self.points], "orthophotos": list(self.orthophotos)}
 
 
 def write_capture(root: str | Path, capture: Capture) -> Path:
     path = Path(root) / FILE
-    write_json(path, capture.to_json())
+    write_json(path, capture.to_dict())
     return path
 
 
@@ -57,7 +57,7 @@ def read_capture(root: str | Path, check_files: bool = True) -> Capture:
     path = root / FILE
     if not path.exists():
         raise InputError(root, f"no {FILE}: not an imported dataset (run `snapseg import ...` first)")
-    d = _read_json(path)
+    d = read_json(path)
     ctx = _Ctx(path, root, check_files)
     if ctx.get(d, "format", "capture", str) != FORMAT:
         ctx.fail("capture.format", f"expected {FORMAT!r}")

@@ -7,12 +7,12 @@ per cell). Surface rasters use 255 for "no surface label". Source labels map to 
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import read_json
 from .errors import InputError
 
 SURFACE_CLASSES: tuple[str, ...] = ("road", "sidewalk", "crosswalk", "building", "tree")
@@ -109,12 +109,9 @@ def class_map_names() -> list[str]:
 def load_class_map_json(path: str | Path) -> ClassMap:
     """Read ``{"name": ..., "map": {"<source id>": "<class>"}}`` (class names of the taxonomy)."""
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read class map: {e}") from None
-    except json.JSONDecodeError as e:
-        raise InputError(path, f"not valid JSON: {e.msg} at line {e.lineno}") from None
+    if not path.exists():
+        raise InputError(path, "cannot read class map: the file does not exist")
+    doc = read_json(path)
     if not isinstance(doc, dict) or not isinstance(doc.get("map"), dict):
         raise InputError(path, 'class map must be an object with a "map" object')
     mapping: dict[int, int] = {}

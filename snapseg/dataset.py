@@ -22,7 +22,7 @@ from typing import Any, Iterable
 import numpy as np
 import torch
 
-from .atomic import write_json, write_jsonl
+from .atomic import read_json, write_json, write_jsonl
 from .camera import MODELS, Camera
 from .classes import class_map_names
 from .errors import InputError
@@ -58,7 +58,7 @@ class CameraSpec:
         return Camera.create(self.model, self.width, self.height, self.fx, self.fy, self.cx, self.cy,
                              self.dist or None, self.max_fov_deg, dtype=dtype)
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         d = {"model": self.model, "width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
              "cx": self.cx, "cy": self.cy, "dist": list(self.dist)}
         if self.max_fov_deg is not None:
@@ -84,8 +84,8 @@ class View:
     def pose(self, dtype: torch.dtype = torch.float32) -> Pose3:
         return Pose3.from_matrix(torch.as_tensor(self.world_T_cam, dtype=dtype))
 
-    def to_json(self) -> dict:
-        d = {"id": self.id, "image": self.image, "camera": self.camera.to_json(),
+    def to_dict(self) -> dict:
+        d = {"id": self.id, "image": self.image, "camera": self.camera.to_dict(),
              "world_T_cam": np.asarray(self.world_T_cam, np.float64).tolist(), "time": self.time,
              "platform": self.platform, "sequence": self.sequence, "capture": self.capture}
         if self.class_image:
@@ -100,7 +100,7 @@ class TileRecord:
     id: str
     tile: Tile
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         t = self.tile
         d = {"id": self.id, "center": [t.cx, t.cy], "yaw": t.yaw, "length": t.length, "width": t.width,
              "cell": t.cell}
@@ -120,7 +120,7 @@ class Aerial:
     gsd: float
     time: float = 0.0
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         return {"id": self.id, "image": self.image, "origin": list(self.origin), "gsd": self.gsd, "time": self.time}
 
 
@@ -135,7 +135,7 @@ class PointCloud:
     class_map: str = "snapseg"
     label_attribute: str = "labels"
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         return {"id": self.id, "file": self.file, "kind": self.kind, "class_map": self.class_map,
                 "label_attribute": self.label_attribute}
 
@@ -156,10 +156,10 @@ class Segment:
                 return t
         raise KeyError(tile_id)
 
-    def to_json(self) -> dict:
-        return {"id": self.id, "split": self.split, "views": [v.to_json() for v in self.views],
-                "tiles": [t.to_json() for t in self.tiles], "aerial": [a.to_json() for a in self.aerial],
-                "points": [p.to_json() for p in self.points], "meta": self.meta}
+    def to_dict(self) -> dict:
+        return {"id": self.id, "split": self.split, "views": [v.to_dict() for v in self.views],
+                "tiles": [t.to_dict() for t in self.tiles], "aerial": [a.to_dict() for a in self.aerial],
+                "points": [p.to_dict() for p in self.points], "meta": self.meta}
 
 
 @dataclass
@@ -171,8 +171,8 @@ class Query:
     tile: str
     view: View
 
-    def to_json(self) -> dict:
-        return {"id": self.id, "segment": self.segment, "tile": self.tile, "view": self.view.to_json()}
+    def to_dict(self) -> dict:
+        return {"id": self.id, "segment": self.segment, "tile": self.tile, "view": self.view.to_dict()}
 
 
 # --------------------------------------------------------------------------------------------
@@ -332,17 +332,6 @@ def _parse_points(ctx: _Ctx, d: dict, where: str) -> PointCloud:
                       ctx.get(d, "label_attribute", where, str, optional=True, default="labels"))
 
 
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(path, "file does not exist") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read: {e}") from None
-    except json.JSONDecodeError as e:
-        raise InputError(path, f"not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
-
-
 def _check_name(ctx: _Ctx, name: str, where: str) -> None:
     """Segment and tile ids name folders and files (segments/<id>/, rasters/<seg>/<tile>.npz)."""
     if name in ("", ".", "..") or "/" in name or "\\" in name:
@@ -372,7 +361,7 @@ class DatasetReader:
         meta_path = self.root / "dataset.json"
         if not self.root.is_dir():
             raise InputError(self.root, "dataset folder does not exist")
-        meta = _read_json(meta_path)
+        meta = read_json(meta_path)
         ctx = _Ctx(meta_path, self.root, check_files)
         fmt = ctx.get(meta, "format", "dataset", str)
         if fmt != FORMAT:
@@ -421,7 +410,7 @@ class DatasetReader:
 
     def _parse_segment(self, sid: str) -> Segment:
         path = self.root / "segments" / sid / "segment.json"
-        d = _read_json(path)
+        d = read_json(path)
         ctx = _Ctx(path, self.root, self.check_files)
         if ctx.get(d, "id", "segment", str) != sid:
             ctx.fail("segment.id", f"does not match its folder name {sid!r}")
@@ -501,16 +490,16 @@ class DatasetWriter:
 
     def write_segment(self, seg: Segment) -> Path:
         path = self.segment_dir(seg.id) / "segment.json"
-        write_json(path, seg.to_json())
+        write_json(path, seg.to_dict())
         return path
 
     def write_queries(self, queries: list[Query]) -> None:
-        write_jsonl(self.root / "queries.jsonl", [q.to_json() for q in queries])
+        write_jsonl(self.root / "queries.jsonl", [q.to_dict() for q in queries])
 
     def write_index(self, splits: dict[str, list[str]], extra: dict | None = None,
                     georef: Georef | None = None) -> None:
         meta = {"format": FORMAT, "version": VERSION, "name": self.name, "splits": splits}
         if georef is not None and (georef.crs is not None or any(georef.origin)):
-            meta.update(georef.to_json())
+            meta.update(georef.to_dict())
         meta.update(extra or {})
         write_json(self.root / "dataset.json", meta)

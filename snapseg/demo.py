@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Callable
 
 from .atomic import write_json
+from .outputs import DatasetFolder, FinetuneRun, LocalizeRun, PretrainRun
 
 
 @dataclass
@@ -38,7 +39,7 @@ class Stage:
 
 def _steps_of(run: Path) -> str:
     """The optimizer steps a finished fine-tuning run trained for (its report.json)."""
-    return str(json.loads((run / "report.json").read_text())["steps"])
+    return str(FinetuneRun(run).steps)
 
 
 def _finetune(name: str, *extra: str, same_steps_as: str | None = None
@@ -56,29 +57,29 @@ def _finetune(name: str, *extra: str, same_steps_as: str | None = None
 
 def _stages() -> list[Stage]:
     return [
-        Stage("synth", lambda o: (o / "data" / "dataset.json").is_file(),
+        Stage("synth", lambda o: DatasetFolder(o / "data").complete,
               lambda a, o, m: ["synth", "--out", str(o / "data"), "--preset", a.preset, "--seed", str(a.seed),
                                *(["--segments", str(a.segments)] if a.segments else []),
                                "--workers", str(a.workers)], 0.0, 30.0),
         Stage("rasterize", lambda o: False,  # cheap, and skips the tiles already done
               lambda a, o, m: ["rasterize", "--dataset", str(o / "data"), "--workers", str(a.workers)], 0.0, 2.0),
-        Stage("pretrain", lambda o: (o / "pretrain" / "last" / "mapper.json").is_file(),  # written when training ends
+        Stage("pretrain", lambda o: PretrainRun(o / "pretrain").complete,
               lambda a, o, m: ["pretrain", "--data", str(o / "data"), "--out", str(o / "pretrain"),
                                "--preset", a.pretrain_preset, "--max-minutes", f"{m:.2f}",
                                *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else [])], 0.58, 40.0),
-        Stage("localize", lambda o: (o / "localize" / "summary.json").is_file(),
+        Stage("localize", lambda o: LocalizeRun(o / "localize").complete,
               lambda a, o, m: ["localize", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
-                               "--out", str(o / "localize"), "--solver", a.solvers,
+                               "--out", str(o / "localize"), "--overwrite", "--solvers", a.solvers,
                                "--modalities", "multi,streetview,aerial", "--random-control",
                                # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
                                # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
                                "--num-poses", "5000", "--coarse-to-fine", "--num-rotations", "36",
                                *(["--max-queries", str(a.max_queries)] if a.max_queries else [])], 0.0, 70.0),
-        Stage("finetune-pretrained", lambda o: (o / "finetune-pretrained" / "report.json").is_file(),
+        Stage("finetune-pretrained", lambda o: FinetuneRun(o / "finetune-pretrained").complete,
               _finetune("finetune-pretrained"), 0.14, 50.0),
-        Stage("finetune-random", lambda o: (o / "finetune-random" / "report.json").is_file(),
+        Stage("finetune-random", lambda o: FinetuneRun(o / "finetune-random").complete,
               _finetune("finetune-random", "--random-init", same_steps_as="finetune-pretrained"), 0.14, 50.0),
-        Stage("finetune-scratch", lambda o: (o / "finetune-scratch" / "report.json").is_file(),
+        Stage("finetune-scratch", lambda o: FinetuneRun(o / "finetune-scratch").complete,
               _finetune("finetune-scratch", "--from-scratch"), 0.14, 25.0, at_least_as_long_as="finetune-pretrained"),
     ]
 
@@ -153,10 +154,6 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load(path: Path) -> dict | None:
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
 FINETUNE_RUNS = {"pretrained": "finetune-pretrained", "random": "finetune-random", "scratch": "finetune-scratch"}
 
 
@@ -164,16 +161,11 @@ def _pretrain_curve(run: Path) -> list[dict]:
     """The validation rows of a pretraining run's metrics.csv files (one per attempt): step, loss, chance
     level, recall, rank. A step logged by several attempts (a killed one trained past its last checkpoint)
     keeps the later attempt's row; a row cut short by a kill is skipped."""
-    import csv
-
-    logs = sorted((run / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1]))
     rows: dict[int, dict] = {}
-    for path in logs:
-        with open(path, newline="") as f:
-            for r in csv.DictReader(f):
-                if r.get("val/loss") and None not in r.values():
-                    rows[int(r["step"])] = {k.split("/", 1)[1]: round(float(r[k]), 4) for k in r
-                                            if k.startswith("val/") and r[k]} | {"step": int(r["step"])}
+    for r in PretrainRun(run).metrics():
+        if r.get("val/loss") and None not in r.values():
+            rows[int(r["step"])] = {k.split("/", 1)[1]: round(float(r[k]), 4) for k in r
+                                    if k.startswith("val/") and r[k]} | {"step": int(r["step"])}
     return [rows[k] for k in sorted(rows)]
 
 
@@ -181,8 +173,9 @@ def _summary(out: Path, times: dict[str, float]) -> dict:
     return {
         "stage_seconds": times,
         "pretrain": {"validation": _pretrain_curve(out / "pretrain")},
-        "localization": _load(out / "localize" / "summary.json"),
-        "finetune": {mode: _load(out / run / "report.json") for mode, run in FINETUNE_RUNS.items()},
+        "localization": LocalizeRun(out / "localize").summary() if LocalizeRun(out / "localize").complete else None,
+        "finetune": {mode: FinetuneRun(out / run).report() if FinetuneRun(out / run).complete else None
+                     for mode, run in FINETUNE_RUNS.items()},
     }
 
 

@@ -27,7 +27,7 @@ class Georef:
     crs: str | None = None
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         return {"crs": self.crs, "origin": [float(v) for v in self.origin]}
 
     def to_local(self, xyz: np.ndarray) -> np.ndarray:

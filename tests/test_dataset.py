@@ -62,7 +62,7 @@ def test_writer_reader_round_trip(tiny_dataset):
     assert (q0.id, q0.segment, q0.tile, q0.view.platform) == ("q0", "seg0", "t0", "car")
     assert (q1.id, q1.view.camera.dist) == ("q1", [-0.1, 0.01, 0.001, -0.001, 0.0])
     # parsing is lossless: records re-serialise to the bytes on disk
-    assert seg.to_json() == load(tiny_dataset, SEG)
+    assert seg.to_dict() == load(tiny_dataset, SEG)
     assert reader.raster_path("seg0", "t0") == tiny_dataset / "rasters" / "seg0" / "t0.npz"
 
 

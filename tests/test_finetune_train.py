@@ -9,8 +9,9 @@ import torch
 
 from finetune.features import CachedTile
 from finetune.head import ClassWeights, HeadConfig, SemanticHead
-from finetune.module import (CachedTileDataset, KeepBest, SemanticDataModule, SemanticModule, dataset_frequencies,
-                             select_fraction)
+from finetune.callbacks import KeepBest
+from finetune.data import CachedTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
+from finetune.module import SemanticModule
 from finetune.pipeline import FinetuneOptions, _trainer, build_report, metrics_from_predictions, write_predictions
 from finetune.report import write_report
 from snapseg.classes import CLASSES
@@ -146,7 +147,9 @@ sys.path.insert(0, {tests!r})
 import numpy as np
 from test_finetune_train import synthetic_tile, C
 from finetune.head import ClassWeights, HeadConfig, SemanticHead
-from finetune.module import CachedTileDataset, KeepBest, SemanticDataModule, SemanticModule
+from finetune.callbacks import KeepBest
+from finetune.data import CachedTileDataset, SemanticDataModule
+from finetune.module import SemanticModule
 from finetune.pipeline import FinetuneOptions, _trainer
 import lightning as L
 

@@ -198,7 +198,7 @@ def test_colmap_text_and_binary_import_alike(tmp_path):
         out[binary] = (colmap_imp.read(args_for(colmap_imp, [str(sparse), "--images", str(images)]), root),
                        dict(np.load(root / "points" / "sfm.npz")))
     (a, pa), (b, pb) = out[False], out[True]
-    assert [v.to_json() for v in a.views] == [v.to_json() for v in b.views]
+    assert [v.to_dict() for v in a.views] == [v.to_dict() for v in b.views]
     for k in pa:
         np.testing.assert_array_equal(pa[k], pb[k])
 

@@ -21,12 +21,12 @@ Conventions (OpenSfM doc/source/geometry.rst):
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
+from ..atomic import read_json
 from ..capture import Capture
 from ..dataset import CameraSpec, View
 from ..errors import InputError
@@ -197,14 +197,7 @@ def _pick(recs, path: Path, index: int | None) -> dict:
 def read(args: argparse.Namespace, root: Path) -> Capture:
     """Read one reconstruction, place its images under ``root/images/`` and write ``root/points/sfm.npz``."""
     path: Path = args.reconstruction
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(path, "file does not exist") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read: {e}") from None
-    except json.JSONDecodeError as e:
-        raise InputError(path, f"not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    doc = read_json(path)
     rec = _pick(doc, path, args.index)
     cams_json, shots_json = rec.get("cameras"), rec.get("shots")
     if not isinstance(cams_json, dict) or not isinstance(shots_json, dict) or not shots_json:

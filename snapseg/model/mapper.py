@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from ..atomic import atomic_path, write_text
+from ..atomic import atomic_path, read_json, write_text
 from ..camera import Camera
 from ..data import AerialTensor, ViewTensors
 from ..errors import InputError
@@ -186,10 +186,7 @@ class NeuralMapper(nn.Module):
         cfg_path = path / CONFIG if path.is_dir() else path
         if not cfg_path.is_file():
             raise InputError(cfg_path, "mapper config file does not exist")
-        try:
-            meta = json.loads(cfg_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise InputError(cfg_path, f"not valid JSON: {e}") from None
+        meta = read_json(cfg_path)
         if not isinstance(meta, dict) or meta.get("format") != "snapseg.mapper" or not isinstance(meta.get("config"), dict):
             raise InputError(cfg_path, "not a snapseg mapper config (expected format 'snapseg.mapper')")
         model = cls(MapperConfig.from_dict(meta["config"], str(cfg_path)))

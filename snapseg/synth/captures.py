@@ -26,7 +26,7 @@ class Capture:
     sky_color: tuple[float, float, float]  # zenith colour, also the ambient light colour
     ambient: float  # ambient light strength
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         return {"id": self.id, "time": self.time, "season": self.season, "sun_dir": list(self.sun_dir),
                 "sun_color": list(self.sun_color), "sky_color": list(self.sky_color), "ambient": self.ambient}
 

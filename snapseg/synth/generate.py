@@ -79,7 +79,7 @@ def generate(out: str | Path, preset: str = "tiny", segments: int | None = None,
 
 
 def _query_from_json(d: dict) -> Query:
-    """A Query record back from the JSON this package wrote (Query.to_json)."""
+    """A Query record back from the JSON this package wrote (Query.to_dict)."""
     v = dict(d["view"])
     v["camera"] = CameraSpec(**v["camera"])
     v["world_T_cam"] = np.asarray(v["world_T_cam"], np.float64)

@@ -24,7 +24,7 @@ class SynthPreset:
     sfm_samples_per_view: int  # candidate SfM points drawn per map view (kept if seen by >= 2 views)
     sheet_views: int  # views shown on the contact sheet
 
-    def to_json(self) -> dict:
+    def to_dict(self) -> dict:
         return asdict(self)
 
 

@@ -256,15 +256,15 @@ class SegmentBuilder:
             "street": {"half_width": st.half_width, "lane_width": st.lane_width, "curb_height": st.curb_height,
                        "sidewalk_width": st.sidewalk_width, "crossing_x": st.crossing_x,
                        "cross_half_width": st.cross_half_width, "parking_lane": st.parking_lane},
-            "map_capture": self.captures[0].id, "captures": [c.to_json() for c in self.captures],
+            "map_capture": self.captures[0].id, "captures": [c.to_dict() for c in self.captures],
             "aerial_class": f"{self.rel}/aerial/aerial_class.png", "depth_scale": DEPTH_SCALE,
             "contact_sheet": f"{self.rel}/contact_sheet.png",
         }
         seg = Segment(self.id, split_of(self.index), [s.view for s in shots], tiles, [aerial],
                       [PointCloud("lidar", f"{self.rel}/points/lidar.ply", "lidar"),
                        PointCloud("sfm", f"{self.rel}/points/sfm.ply", "sfm")], meta)
-        write_json(self.folder / "queries.json", [q.to_json() for q in queries])
-        write_json(self.folder / "segment.json", seg.to_json())  # last: marks the segment complete
+        write_json(self.folder / "queries.json", [q.to_dict() for q in queries])
+        write_json(self.folder / "segment.json", seg.to_dict())  # last: marks the segment complete
         return seg, queries
 
 
