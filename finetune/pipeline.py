@@ -160,7 +160,7 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Pat
 
         callbacks.append(EarlyStopping("val/loss", patience=opts.patience, mode="min", check_finite=True))
     out = ckpt_dir.parent
-    log_every = max(1, min(50, opts.val_every))
+    log_every = max(1, min(50, opts.val_every, opts.max_steps))
     strategy = opts.strategy
     if opts.devices > 1 and strategy in ("auto", "ddp"):
         from lightning.pytorch.strategies import DDPStrategy

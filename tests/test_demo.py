@@ -171,7 +171,7 @@ def test_kill_9_during_the_demo_then_rerun_completes_with_the_same_data(demo, tm
     synth_mtime = (out / "data" / "dataset.json").stat().st_mtime_ns
     capsys.readouterr()
     assert main(["demo", "--out", str(out), *ARGS]) == 0
-    assert "held no checkpoint" in capsys.readouterr().out
+    assert "held no checkpoint" in capsys.readouterr().err  # a note: stderr
     assert (out / "data" / "dataset.json").stat().st_mtime_ns == synth_mtime  # done stages were not redone
     assert_same_outputs(demo / "data", out / "data")
     assert sorted(p.name for p in (out / "pretrain" / "logs").iterdir()) == ["version_0"]  # the dead attempt's went
