@@ -128,31 +128,30 @@ class SemanticDataModule(L.LightningDataModule):
     """Train and val loaders. The train items are one fixed draw with replacement of ``steps * batch_size``
     tiles (a function of ``seed``), served ``epoch_steps`` steps per epoch: an epoch is one validation
     interval, ended by a checkpoint, and a run resumed from it continues the same draw (the loader is
-    rebuilt every epoch from the trainer's global step). With ``ranks`` DDP processes, the draw holds
-    ``ranks`` batches per step and each rank takes its own (rank 0's are those of a one-process run).
-    Validation is not sharded: every rank scores all val tiles (the logged val loss is their mean)."""
+    rebuilt every epoch from the trainer's global step). With ``ranks`` DDP processes the draw is the same
+    and ``batch_size`` stays the global batch: rank r takes items r, r + ranks, ... of each step's batch, so
+    the all-reduced gradient is that of the one-process batch (``batch_size`` is rounded down to a
+    multiple of ``ranks``). Validation is not sharded: every rank scores all val tiles."""
 
     def __init__(self, train: Dataset, val: Dataset | None, batch_size: int = 4, steps: int = 5000,
                  seed: int = 0, num_workers: int = 0, epoch_steps: int | None = None, ranks: int = 1):
         super().__init__()
         self.train_set, self.val_set = train, val
-        self.batch_size = min(batch_size, max(1, len(train)))
+        # at most the train set, a whole number of items per rank
+        self.batch_size = max(ranks, min(batch_size, max(1, len(train))) // ranks * ranks)
         self.steps, self.seed, self.num_workers, self.ranks = steps, seed, num_workers, ranks
         self.epoch_steps = epoch_steps or steps
 
     def train_order(self) -> Tensor:
-        """(steps, ranks, batch_size) item indices of the whole run."""
+        """(steps, batch_size) item indices of the whole run."""
         g = torch.Generator().manual_seed(self.seed)
-        order = torch.randint(len(self.train_set), (self.steps * self.batch_size,), generator=g)
-        extra = torch.randint(len(self.train_set), (self.steps * self.batch_size * (self.ranks - 1),), generator=g)
-        bs = self.batch_size
-        return torch.cat([order.view(self.steps, 1, bs), extra.view(self.steps, self.ranks - 1, bs)], 1)
+        return torch.randint(len(self.train_set), (self.steps * self.batch_size,), generator=g).view(self.steps, -1)
 
     def train_dataloader(self) -> DataLoader:
         done = self.trainer.global_step if self.trainer is not None else 0
         rank = self.trainer.global_rank if self.trainer is not None else 0
-        bs = self.batch_size
-        block = self.train_order()[done:done + self.epoch_steps, rank].flatten().tolist()
+        bs = self.batch_size // self.ranks
+        block = self.train_order()[done:done + self.epoch_steps, rank::self.ranks].flatten().tolist()
         return DataLoader(self.train_set, batch_size=bs, sampler=block, collate_fn=collate,
                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 

@@ -238,11 +238,14 @@ class _Plan:
 
 
 def _check_options(opts: FinetuneOptions) -> None:
-    """Refuse an unknown mode or a train fraction outside (0, 1]."""
+    """Refuse an unknown mode, a train fraction outside (0, 1], a batch that does not split over the devices."""
     if opts.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
     if not 0 < opts.train_fraction <= 1:
         raise InputError(None, f"--train-fraction must be in (0, 1], got {opts.train_fraction}")
+    if opts.devices < 1 or opts.batch_size % opts.devices:
+        raise InputError("--batch-size", f"the global batch ({opts.batch_size}) must be a multiple of --devices "
+                                         f"({opts.devices}): each device takes an equal share")
 
 
 def _check_inputs(data: Path, mapper_run: Path, opts: FinetuneOptions
@@ -305,9 +308,10 @@ def _semantic_module(mapper, train_set, opts: FinetuneOptions) -> SemanticModule
 
 
 def _data_module(plan: _Plan, train_set, val_set, opts: FinetuneOptions) -> SemanticDataModule:
-    """The train/val loaders (batches of one tile when the train tiles differ in size: they do not stack)."""
+    """The train/val loaders (one tile per device and step when the train tiles differ in size: they do not
+    stack)."""
     shapes = {plan.reader.segment(s).tile(t).tile.shape for s, t in plan.train_items}
-    batch_size = opts.batch_size if len(shapes) == 1 else 1
+    batch_size = opts.batch_size if len(shapes) == 1 else opts.devices
     return SemanticDataModule(train_set, val_set if len(val_set) else None, batch_size, opts.max_steps, opts.seed,
                               opts.workers, epoch_steps=opts.val_every, ranks=opts.devices)
 

@@ -130,15 +130,13 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     check_report_figures(tmp_path / "figures", spy.figures, num_tiles=2, num_reports=3, trained=True)
 
 
-def test_data_module_draw_per_rank():
-    """Rank 0 of a DDP run sees the batches of a one-process run; every other rank has its own."""
-    one = SemanticDataModule(list(range(50)), None, batch_size=3, steps=20, seed=5)
-    two = SemanticDataModule(list(range(50)), None, batch_size=3, steps=20, seed=5, ranks=2)
+def test_data_module_ranks_split_the_one_process_batch():
+    """With 2 DDP ranks each takes half of every step's batch of the one-process draw."""
+    one = SemanticDataModule(list(range(50)), None, batch_size=4, steps=20, seed=5)
     g = torch.Generator().manual_seed(5)
-    expect = torch.randint(50, (60,), generator=g)
-    assert torch.equal(one.train_order().flatten(), expect)
-    assert torch.equal(two.train_order()[:, 0].flatten(), expect)
-    assert not torch.equal(two.train_order()[:, 1], two.train_order()[:, 0])
+    assert torch.equal(one.train_order().flatten(), torch.randint(50, (80,), generator=g))
+    assert SemanticDataModule(list(range(50)), None, batch_size=3, steps=20, ranks=2).batch_size == 2
+    assert SemanticDataModule(list(range(1)), None, batch_size=4, steps=20, ranks=2).batch_size == 2
 
 
 DDP_SCRIPT = """
@@ -146,9 +144,9 @@ import sys, json, torch
 sys.path.insert(0, {tests!r})
 import numpy as np
 from test_finetune_train import synthetic_tile, C
-from finetune.head import ClassWeights, HeadConfig, SemanticHead
 from finetune.callbacks import KeepBest
 from finetune.data import CachedTileDataset, SemanticDataModule
+from finetune.head import ClassWeights, HeadConfig, SemanticHead
 from finetune.module import SemanticModule
 from finetune.pipeline import FinetuneOptions, _trainer
 import lightning as L
@@ -157,39 +155,48 @@ class Seen(L.Callback):
     def __init__(self): self.keys = []
     def on_train_batch_start(self, trainer, module, batch, i): self.keys += list(batch["key"])
 
+devices = int(sys.argv[1])
 rng = np.random.default_rng(0)
 tiles = [synthetic_tile(i, rng) for i in range(6)]
 torch.manual_seed(0)
-module = SemanticModule(SemanticHead(HeadConfig(in_dim=C, hidden=8)), ClassWeights.uniform(), lr=1e-2)
-opts = FinetuneOptions(max_steps=6, val_every=3, progress=False, accelerator="cpu", devices=2)
+module = SemanticModule(SemanticHead(HeadConfig(in_dim=C, hidden=8)), ClassWeights.uniform(), lr=1e-3,
+                        flips=False)
+opts = FinetuneOptions(max_steps=6, val_every=3, progress=False, accelerator="cpu", devices=devices)
+init = {{k: v.tolist() for k, v in module.head.state_dict().items()}}
 seen = Seen()
-trainer = _trainer(opts, KeepBest(), True, __import__("pathlib").Path({out!r}) / "checkpoints")
+trainer = _trainer(opts, KeepBest(), True, __import__("pathlib").Path({out!r}) / f"d{{devices}}" / "checkpoints")
 trainer.callbacks.append(seen)
 trainer.fit(module, datamodule=SemanticDataModule(CachedTileDataset(tiles[:4]), CachedTileDataset(tiles[4:]),
-            batch_size=1, steps=6, epoch_steps=3, ranks=2))
-w = float(sum(p.double().sum() for p in module.parameters()))
-json.dump({{"keys": seen.keys, "step": trainer.global_step, "weights": w}},
-          open({out!r} + f"/rank{{trainer.global_rank}}.json", "w"))
+            batch_size=2, steps=6, epoch_steps=3, ranks=devices))
+state = {{k: v.tolist() for k, v in module.head.state_dict().items()}}
+json.dump({{"keys": seen.keys, "step": trainer.global_step, "state": state, "init": init}},
+          open({out!r} + f"/d{{devices}}-rank{{trainer.global_rank}}.json", "w"))
 """
 
 
 @pytest.mark.slow
-def test_two_ddp_ranks_train_one_model_on_different_batches(tmp_path):
+def test_two_ddp_ranks_train_the_head_of_one_process(tmp_path):
+    """gloo DDP with 2 processes, each on half of every batch, gives the head a one-process run gives."""
     import os
     import subprocess
     import sys
     from pathlib import Path
 
-    tests = str(Path(__file__).parent)
     script = tmp_path / "ddp.py"
-    script.write_text(DDP_SCRIPT.format(tests=tests, out=str(tmp_path)))
+    script.write_text(DDP_SCRIPT.format(tests=str(Path(__file__).parent), out=str(tmp_path)))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PL_DISABLE_FORK": "1"}
-    res = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
-                         timeout=300)
-    assert res.returncode == 0, res.stderr[-2000:]
-    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
-    assert r0["step"] == r1["step"] == 6 and len(r0["keys"]) == len(r1["keys"]) == 6
-    assert r0["keys"] != r1["keys"]  # each rank drew its own batches
-    one = SemanticDataModule(list(range(4)), None, batch_size=1, steps=6, seed=0)
-    assert r0["keys"] == [f"seg{i}__t0" for i in one.train_order().flatten().tolist()]
-    assert r0["weights"] == pytest.approx(r1["weights"], rel=1e-6)  # gradients were all-reduced
+    for devices in (1, 2):
+        res = subprocess.run([sys.executable, str(script), str(devices)], cwd=tmp_path, env=env, capture_output=True,
+                             text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+    one, r0, r1 = (json.loads((tmp_path / f).read_text()) for f in ("d1-rank0.json", "d2-rank0.json", "d2-rank1.json"))
+    assert one["step"] == r0["step"] == r1["step"] == 6
+    # rank 0 saw the first item of every one-process batch, rank 1 the second
+    assert r0["keys"] == one["keys"][0::2] and r1["keys"] == one["keys"][1::2]
+    flat = lambda st: np.concatenate([np.ravel(st[k]) for k in sorted(st)])  # noqa: E731
+    a, b0, b1 = flat(one["state"]), flat(r0["state"]), flat(r1["state"])
+    np.testing.assert_array_equal(b0, b1)  # the ranks hold one model
+    # ... and it is the one-process model up to the loss normalisation: each rank's loss is a mean over its own
+    # valid cells, the one-process loss a mean over the batch's (equal only for equal valid counts)
+    moved = np.linalg.norm(a - flat(one["init"]))  # what training changed
+    assert moved > 0 and np.linalg.norm(b0 - a) < 0.1 * moved
