@@ -219,7 +219,7 @@ def extract_split(reader: DatasetReader, mapper: torch.nn.Module, split: str, ca
     The mapper runs in eval mode under ``torch.no_grad``; its training flag is restored afterwards.
     Entries whose mapper and raster digests match are reused. Returns the cache files in tile order.
     """
-    from tqdm.auto import tqdm
+    from snapseg.progress import bar
 
     items = labelled_tiles(reader, split) if items is None else items
     digest = module_digest(mapper) + "+" + views.tag  # a cached map depends on the mapper and its inputs
@@ -228,7 +228,7 @@ def extract_split(reader: DatasetReader, mapper: torch.nn.Module, split: str, ca
     paths = []
 
     try:
-        for seg_id, tile_id in tqdm(items, desc=f"neural maps ({split})", disable=not progress or not items):
+        for seg_id, tile_id in bar(items, desc=f"neural maps ({split})", enabled=progress and bool(items)):
             key = tile_key(seg_id, tile_id)
             out = Path(cache_dir) / split / f"{key}.npz"
             raster_path = reader.raster_path(seg_id, tile_id)

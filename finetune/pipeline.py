@@ -159,6 +159,10 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Pat
         from lightning.pytorch.callbacks import EarlyStopping
 
         callbacks.append(EarlyStopping("val/loss", patience=opts.patience, mode="min", check_finite=True))
+    from snapseg.progress import trainer_progress
+
+    show_bar, lines = trainer_progress(opts.progress)
+    callbacks += lines
     out = ckpt_dir.parent
     log_every = max(1, min(50, opts.val_every, opts.max_steps))
     strategy = opts.strategy
@@ -171,7 +175,7 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Pat
                      logger=[CSVLogger(out, name="logs", flush_logs_every_n_steps=log_every),  # a resume: version_1
                              TensorBoardLogger(out, name="tensorboard", version="")],
                      log_every_n_steps=log_every, default_root_dir=out, enable_checkpointing=False,
-                     plugins=[AtomicCheckpointIO()], enable_progress_bar=opts.progress, enable_model_summary=False,
+                     plugins=[AtomicCheckpointIO()], enable_progress_bar=show_bar, enable_model_summary=False,
                      num_sanity_val_steps=0, callbacks=callbacks, limit_val_batches=1.0 if has_val else 0,
                      reload_dataloaders_every_n_epochs=1, check_val_every_n_epoch=1)
 

@@ -108,6 +108,9 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
                            mode="min", save_top_k=1, save_last=True,
                            every_n_train_steps=None if has_val else config.val_every_steps,
                            enable_version_counter=False)  # last.ckpt is rewritten, never last-v1.ckpt
+    from snapseg.progress import trainer_progress
+
+    show_bar, lines = trainer_progress(progress)
     trainer = L.Trainer(
         default_root_dir=out, max_steps=config.max_steps,
         max_time=None if max_minutes is None else {"seconds": max(1, round(max_minutes * 60))},
@@ -116,10 +119,10 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
         logger=[CSVLogger(out, name="logs", flush_logs_every_n_steps=config.log_every_steps),  # a kill loses little
                 TensorBoardLogger(out, name="tensorboard", version="")],
         callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None), share,
-                   LastCheckpoint(out / "checkpoints" / "last.ckpt"), *(callbacks or [])],
+                   LastCheckpoint(out / "checkpoints" / "last.ckpt"), *lines, *(callbacks or [])],
         val_check_interval=config.val_every_steps if has_val else None, check_val_every_n_epoch=None,
         limit_val_batches=None if has_val else 0, num_sanity_val_steps=0,
-        log_every_n_steps=config.log_every_steps, enable_progress_bar=progress, enable_model_summary=False,
+        log_every_n_steps=config.log_every_steps, enable_progress_bar=show_bar, enable_model_summary=False,
         plugins=[AtomicCheckpointIO()],
     )
     if trainer.is_global_zero:

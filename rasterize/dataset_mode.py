@@ -95,7 +95,7 @@ def rasterize_dataset(
     ``workers`` > 1 runs segments in that many processes. Segments without point files of ``kind``
     are skipped with a warning. Returns the paths written and skipped and the warnings.
     """
-    from tqdm.auto import tqdm
+    from snapseg.progress import bar as progress_bar
 
     if kind not in POINT_KINDS:
         raise InputError(root, f"unknown point kind {kind!r}; expected one of {POINT_KINDS}")
@@ -118,8 +118,7 @@ def rasterize_dataset(
                 todo.append(t.id)
         if todo:
             jobs.append(_Job(reader.root, seg.id, kind, todo, params))
-    bar = tqdm(total=sum(len(j.tiles) for j in jobs), desc="rasterize", unit="tile",
-               disable=None if progress else True)  # None: only on a terminal
+    bar = progress_bar(total=sum(len(j.tiles) for j in jobs), desc="rasterize", unit="tile", enabled=progress)
 
     def collect(outcome):
         written, warns = outcome

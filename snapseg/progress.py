@@ -47,6 +47,14 @@ def bars_enabled() -> bool:
     return _state["bars"]
 
 
+class _Silent:
+    def write(self, _: str) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+
 def _plain_class():
     from tqdm.auto import tqdm
 
@@ -56,23 +64,24 @@ def _plain_class():
         def __init__(self, *args: Any, **kw: Any):
             kw.setdefault("mininterval", LINE_SECONDS)
             kw.setdefault("ascii", True)
-            self._last_line = 0.0
+            self._last_line, self._written_n = time.monotonic(), -1
             super().__init__(*args, **kw)
 
         def display(self, msg: str | None = None, pos: int | None = None) -> bool:
             now = time.monotonic()
-            final = self.total is not None and self.n >= self.total
-            if (now - self._last_line >= LINE_SECONDS or final) and self.n:
-                self._last_line = now
-                self.fp.write(self.format_meter(**self.format_dict) + "\n")
-                self.fp.flush()
+            if now - self._last_line >= LINE_SECONDS and self.n != self._written_n:
+                self._line(now)
             return True
 
+        def _line(self, now: float) -> None:
+            self._last_line, self._written_n = now, self.n
+            self.fp.write(self.format_meter(**self.format_dict) + "\n")
+            self.fp.flush()
+
         def close(self) -> None:
-            if not self.disable and self.n and self.total is not None and self.n < self.total:
-                self._last_line = 0.0
-                self.display()
-            self.leave = False  # no trailing redraw
+            if not self.disable and self.n and self.n != self._written_n:
+                self._line(time.monotonic())  # the final state, once
+            self.fp = _Silent()  # tqdm's own close writes a carriage return: not here
             super().close()
 
     return PlainBar

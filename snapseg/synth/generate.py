@@ -62,9 +62,9 @@ def generate(out: str | Path, preset: str = "tiny", segments: int | None = None,
     todo = [i for i in range(n) if not _segment_done(out, i, seed, preset)]
     nthreads = max(1, (os.cpu_count() or 1) // workers)
     jobs = [(str(out), i, seed, preset, nthreads) for i in todo]
-    from tqdm.auto import tqdm
+    from ..progress import bar as progress_bar
 
-    bar = tqdm(total=n, initial=n - len(todo), desc=f"synth {preset}", unit="segment", disable=not progress)
+    bar = progress_bar(total=n, initial=n - len(todo), desc=f"synth {preset}", unit="segment", enabled=progress)
     if workers == 1 or len(jobs) <= 1:
         for job in jobs:
             _build(job)
