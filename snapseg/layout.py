@@ -38,16 +38,16 @@ from .progress import log
 
 @dataclass(frozen=True)
 class LayoutOptions:
-    length: float = 64.0
-    width: float = 16.0
-    cell: float = 0.2
-    spacing: float = 32.0
-    block: float = 256.0
-    fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
-    view_margin: float = 8.0
-    query_every: int = 5
-    min_step: float = 0.5
-    seed: int = 0
+    length: float = 64.0  # tile extent along travel, m
+    width: float = 16.0  # tile extent across travel, m
+    cell: float = 0.2  # cell size, m
+    spacing: float = 32.0  # distance between tile centres along travel, m (or --overlap)
+    block: float = 256.0  # length of trajectory given whole to one split, m
+    fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train,val,test shares of the blocks
+    view_margin: float = 8.0  # a segment holds the views within this distance of its tiles, m
+    query_every: int = 5  # with one capture, hold out every N-th frame inside a tile as a query
+    min_step: float = 0.5  # camera positions closer than this to the previous kept one are dropped, m
+    seed: int = 0  # seed of the block-to-split draw
 
     def __post_init__(self):
         for name in ("length", "width", "cell", "spacing", "block", "min_step"):
@@ -66,40 +66,24 @@ class LayoutOptions:
         if self.query_every < 2:
             raise InputError("--query-every", f"must be at least 2, got {self.query_every}")
 
-    @classmethod
-    def from_args(cls, args: argparse.Namespace) -> LayoutOptions:
-        spacing = args.spacing if args.overlap is None else args.tile_length - args.overlap
-        return cls(length=args.tile_length, width=args.tile_width, cell=args.cell, spacing=spacing,
-                   block=args.block, fractions=tuple(args.fractions), view_margin=args.view_margin,
-                   query_every=args.query_every, seed=args.seed)
-
 
 def add_layout_arguments(p: argparse.ArgumentParser) -> None:
-    d = LayoutOptions()
-    g = p.add_argument_group("layout")
-    g.add_argument("--tile-length", type=float, default=d.length, help="tile extent along travel, m")
-    g.add_argument("--tile-width", type=float, default=d.width, help="tile extent across travel, m")
-    g.add_argument("--cell", type=float, default=d.cell, help="cell size, m")
-    s = g.add_mutually_exclusive_group()
-    s.add_argument("--spacing", type=float, default=d.spacing, help="distance between tile centres along travel, m")
-    s.add_argument("--overlap", type=float, default=None, help="overlap of consecutive tiles, m (spacing = length - overlap)")
-    g.add_argument("--block", type=float, default=d.block, help="length of trajectory given whole to one split, m")
-    g.add_argument("--fractions", type=_fractions, default=d.fractions, help="train,val,test shares of the blocks")
-    g.add_argument("--view-margin", type=float, default=d.view_margin,
-                   help="a segment holds the views within this distance of its tiles, m")
-    g.add_argument("--query-every", type=int, default=d.query_every,
-                   help="with one capture, hold out every N-th frame inside a tile as a query")
-    g.add_argument("--seed", type=int, default=d.seed, help="seed of the block-to-split draw")
+    from .config import add_settings_arguments
+
+    add_settings_arguments(p, LayoutOptions, LayoutOptions(), {"length": "tile_length", "width": "tile_width"},
+                           title="layout")
+    p.add_argument("--overlap", type=float, default=None,
+                   help="overlap of consecutive tiles, m (sets spacing = tile length - overlap)")
 
 
-def _fractions(text: str) -> tuple[float, float, float]:
-    try:
-        f = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected train,val,test numbers, got {text!r}") from None
-    if len(f) != 3:
-        raise argparse.ArgumentTypeError(f"expected three numbers train,val,test, got {text!r}")
-    return f  # type: ignore[return-value]
+def layout_settings(args: argparse.Namespace) -> LayoutOptions:
+    """LayoutOptions: defaults < --config (YAML/JSON, or a dataset.json's "layout") < flags < --set."""
+    from dataclasses import replace
+
+    from .config import resolve
+
+    opt = resolve(LayoutOptions, args, LayoutOptions(), file_key="layout")
+    return opt if args.overlap is None else replace(opt, spacing=opt.length - args.overlap)
 
 
 # --- geometry ----------------------------------------------------------------------------------------

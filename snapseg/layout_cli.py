@@ -17,10 +17,16 @@ def output_folder(args: argparse.Namespace) -> Path:
     return args.data
 
 
+def settings(args: argparse.Namespace):
+    from .layout import layout_settings
+
+    return layout_settings(args)
+
+
 def run(args: argparse.Namespace) -> int:
     from .capture import read_capture
-    from .layout import LayoutOptions, lay_out, summary
+    from .layout import lay_out, summary
 
     capture = read_capture(args.data)
-    print(summary(lay_out(args.data, capture, LayoutOptions.from_args(args)), capture))
+    print(summary(lay_out(args.data, capture, settings(args)), capture))
     return 0

@@ -128,3 +128,13 @@ def test_layout_refuses_bad_options_and_missing_capture(tmp_path, capsys):
     assert "whole number" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["layout", "--data", str(tmp_path), "--fractions", "1,2"])
+
+
+def test_layout_settings_read_back_from_dataset_json(tmp_path, capsys):
+    views = [_view(f"f{i:03d}", 2.0 * i, 0.0, 0.0, float(i)) for i in range(300)]
+    write_capture(tmp_path, _capture(tmp_path, views))
+    assert main(["layout", "--data", str(tmp_path), "--spacing", "20", "--fractions", "0.5,0.25,0.25"]) == 0
+    capsys.readouterr()
+    assert main(["layout", "--print-config", "--config", str(tmp_path / "dataset.json")]) == 0
+    printed = capsys.readouterr().out
+    assert "spacing: 20.0" in printed and "- 0.25" in printed

@@ -35,6 +35,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             add_layout_arguments(q)
 
 
+def settings(args: argparse.Namespace):
+    """The layout settings of a capture import (an orthophoto import has none)."""
+    from ..layout import LayoutOptions, layout_settings
+
+    return LayoutOptions() if args.importer == "orthophoto" else layout_settings(args)
+
+
 def output_folder(args: argparse.Namespace) -> Path | None:
     return getattr(args, "out", None) or getattr(args, "data", None)
 
@@ -50,12 +57,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(out, "exists and is not empty; pass --overwrite to replace it")
     from ..atomic import atomic_dir
     from ..capture import write_capture
-    from ..layout import LayoutOptions, lay_out, summary
+    from ..layout import lay_out, summary
 
     with atomic_dir(out) as tmp:
         capture = module.read(args, tmp)
         write_capture(tmp, capture)
-        reader = lay_out(tmp, capture, LayoutOptions.from_args(args))
+        reader = lay_out(tmp, capture, settings(args))
         text = summary(reader, capture)
     print(text.replace(str(tmp), str(out)))
     return 0
