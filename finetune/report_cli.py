@@ -8,23 +8,40 @@ from the sub-runs' report.json files.
 from __future__ import annotations
 
 import argparse
+from dataclasses import dataclass
 from pathlib import Path
 
 
+@dataclass
+class ReportOptions:
+    tiles: int = 3  # tiles shown in the raster and neural-map figures
+    tsne_per_class: int = 150  # cells per class sampled for the t-SNE
+    seed: int = 0  # seed of the PCA/t-SNE sampling
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from snapseg.config import add_settings_arguments
+
     p.add_argument("--run", required=True, type=Path, help="run folder of `snapseg finetune` (or a --sweep folder)")
-    p.add_argument("--baseline", type=Path, nargs="+", default=[],
-                   help="other run folders to compare against (e.g. the --random-init and --from-scratch runs)")
-    p.add_argument("--tiles", type=int, default=3, help="tiles shown in the raster and neural-map figures")
-    p.add_argument("--tsne-per-class", type=int, default=150, help="cells per class sampled for the t-SNE")
-    p.add_argument("--seed", type=int, default=0, help="seed of the PCA/t-SNE sampling")
+    p.add_argument("--baseline", nargs="+", default=[], metavar="RUN",
+                   help="other run folders to compare against, space- or comma-separated (e.g. the random-init "
+                        "and scratch runs)")
+    add_settings_arguments(p, ReportOptions, ReportOptions())
+
+
+def settings(args: argparse.Namespace) -> ReportOptions:
+    from snapseg import config as settings_io
+
+    return settings_io.resolve(ReportOptions, args, ReportOptions())
 
 
 def run(args: argparse.Namespace) -> int:
     from .report import rebuild
 
+    o = settings(args)
     run_dir: Path = args.run
-    report = rebuild(run_dir, args.baseline, tiles=args.tiles, tsne_per_class=args.tsne_per_class, seed=args.seed)
+    baselines = [Path(b) for item in args.baseline for b in item.split(",") if b]
+    report = rebuild(run_dir, baselines, tiles=o.tiles, tsne_per_class=o.tsne_per_class, seed=o.seed)
     if "sweep" in report:
         print(f"rebuilt {run_dir}/sweep.md and figures/label_efficiency.png ({len(report['sweep'])} runs)")
         return 0

@@ -100,5 +100,5 @@ def test_every_command_with_settings_takes_config_and_consistent_names():
             for p in choices.values():
                 flags |= {o for a in p._actions for o in a.option_strings}
         assert not flags & {"--dataset", "--device", "--num-workers"}, name
-        if name in ("pretrain", "finetune", "localize"):
+        if name in ("synth", "rasterize", "pretrain", "localize", "finetune", "report", "layout", "import"):
             assert {"--config", "--set", "--print-config"} <= flags, name
