@@ -102,3 +102,17 @@ def test_validate_images_checks_decoded_size(tiny_dataset, capsys):
 def test_validate_missing_folder(tmp_path, capsys):
     assert main(["validate", "--data", str(tmp_path / "absent")]) == 2
     assert "dataset folder does not exist" in capsys.readouterr().err
+
+
+def test_an_existing_out_is_never_silently_replaced(tmp_path, capsys):
+    """Stages that cannot resume refuse an existing --out unless --overwrite; the folder is left as it was."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine.txt").write_text("keep")
+    cases = [["localize", "--data", str(tmp_path / "d"), "--mapper", str(tmp_path / "m"), "--out", str(out)],
+             ["import", "opensfm", str(tmp_path / "r.json"), "--out", str(out)]]
+    for argv in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "--overwrite" in err and str(out) in err
+        assert [p.name for p in out.iterdir()] == ["mine.txt"] and (out / "mine.txt").read_text() == "keep"
