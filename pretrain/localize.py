@@ -37,7 +37,8 @@ from .data import gt_pose
 from .poses import refine_coarse_to_fine, refine_on_grid, sample_poses_ransac, score_poses, similarity_maps
 from .voting import exhaustive_voting
 
-SOLVERS = ("ransac", "voting")
+SOLVERS = ("ransac", "voting")  # neural-map solvers (SolverConfig, align)
+BASELINES = ("sfm-sift",)  # solvers outside the neural-map path: pretrain.sfm_baseline (SfM+SIFT, pycolmap)
 VARIANTS = {"multi": ("streetview", "aerial"), "streetview": ("streetview",), "aerial": ("aerial",)}
 
 
@@ -207,14 +208,18 @@ class QueryRecord:
     gt_y: float
     gt_yaw_deg: float
     mapper: str = "trained"  # "trained" (the run's mapper) or "random" (the frozen random-init control)
+    sequence: int = 1  # sequence length asked for (--sequence; 1: single images)
+    frames: int = 1  # frames the sequence query had (fewer than ``sequence`` where fewer precede the query)
 
     def to_row(self) -> dict:
         return asdict(self)
 
     @property
     def name(self) -> str:
-        """Summary key: "<solver>-<modality>", prefixed "random-" for the random-init control."""
-        return f"{'random-' if self.mapper == 'random' else ''}{self.solver}-{self.modality}"
+        """Summary key: "<solver>-<modality>", prefixed "random-" for the random-init control and suffixed
+        "-seq<N>" for sequence queries of length N > 1."""
+        seq = f"-seq{self.sequence}" if self.sequence > 1 else ""
+        return f"{'random-' if self.mapper == 'random' else ''}{self.solver}-{self.modality}{seq}"
 
 
 def closest_view(query_T_cam: Pose3, views_T_cam: Pose3) -> tuple[float, float]:
@@ -239,6 +244,7 @@ class EvalPlan:
     view_margin: float = 16.0  # metres around the tile where a map view's camera may stand
     min_view_overlap: float = 0.0  # share of a view's ground frustum inside the tile to map it (0: any)
     max_queries: int | None = None  # evenly spread subset of the split's queries
+    sequence: int = 1  # frames per query: the query and those before it of its sequence (pretrain.sequence)
 
 
 def select_queries(reader: DatasetReader, split: str, max_queries: int | None) -> list[Query]:
@@ -350,24 +356,50 @@ def _solve(qb: QueryBEV, nm: NeuralMap, cfg: SolverConfig, query_index: int, gt:
                 pred_x=float(pose.t[0]), pred_y=float(pose.t[1]), pred_yaw_deg=math.degrees(float(pose.angle)))
 
 
+def _sequence_bev(reader: DatasetReader, mapper, frames: list[Query], qv: ViewTensors, device: torch.device,
+                  cache: dict[str, tuple[QueryBEV, float]]) -> tuple[QueryBEV, float]:
+    """The fused query BEV of a sequence query (``frames``, the query last, its tensors ``qv``) in the last
+    frame's gravity frame, and its seconds: every frame's BEV build (``cache``d by query id, but counted for
+    every sequence it is part of) plus the fusion."""
+    from .sequence import frames_world_T_cam, fuse_queries, relative_poses
+
+    bevs, seconds = [], 0.0
+    for f in frames:
+        if f.id not in cache:
+            fv = qv if f is frames[-1] else load_views(reader, [f.view], f"query {f.id}")
+            cache[f.id] = _query_bev(mapper, fv, device)
+        bevs.append(cache[f.id][0])
+        seconds += cache[f.id][1]
+    t0 = time.perf_counter()
+    cfg = getattr(mapper, "config", None)
+    with torch.no_grad():
+        fused = fuse_queries(bevs, relative_poses(frames_world_T_cam(frames)), getattr(cfg, "query_cell", None),
+                             getattr(mapper, "match", None))
+    return fused, seconds + time.perf_counter() - t0
+
+
 def _localize_query(reader: DatasetReader, mapper, plan: EvalPlan, q: Query, query_index: int, maps: TileMaps,
-                    device: torch.device, mapper_name: str) -> Iterator[QueryRecord]:
-    """The records of one query: its BEV (built once, if any variant has a map) aligned in the map of every
-    variant by every solver, in the order of ``plan.variants`` then ``plan.solvers``."""
+                    device: torch.device, mapper_name: str, frames: list[Query] | None = None,
+                    cache: dict | None = None) -> Iterator[QueryRecord]:
+    """The records of one query: its BEV (built once, if any variant has a map; with ``frames``, the fused BEV
+    of that sequence, the query last) aligned in the map of every variant by every solver, in the order of
+    ``plan.variants`` then ``plan.solvers``."""
     qv, gt, shared = _query_truth(reader, q, maps)
+    seq = dict(sequence=plan.sequence, frames=len(frames) if frames else 1)
     bev = None
     for v in plan.variants:
         if v not in maps.maps:
             continue
         nm, map_sec = maps.maps[v]
         if bev is None:
-            bev = _query_bev(mapper, qv, device)
+            bev = (_query_bev(mapper, qv, device) if plan.sequence == 1
+                   else _sequence_bev(reader, mapper, frames, qv, device, cache if cache is not None else {}))
         qb, q_sec = bev
         for cfg in plan.solvers:
             solved = _solve(qb, nm, cfg, query_index, gt)
             seconds = q_sec + solved.pop("solver_seconds")
             yield QueryRecord(**shared, **solved, modality=v, seconds=seconds, map_seconds=map_sec,
-                              mapper=mapper_name)
+                              mapper=mapper_name, **seq)
 
 
 def evaluate(reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_map=None,
@@ -379,18 +411,32 @@ def evaluate(reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_ma
     the queries come sorted by tile), a query's BEV once per query. Queries whose segment lacks a variant's
     modality are skipped for that variant. ``progress`` is called once per query; ``on_map(segment_id,
     tile_id, variant, nmap)`` once per built map. Yields records as they are computed, tagged with
-    ``mapper_name``.
+    ``mapper_name``. With ``plan.sequence`` N > 1 each query is the sequence of it and the N-1 queries
+    before it of its capture sequence, segment and tile (:func:`pretrain.sequence.sequence_frames`, among all
+    the dataset's queries, not only the selected ones), fused into one query BEV.
     """
     for v in plan.variants:
         if v not in VARIANTS:
             raise ValueError(f"unknown modality variant {v!r}; choose from {sorted(VARIANTS)}")
+    if plan.sequence < 1:
+        raise ValueError(f"plan.sequence must be >= 1, not {plan.sequence}")
     queries = select_queries(reader, plan.split, plan.max_queries)
     device = next(iter(mapper.parameters()), torch.zeros(0)).device
+    seqs: dict[tuple[str, str, str], list[Query]] = {}  # (segment, tile, sequence) -> all its queries
+    if plan.sequence > 1:
+        from .sequence import sequence_frames
+
+        for f in reader.queries():
+            seqs.setdefault((f.segment, f.tile, f.view.sequence), []).append(f)
     by_tile = itertools.groupby(enumerate(queries), key=lambda iq: (iq[1].segment, iq[1].tile))
     for (segment_id, tile_id), group in by_tile:
         maps = tile_maps(reader, mapper, plan, segment_id, tile_id, device, on_map)
+        cache: dict[str, tuple[QueryBEV, float]] = {}  # frame BEVs of this tile's sequence queries
         for qi, q in group:
-            yield from _localize_query(reader, mapper, plan, q, qi, maps, device, mapper_name)
+            frames = None
+            if plan.sequence > 1:
+                frames = sequence_frames(seqs.get((q.segment, q.tile, q.view.sequence), []), q, plan.sequence)
+            yield from _localize_query(reader, mapper, plan, q, qi, maps, device, mapper_name, frames, cache)
             if progress is not None:
                 progress()
 

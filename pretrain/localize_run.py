@@ -17,8 +17,8 @@ from snapseg.atomic import read_json
 from snapseg.errors import InputError
 
 from .config import PretrainConfig
-from .localize import SOLVERS, VARIANTS, EvalPlan, QueryRecord, SolverConfig
-from .metrics import AUC_THRESHOLDS, summarize, threshold_key
+from .localize import BASELINES, SOLVERS, VARIANTS, EvalPlan, QueryRecord, SolverConfig
+from .metrics import AUC_THRESHOLDS, slices, summarize, threshold_key
 from snapseg.progress import log
 
 
@@ -26,7 +26,8 @@ from snapseg.progress import log
 class LocalizeOptions:
     """Settings of `snapseg localize` (None: the pretraining run's value)."""
 
-    solvers: list[str] = field(default_factory=lambda: ["ransac"])  # solvers: ransac, voting
+    # solvers: ransac, voting (neural maps), sfm-sift (the SfM+SIFT baseline, pycolmap: row sfm-sift-streetview)
+    solvers: list[str] = field(default_factory=lambda: ["ransac"])
     modalities: list[str] = field(default_factory=lambda: ["multi", "streetview", "aerial"])  # map variants
     split: str = "test"  # dataset split whose queries are evaluated
     num_poses: int = 20_000  # RANSAC hypotheses per query
@@ -49,9 +50,17 @@ class LocalizeOptions:
     figures: int = 3  # maps drawn with their queries (0: none)
     accelerator: str = "auto"  # auto (a GPU when there is one), cpu, gpu or a torch device such as cuda:1
     seed: int = 0  # RANSAC sampling seed
+    # localize each query with the N-1 frames before it of its capture sequence (same segment and tile), their
+    # query BEVs fused by max pooling in its gravity frame: rows <solver>-<modality>-seq<N> (1: single images)
+    sequence: int = 1
+    # a `snapseg map` folder: each tile's map is cropped from its stitched map instead of built (its modality
+    # variant replaces --modalities; only the queries of the segments it was built from are evaluated)
+    stitched: str | None = None
 
     def __post_init__(self):
-        for name, allowed in (("solvers", SOLVERS), ("modalities", tuple(VARIANTS))):
+        if self.sequence < 1:
+            raise ValueError(f"sequence must be >= 1, not {self.sequence}")
+        for name, allowed in (("solvers", SOLVERS + BASELINES), ("modalities", tuple(VARIANTS))):
             items = list(dict.fromkeys(getattr(self, name)))
             bad = [v for v in items if v not in allowed]
             if bad or not items:
@@ -97,7 +106,7 @@ def solver_configs(opts: LocalizeOptions, run: RunSettings) -> list[SolverConfig
                              xy_step=opts.refine_step[0], deg_step=opts.refine_step[1],
                              mask_out_of_map=opts.mask_out_of_map, seed=opts.seed,
                              clip_negative_scores=run.config.clip_negative_scores,
-                             mask_invalid_cells=run.config.mask_invalid_cells) for s in opts.solvers]
+                             mask_invalid_cells=run.config.mask_invalid_cells) for s in opts.solvers if s in SOLVERS]
     except ValueError as e:
         raise InputError(None, str(e)) from None
 
@@ -107,7 +116,7 @@ def eval_plan(opts: LocalizeOptions, run: RunSettings) -> EvalPlan:
     return EvalPlan(solver_configs(opts, run), opts.modalities, opts.split,
                     opts.map_views if opts.map_views is not None else c.map_views,
                     opts.view_margin if opts.view_margin is not None else c.view_margin,
-                    c.min_view_overlap, opts.max_queries)
+                    c.min_view_overlap, opts.max_queries, opts.sequence)
 
 
 def torch_device(accelerator: str):
@@ -133,12 +142,17 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeOptions, pr
     from snapseg.model import NeuralMapper
 
     from .localize import evaluate, select_queries
+    from .sfm_baseline import neural_map_bytes
 
     reader = DatasetReader(data)
     if opts.split not in reader.splits:
         raise InputError(Path(data) / "dataset.json", f"no split {opts.split!r} (has {sorted(reader.splits)})")
     device = torch_device(opts.accelerator)
     mapper = NeuralMapper.load(mapper_path).to(device).eval()
+    if opts.stitched is not None:  # tile maps cropped from a stitched map (pretrain.stitch)
+        from .stitch import stitched_localization
+
+        mapper, opts = stitched_localization(mapper, reader, opts)
     have = set(mapper.config.modalities)
     for v in opts.modalities:
         if not set(VARIANTS[v]) <= have:
@@ -147,22 +161,37 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeOptions, pr
     run = read_run(Path(mapper_path))
     plan = eval_plan(opts, run)
     source = "--log-temperature" if opts.log_temperature is not None else run.log_temperature_source
-    log.info(f"sampling log temperature {plan.solvers[0].log_temperature:.3f} ({source})")
+    if plan.solvers:
+        log.info(f"sampling log temperature {plan.solvers[0].log_temperature:.3f} ({source})")
     n = len(select_queries(reader, plan.split, plan.max_queries))
     if n == 0:
         raise InputError(Path(data) / "queries.jsonl", f"no query of a {opts.split!r}-split segment")
     kept: dict[tuple[str, str], object] = {}
 
+    storage: dict[tuple[str, str, str], int] = {}  # (segment, tile, variant or baseline solver) -> map bytes
+
     def keep_map(seg: str, tile: str, variant: str, nmap) -> None:
+        storage[(seg, tile, variant)] = neural_map_bytes(nmap)
         if variant == opts.modalities[0] and len(kept) < opts.figures:
             kept[(seg, tile)] = nmap
 
     records: list[QueryRecord] = []
-    with tqdm(total=n, desc="localize", unit="query", disable=None if progress else True) as bar:
-        records.extend(evaluate(reader, mapper, plan, progress=bar.update, on_map=keep_map))
+    if plan.solvers:  # the neural-map solvers
+        with tqdm(total=n, desc="localize", unit="query", disable=None if progress else True) as bar:
+            records.extend(evaluate(reader, mapper, plan, progress=bar.update, on_map=keep_map))
+    if any(s in BASELINES for s in opts.solvers):  # SfM+SIFT: the same queries and map views, its own maps
+        from .sfm_baseline import SfmConfig, evaluate_sfm
+
+        def keep_sfm(seg: str, tile: str, solver: str, smap) -> None:
+            storage[(seg, tile, solver)] = smap.storage_bytes()
+
+        with tqdm(total=n, desc="localize (sfm-sift)", unit="query", disable=None if progress else True) as bar:
+            records.extend(evaluate_sfm(reader, plan, SfmConfig(seed=opts.seed), progress=bar.update,
+                                        on_map=keep_sfm))
     if not records:
         raise InputError(data, "no query could be evaluated (missing modalities for every variant)")
-    if opts.random_control:  # the same solver on a frozen, freshly initialised mapper: what training added
+    # the same solver on a frozen, freshly initialised mapper: what training added
+    if opts.random_control and plan.solvers:
         fresh = NeuralMapper.fresh(mapper.config, opts.seed).to(device).eval()
         untrained = replace(plan.solvers[0], log_temperature=run.config.init_log_temperature)
         with tqdm(total=n, desc="localize (random-init control)", unit="query", disable=None if progress else True) as bar:
@@ -170,9 +199,12 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeOptions, pr
                                     progress=bar.update, mapper_name="random"))
     by_name = group_records(records)
     summaries = {k: variant_summary(v) for k, v in by_name.items()}
+    for k, v in by_name.items():
+        summaries[k]["mb_per_tile"] = mb_per_tile(v, storage)
     if opts.chance_draws > 0:
         summaries["chance"] = chance_summary(reader, next(iter(by_name.values())), opts.chance_draws, opts.seed)
-    first = f"{plan.solvers[0].solver}-{opts.modalities[0]}"
+    first = (f"{plan.solvers[0].solver}-{opts.modalities[0]}" + (f"-seq{opts.sequence}" if opts.sequence > 1 else "")
+             if plan.solvers else "")
     from snapseg.config import dump
 
     write_outputs(out, reader, records, by_name, summaries, kept, first, opts.figures > 0, dump(opts))
@@ -186,9 +218,22 @@ def group_records(records: list[QueryRecord]) -> dict[str, list[QueryRecord]]:
     return by_name
 
 
+def mb_per_tile(records: list[QueryRecord], storage: dict[tuple[str, str, str], int]) -> float | None:
+    """Mean map storage in MB (1e6 bytes) over the distinct tiles of ``records``; ``storage`` is keyed by
+    (segment, tile, modality variant) for neural maps (pretrain.sfm_baseline.neural_map_bytes: fp16 matching
+    map + 1-bit validity; the random-init control's maps have the same size) and by (segment, tile, solver)
+    for a baseline (SfmMap.storage_bytes). None when no map of them was recorded."""
+    keys = {(r.segment, r.tile, r.solver if r.solver in BASELINES else r.modality) for r in records}
+    sizes = [storage[k] for k in keys if k in storage]
+    return round(float(np.mean(sizes)) / 1e6, 6) if sizes else None
+
+
 def variant_summary(records: list[QueryRecord]) -> dict:
     a = lambda k: np.array([getattr(r, k) for r in records], np.float64)  # noqa: E731
-    return summarize(a("err_m"), a("err_deg"), a("closest_view_m"), a("closest_view_deg"), a("seconds"))
+    out = summarize(a("err_m"), a("err_deg"), a("closest_view_m"), a("closest_view_deg"), a("seconds"))
+    out["slices"] = slices(a("err_m"), a("err_deg"), [r.platform for r in records], a("gap_days"),
+                           a("closest_view_m"), a("closest_view_deg"))
+    return out
 
 
 def chance_summary(reader, records: list[QueryRecord], draws: int, seed: int) -> dict:

@@ -9,16 +9,23 @@ All functions take per-query arrays, so recall at any threshold can be computed 
   It is computed exactly: a query counts for every s > e = max(dt/M, dr/D), so the integral is
   mean(max(0, 1 - e)), the limit of the trapezoidal rule over an ever finer threshold grid.
 - splits by the closest map view: easy (< 10 m AND < 45 deg), hard (> 10 m AND > 60 deg), medium the rest.
+- slices (:func:`slices`): the same block per platform (car, backpack), per time gap between map and query
+  (same_day < 1 day <= days < 30 days <= months) and per difficulty split; every slice is always present,
+  an empty one with queries 0 and null recall/AUC.
 Recall and AUC are reported in percent.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 RECALL_THRESHOLDS = ((1.0, 2.0), (2.5, 5.0), (5.0, 10.0))  # (metres, degrees)
 AUC_THRESHOLDS = ((2.5, 5.0), (5.0, 10.0))
 SPLITS = ("easy", "medium", "hard")
+PLATFORM_SLICES = ("car", "backpack")  # snapseg.dataset.PLATFORMS
+GAP_SLICES = (("same_day", 0.0, 1.0), ("days", 1.0, 30.0), ("months", 30.0, math.inf))  # [lo, hi) days
 
 
 def threshold_key(m: float, deg: float) -> str:
@@ -82,3 +89,26 @@ def summarize(err_m: np.ndarray, err_deg: np.ndarray, closest_m: np.ndarray, clo
     out["seconds_per_query"] = round(float(sec.mean()), 4) if sec.size else None
     out["splits"] = {s: metrics_block(err_m[split == s], err_deg[split == s]) for s in SPLITS}
     return out
+
+
+def gap_slice(gap_days: np.ndarray) -> np.ndarray:
+    """Per-query time-gap slice name: 'same_day' (< 1 day), 'days' (< 30 days), 'months' (>= 30 days);
+    '' for a NaN gap (in no slice)."""
+    gap = np.abs(np.asarray(gap_days, np.float64))
+    out = np.full(gap.shape, "", dtype="<U8")
+    for name, lo, hi in GAP_SLICES:
+        out[(gap >= lo) & (gap < hi)] = name
+    return out
+
+
+def slices(err_m: np.ndarray, err_deg: np.ndarray, platform, gap_days: np.ndarray, closest_m: np.ndarray,
+           closest_deg: np.ndarray) -> dict:
+    """{"platform": {"car", "backpack"}, "gap": {"same_day", "days", "months"}, "difficulty": {"easy",
+    "medium", "hard"}} -> :func:`metrics_block` of the queries in each slice (per-query arrays, one entry per
+    query). Every slice is present; an empty one has queries 0 and null recall/AUC."""
+    err_m, err_deg = np.asarray(err_m, np.float64), np.asarray(err_deg, np.float64)
+    platform = np.asarray(platform, dtype=str).reshape(err_m.shape)
+    by = {"platform": (platform, PLATFORM_SLICES), "gap": (gap_slice(gap_days), [g[0] for g in GAP_SLICES]),
+          "difficulty": (difficulty(closest_m, closest_deg), SPLITS)}
+    return {axis: {name: metrics_block(err_m[label == name], err_deg[label == name]) for name in names}
+            for axis, (label, names) in by.items()}

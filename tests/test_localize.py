@@ -189,7 +189,7 @@ def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch)
     assert summary["chance"]["queries"] == 3 and summary["chance"]["recall"]["1m_2deg"] < 1.0
     one = json.loads((out / "voting-aerial" / "summary.json").read_text())
     assert one == summary["voting-aerial"]
-    assert set(one) == {"queries", "seconds_per_query", "recall", "auc", "splits"}
+    assert set(one) == {"queries", "seconds_per_query", "recall", "auc", "splits", "slices", "mb_per_tile"}
     assert set(one["splits"]) == {"easy", "medium", "hard"}
     assert sum(s["queries"] for s in one["splits"].values()) == one["queries"] == 3
     assert one["recall"]["1m_2deg"] == 100.0
