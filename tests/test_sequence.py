@@ -19,18 +19,9 @@ from snapseg.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, T
 from snapseg.geometry import Pose2, Pose3, gravity_frame
 from snapseg.model import NeuralMap, QueryBEV, query_grid
 from snapseg.tiles import Tile
+from test_localize import _cam
 
 CELL = 0.2
-
-
-def _cam(x: float, y: float, heading: float, z: float = 1.5) -> np.ndarray:
-    """OpenCV world_T_cam of a level camera at (x, y, z) looking along ``heading`` (CCW from world +x)."""
-    fwd = np.array([math.cos(heading), math.sin(heading), 0.0])
-    right = np.array([math.sin(heading), -math.cos(heading), 0.0])
-    T = np.eye(4)
-    T[:3, :3] = np.stack([right, [0, 0, -1.0], fwd], 1)
-    T[:3, 3] = [x, y, z]
-    return T
 
 
 def _world_T_grav(T: np.ndarray) -> Pose2:
