@@ -162,6 +162,8 @@ class PoseObjective(nn.Module):
         gt = gt.to(sim.device)
         if not bool(qb.valid.any()):  # nothing to align: a zero loss that keeps the graph connected
             return sim.sum() * 0, {"valid_query": torch.tensor(0.0)}
+        if map_valid is not None and not bool(map_valid.any()):  # a map with no observed cell (no view sees it)
+            return sim.sum() * 0, {"valid_query": qb.valid.float().mean(), "valid_map": torch.tensor(0.0)}
         logits = sim.detach()
         if map_valid is not None:
             logits = logits.masked_fill(~map_valid[None], -math.inf)

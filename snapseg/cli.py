@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "rasterize": ("rasterize.cli", "bin labelled points into surface and object rasters"),
     "pretrain": ("pretrain.cli", "contrastive pretraining of the neural mapper"),
     "localize": ("pretrain.localize_cli", "evaluate single-image localization with a mapper"),
+    "map": ("pretrain.map_cli", "stitch the neural maps of many tiles into one large map"),
     "finetune": ("finetune.cli", "train the semantic head on frozen neural maps"),
     "report": ("finetune.report_cli", "rebuild figures and tables from saved fine-tuning outputs"),
     "demo": ("snapseg.demo", "run the whole pipeline end to end on the synthetic city"),

@@ -7,11 +7,14 @@ Presets: ``tiny`` (unit tests, seconds), ``cpu`` (trains on 2 CPU cores), ``pape
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
 from ..errors import InputError
 
 MODALITIES = ("streetview", "aerial")
+COLUMN_POOLINGS = ("max", "mean", "depth")
+MONOCULAR_PRIORS = ("occupancy", "none", "ray_mlp")
 
 
 @dataclass
@@ -36,9 +39,22 @@ class MapperConfig:
     z_height: float = 12.0  # column height in metres (plane spacing = z_height / height_planes)
     views_per_point: int = 4  # closest visible views kept per 3D point
     fusion_variance: bool = True  # feed the across-view feature variance to the fusion MLP (paper: yes)
-    # pooling of a column's points: "max" (the paper: channel-wise max over the valid points) or "depth"
-    # (a mean weighted by the softmax over the column of each point's best depth score: visible surfaces)
+    # pooling of a column's points: "max" (the paper: channel-wise max over the valid points), "mean" (the
+    # paper's vertical-pooling ablation: the mean over the valid points) or "depth" (a mean weighted by the
+    # softmax over the column of each point's best depth score: visible surfaces)
     column_pooling: str = "max"
+    # --- ablations of the ground-level encoder (paper appendix, "Design decisions"); the defaults are SNAP
+    # (a) fixed-height plane: lift onto ONE horizontal plane this far below the camera (the map: the median
+    # camera height; paper: 2.5 m) instead of the column of height_planes planes; the query's train-time
+    # height jitter does not move it. None: the column.
+    fixed_plane_below: float | None = None
+    # how the views of a 3D point are combined before the fusion MLP:
+    # "occupancy" (SNAP): weights softmax(depth score) over the views, plus the max-score channel;
+    # "none" ((b), no monocular occupancy): uniform weights over the visible views, no score channel;
+    # "ray_mlp" ((d), ray conditioning): every observation's feature f becomes f + MLP([f, log10 depth,
+    # unit ray in the camera frame]), then uniform weights, no score channel.
+    # The paper's (c) "no multi-view variance" is monocular_prior="none" with fusion_variance=False.
+    monocular_prior: str = "occupancy"
     max_view_distance: float | None = None  # metres; points farther from every kept view are invalid
     chunk_cells: int = 1024  # BEV columns per lifting chunk
     checkpoint_lifting: bool = True  # gradient-checkpoint each chunk (memory for compute)
@@ -63,8 +79,16 @@ class MapperConfig:
             raise ValueError("backbone_blocks and aerial_blocks need at least one stage of >= 1 unit")
         if self.query_cell < self.cell - 1e-9:
             raise ValueError("query_cell must be >= cell")
-        if self.column_pooling not in ("max", "depth"):
-            raise ValueError(f"column_pooling must be 'max' or 'depth', got {self.column_pooling!r}")
+        if self.column_pooling not in COLUMN_POOLINGS:
+            raise ValueError(f"column_pooling must be one of {COLUMN_POOLINGS}, got {self.column_pooling!r}")
+        if self.monocular_prior not in MONOCULAR_PRIORS:
+            raise ValueError(f"monocular_prior must be one of {MONOCULAR_PRIORS}, got {self.monocular_prior!r}")
+        if self.column_pooling == "depth" and self.monocular_prior != "occupancy":
+            raise ValueError("column_pooling 'depth' weighs by the depth scores: it needs monocular_prior 'occupancy'")
+        if self.fixed_plane_below is not None:
+            self.fixed_plane_below = float(self.fixed_plane_below)
+            if not math.isfinite(self.fixed_plane_below):
+                raise ValueError("fixed_plane_below must be a finite number of metres (or None)")
         if not 0 <= self.modality_dropout < 1:
             raise ValueError("modality_dropout must be in [0, 1)")
         if self.depth_bins < 2 or self.depth_min <= 0 or self.depth_max <= self.depth_min:
@@ -73,6 +97,11 @@ class MapperConfig:
     @property
     def plane_spacing(self) -> float:
         return self.z_height / self.height_planes
+
+    @property
+    def lifted_planes(self) -> int:
+        """Points per BEV column: 1 for the fixed-height plane, else height_planes."""
+        return 1 if self.fixed_plane_below is not None else self.height_planes
 
     # --- presets and JSON --------------------------------------------------------------------
     @classmethod
@@ -114,4 +143,16 @@ PRESETS: dict[str, dict] = {
         feature_dim=16, matching_dim=8, fusion_hidden=16, depth_bins=8, height_planes=4,
         views_per_point=2, chunk_cells=256, checkpoint_backbones=False, encoder_chunk=0, query_depth=8.0, query_cell=0.8,
     ),
+}
+
+# The paper's ablations of the ground-level encoder as MapperConfig overrides (appendix tables "ground-level
+# encoder" (a)-(d) and "pooling operators", vertical pooling); "snap" is the model itself. The paper's (d)
+# also halved the batch size and the height planes to fit its GPU memory; here every variant keeps the preset.
+ABLATIONS: dict[str, dict] = {
+    "snap": {},
+    "fixed_plane": {"fixed_plane_below": 2.5},  # (a)
+    "no_occupancy": {"monocular_prior": "none"},  # (b)
+    "no_variance": {"monocular_prior": "none", "fusion_variance": False},  # (c): no variance and no occupancy
+    "ray_mlp": {"monocular_prior": "ray_mlp"},  # (d)
+    "mean_pooling": {"column_pooling": "mean"},
 }

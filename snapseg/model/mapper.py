@@ -101,7 +101,11 @@ class NeuralMapper(nn.Module):
         return feats, scores, cams.scale(self.image_encoder.stride)
 
     def _planes(self, cam_z: Tensor | float, z_offset: float = 0.0) -> Tensor:
+        """Heights of the lifted points of a column: the height_planes planes from z_below under ``cam_z``
+        (shifted by ``z_offset``), or the one fixed-height plane (fixed_plane_below; never shifted)."""
         c = self.config
+        if c.fixed_plane_below is not None:
+            return torch.as_tensor(cam_z, dtype=torch.float32, device=self.device).reshape(1) - c.fixed_plane_below
         k = torch.arange(c.height_planes, dtype=torch.float32, device=self.device)
         return cam_z - c.z_below + z_offset + (k + 0.5) * c.plane_spacing
 

@@ -6,6 +6,11 @@ in the image, linear in log-depth: trilinear), pool across views with softmax(sc
 [mean (C), variance (C), max score (1)], apply an MLP, then take the max over the valid points of
 the column. Columns are processed in chunks, under gradient checkpointing unless
 ``checkpoint_lifting`` is off, so no tensor of size columns x K x C exists beyond one chunk.
+
+Ablations (MapperConfig, defaults = the above): ``monocular_prior`` "none" (uniform view weights, no score
+channel) or "ray_mlp" (each observation's feature plus an MLP of [feature, log10 depth, unit camera ray],
+uniform weights, no score channel); ``fusion_variance`` off; ``column_pooling`` "mean" or "depth"; the
+fixed-height plane (one plane per column) is chosen by the caller's heights ``z``.
 """
 
 from __future__ import annotations
@@ -61,9 +66,14 @@ class ColumnLifter(nn.Module):
         super().__init__()
         c = config.feature_dim
         self.config = config
-        n_in = (2 if config.fusion_variance else 1) * c + 1
+        n_in = (2 if config.fusion_variance else 1) * c + (config.monocular_prior == "occupancy")
         self.mlp = nn.Sequential(nn.Linear(n_in, config.fusion_hidden), nn.ReLU(), nn.Linear(config.fusion_hidden, c))
-        for layer in (self.mlp[0], self.mlp[2]):
+        layers = [self.mlp[0], self.mlp[2]]
+        if config.monocular_prior == "ray_mlp":  # ablation (d): conditions each observation on its ray
+            self.ray_mlp = nn.Sequential(nn.Linear(c + 4, config.fusion_hidden), nn.ReLU(),
+                                         nn.Linear(config.fusion_hidden, c))
+            layers += [self.ray_mlp[0], self.ray_mlp[2]]
+        for layer in layers:
             nn.init.xavier_uniform_(layer.weight)
             nn.init.zeros_(layer.bias)
 
@@ -96,12 +106,15 @@ class ColumnLifter(nn.Module):
         p_cam = cam_T_F.transform(p[None].expand(v, -1, -1))  # (V, P, 3)
         uv, vis = cameras.project(p_cam)
         uv, vis, depth = uv.transpose(0, 1), vis.transpose(0, 1), p_cam[..., 2].transpose(0, 1)  # (P, V, ...)
+        ray = p_cam.transpose(0, 1) if cfg.monocular_prior == "ray_mlp" else None  # (P, V, 3) camera frame
         ok = torch.ones_like(vis[:, 0])  # optional distance filter
         if v > cfg.views_per_point:
             dist = torch.cdist(p, centers).masked_fill(~vis, math.inf)  # (P, V)
             dist, idx = dist.topk(cfg.views_per_point, dim=1, largest=False)
             uv = uv.gather(1, idx[..., None].expand(-1, -1, 2))
             depth = depth.gather(1, idx)
+            if ray is not None:
+                ray = ray.gather(1, idx[..., None].expand(-1, -1, 3))
             vis = torch.isfinite(dist)
             if cfg.max_view_distance is not None:
                 ok = dist[:, 0] <= cfg.max_view_distance
@@ -113,16 +126,30 @@ class ColumnLifter(nn.Module):
         uv = uv.masked_fill(~vis[..., None], 0.0)  # no stray coordinates from unseen views
         sampled = bilinear_gather(table, hw, idx, uv)  # (S, Kv, C + D)
         f = sampled[..., :c]
-        s = depth_score(sampled[..., c:].float(), depth.float(), cfg.depth_min, cfg.depth_max)
-        wts = torch.softmax(s.masked_fill(~vis, -math.inf), 1)
+        if cfg.monocular_prior == "occupancy":
+            s = depth_score(sampled[..., c:].float(), depth.float(), cfg.depth_min, cfg.depth_max)
+            wts = torch.softmax(s.masked_fill(~vis, -math.inf), 1)
+        else:  # ablations (b)-(d): every visible view counts the same
+            if ray is not None:  # (d): f + MLP([f, log10 depth, unit ray])
+                r = ray[sel]
+                r = r / r.norm(dim=-1, keepdim=True).clamp_min(1e-5)
+                logd = torch.log10(depth.clamp(0.1, 100.0))[..., None]
+                f = f + self.ray_mlp(torch.cat([f, logd.to(f.dtype), r.to(f.dtype)], -1))
+            wts = vis.to(f.dtype) / vis.sum(1, keepdim=True).clamp_min(1).to(f.dtype)
         mean = (wts[..., None] * f).sum(1)
-        smax = s.masked_fill(~vis, -math.inf).amax(1)
         parts = [mean]
         if cfg.fusion_variance:
             parts.append((wts[..., None] * (f - mean[:, None]) ** 2).sum(1))
-        x = torch.cat([*parts, smax[:, None].to(mean.dtype)], -1)
+        if cfg.monocular_prior == "occupancy":
+            smax = s.masked_fill(~vis, -math.inf).amax(1)
+            parts.append(smax[:, None].to(mean.dtype))
+        x = torch.cat(parts, -1)
         y = self.mlp(x).float()
         any_valid = valid.reshape(m, k).any(1)
+        if cfg.column_pooling == "mean":  # the vertical-pooling ablation: mean over the column's valid points
+            y = torch.zeros(valid.shape[0], c, dtype=y.dtype, device=y.device).index_copy(0, sel, y)
+            n = valid.reshape(m, k).sum(1, keepdim=True).clamp_min(1).to(y.dtype)
+            return y.reshape(m, k, c).sum(1) / n, any_valid
         if cfg.column_pooling == "depth":  # weights: softmax over the column's points of their best depth score
             w = torch.full((valid.shape[0],), -math.inf, dtype=y.dtype, device=y.device).index_copy(0, sel, smax.float())
             w = torch.softmax(w.reshape(m, k), 1).nan_to_num(0.0).reshape(-1)[sel]
