@@ -1,17 +1,25 @@
 """City-scale rasterization: `snapseg rasterize INPUT... --tiles` on a LAZ collection against bare LAZ decoding.
 
-    python bench/bench_rasterize_city.py [--points 50000000] [--small 10000000] [--tiles 1000] [--work DIR]
+    python bench/bench_rasterize_city.py [--points 50000000] [--small 10000000] [--tiles 1000] [--repeat 3]
+                                         [--work DIR] [--tree ROOT]
 
 Generates (once, cached under --work) a LAZ collection per size: a 2 x 2 km city with a street grid rotated
 by 0.3 rad, 16 files as 4 x 4 spatial blocks (points in random order inside a file: every chunk touches
 every tile of its block), ASPRS classes (11 road on the streets, 6 building blocks, 5 trees, 2 ground), and
 --tiles 64 x 16 m tiles along the streets (one tile list for both sizes). Measures, each in its own
-subprocess (peak RSS = the largest process, from getrusage(RUSAGE_CHILDREN); tree = sum over the process
-and its workers, sampled every 0.2 s):
-  - bare decode: laspy + lazrs chunked reads of x, y, z, classification of every file, one process;
-  - the CLI end to end with --workers 1 and 2 (ratio to the bare decode's points/s);
-  - at --small: --scheduler local (dask LocalCluster, 2 workers) against --workers 2 (same output,
+subprocess, in --repeat rounds of all runs (medians reported; ratios taken within a round, so that a shared
+machine's load hits both sides alike): wall and CPU time (user + sys of the run and all its workers), peak
+RSS of the largest process (getrusage(RUSAGE_CHILDREN)), and the peak of the whole tree sampled every
+0.2 s, as summed RSS (shared pages counted once per process) and as summed PSS (shared pages split between
+the processes: what the tree really holds). Runs:
+  - bare decode: laspy + lazrs chunked reads of x, y, z, classification of every file, one process, with
+    laspy's default (parallel, rayon) lazrs backend and with the single-threaded one;
+  - the CLI end to end with --workers 1 and 2 (ratio to the parallel bare decode's points/s);
+  - at --small: --scheduler local (dask LocalCluster, 2 workers) against --workers 2 (same outputs,
     overhead), and 5 tiles checked cell for cell against bin_points on all points.
+Outputs are compared by one hash over every NPZ's arrays and index.geojson. The load average before each
+run is recorded: the machine may be shared. --tree runs another checkout's CLI (e.g. an older commit,
+for before/after numbers on the same machine and data).
 Targets (issue 15): end to end >= 0.7x bare decode; peak RSS <= 1.5 GB at 50M and flat from 10M to 50M.
 """
 
@@ -118,9 +126,10 @@ def make_collection(folder: Path, n: int) -> list[Path]:
 # --- measurements in subprocesses ----------------------------------------------------------------------
 BARE = r"""
 import sys, time, laspy, numpy as np
+backend = {"parallel": laspy.LazBackend.LazrsParallel, "single": laspy.LazBackend.Lazrs}[sys.argv[1]]
 t = time.perf_counter(); n = 0
-for path in sys.argv[1:]:
-    with laspy.open(path) as f:
+for path in sys.argv[2:]:
+    with laspy.open(path, laz_backend=backend) as f:
         for p in f.chunk_iterator(1_000_000):
             x, y, z, c = np.asarray(p.x), np.asarray(p.y), np.asarray(p.z), np.asarray(p.classification)
             n += len(x)
@@ -128,18 +137,19 @@ print(n, time.perf_counter() - t)
 """
 
 RUNNER = r"""
-import json, resource, subprocess, sys, time
+import json, os, resource, subprocess, sys, time
+cmd, cwd = json.loads(sys.argv[1]), sys.argv[2]
 t = time.perf_counter()
-proc = subprocess.run(json.loads(sys.argv[1]), capture_output=True, text=True)
+proc = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
 wall = time.perf_counter() - t
-kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-print(json.dumps({"rc": proc.returncode, "wall": wall, "maxrss_mb": kb / 1024, "out": proc.stdout[-2000:],
-                  "err": proc.stderr[-2000:]}))
+ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+print(json.dumps({"rc": proc.returncode, "wall": wall, "cpu": ru.ru_utime + ru.ru_stime,
+                  "maxrss_mb": ru.ru_maxrss / 1024, "out": proc.stdout[-2000:], "err": proc.stderr[-2000:]}))
 """
 
 
-def _tree_rss_mb(root: int) -> float:
-    """Summed RSS (MB) of process ``root`` and all its descendants (from /proc)."""
+def _tree_mb(root: int) -> tuple[float, float]:
+    """(summed RSS, summed PSS) in MB of process ``root`` and all its descendants (from /proc)."""
     kids: dict[int, list[int]] = {}
     for d in os.listdir("/proc"):
         if d.isdigit():
@@ -148,29 +158,38 @@ def _tree_rss_mb(root: int) -> float:
             except (OSError, IndexError, ValueError):
                 continue
             kids.setdefault(ppid, []).append(int(d))
-    total, todo = 0, [root]
+    rss = pss = 0
+    todo = [root]
     while todo:
         pid = todo.pop()
         todo += kids.get(pid, [])
         try:
-            for line in open(f"/proc/{pid}/status"):
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1])
+            for line in open(f"/proc/{pid}/smaps_rollup"):
+                if line.startswith("Rss:"):
+                    rss += int(line.split()[1])
+                elif line.startswith("Pss:"):
+                    pss += int(line.split()[1])
         except OSError:
             pass
-    return total / 1024
+    return rss / 1024, pss / 1024
 
 
-def measure(cmd: list[str]) -> dict:
-    """Run ``cmd`` as the child of a fresh runner process: wall time, peak RSS of its largest process
-    (RUSAGE_CHILDREN of the runner) and the peak summed RSS of the whole tree (sampled)."""
-    proc = subprocess.Popen([sys.executable, "-c", RUNNER, json.dumps(cmd)], stdout=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1"))
-    peak = [0.0]
+def _load() -> float:
+    return float(open("/proc/loadavg").read().split()[0])
+
+
+def measure(cmd: list[str], cwd: Path = ROOT) -> dict:
+    """Run ``cmd`` (in ``cwd``) as the child of a fresh runner process: wall and CPU time, peak RSS of its
+    largest process (RUSAGE_CHILDREN of the runner) and the peak summed RSS / PSS of the whole tree."""
+    load = _load()
+    proc = subprocess.Popen([sys.executable, "-c", RUNNER, json.dumps(cmd), str(cwd)], stdout=subprocess.PIPE,
+                            text=True, env=dict(os.environ, PYTHONPATH=str(cwd), OMP_NUM_THREADS="1"))
+    peak = [0.0, 0.0]
 
     def sample():
         while proc.poll() is None:
-            peak[0] = max(peak[0], _tree_rss_mb(proc.pid))
+            rss, pss = _tree_mb(proc.pid)
+            peak[0], peak[1] = max(peak[0], rss), max(peak[1], pss)
             time.sleep(0.2)
 
     th = threading.Thread(target=sample, daemon=True)
@@ -178,7 +197,7 @@ def measure(cmd: list[str]) -> dict:
     out, _ = proc.communicate()
     th.join()
     res = json.loads(out)
-    res["tree_mb"] = peak[0]
+    res["tree_rss_mb"], res["tree_pss_mb"], res["load"] = peak[0], peak[1], load
     if res["rc"] != 0:
         raise SystemExit(f"{cmd} failed ({res['rc']}):\n{res['err']}")
     return res
@@ -190,17 +209,21 @@ def cli(files: list[Path], tiles: Path, out: Path, *extra: str) -> list[str]:
             str(tiles), "--out", str(out), *extra]
 
 
-def same_outputs(a: Path, b: Path) -> bool:
-    from rasterize import RasterResult
+def outputs_hash(out: Path) -> str:
+    """sha256 over every NPZ's arrays (sorted by file and array name: name, dtype, shape, bytes) and the
+    bytes of index.geojson: equal hashes = the same rasters and index, whatever the zip container."""
+    import hashlib
 
-    names = sorted(p.name for p in a.glob("*.npz"))
-    if names != sorted(p.name for p in b.glob("*.npz")):
-        return False
-    for name in names:
-        ra, rb = RasterResult.load(a / name), RasterResult.load(b / name)
-        if not all(np.array_equal(getattr(ra, k), getattr(rb, k)) for k in ("surface", "objects", "counts", "observed")):
-            return False
-    return (a / "index.geojson").read_text() == (b / "index.geojson").read_text()
+    h = hashlib.sha256()
+    for path in sorted(out.glob("*.npz")):
+        h.update(path.name.encode())
+        with np.load(path) as z:
+            for name in sorted(z.files):
+                a = z[name]
+                h.update(f"{name}{a.dtype.str}{a.shape}".encode())
+                h.update(np.ascontiguousarray(a).tobytes())
+    h.update((out / "index.geojson").read_bytes())
+    return h.hexdigest()[:16]
 
 
 def exact_sample(files: list[Path], tiles_csv: Path, out: Path, k: int = 5) -> bool:
@@ -222,21 +245,40 @@ def exact_sample(files: list[Path], tiles_csv: Path, out: Path, k: int = 5) -> b
     return True
 
 
-def run_size(work: Path, n: int, tiles: Path, dask: bool) -> dict:
+def run_size(work: Path, n: int, tiles: Path, dask: bool, repeat: int, tree: Path) -> dict:
+    """``repeat`` rounds of: bare decode (parallel, single-threaded), the CLI with 1 and 2 workers (and dask).
+    Ratios are taken within a round (the machine may be shared: a round's runs see about the same load) and
+    their median reported; walls and CPU times are medians over the rounds, RSS the maximum."""
     files = make_collection(work / f"laz_{n}", n)
     size_mb = sum(f.stat().st_size for f in files) / 2**20
-    bare = measure([sys.executable, "-c", BARE, *map(str, files)])
-    npts, decode_s = map(float, bare["out"].split())
-    row = {"points": int(npts), "laz_mb": size_mb, "bare_pts_s": npts / decode_s, "bare_rss_mb": bare["maxrss_mb"]}
-    for w in (1, 2):
-        r = measure(cli(files, tiles, work / f"out_{n}_w{w}", "--workers", str(w)))
-        row[f"w{w}"] = {"wall": r["wall"], "pts_s": npts / r["wall"], "ratio": npts / r["wall"] / row["bare_pts_s"],
-                        "maxrss_mb": r["maxrss_mb"], "tree_mb": r["tree_mb"]}
-    row["w1_w2_same"] = same_outputs(work / f"out_{n}_w1", work / f"out_{n}_w2")
+    runs = {"bare_parallel": ("bare", "parallel"), "bare_single": ("bare", "single"), "w1": ("cli", "--workers", "1"),
+            "w2": ("cli", "--workers", "2")}
     if dask:
-        r = measure(cli(files, tiles, work / f"out_{n}_dask", "--workers", "2", "--scheduler", "local"))
-        row["dask"] = {"wall": r["wall"], "overhead_s": r["wall"] - row["w2"]["wall"], "tree_mb": r["tree_mb"],
-                       "same": same_outputs(work / f"out_{n}_w2", work / f"out_{n}_dask")}
+        runs["dask"] = ("cli", "--workers", "2", "--scheduler", "local")
+    got: dict[str, list[dict]] = {k: [] for k in runs}
+    for _ in range(repeat):
+        for name, (kind, *extra) in runs.items():
+            if kind == "bare":
+                r = measure([sys.executable, "-c", BARE, *extra, *map(str, files)])
+                r["wall"] = float(r["out"].split()[1])  # the decode loop alone, without interpreter start-up
+            else:
+                r = measure(cli(files, tiles, work / f"out_{n}_{name}", *extra), tree)
+            got[name].append(r)
+    med = lambda v: float(np.median(v))  # noqa: E731
+    row = {"points": n, "laz_mb": size_mb}
+    for name, rs in got.items():
+        row[name] = {"wall": med([r["wall"] for r in rs]), "walls": [round(r["wall"], 2) for r in rs],
+                     "cpu": med([r["cpu"] for r in rs]), "pts_s": n / med([r["wall"] for r in rs]),
+                     "maxrss_mb": max(r["maxrss_mb"] for r in rs), "tree_rss_mb": max(r["tree_rss_mb"] for r in rs),
+                     "tree_pss_mb": max(r["tree_pss_mb"] for r in rs), "loads": [r["load"] for r in rs]}
+        if name not in ("bare_parallel", "bare_single"):
+            row[name]["ratio"] = med([b["wall"] / r["wall"] for b, r in zip(got["bare_parallel"], rs)])
+            row[name]["ratio_single"] = med([b["wall"] / r["wall"] for b, r in zip(got["bare_single"], rs)])
+    hashes = {name: outputs_hash(work / f"out_{n}_{name}") for name in runs if not name.startswith("bare")}
+    row["hashes"] = hashes
+    row["all_same"] = len(set(hashes.values())) == 1
+    if dask:
+        row["dask"]["overhead_s"] = med([d["wall"] - w["wall"] for d, w in zip(got["dask"], got["w2"])])
         row["exact_vs_bin_points"] = exact_sample(files, tiles, work / f"out_{n}_w1")
     return row
 
@@ -246,7 +288,9 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=50_000_000)
     ap.add_argument("--small", type=int, default=10_000_000, help="second size (RSS flatness, dask, exactness)")
     ap.add_argument("--tiles", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each measurement; the median is reported")
     ap.add_argument("--work", type=Path, default=Path("/tmp/snapseg-bench-city"))
+    ap.add_argument("--tree", type=Path, default=ROOT, help="checkout whose CLI runs (default: this one)")
     args = ap.parse_args()
     need = (args.points + args.small) * 12  # ~8 bytes per LAZ point, with margin
     free = shutil.disk_usage(args.work.parent if not args.work.exists() else args.work).free
@@ -258,21 +302,28 @@ def main() -> None:
     rows = {}
     for n in sorted({args.small, args.points}):
         t = time.perf_counter()
-        rows[n] = run_size(args.work, n, tiles, dask=n == args.small)
+        rows[n] = run_size(args.work, n, tiles, n == args.small, args.repeat, args.tree.resolve())
         rows[n]["bench_s"] = time.perf_counter() - t
         print(json.dumps({str(n): rows[n]}, indent=1), flush=True)
-    print(f"\n{'points':>11} {'bare Mpt/s':>10} {'w1 Mpt/s':>9} {'ratio':>6} {'w2 Mpt/s':>9} {'ratio':>6} "
-          f"{'w1 RSS MB':>9} {'w2 RSS MB':>9} {'w2 tree MB':>10}")
+    print(f"\ntree: {args.tree.resolve()}; medians of {args.repeat} rounds (ratios to the bare parallel decode, "
+          f"taken within a round)")
+    print(f"{'points':>11} {'bare par':>8} {'bare 1t':>8} {'w1 Mpt/s':>9} {'ratio':>6} {'w2 Mpt/s':>9} {'ratio':>6} "
+          f"{'w1 cpu s':>8} {'w2 cpu s':>8} {'w1 RSS':>7} {'w2 RSS':>7} {'w2 tree RSS/PSS':>16}")
     for n, r in rows.items():
-        print(f"{r['points']:>11} {r['bare_pts_s'] / 1e6:>10.2f} {r['w1']['pts_s'] / 1e6:>9.2f} {r['w1']['ratio']:>6.2f} "
-              f"{r['w2']['pts_s'] / 1e6:>9.2f} {r['w2']['ratio']:>6.2f} {r['w1']['maxrss_mb']:>9.0f} "
-              f"{r['w2']['maxrss_mb']:>9.0f} {r['w2']['tree_mb']:>10.0f}")
+        print(f"{r['points']:>11} {r['bare_parallel']['pts_s'] / 1e6:>8.2f} {r['bare_single']['pts_s'] / 1e6:>8.2f} "
+              f"{r['w1']['pts_s'] / 1e6:>9.2f} {r['w1']['ratio']:>6.2f} {r['w2']['pts_s'] / 1e6:>9.2f} "
+              f"{r['w2']['ratio']:>6.2f} {r['w1']['cpu']:>8.1f} {r['w2']['cpu']:>8.1f} {r['w1']['maxrss_mb']:>7.0f} "
+              f"{r['w2']['maxrss_mb']:>7.0f} {r['w2']['tree_rss_mb']:>8.0f}/{r['w2']['tree_pss_mb']:<7.0f}")
+        print(f"{'':>11} loads {r['w2']['loads']}, bare decode CPU {r['bare_single']['cpu']:.1f} s (1 thread) / "
+              f"{r['bare_parallel']['cpu']:.1f} s (parallel)")
     small = rows[args.small]
     if "dask" in small:
         d = small["dask"]
         print(f"dask LocalCluster (2 workers) at {args.small}: {d['wall']:.1f} s vs pool {small['w2']['wall']:.1f} s "
-              f"(overhead {d['overhead_s']:+.1f} s), same output: {d['same']}; "
+              f"(overhead {d['overhead_s']:+.1f} s), tree RSS/PSS {d['tree_rss_mb']:.0f}/{d['tree_pss_mb']:.0f} MB; "
               f"5 tiles exact vs bin_points: {small['exact_vs_bin_points']}")
+    for n, r in rows.items():
+        print(f"{n}: output hashes {r['hashes']} -> identical: {r['all_same']}")
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@ File mode:    snapseg rasterize INPUT... --classes NAME|FILE.json --tile CX,CY,Y
 Dataset mode: snapseg rasterize --dataset DIR [--kind lidar|sfm] [--workers N]
 Tiles mode:   snapseg rasterize INPUT... --classes NAME|FILE.json --tiles TILES.(csv|geojson) --out DIR
               [--workers N] [--scheduler local|ADDRESS] [--chunk-points N] [--geotiff]
-              (or --tiles-from-line LINE.geojson --spacing M: tiles along lines, listed in DIR/tiles.csv)
+              (or --tiles-from-line LINE.geojson / --tiles-from-trajectory DATASET --spacing M: tiles along
+              lines or camera trajectories, listed in DIR/tiles.csv)
 """
 
 from __future__ import annotations
@@ -46,8 +47,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--tiles", type=Path, help="tile list: CSV id,cx,cy,yaw[,length,width,cell] or GeoJSON rectangles")
     m.add_argument("--tiles-from-line", type=Path, metavar="LINE",
                    help="GeoJSON LineString(s): tiles every --spacing m along them (written to OUT/tiles.csv)")
-    m.add_argument("--spacing", type=float, default=16.0, help="metres between tiles along --tiles-from-line")
-    m.add_argument("--chunk-points", type=int, default=1_000_000, help="points read and binned at a time")
+    m.add_argument("--tiles-from-trajectory", type=Path, metavar="DATASET",
+                   help="a snapseg dataset: tiles every --spacing m along each sequence's camera trajectory "
+                        "(written to OUT/tiles.csv)")
+    m.add_argument("--spacing", type=float, default=16.0,
+                   help="metres between tiles along --tiles-from-line / --tiles-from-trajectory")
+    m.add_argument("--chunk-points", type=int, default=500_000, help="points read and binned at a time")
     m.add_argument("--scheduler", help="dask: 'local' (a LocalCluster of --workers processes) or a scheduler address")
     m.add_argument("--geotiff", action="store_true", help="also write OUT/<id>.tif (surface + object bands)")
 
@@ -76,7 +81,7 @@ def output_folder(args: argparse.Namespace) -> Path | None:
 def run(args: argparse.Namespace) -> int:
     if args.dataset is not None:
         return _run_dataset(args)
-    if args.tiles is not None or args.tiles_from_line is not None:
+    if args.tiles is not None or args.tiles_from_line is not None or args.tiles_from_trajectory is not None:
         return _run_tiles(args)
     return _run_files(args)
 
@@ -96,10 +101,12 @@ def _run_tiles(args: argparse.Namespace) -> int:
     from snapseg.classes import get_class_map
 
     from .stream import default_workers, rasterize_tiles
-    from .tiles_list import TileDefaults, read_tiles, tiles_along_lines, write_tiles_csv
+    from .tiles_list import TileDefaults, read_tiles, tiles_along_lines, tiles_along_trajectory, write_tiles_csv
 
-    if args.tiles is not None and args.tiles_from_line is not None:
-        raise InputError("--tiles", "give either --tiles or --tiles-from-line, not both")
+    lists = [f for f, v in (("--tiles", args.tiles), ("--tiles-from-line", args.tiles_from_line),
+                            ("--tiles-from-trajectory", args.tiles_from_trajectory)) if v is not None]
+    if len(lists) > 1:
+        raise InputError(lists[0], f"give one of {', '.join(lists)}, not several")
     for flag, value in (("--tile", args.tile), ("--poses", args.poses), ("--preview", args.preview)):
         if value is not None:
             raise InputError(flag, "not available with --tiles / --tiles-from-line")
@@ -115,10 +122,14 @@ def _run_tiles(args: argparse.Namespace) -> int:
     if args.tiles is not None:
         tiles, tiles_crs = read_tiles(args.tiles, defaults)
     else:
-        tiles, tiles_crs = tiles_along_lines(args.tiles_from_line, args.spacing, defaults), None
+        if args.tiles_from_line is not None:
+            tiles, tiles_crs = tiles_along_lines(args.tiles_from_line, args.spacing, defaults), None
+        else:
+            tiles, tiles_crs = tiles_along_trajectory(args.tiles_from_trajectory, args.spacing, defaults)
         write_tiles_csv(args.out / "tiles.csv", tiles)
         if not args.inputs:
-            print(f"{args.out / 'tiles.csv'}: {len(tiles)} tiles along {args.tiles_from_line}")
+            along = args.tiles_from_line or args.tiles_from_trajectory
+            print(f"{args.out / 'tiles.csv'}: {len(tiles)} tiles along {along}")
             return 0
     if not args.inputs:
         raise InputError(None, "no INPUT files")

@@ -1,4 +1,8 @@
-"""Outputs of the many-tile mode besides the NPZ: a GeoTIFF per tile and the GeoJSON index of the tiles.
+"""Outputs of the many-tile mode: the raster NPZ (fast deflate), a GeoTIFF per tile, the GeoJSON index.
+
+NPZ: exactly the arrays of :meth:`rasterize.core.RasterResult.save` (docs/format.md), deflated at zlib
+level 1 instead of ``np.savez_compressed``'s 6: about 3x less CPU per tile for files ~1.5x larger; np.load
+(and RasterResult.load) read any level.
 
 GeoTIFF (rasterio, deflate): band 1 = surface (uint8, 255 = none, the nodata value), bands 2-6 = the
 object classes (uint8 0/1, OBJECT_CLASSES order). Pixel (row i, col j) is raster cell [i, j] of the NPZ,
@@ -10,15 +14,48 @@ For yaw 0 that is a south-up image (row 0 is the tile's -y edge); GIS tools hono
 from __future__ import annotations
 
 import math
+import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from snapseg.atomic import atomic_path, write_json
-from snapseg.classes import OBJECT_CLASSES
+from snapseg.classes import OBJECT_CLASSES, SURFACE_CLASSES
 
 from .core import RasterResult
 from .tiles_list import footprint
+
+
+NPZ_LEVEL = 1  # zlib level of the tiles' NPZs
+
+
+def raster_arrays(result: RasterResult) -> dict[str, np.ndarray]:
+    """The named arrays of a raster NPZ, as :meth:`RasterResult.save` writes them (tests hold the two equal)."""
+    t = result.tile
+    z_range = [np.nan if t.z_min is None else t.z_min, np.nan if t.z_max is None else t.z_max]
+    return dict(
+        surface=np.asarray(result.surface, np.uint8),  # no copies where the dtype is already right
+        objects=np.asarray(result.objects, bool),
+        counts=np.asarray(result.counts, np.uint32),
+        observed=np.asarray(result.observed, bool),
+        surface_classes=np.array(SURFACE_CLASSES),
+        object_classes=np.array(OBJECT_CLASSES),
+        tile=t.to_array(),
+        z_range=np.array(z_range, np.float64),
+        min_points=np.array([result.params.min_surface_points, result.params.object_min_points], np.int64),
+    )
+
+
+def save_raster_npz(result: RasterResult, path: str | Path, level: int = NPZ_LEVEL) -> Path:
+    """Write the raster NPZ of ``result`` atomically, deflated at zlib ``level`` (a zip of ``<name>.npy``
+    members, as np.savez writes; no pickle)."""
+    arrays = raster_arrays(result)
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, allowZip64=True,
+                                                   compresslevel=level) as zf:
+        for name, a in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(a), allow_pickle=False)
+    return Path(path)
 
 
 def tile_transform(result: RasterResult):

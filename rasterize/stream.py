@@ -2,24 +2,33 @@
 
 Plan: every file is split into tasks (point ranges of whole chunks; a LAS/LAZ file is read with laspy's
 seek + chunked reads, other formats are read whole, one task per file). A task bins each chunk only into
-the tiles it touches: a uniform grid over the world (:class:`TileGrid`) lists, per grid cell, the
-tiles whose padded axis-aligned footprint box overlaps it; a chunk's points are sorted by grid cell and
-each candidate tile runs the exact cell test of :func:`rasterize.core.bin_points` on its candidates.
-A task returns its partial integer histograms (rows * cols * 11 per tile, sparse); the parent adds them
-up (integer addition: any task order and any number of workers give the same sums) and finalises a tile
-(surface argmax, object thresholds: :func:`rasterize.core.finalize`) once every task whose file's
-bounding box overlaps it has been merged, then writes ``<id>.npz`` (and ``<id>.tif``) and frees it.
-Memory: one chunk per worker plus the histograms of the tiles in flight, not the cloud.
+the tiles it touches: a uniform grid of cells a quarter of a tile's short side (:class:`TileGrid`) lists,
+per grid cell, the tiles whose padded footprint rectangle overlaps it; a chunk's points are looked up in
+the grid, paired with the tiles of their cell and grouped by tile (radix sort), and each tile runs the
+exact cell test of :func:`rasterize.core.bin_points` on its candidates (about 1.5x the points it keeps).
+A task returns its partial integer histograms (sparse: the nonzero entries per touched tile).
+
+The parent (:func:`rasterize_tiles`) only merges: it keeps a tile's sparse partial sums (or, once they
+would outgrow it, its dense histogram) until every task whose file's bounding box overlaps the tile is
+in (integer addition: any task order and any number of workers give the same sums), then hands them to
+its writer threads (:class:`TileWriter`), which finalise the tile (:func:`finalize_sparse`: core's
+``finalize`` on the occupied cells) and write ``<id>.tif`` and then ``<id>.npz`` atomically while the
+parent goes on merging. At most ``2 * workers`` tasks are in flight and at most ``2 * threads`` tiles
+wait for a writer. Memory: one chunk per worker, the in-flight tasks' partials and the tiles in flight
+(their counts, at most 1.1 MB each at 80 x 320), not the cloud.
 
 Frames: tiles and points in one world frame (the points' CRS); xyz (N, 3) float64.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import math
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import threading
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, as_completed, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -52,63 +61,116 @@ def footprint_boxes(tiles: list[Tile]) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TileGrid:
-    """Uniform grid of ``size`` m cells from (x0, y0), nx * ny cells; cell k = gy * nx + gx lists the tiles
-    ``members[offsets[k]:offsets[k + 1]]`` whose padded footprint box overlaps it (CSR layout)."""
+    """Uniform grid of ``size`` m cells from (x0, y0), nx * ny cells, framed by one empty cell on every side
+    (where points off the grid land): padded cell k = (gy + 1) * (nx + 2) + gx + 1 lists the tiles
+    ``members[offsets[k]:offsets[k] + counts[k]]`` whose padded footprint rectangle (the tile grown by one
+    of its cells on every side) overlaps grid cell (gx, gy) (CSR layout). ``size`` is a quarter of the tiles'
+    (median) short side, so the cells listed for a tile cover little more than the tile itself (for tiles
+    more than 8x longer than wide, 1/32 of the long side)."""
 
     x0: float
     y0: float
     size: float
     nx: int
     ny: int
-    offsets: np.ndarray  # (nx * ny + 1,) int64
+    offsets: np.ndarray  # ((nx + 2) * (ny + 2),) int64: first member of each padded cell
+    counts: np.ndarray  # ((nx + 2) * (ny + 2),) int32: number of members of each padded cell
     members: np.ndarray  # (M,) int32 tile indices
+    num_tiles: int = 0
 
     @classmethod
-    def build(cls, tiles: list[Tile], max_cells: int = 1 << 22) -> TileGrid:
+    def build(cls, tiles: list[Tile], max_cells: int = 1 << 22, per_side: int = 4) -> TileGrid:
         boxes = footprint_boxes(tiles)
         x0, y0 = boxes[:, 0].min(), boxes[:, 1].min()
         span_x, span_y = boxes[:, 2].max() - x0, boxes[:, 3].max() - y0
-        size = float(np.median(np.sqrt((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]))))
+        sides = np.array([(min(t.length, t.width), max(t.length, t.width)) for t in tiles])
+        # a quarter of the short side; for thin tiles at least 1/32 of the long one (bounded covering work)
+        size = max(float(np.median(sides[:, 0])) / per_side, float(np.median(sides[:, 1])) / (8 * per_side))
         size = max(size, math.sqrt(span_x * span_y / max_cells), 1e-3)  # cap the table at ~max_cells
         nx, ny = int(span_x // size) + 1, int(span_y // size) + 1
-        gx0, gy0 = np.floor((boxes[:, 0] - x0) / size), np.floor((boxes[:, 1] - y0) / size)
-        gx1, gy1 = np.floor((boxes[:, 2] - x0) / size), np.floor((boxes[:, 3] - y0) / size)
+        # blocks of tiles of ~2M box cells together: bounded temporaries for any number and shape of tiles
+        gx, gy = np.floor((boxes[:, [0, 2]] - x0) / size), np.floor((boxes[:, [1, 3]] - y0) / size)
+        box_cells = (gx[:, 1] - gx[:, 0] + 1) * (gy[:, 1] - gy[:, 0] + 1)
+        block = (np.cumsum(box_cells) // (1 << 21)).astype(np.int64)
+        cuts = [0, *(np.flatnonzero(np.diff(block)) + 1).tolist(), len(tiles)]
         keys, owners = [], []
-        for i in range(len(tiles)):
-            gx, gy = np.meshgrid(np.arange(gx0[i], gx1[i] + 1), np.arange(gy0[i], gy1[i] + 1))
-            keys.append((gy * nx + gx).astype(np.int64).ravel())
-            owners.append(np.full(gx.size, i, np.int32))
-        keys, owners = np.concatenate(keys), np.concatenate(owners)
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            k, o = _covered_cells(tiles[a:b], boxes[a:b], x0, y0, size, nx, ny)
+            keys.append(k)
+            owners.append(o + a)
+        keys, owners = np.concatenate(keys), np.concatenate(owners).astype(np.int32)
         order = np.argsort(keys, kind="stable")
-        offsets = np.zeros(nx * ny + 1, np.int64)
-        np.cumsum(np.bincount(keys, minlength=nx * ny), out=offsets[1:])
-        return cls(float(x0), float(y0), size, nx, ny, offsets, owners[order])
+        counts = np.bincount(keys, minlength=(nx + 2) * (ny + 2))
+        offsets = np.cumsum(counts) - counts
+        return cls(float(x0), float(y0), size, nx, ny, offsets, counts.astype(np.int32), owners[order], len(tiles))
+
+    def _axis(self, v: np.ndarray, v0: float, n: int) -> np.ndarray:
+        """Padded grid column (or row) of coordinates v: 1 + floor((v - v0) / size) in [1, n], 0 or n + 1
+        off the grid (NaN: 0). The product with 1 / size may put a point within rounding of a grid line in
+        the neighbouring cell, which touches it too: the candidates stay a superset."""
+        u = v - v0
+        u *= 1.0 / self.size
+        np.fmax(u, -1.0, out=u)  # fmax/fmin drop NaN: a NaN coordinate lands in the empty frame
+        np.fmin(u, float(n), out=u)
+        u += 1.0
+        return u.astype(np.int32 if (self.nx + 2) * (self.ny + 2) < 1 << 31 else np.int64)  # truncation = floor
 
     def candidates(self, xyz: np.ndarray) -> dict[int, np.ndarray]:
-        """Tile index -> indices (ascending grid cell, then point order) of the points of ``xyz`` (N, 3) in
-        the grid cells its box overlaps: a superset of the points the tile keeps."""
-        gx = np.floor((xyz[:, 0] - self.x0) / self.size)
-        gy = np.floor((xyz[:, 1] - self.y0) / self.size)
-        ok = (gx >= 0) & (gx < self.nx) & (gy >= 0) & (gy < self.ny)  # NaN fails every test
-        idx = np.flatnonzero(ok)
-        key = (gy[idx] * self.nx + gx[idx]).astype(np.int64)
-        busy = self.offsets[key + 1] > self.offsets[key]
-        idx, key = idx[busy], key[busy]
-        if not len(key):
+        """Tile index -> ascending indices of the points of ``xyz`` (N, 3) in the grid cells listed for the
+        tile: a superset of the points the tile keeps (the exact cell test decides)."""
+        key = self._axis(xyz[:, 1], self.y0, self.ny)
+        key *= self.nx + 2
+        key += self._axis(xyz[:, 0], self.x0, self.nx)
+        cnt = self.counts[key]
+        idx = np.flatnonzero(cnt)
+        if not len(idx):
             return {}
-        lo = key.min()
-        local = key - lo
-        # a chunk is spatially coherent in practice: 16-bit local keys sort by radix in linear time
-        order = np.argsort(local.astype(np.uint16) if local.max() < 1 << 16 else local, kind="stable")
-        key, idx = key[order], idx[order]
-        cut = np.flatnonzero(np.diff(key)) + 1
-        starts = np.concatenate([[0], cut])
-        ends = np.concatenate([cut, [len(key)]])
-        pieces: dict[int, list[np.ndarray]] = {}
-        for k, a, b in zip(key[starts].tolist(), starts.tolist(), ends.tolist()):
-            for t in self.members[self.offsets[k] : self.offsets[k + 1]].tolist():
-                pieces.setdefault(t, []).append(idx[a:b])
-        return {t: p[0] if len(p) == 1 else np.concatenate(p) for t, p in pieces.items()}
+        key, cnt = key[idx], cnt[idx]
+        lo = self.offsets[key]
+        if cnt.max() == 1:  # each point in one tile's cells: no expansion
+            point, tile = idx, self.members[lo]
+        else:  # (point, tile) pairs: point i repeated once per tile listed in its grid cell
+            point = np.repeat(idx, cnt)
+            start = np.cumsum(cnt) - cnt
+            pos = np.arange(len(point), dtype=np.int64) - np.repeat(start - lo, cnt)
+            tile = self.members[pos]
+        per = np.bincount(tile, minlength=self.num_tiles)
+        present = np.flatnonzero(per)
+        if len(present) == 1:
+            return {int(present[0]): point}
+        # group the pairs by tile: a stable radix sort of the chunk-local tile numbers keeps point order
+        local = np.zeros(len(per), np.int32)
+        local[present] = np.arange(len(present), dtype=np.int32)
+        local = local[tile]
+        order = np.argsort(local.astype(np.uint16) if len(present) <= 1 << 16 else local, kind="stable")
+        point = point[order]
+        ends = np.cumsum(per[present]).tolist()
+        starts = [0] + ends[:-1]
+        return {t: point[a:b] for t, a, b in zip(present.tolist(), starts, ends)}
+
+
+def _covered_cells(tiles: list[Tile], boxes: np.ndarray, x0: float, y0: float, size: float, nx: int,
+                   ny: int) -> tuple[np.ndarray, np.ndarray]:
+    """(grid cell keys, tile numbers 0..len(tiles)-1) of the grid cells that overlap each tile's padded
+    rectangle: the cells of its box that pass the separating-axis test on the tile's own axes."""
+    gx0 = np.clip(np.floor((boxes[:, 0] - x0) / size), 0, nx - 1).astype(np.int64)
+    gy0 = np.clip(np.floor((boxes[:, 1] - y0) / size), 0, ny - 1).astype(np.int64)
+    gx1 = np.clip(np.floor((boxes[:, 2] - x0) / size), 0, nx - 1).astype(np.int64)
+    gy1 = np.clip(np.floor((boxes[:, 3] - y0) / size), 0, ny - 1).astype(np.int64)
+    wide = gx1 - gx0 + 1
+    n = wide * (gy1 - gy0 + 1)
+    owner = np.repeat(np.arange(len(tiles)), n)
+    local = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    gx = gx0[owner] + local % wide[owner]
+    gy = gy0[owner] + local // wide[owner]
+    prm = np.array([(t.cx, t.cy, math.cos(t.yaw), math.sin(t.yaw), t.length / 2 + t.cell, t.width / 2 + t.cell)
+                    for t in tiles], np.float64)[owner]
+    dx = x0 + (gx + 0.5) * size - prm[:, 0]
+    dy = y0 + (gy + 0.5) * size - prm[:, 1]
+    c, s = prm[:, 2], prm[:, 3]
+    reach = size / 2 * (np.abs(c) + np.abs(s)) * (1 + 1e-9) + 1e-6  # half the square's extent along a tile axis
+    hit = (np.abs(c * dx + s * dy) <= prm[:, 4] + reach) & (np.abs(-s * dx + c * dy) <= prm[:, 5] + reach)
+    return ((gy + 1) * (nx + 2) + gx + 1)[hit], owner[hit]  # keys of the padded table
 
 
 # --- planning ------------------------------------------------------------------------------------------
@@ -202,7 +264,7 @@ class Job:
     grid: TileGrid
     class_map: ClassMap
     label_attribute: str = "labels"
-    chunk_points: int = 1_000_000
+    chunk_points: int = 500_000
 
 
 @dataclass
@@ -226,8 +288,14 @@ def _chunks(job: Job, task: Task) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         return
     import laspy
 
-    try:  # single-threaded lazrs: parallelism comes from the workers, and a rayon pool does not survive fork
-        with laspy.open(f.path, laz_backend=laspy.LazBackend.Lazrs if f.fmt == "laz" else None) as reader:
+    # single-threaded lazrs: parallelism comes from the workers, and a rayon pool does not survive fork.
+    # Only the LAZ layers of x, y, z and classification are decompressed (point formats 6-10 store the
+    # others, e.g. GPS time, intensity, RGB, in layers lazrs can skip; older formats decode whole points).
+    sel = laspy.DecompressionSelection
+    keep = sel.XY_RETURNS_CHANNEL | sel.Z | sel.CLASSIFICATION
+    try:
+        with laspy.open(f.path, laz_backend=laspy.LazBackend.Lazrs if f.fmt == "laz" else None,
+                        decompression_selection=keep) as reader:
             if task.start:
                 reader.seek(task.start)
             left = task.stop - task.start
@@ -260,13 +328,14 @@ def run_task(job: Job, task: Task) -> Partial:
         except TypeError as e:
             raise InputError(f.path, str(e)) from None
         for t, idx in job.grid.candidates(xyz).items():
-            key, keep, _ = slot_keys(xyz[idx], ids[idx], job.tiles[t])
+            key, keep, _ = slot_keys(np.take(xyz, idx, axis=0), ids[idx], job.tiles[t])
             key = key[keep]
             if len(key):
                 if t not in planned:  # tiles are assigned to files by header bounds: this point would be lost
                     raise InputError(f.path, "points lie outside the bounding box of the LAS header; rewrite "
                                              "the header bounds (e.g. laspy, or lasinfo -repair_bb)")
                 keys.setdefault(t, []).append(key.astype(np.int32))
+        del xyz, labels, ids
     sparse = {}
     for t, parts in keys.items():
         rows, cols = job.tiles[t].shape
@@ -278,23 +347,160 @@ def run_task(job: Job, task: Task) -> Partial:
             nz = np.flatnonzero(hist)
             vals = hist[nz]
         sparse[t] = (nz.astype(np.int32), vals.astype(np.uint32))
+    del keys
+    release_free_memory()  # once per task: a trim per chunk would cost ~5% in page faults
     return Partial(task, sparse, points, nonfinite)
 
 
+def release_free_memory() -> None:
+    """Hand the C heap's free pages back to the OS (glibc ``malloc_trim``; elsewhere nothing). numpy's
+    chunk-sized temporaries come from the heap once glibc's adaptive mmap threshold has grown past them, and
+    without a trim the freed pages stay resident: peak RSS would creep up with the number of chunks read."""
+    global _TRIM
+    if _TRIM is None:
+        try:
+            import ctypes
+
+            _TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _TRIM = False
+    if _TRIM:
+        _TRIM(0)
+
+
+_TRIM = None
+
+
+# --- running the tasks -----------------------------------------------------------------------------------
+_WORKER_JOB: Job | None = None  # the job of a pool worker process, set once by its initializer
+
+
+def _init_worker(job: Job) -> None:
+    global _WORKER_JOB
+    _WORKER_JOB = job
+
+
+def _run_pooled(task: Task) -> Partial:
+    return run_task(_WORKER_JOB, task)
+
+
+class TaskRunner:
+    """Runs the tasks in this process (``workers`` 1), a process pool, or on dask, and yields their partials
+    as they finish. At most ``2 * workers`` tasks (on dask: twice the cluster's threads) are submitted and
+    not yet consumed, so finished partials never pile up in the parent (nor the results on a cluster). Use as a context manager: entering
+    starts the worker processes, before the parent starts its writer threads (fork after threads is unsafe).
+    """
+
+    def __init__(self, job: Job, tasks: list[Task], workers: int, scheduler: str | None):
+        self.job, self.tasks, self.workers, self.scheduler = job, tasks, workers, scheduler
+        self._stack = contextlib.ExitStack()
+        self._mode = "dask" if scheduler is not None else "local" if workers == 1 or len(tasks) <= 1 else "pool"
+        self._window = 2 * max(1, min(workers, len(tasks)))
+
+    def __enter__(self) -> TaskRunner:
+        self._todo = iter(self.tasks)
+        self._pending: set = set()
+        if self._mode == "pool":
+            n = min(self.workers, len(self.tasks))
+            self._pool = self._stack.enter_context(
+                ProcessPoolExecutor(max_workers=n, initializer=_init_worker, initargs=(self.job,)))
+            self._stack.callback(self._cancel)
+            self._fill(self._pool.submit, _run_pooled)  # the first submit forks all n workers
+        elif self._mode == "dask":
+            self._client = self._stack.enter_context(_dask_client(self.scheduler, self.workers))
+            self._job_f = self._client.scatter(self.job, broadcast=True)
+            self._window = 2 * max(1, sum(self._client.nthreads().values()))  # a remote cluster's own size
+            from dask.distributed import as_completed as dask_completed
+
+            self._stack.callback(self._cancel)
+            first = [self._dask_submit(task) for task in itertools.islice(self._todo, self._window)]
+            self._completed = dask_completed(first)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stack.close()
+
+    def _cancel(self) -> None:
+        for fut in self._pending:
+            fut.cancel()
+        self._pending.clear()
+
+    def _fill(self, submit, fn) -> None:
+        while len(self._pending) < self._window:
+            task = next(self._todo, None)
+            if task is None:
+                return
+            self._pending.add(submit(fn, task))
+
+    def _dask_submit(self, task: Task):
+        fut = self._client.submit(run_task, self._job_f, task, pure=False)
+        self._pending.add(fut)
+        return fut
+
+    def __iter__(self) -> Iterator[Partial]:
+        if self._mode == "local":
+            for task in self._todo:
+                yield run_task(self.job, task)  # looked up at call time (tests slow it down)
+        elif self._mode == "pool":
+            while self._pending:  # n tasks run, n more wait queued: the workers stay busy while we merge
+                done, self._pending = wait(self._pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    yield fut.result()
+                self._fill(self._pool.submit, _run_pooled)
+        else:
+            for fut in self._completed:
+                part = fut.result()
+                self._pending.discard(fut)
+                fut.release()
+                nxt = next(self._todo, None)
+                if nxt is not None:
+                    self._completed.add(self._dask_submit(nxt))
+                del fut
+                yield part
+
+
+@contextlib.contextmanager
+def _dask_client(scheduler: str, workers: int) -> Iterator:
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise InputError("--scheduler", "needs dask.distributed (pip install 'dask[distributed]')") from None
+    if scheduler == "local":
+        with (LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+              Client(cluster) as client):
+            yield client
+        return
+    try:
+        client = Client(scheduler, timeout=30)
+    except (OSError, ValueError) as e:
+        raise InputError("--scheduler", f"cannot reach the dask scheduler {scheduler!r}: {e}") from None
+    with client:
+        yield client
+
+
 # --- merging and writing (the parent) ------------------------------------------------------------------
+Counts = list  # a tile's summed counts in the making: [(flat index int32, count uint32), ...] partial sums
+
+
 @dataclass
 class TileMerger:
-    """Sums the partial histograms of the tasks; a tile is finished once every task that may touch it is in."""
+    """Sums the partial histograms of the tasks; a tile is finished once every task that may touch it is in.
+
+    A tile in flight keeps the sparse partial sums it received (8 B per nonzero entry) until they would
+    take more than half its dense histogram (rows * cols * 11 uint32: 1.1 MB at 80 x 320), then one dense
+    histogram: a sparsely hit tile costs what its points cost, a dense one at most 1.1 MB.
+    """
 
     tiles: tuple[Tile, ...]
     tasks: list[Task]
-    hists: dict[int, np.ndarray] = field(default_factory=dict)
+    hists: dict[int, np.ndarray | Counts] = field(default_factory=dict)
     waiting: np.ndarray = field(init=False)  # (T,) tasks still to come per tile
 
     def __post_init__(self):
         self.waiting = np.zeros(len(self.tiles), np.int64)
         for task in self.tasks:
             self.waiting[list(task.tiles)] += 1
+        self._entries: dict[int, int] = {}
 
     def untouched(self) -> list[int]:
         """Tiles no task can touch (no file overlaps them): finished from the start, empty."""
@@ -305,11 +511,20 @@ class TileMerger:
         for t, (nz, vals) in part.hists.items():
             if t not in part.task.tiles:
                 raise RuntimeError(f"task {part.task} returned counts for tile {t} it was not planned for")
-            hist = self.hists.get(t)
-            if hist is None:
-                rows, cols = self.tiles[t].shape
+            held = self.hists.get(t)
+            if isinstance(held, np.ndarray):
+                held[nz] += vals
+                continue
+            if held is None:
+                held = self.hists[t] = []
+            held.append((nz, vals))
+            self._entries[t] = self._entries.get(t, 0) + len(nz)
+            rows, cols = self.tiles[t].shape
+            if self._entries[t] * 2 > rows * cols * SLOTS // 2:  # 8 B per sparse entry vs 4 B per dense one
                 hist = self.hists[t] = np.zeros(rows * cols * SLOTS, np.uint32)
-            hist[nz] += vals
+                for nz, vals in held:  # nz are unique within one partial: fancy += adds each entry once
+                    hist[nz] += vals
+                del self._entries[t]
         done = []
         for t in part.task.tiles:
             self.waiting[t] -= 1
@@ -317,14 +532,121 @@ class TileMerger:
                 done.append(t)
         return done
 
-    def result(self, t: int, params: RasterParams) -> RasterResult:
-        """The finished rasters of tile t (its histogram is freed)."""
-        tile = self.tiles[t]
-        rows, cols = tile.shape
-        hist = self.hists.pop(t, None)
-        if hist is None:
-            hist = np.zeros(rows * cols * SLOTS, np.uint32)
-        return finalize(hist, tile, params)
+    def take(self, t: int) -> np.ndarray | Counts:
+        """The summed counts of finished tile t, handed over (the merger forgets them): a dense histogram
+        or the list of partial sums (see :func:`finalize_sparse`)."""
+        self._entries.pop(t, None)
+        return self.hists.pop(t, [])
+
+
+def occupied_cells(tile: Tile, counts: np.ndarray | Counts) -> tuple[np.ndarray, np.ndarray]:
+    """A tile's summed counts (dense histogram or partial sums) -> (ascending flat cell indices of the cells
+    with any count (m,), their histogram rows (m, 11) uint32)."""
+    if isinstance(counts, np.ndarray):
+        nz = np.flatnonzero(counts)
+        vals = counts[nz]
+    elif not counts:
+        nz, vals = np.zeros(0, np.int64), np.zeros(0, np.uint32)
+    elif len(counts) == 1:
+        nz, vals = counts[0]
+    else:  # partial sums of several tasks: sum the entries they share
+        nz = np.concatenate([a for a, _ in counts])
+        vals = np.concatenate([v for _, v in counts])
+        order = np.argsort(nz, kind="stable")
+        nz, vals = nz[order], vals[order]
+        if len(nz):
+            first = np.flatnonzero(np.concatenate([[True], nz[1:] != nz[:-1]]))
+            nz, vals = nz[first], np.add.reduceat(vals, first).astype(np.uint32)
+    nz = nz.astype(np.int64)
+    cell = nz // SLOTS
+    cells, row = np.unique(cell, return_inverse=True)
+    hist = np.zeros((len(cells), SLOTS), np.uint32)
+    hist[row, nz - cell * SLOTS] = vals  # entries are unique: plain assignment
+    return cells, hist
+
+
+def finalize_sparse(tile: Tile, counts: np.ndarray | Counts, params: RasterParams = RasterParams()) -> RasterResult:
+    """``finalize`` (rasterize.core) of a tile from its summed counts, run on its occupied cells only.
+
+    core.finalize works cell by cell (a cell's rasters depend on its own 11 counts alone), so it runs here
+    on the m occupied cells plus one empty cell, laid out as a 1 x (m + 1) tile, and the result is scattered
+    back; every unoccupied cell gets the empty cell's values. Equal to ``finalize`` on the dense histogram
+    (tested), in a tenth of the time when few cells are hit: the dense form spends ~2 ms per 80 x 320 tile
+    in numpy reductions over the 11-long slot axis.
+    """
+    rows, cols = tile.shape
+    cells, hist = occupied_cells(tile, counts)
+    m = len(cells)
+    packed = np.zeros((m + 1) * SLOTS, np.uint32)  # the last cell stays empty
+    packed[: m * SLOTS] = hist.ravel()
+    part = finalize(packed, Tile(0.0, 0.0, 0.0, float(m + 1), 1.0, 1.0), params)
+    surface = np.full(rows * cols, part.surface[0, m], part.surface.dtype)
+    surface[cells] = part.surface[0, :m]
+    observed = np.full(rows * cols, part.observed[0, m], part.observed.dtype)
+    observed[cells] = part.observed[0, :m]
+    objects = np.empty((rows * cols, part.objects.shape[-1]), part.objects.dtype)
+    objects[:] = part.objects[0, m]
+    objects[cells] = part.objects[0, :m]
+    out = np.zeros((rows * cols, part.counts.shape[-1]), part.counts.dtype)
+    out[cells] = part.counts[0, :m]
+    return RasterResult(surface.reshape(rows, cols), objects.reshape(rows, cols, -1), out.reshape(rows, cols, -1),
+                        observed.reshape(rows, cols), tile, params, 0, part.num_in_tile, 0)
+
+
+class TileWriter:
+    """Finalises and writes finished tiles on ``threads`` threads of the parent while it goes on merging
+    (zlib, numpy's reductions and GDAL release the GIL). At most ``2 * threads`` tiles wait, each holding its
+    counts; :meth:`submit` blocks beyond that, which bounds the parent's memory when writing is the
+    slower side. Per tile: finalize, GeoTIFF (optional), then the NPZ last, atomically (snapseg.atomic): an
+    existing NPZ is a complete tile, which is what resume relies on."""
+
+    def __init__(self, out: Path, params: RasterParams, geotiff: bool, crs, threads: int):
+        self.out, self.params, self.geotiff, self.crs = out, params, geotiff, crs
+        self._pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="snapseg-write")
+        self._slots = threading.Semaphore(2 * threads)
+        self._futures: set = set()
+        self.features: dict[str, dict] = {}  # tile id -> its index.geojson feature
+        self.empty: set[str] = set()  # ids of tiles with no point
+
+    def submit(self, name: str, tile: Tile, counts: np.ndarray | Counts) -> None:
+        self._slots.acquire()
+        try:
+            fut = self._pool.submit(self._write, name, tile, counts)
+        except BaseException:
+            self._slots.release()
+            raise
+        fut.add_done_callback(lambda _: self._slots.release())
+        self._futures.add(fut)
+        self._collect([f for f in self._futures if f.done()])  # a failed write stops the run early
+
+    def _write(self, name: str, tile: Tile, counts: np.ndarray | Counts) -> tuple[str, dict, bool]:
+        from .output import save_raster_npz, tile_index_feature, write_geotiff
+
+        result = finalize_sparse(tile, counts, self.params)
+        del counts
+        if self.geotiff:
+            write_geotiff(result, self.out / f"{name}.tif", self.crs)
+        save_raster_npz(result, self.out / f"{name}.npz")  # last: an existing NPZ means the tile is complete
+        return name, tile_index_feature(name, result), result.num_in_tile == 0
+
+    def _collect(self, done) -> None:
+        for fut in done:
+            self._futures.discard(fut)
+            name, feature, empty = fut.result()
+            self.features[name] = feature
+            if empty:
+                self.empty.add(name)
+
+    def close(self) -> None:
+        """Wait for every submitted tile (raises the first write error)."""
+        try:
+            self._collect(list(as_completed(list(self._futures))))
+        finally:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def abort(self) -> None:
+        """Drop the tiles not yet started; let the running ones finish their (atomic) writes."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 @dataclass
@@ -348,7 +670,7 @@ def rasterize_tiles(
     label_attribute: str = "labels",
     workers: int = 1,
     scheduler: str | None = None,
-    chunk_points: int = 1_000_000,
+    chunk_points: int = 500_000,
     task_chunks: int = 4,
     geotiff: bool = False,
     tiles_crs: str | None = None,
@@ -360,9 +682,10 @@ def rasterize_tiles(
 
     Tiles whose ``<id>.npz`` exists are skipped (writes are atomic: an existing file is complete); with
     ``geotiff`` a missing ``<id>.tif`` of such a tile is made from its NPZ. ``workers``: processes
-    (1: in this process); ``scheduler``: None, ``"local"`` (a dask LocalCluster of ``workers`` processes)
-    or a dask scheduler address. ``task_chunks`` chunks of ``chunk_points`` make one task.
-    ``shuffle_seed``: run the tasks in a seeded random order (results never depend on the order).
+    (1: in this process) and the parent's writer threads; ``scheduler``: None, ``"local"`` (a dask
+    LocalCluster of ``workers`` processes) or a dask scheduler address. ``task_chunks`` chunks of
+    ``chunk_points`` make one task. ``shuffle_seed``: run the tasks in a seeded random order (results never
+    depend on the order).
     """
     from tqdm.auto import tqdm
 
@@ -396,35 +719,34 @@ def rasterize_tiles(
         if shuffle_seed is not None:
             tasks = [tasks[i] for i in np.random.default_rng(shuffle_seed).permutation(len(tasks))]
         merger = TileMerger(job_tiles, tasks)
-        bar = tqdm(total=sum(files[i].count or 0 for i in {t.file for t in tasks}), unit="pt", unit_scale=True,
-                   desc="rasterize", disable=None if progress else True, file=sys.stderr)
         nonfinite: dict[int, int] = {}
-
-        def finish(t: int) -> None:
-            result = merger.result(t, params)
-            name = pending[t].id
-            if result.num_in_tile == 0:
-                summary.warnings.append(f"{out / name}.npz: no point falls inside the tile: the raster is empty")
-            if geotiff:
-                write_geotiff(result, out / f"{name}.tif", crs)
-            result.save(out / f"{name}.npz")  # last: an existing NPZ means the tile is complete
-            summary.written.append(name)
-            index[name] = tile_index_feature(name, result)
-
-        for t in merger.untouched():
-            finish(t)
-        try:
-            for part in _execute(job, tasks, workers, scheduler):
-                if files[part.task.file].count is None:
-                    bar.total += part.points
-                bar.update(part.points)
-                summary.points += part.points
-                if part.nonfinite:
-                    nonfinite[part.task.file] = nonfinite.get(part.task.file, 0) + part.nonfinite
-                for t in merger.add(part):
-                    finish(t)
-        finally:
-            bar.close()
+        with TaskRunner(job, tasks, workers, scheduler) as runner:  # worker processes first, then threads
+            writer = TileWriter(out, params, geotiff, crs, min(workers, 6) + 2)  # + 2: fsync waits
+            bar = tqdm(total=sum(files[i].count or 0 for i in {t.file for t in tasks}), unit="pt",
+                       unit_scale=True, desc="rasterize", disable=None if progress else True, file=sys.stderr)
+            try:
+                for t in merger.untouched():
+                    writer.submit(pending[t].id, job_tiles[t], merger.take(t))
+                for part in runner:
+                    if files[part.task.file].count is None:
+                        bar.total += part.points
+                    bar.update(part.points)
+                    summary.points += part.points
+                    if part.nonfinite:
+                        nonfinite[part.task.file] = nonfinite.get(part.task.file, 0) + part.nonfinite
+                    for t in merger.add(part):
+                        writer.submit(pending[t].id, job_tiles[t], merger.take(t))
+                    del part
+                writer.close()
+            except BaseException:
+                writer.abort()
+                raise
+            finally:
+                bar.close()
+        index.update(writer.features)
+        summary.written = [t.id for t in pending if t.id in writer.features]
+        summary.warnings += [f"{out / t.id}.npz: no point falls inside the tile: the raster is empty"
+                             for t in pending if t.id in writer.empty]
         summary.warnings += [f"{files[i].path}: dropped {n} points with non-finite coordinates"
                              for i, n in sorted(nonfinite.items())]
     for t in done_before:
@@ -445,53 +767,6 @@ def _check_tiles_crs(tiles_crs: str, points_crs) -> None:
         raise InputError("--tiles", f"the tile list is in {crs.name!r} but the points in {points_crs.name!r}; "
                                     f"reproject the tile list to the points' CRS (a rotated rectangle does not "
                                     f"stay one under reprojection, so it is not done here)")
-
-
-def _execute(job: Job, tasks: list[Task], workers: int, scheduler: str | None) -> Iterator[Partial]:
-    """Run the tasks in this process (workers 1), a process pool, or on dask; yields partials as they finish."""
-    if scheduler is not None:
-        yield from _execute_dask(job, tasks, workers, scheduler)
-    elif workers == 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield run_task(job, task)
-    else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(tasks))) as pool:
-            futures = [pool.submit(run_task, job, task) for task in tasks]
-            try:
-                for fut in as_completed(futures):
-                    yield fut.result()
-            finally:
-                for fut in futures:
-                    fut.cancel()
-
-
-def _execute_dask(job: Job, tasks: list[Task], workers: int, scheduler: str) -> Iterator[Partial]:
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed as dask_completed
-    except ImportError:
-        raise InputError("--scheduler", "needs dask.distributed (pip install 'dask[distributed]')") from None
-    cluster = None
-    try:
-        if scheduler == "local":
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
-            client = Client(cluster)
-        else:
-            try:
-                client = Client(scheduler, timeout=30)
-            except (OSError, ValueError) as e:
-                raise InputError("--scheduler", f"cannot reach the dask scheduler {scheduler!r}: {e}") from None
-        try:
-            job_f = client.scatter(job, broadcast=True)
-            futures = [client.submit(run_task, job_f, task, pure=False) for task in tasks]
-            for fut in dask_completed(futures):
-                part = fut.result()
-                fut.release()
-                yield part
-        finally:
-            client.close()
-    finally:
-        if cluster is not None:
-            cluster.close()
 
 
 def default_workers() -> int:

@@ -1,4 +1,5 @@
-"""Tile lists for many-tile rasterization: a CSV, GeoJSON rectangles, or tiles placed along lines.
+"""Tile lists for many-tile rasterization: a CSV, GeoJSON rectangles, or tiles placed along lines (GeoJSON
+LineStrings or a dataset's camera trajectories).
 
 CSV: header ``id,cx,cy,yaw`` plus optional ``length,width,cell`` columns (world metres, yaw in radians
 CCW from world +x, as ``--tile``); a missing optional value takes the CLI default. GeoJSON: a
@@ -234,6 +235,54 @@ def tiles_along_lines(path: str | Path, spacing: float, defaults: TileDefaults =
     if not tiles:
         raise InputError(path, "no line to place tiles on")
     return tiles
+
+
+def tiles_along_trajectory(dataset: str | Path, spacing: float,
+                           defaults: TileDefaults = TileDefaults()) -> tuple[list[NamedTile], str | None]:
+    """Tiles every ``spacing`` m along the camera trajectories of a snapseg dataset -> (tiles, CRS or None).
+
+    A trajectory is one ``sequence``: the camera centres (translation of ``world_T_cam``) of its views in
+    all segments, in order of ``time`` (then view id). Views taken at the same time (the cameras of a rig,
+    or one view listed by two segments) are one position, the mean of their centres; a position equal to
+    the one before (a stopped vehicle) is dropped. Tiles follow :func:`tiles_along_lines` on that polyline:
+    from its first position, centred on it, yaw along the travel. Centres are in the points' frame: local
+    dataset metres plus the dataset's georeferencing origin (its CRS is returned, for the CRS check).
+    Ids are ``<sequence>-<k>`` (``<k>``: index along the sequence, 5 digits; characters other than letters,
+    digits and ``._-`` in the sequence name become ``_``). A sequence with fewer than two distinct
+    positions gives no tile.
+    """
+    from snapseg.dataset import DatasetReader
+
+    if not (spacing > 0 and math.isfinite(spacing)):
+        raise InputError("--spacing", f"must be a positive number of metres, got {spacing}")
+    reader = DatasetReader(dataset, check_files=False)  # poses only: images need not be there
+    path = Path(dataset)
+    seqs: dict[str, list[tuple[float, str, float, float]]] = {}
+    for seg in reader.segments():
+        for v in seg.views:
+            centre = np.asarray(v.world_T_cam, np.float64)[:3, 3]
+            seqs.setdefault(v.sequence, []).append((v.time, v.id, float(centre[0]), float(centre[1])))
+    georef = getattr(reader, "georef", None)
+    origin = np.zeros(2) if georef is None else np.asarray(georef.origin[:2], np.float64)
+    names: dict[str, str] = {}
+    tiles = []
+    for seq in sorted(seqs):
+        name = re.sub(r"[^A-Za-z0-9_.\-]", "_", seq).lstrip(".") or "_"
+        if name in names.values():  # two sequence names that differ only in replaced characters
+            name = f"{name}_{len(names)}"
+        names[seq] = name
+        recs = sorted(seqs[seq])
+        times = np.array([r[0] for r in recs], np.float64)
+        xy = np.array([r[2:] for r in recs], np.float64)
+        first = np.flatnonzero(np.concatenate([[True], times[1:] != times[:-1]]))
+        xy = np.add.reduceat(xy, first, axis=0) / np.diff(np.append(first, len(xy)))[:, None]  # mean per time
+        xy = xy[np.concatenate([[True], np.any(xy[1:] != xy[:-1], axis=1)])]
+        for k, (cx, cy, yaw) in enumerate(_stations(xy, spacing) if len(xy) >= 2 else []):
+            tiles.append(_tile(path, f"sequence {seq!r}", f"{name}-{k:05d}", cx + origin[0], cy + origin[1], yaw,
+                               defaults.length, defaults.width, defaults.cell, defaults))
+    if not tiles:
+        raise InputError(path, "no camera trajectory to place tiles on (no sequence with two distinct positions)")
+    return tiles, None if georef is None else georef.crs
 
 
 def _stations(xy: np.ndarray, spacing: float) -> list[tuple[float, float, float]]:

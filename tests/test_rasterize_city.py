@@ -274,3 +274,120 @@ def test_tiles_from_line(tmp_path, capsys):
                                atol=1e-12)
     assert [t.id for t in tiles][:2] == ["l0-0-00000", "l0-0-00001"]
     assert isinstance(tiles[0], NamedTile) and tiles[0].tile.shape == (80, 320)
+
+
+def _view(vid: str, seq: str, time: float, x: float, y: float):
+    from snapseg.dataset import CameraSpec, View
+
+    pose = np.eye(4)
+    pose[:3, 3] = [x, y, 1.5]
+    return View(vid, f"images/{vid}.png", CameraSpec("pinhole", 32, 24, 20.0, 20.0, 16.0, 12.0), pose, time,
+                "car", seq)
+
+
+def test_tiles_from_trajectory(tmp_path, capsys):
+    from rasterize.tiles_list import tiles_along_trajectory
+    from snapseg.dataset import DatasetWriter, Segment, TileRecord
+    from snapseg.georef import Georef
+
+    # sequence "drive/A": a two-camera rig (centres 0.5 m either side of the vehicle) at t 0..4 over two
+    # segments (t 2 in both), vehicle (0,0) (10,0) (10,0: stopped) (20,0) (20,30), listed out of order;
+    # "b": (0,0) -> (0,-20); "still": one position twice (no travel, no tile)
+    rig = lambda t, x, y: [_view(f"f{t}", "drive/A", t, x, y + 0.5), _view(f"r{t}", "drive/A", t, x, y - 0.5)]
+    s0 = rig(2, 10, 0) + rig(0, 0, 0) + rig(1, 10, 0) + [_view("b1", "b", 6.0, 0, -20), _view("b0", "b", 5.0, 0, 0)]
+    s1 = rig(4, 20, 30) + rig(3, 20, 0) + rig(2, 10, 0) + [_view("s0", "still", 7.0, 5, 5), _view("s1", "still", 8.0, 5, 5)]
+    ds = tmp_path / "ds"
+    w = DatasetWriter(ds, "traj")
+    tile = TileRecord("t", Tile(0.0, 0.0, 0.0, 8.0, 4.0, 1.0))
+    w.write_segment(Segment("s0", "train", s0, [tile]))
+    w.write_segment(Segment("s1", "train", s1, [tile]))
+    w.write_index({"train": ["s0", "s1"]}, georef=Georef("EPSG:28992", (1000.0, 2000.0, 0.0)))
+    tiles, crs = tiles_along_trajectory(ds, 16.0)
+    assert crs == "EPSG:28992"
+    # by hand, in local metres: "b" has length 20 -> s = 0, 16 heading -y; "drive/A" is (0,0) (10,0) (20,0)
+    # (20,30), 50 m -> s = 0 (0,0), 16 (16,0) along +x; 32 (20,12), 48 (20,28) along +y. Plus the origin.
+    want = [("b-00000", 0, 0, -math.pi / 2), ("b-00001", 0, -16, -math.pi / 2),
+            ("drive_A-00000", 0, 0, 0), ("drive_A-00001", 16, 0, 0),
+            ("drive_A-00002", 20, 12, math.pi / 2), ("drive_A-00003", 20, 28, math.pi / 2)]
+    assert [t.id for t in tiles] == [w[0] for w in want]
+    np.testing.assert_allclose([(t.tile.cx, t.tile.cy, t.tile.yaw) for t in tiles],
+                               [(1000 + x, 2000 + y, a) for _, x, y, a in want], atol=1e-9)
+    assert all(t.tile.shape == (80, 320) for t in tiles)
+    # the CLI writes them to OUT/tiles.csv (no INPUT: only the list)
+    out = tmp_path / "out"
+    code, err = run_cli(capsys, "--tiles-from-trajectory", ds, "--spacing", 16, "--out", out)
+    assert code == 0, err
+    assert read_tiles(out / "tiles.csv")[0] == tiles
+    code, err = run_cli(capsys, "--tiles-from-trajectory", ds, "--tiles-from-line", ds, "--out", out)
+    assert code == 2 and "not several" in err
+
+
+def test_finalize_sparse_equals_finalize():
+    from rasterize.core import SLOTS, finalize
+    from rasterize.stream import finalize_sparse
+
+    rng = np.random.default_rng(5)
+    tile = Tile(3.0, -2.0, 0.4, 8.0, 4.0, 0.5)
+    rows, cols = tile.shape
+    for trial in range(30):
+        params = RasterParams(int(rng.integers(1, 4)), int(rng.integers(1, 4)))
+        hist = np.zeros(rows * cols * SLOTS, np.uint32)
+        k = int(rng.integers(0, 300)) if trial else 0  # trial 0: an empty tile
+        idx = rng.integers(0, rows * cols, k) * SLOTS + rng.integers(0, SLOTS, k)
+        np.add.at(hist, idx, rng.integers(1, 3, k).astype(np.uint32))  # small counts: many ties
+        parts = []  # the same sums as partials of three tasks that overlap
+        for sel in np.array_split(rng.permutation(k), 3):
+            p = np.zeros_like(hist)
+            np.add.at(p, idx[sel], 1)
+            nz = np.flatnonzero(p)
+            parts.append((nz.astype(np.int32), p[nz]))
+        hist = np.zeros_like(hist)
+        for nz, v in parts:
+            hist[nz] += v
+        exp = finalize(hist, tile, params)
+        for got in (finalize_sparse(tile, hist, params), finalize_sparse(tile, parts, params)):
+            for name in ARRAYS:
+                a, b = getattr(got, name), getattr(exp, name)
+                assert a.dtype == b.dtype and np.array_equal(a, b), (trial, name)
+            assert (got.num_in_tile, got.tile, got.params) == (exp.num_in_tile, exp.tile, exp.params)
+
+
+def test_fast_npz_holds_the_arrays_of_raster_save(tmp_path):
+    from rasterize.output import save_raster_npz
+
+    rng = np.random.default_rng(2)
+    xyz = np.column_stack([rng.uniform(-5, 5, 500), rng.uniform(-3, 3, 500), rng.uniform(0, 3, 500)])
+    r = bin_points(xyz, rng.integers(-1, 10, 500), Tile(0.0, 0.0, 0.2, 8.0, 4.0, 0.5, z_min=0.5), RasterParams(1, 2))
+    r.save(tmp_path / "ref.npz")
+    save_raster_npz(r, tmp_path / "fast.npz")
+    with np.load(tmp_path / "ref.npz") as a, np.load(tmp_path / "fast.npz") as b:
+        assert a.files == b.files
+        for name in a.files:
+            assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
+    assert_same(RasterResult.load(tmp_path / "fast.npz"), r)
+
+
+def test_grid_candidates_hold_every_kept_point():
+    from rasterize.core import cell_keys
+    from rasterize.stream import TileGrid
+
+    rng = np.random.default_rng(9)
+    tiles = [Tile(float(rng.uniform(0, 200)), float(rng.uniform(0, 200)), float(rng.uniform(-4, 4)),
+                  float(rng.choice([8.0, 64.0])), float(rng.choice([4.0, 16.0])), 0.5) for _ in range(60)]
+    grid = TileGrid.build(tiles)
+    # points inside the tiles, many of them on cell edges and corners of the tile (exact multiples of 0.5)
+    pts = []
+    for t in tiles:
+        u = np.concatenate([rng.uniform(-t.length / 2, t.length / 2, 400), np.round(rng.uniform(-t.length / 2, t.length / 2, 200) * 2) / 2])
+        v = np.concatenate([rng.uniform(-t.width / 2, t.width / 2, 400), np.round(rng.uniform(-t.width / 2, t.width / 2, 200) * 2) / 2])
+        pts.append(t.tile_to_world(np.column_stack([u, v])))
+    xy = np.concatenate(pts + [rng.uniform(-20, 220, (5000, 2))])
+    xyz = np.column_stack([xy, np.zeros(len(xy))])
+    xyz[:3] = [np.nan, 0, 0], [np.inf, 5, 0], [-1e12, 1e12, 0]  # off-grid points land in the empty frame
+    cands = grid.candidates(xyz)
+    for i, t in enumerate(tiles):
+        with np.errstate(invalid="ignore"):  # the inf point
+            _, keep = cell_keys(xyz, t)
+        got = cands.get(i, np.zeros(0, np.int64))
+        assert np.all(np.diff(got) > 0) and np.isin(np.flatnonzero(keep), got).all(), i
+        assert len(got) < 3 * max(np.count_nonzero(keep), 1)  # and not much more than the tile itself
