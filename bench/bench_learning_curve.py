@@ -130,7 +130,7 @@ def main() -> None:
         data = args.out / "data"
         if not (data / "dataset.json").is_file():
             _run(["synth", "--out", str(data), "--preset", "default", "--seed", str(args.seed)])
-        _run(["rasterize", "--dataset", str(data)])
+        _run(["rasterize", "--data", str(data)])
     rows = [budget(args.out, data, float(m), args) for m in args.minutes.split(",") if m.strip()]
     (args.out / "curve.json").write_text(json.dumps({"data": str(data), "budgets": rows}, indent=2) + "\n")
     md = table(rows)

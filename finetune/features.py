@@ -52,7 +52,7 @@ def load_raster(path: Path, expected: Tile | None = None) -> Labels:
     """Read and check a GT raster file; InputError names the file and the problem."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "ground-truth raster does not exist (run `snapseg rasterize --dataset` first)")
+        raise InputError(path, "ground-truth raster does not exist (run `snapseg rasterize --data` first)")
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in RASTER_KEYS if k not in z.files]
@@ -91,7 +91,7 @@ def labelled_tiles(reader: DatasetReader, split: str) -> list[tuple[str, str]]:
         for t in seg.tiles:
             path = reader.raster_path(seg.id, t.id)
             if not path.is_file():
-                raise InputError(path, "ground-truth raster does not exist (run `snapseg rasterize --dataset` first)")
+                raise InputError(path, "ground-truth raster does not exist (run `snapseg rasterize --data` first)")
             out.append((seg.id, t.id))
     return out
 

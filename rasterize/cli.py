@@ -1,7 +1,7 @@
 """`snapseg rasterize`: labelled points -> surface / object rasters of a tile (see docs/rasterize.md).
 
 File mode:    snapseg rasterize INPUT... --classes NAME|FILE.json --tile CX,CY,YAW --out OUT.npz
-Dataset mode: snapseg rasterize --dataset DIR [--kind lidar|sfm] [--workers N]
+Dataset mode: snapseg rasterize --data DIR [--kind lidar|sfm] [--workers N]
 Tiles mode:   snapseg rasterize INPUT... --classes NAME|FILE.json --tiles TILES.(csv|geojson) --out DIR
               [--workers N] [--scheduler local|ADDRESS] [--chunk-points N] [--geotiff]
               (or --tiles-from-line LINE.geojson / --tiles-from-trajectory DATASET --spacing M: tiles along
@@ -32,13 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=float, default=16.0, help="tile width W along its +y (m)")
     p.add_argument("--cell", type=float, default=0.2, help="cell size (m)")
     p.add_argument("--z-range", metavar="ZMIN,ZMAX", help="keep points with ZMIN <= world z <= ZMAX")
-    p.add_argument("--object-min-points", type=int, default=2, help="points for an object class to be present")
-    p.add_argument("--min-surface-points", type=int, default=1, help="surface points for a cell to get a surface")
     p.add_argument("--poses", type=Path, help="KITTI poses.txt: accumulate scans (scan i = file stem i)")
     p.add_argument("--calib", type=Path, help="KITTI calib.txt with Tr (velodyne -> cam0), used with --poses")
     p.add_argument("--preview", type=Path, help="also write a coloured PNG preview with a legend")
     d = p.add_argument_group("dataset mode")
-    d.add_argument("--dataset", type=Path, help="dataset folder: rasterize every segment's tiles into DIR/rasters")
+    d.add_argument("--data", type=Path, help="dataset folder: rasterize every segment's tiles into DIR/rasters")
     d.add_argument("--kind", default="lidar", choices=("lidar", "sfm"), help="which point files to rasterize")
     d.add_argument("--workers", type=int, help="processes (dataset mode: one segment each, default 1; "
                                                 "tiles mode: default all CPUs)")
@@ -55,6 +53,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--chunk-points", type=int, default=500_000, help="points read and binned at a time")
     m.add_argument("--scheduler", help="dask: 'local' (a LocalCluster of --workers processes) or a scheduler address")
     m.add_argument("--geotiff", action="store_true", help="also write OUT/<id>.tif (surface + object bands)")
+    from snapseg.config import add_settings_arguments
+
+    from .core import RasterParams
+
+    add_settings_arguments(p, RasterParams, RasterParams(), title="raster semantics")
+
+
+def settings(args: argparse.Namespace):
+    """RasterParams: defaults < --config < flags < --set."""
+    from snapseg import config as settings_io
+
+    from .core import RasterParams
+
+    return settings_io.resolve(RasterParams, args, RasterParams())
 
 
 def _numbers(text: str | None, n: int, flag: str, names: str) -> list[float]:
@@ -75,11 +87,11 @@ def _warn(lines: list[str]) -> None:
 
 def output_folder(args: argparse.Namespace) -> Path | None:
     """What this run writes, for the run lock: DATASET/rasters in dataset mode, else the output file."""
-    return args.dataset / "rasters" if args.dataset is not None else args.out
+    return args.data / "rasters" if args.data is not None else args.out
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.dataset is not None:
+    if args.data is not None:
         return _run_dataset(args)
     if args.tiles is not None or args.tiles_from_line is not None or args.tiles_from_trajectory is not None:
         return _run_tiles(args)
@@ -90,10 +102,10 @@ def _run_dataset(args: argparse.Namespace) -> int:
     from .dataset_mode import rasterize_dataset
 
     if args.inputs:
-        raise InputError(args.inputs[0], "give either INPUT files or --dataset, not both")
-    summary = rasterize_dataset(args.dataset, args.kind, args.workers or 1, _params(args), args.overwrite)
+        raise InputError(args.inputs[0], "give either INPUT files or --data, not both")
+    summary = rasterize_dataset(args.data, args.kind, args.workers or 1, _params(args), args.overwrite)
     _warn(summary.warnings)
-    print(f"{args.dataset}: wrote {len(summary.written)} rasters, {len(summary.skipped)} already done")
+    print(f"{args.data}: wrote {len(summary.written)} rasters, {len(summary.skipped)} already done")
     return 0
 
 
@@ -144,12 +156,7 @@ def _run_tiles(args: argparse.Namespace) -> int:
 
 
 def _params(args: argparse.Namespace):
-    from .core import RasterParams
-
-    for flag, v in (("--min-surface-points", args.min_surface_points), ("--object-min-points", args.object_min_points)):
-        if v < 1:
-            raise InputError(flag, f"must be >= 1, got {v}")
-    return RasterParams(args.min_surface_points, args.object_min_points)
+    return settings(args)
 
 
 def _run_files(args: argparse.Namespace) -> int:
@@ -161,7 +168,7 @@ def _run_files(args: argparse.Namespace) -> int:
     from .sources import PointSource, load_sources
 
     if not args.inputs:
-        raise InputError(None, "no INPUT files (or use --dataset DIR)")
+        raise InputError(None, "no INPUT files (or use --data DIR)")
     for flag, value in (("--classes", args.classes), ("--tile", args.tile), ("--out", args.out)):
         if value is None:
             raise InputError(flag, "required in file mode")

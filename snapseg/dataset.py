@@ -6,7 +6,7 @@ Layout (all paths inside records are relative to the dataset root and may not le
       dataset.json                 {"format": "snapseg.dataset", "version": 1, "name", "splits": {...}}
       segments/<segment>/segment.json   one mapping segment: views, tiles, aerial, points
       queries.jsonl                one query record per line (image + GT pose + its segment/tile)
-      rasters/<segment>/<tile>.npz ground-truth rasters (written by `snapseg rasterize --dataset`)
+      rasters/<segment>/<tile>.npz ground-truth rasters (written by `snapseg rasterize --data`)
 
 See docs/format.md for every field. Errors raise :class:`InputError` naming the file and field.
 """

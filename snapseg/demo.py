@@ -62,7 +62,7 @@ def _stages() -> list[Stage]:
                                *(["--segments", str(a.segments)] if a.segments else []),
                                "--workers", str(a.workers)], 0.0, 30.0),
         Stage("rasterize", lambda o: False,  # cheap, and skips the tiles already done
-              lambda a, o, m: ["rasterize", "--dataset", str(o / "data"), "--workers", str(a.workers)], 0.0, 2.0),
+              lambda a, o, m: ["rasterize", "--data", str(o / "data"), "--workers", str(a.workers)], 0.0, 2.0),
         Stage("pretrain", lambda o: PretrainRun(o / "pretrain").complete,
               lambda a, o, m: ["pretrain", "--data", str(o / "data"), "--out", str(o / "pretrain"),
                                "--preset", a.pretrain_preset, "--max-minutes", f"{m:.2f}",

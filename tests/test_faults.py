@@ -161,7 +161,7 @@ def city(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("city")
     assert main(["synth", "--out", str(root / "city"), *SYNTH]) == 0
-    assert main(["rasterize", "--dataset", str(root / "city")]) == 0
+    assert main(["rasterize", "--data", str(root / "city")]) == 0
     torch.manual_seed(123)
     NeuralMapper(MapperConfig.preset("tiny")).save(root / "mapper")
     return root / "city", root / "mapper"
@@ -186,11 +186,11 @@ def test_kill_9_during_rasterize_then_rerun_gives_the_uninterrupted_rasters(city
     data = tmp_path / "city"
     shutil.copytree(ref, data, ignore=shutil.ignore_patterns("rasters"))
     rasters = data / "rasters"
-    kill_when(["rasterize", "--dataset", str(data)], lambda: any(rasters.glob("*/[!.]*.npz")),
+    kill_when(["rasterize", "--data", str(data)], lambda: any(rasters.glob("*/[!.]*.npz")),
               [("rasterize.dataset_mode", "bin_points", 1.0)])
     done = sorted(rasters.rglob("*.npz"))
     assert 1 <= len(done) < len(list((ref / "rasters").rglob("*.npz")))
-    assert main(["rasterize", "--dataset", str(data)]) == 0
+    assert main(["rasterize", "--data", str(data)]) == 0
     assert_same_outputs(ref / "rasters", rasters)
 
 

@@ -73,7 +73,7 @@ def test_dataset_las_in_crs_coordinates_lands_in_the_local_cell(tmp_path):
     local = tile.tile_to_world(np.array([[2.5, 1.5]]))[0]
     crs_xyz = np.array([[local[0] + ORIGIN[0], local[1] + ORIGIN[1], 45.0]])
     _las(tmp_path / "pts.laz", crs_xyz, np.array([6]), "EPSG:32633")
-    assert main(["rasterize", "--dataset", str(tmp_path), "--out", str(tmp_path / "rasters")]) == 0
+    assert main(["rasterize", "--data", str(tmp_path), "--out", str(tmp_path / "rasters")]) == 0
     r = np.load(tmp_path / "rasters" / "s" / "t.npz")
     assert r["observed"].sum() == 1 and r["observed"][3, 6] and r["surface"][3, 6] == 3  # building
 
@@ -81,7 +81,7 @@ def test_dataset_las_in_crs_coordinates_lands_in_the_local_cell(tmp_path):
 def test_dataset_las_in_another_crs_is_refused(tmp_path, capsys):
     _dataset(tmp_path, [PointCloud("p", "pts.laz", class_map="asprs")])
     _las(tmp_path / "pts.laz", np.array([[ORIGIN[0], ORIGIN[1], 0.0]]), np.array([2]), "EPSG:32632")
-    assert main(["rasterize", "--dataset", str(tmp_path), "--out", str(tmp_path / "rasters")]) == 2
+    assert main(["rasterize", "--data", str(tmp_path), "--out", str(tmp_path / "rasters")]) == 2
     err = capsys.readouterr().err
     assert "pts.laz" in err and "differs from the dataset's" in err and len(err.strip().splitlines()) == 1
     assert not list(tmp_path.glob("rasters/**/*.npz"))

@@ -224,7 +224,7 @@ def test_dataset_mode_writes_skips_and_matches(tmp_path, capsys):
     from snapseg.dataset import DatasetReader
 
     clouds = make_dataset(tmp_path / "ds")
-    code, err = run_cli(capsys, "--dataset", tmp_path / "ds")
+    code, err = run_cli(capsys, "--data", tmp_path / "ds")
     assert code == 0
     reader = DatasetReader(tmp_path / "ds")
     for sid, (xyz, labels, tiles) in clouds.items():
@@ -237,10 +237,10 @@ def test_dataset_mode_writes_skips_and_matches(tmp_path, capsys):
     done = reader.raster_path("seg0", "t0")
     mtime = done.stat().st_mtime_ns
     reader.raster_path("seg0", "t1").unlink()
-    code = main(["rasterize", "--dataset", str(tmp_path / "ds")])
+    code = main(["rasterize", "--data", str(tmp_path / "ds")])
     assert code == 0 and "wrote 1 rasters, 1 already done" in capsys.readouterr().out
     assert done.stat().st_mtime_ns == mtime
-    code, err = run_cli(capsys, "--dataset", tmp_path / "ds", "--kind", "sfm")
+    code, err = run_cli(capsys, "--data", tmp_path / "ds", "--kind", "sfm")
     assert code == 0 and "no 'sfm' point files" in err
 
 
@@ -249,7 +249,7 @@ def test_dataset_mode_workers(tmp_path, capsys):
     from snapseg.dataset import DatasetReader
 
     clouds = make_dataset(tmp_path / "ds", segments=2)
-    assert main(["rasterize", "--dataset", str(tmp_path / "ds"), "--workers", "2"]) == 0
+    assert main(["rasterize", "--data", str(tmp_path / "ds"), "--workers", "2"]) == 0
     reader = DatasetReader(tmp_path / "ds")
     for sid, (xyz, labels, tiles) in clouds.items():
         for t in tiles:
@@ -261,6 +261,6 @@ def test_dataset_mode_bad_point_file(tmp_path, capsys):
     make_dataset(tmp_path / "ds")
     ply = tmp_path / "ds" / "segments" / "seg0" / "lidar.ply"
     ply.write_bytes(ply.read_bytes()[:300])
-    code, err = run_cli(capsys, "--dataset", tmp_path / "ds")
+    code, err = run_cli(capsys, "--data", tmp_path / "ds")
     assert code == 2 and len(err.strip().splitlines()) == 1 and str(ply) in err
     assert not (tmp_path / "ds" / "rasters" / "seg0" / "t0.npz").exists()
