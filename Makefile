@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 DEMO_OUT ?= demo-out
 
-.PHONY: env demo test test-fast clean
+.PHONY: env demo test test-fast lint clean
 
 $(BIN)/snapseg: pyproject.toml
 	@bash scripts/setup_env.sh "$(PYTHON)" "$(VENV)"
@@ -17,6 +17,10 @@ demo: env
 
 test: env
 	$(BIN)/python -m pytest -q -p no:cacheprovider
+
+lint: env
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 test-fast: env
 	$(BIN)/python -m pytest -q -m "not slow"

@@ -35,9 +35,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pretrain.config import PretrainConfig  # noqa: E402
 from snapseg.model.config import ABLATIONS  # noqa: E402
 
-LABELS = {"snap": "SNAP (streetview only)", "fixed_plane": "(a) fixed-height plane 2.5 m",
-          "no_occupancy": "(b) no monocular occupancy", "no_variance": "(c) no variance, no occupancy",
-          "ray_mlp": "(d) ray MLP", "mean_pooling": "mean vertical pooling"}
+LABELS = {
+    "snap": "SNAP (streetview only)",
+    "fixed_plane": "(a) fixed-height plane 2.5 m",
+    "no_occupancy": "(b) no monocular occupancy",
+    "no_variance": "(c) no variance, no occupancy",
+    "ray_mlp": "(d) ray MLP",
+    "mean_pooling": "mean vertical pooling",
+}
 RECALLS = ("1m_2deg", "2.5m_5deg", "5m_10deg")
 AUCS = ("2.5m_5deg", "5m_10deg")
 
@@ -71,39 +76,65 @@ def run_variant(name: str, args) -> list[dict]:
     train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
     steps = int(trainer.global_step)
     loss, loss_step, rank = best_val_loss(run)
-    opts = LocalizeOptions(solvers=["ransac"], modalities=["streetview"], num_poses=args.num_poses, coarse_to_fine=True,
-                           split=args.split,
-                           max_queries=args.max_queries, random_control=name == "snap",
-                           chance_draws=1000 if name == "snap" else 0, figures=0, seed=args.seed)
+    opts = LocalizeOptions(
+        solvers=["ransac"],
+        modalities=["streetview"],
+        num_poses=args.num_poses,
+        coarse_to_fine=True,
+        split=args.split,
+        max_queries=args.max_queries,
+        random_control=name == "snap",
+        chance_draws=1000 if name == "snap" else 0,
+        figures=0,
+        seed=args.seed,
+    )
     t0 = time.perf_counter()
     res = localize(args.data, run, run / "localize", opts, progress=False)
     loc_s = time.perf_counter() - t0
     rows = []
     for key, s in res.summaries.items():
-        label = {"ransac-streetview": LABELS[name], "random-ransac-streetview": "frozen random-init mapper",
-                 "chance": "chance (uniform poses on the tile)"}[key]
+        label = {
+            "ransac-streetview": LABELS[name],
+            "random-ransac-streetview": "frozen random-init mapper",
+            "chance": "chance (uniform poses on the tile)",
+        }[key]
         trained = key == "ransac-streetview"
-        rows.append({"variant": name if trained else key, "label": label, "minutes": args.minutes,
-                     "steps": steps if trained else None,
-                     "s_per_step": round(train_s / max(steps, 1), 3) if trained else None,
-                     "cpu_s_per_step": round(train_cpu / max(steps, 1), 3) if trained else None,
-                     "train_wall_s": round(train_s, 1) if trained else None,
-                     "best_val_loss": round(loss, 3) if trained else None, "best_val_step": loss_step if trained else None,
-                     "val_point_rank": round(rank, 3) if trained else None,
-                     "queries": s["queries"], "recall": {k: s["recall"][k] for k in RECALLS},
-                     "auc": {k: s["auc"][k] for k in AUCS}, "localize_seconds": round(loc_s, 1)})
+        rows.append(
+            {
+                "variant": name if trained else key,
+                "label": label,
+                "minutes": args.minutes,
+                "steps": steps if trained else None,
+                "s_per_step": round(train_s / max(steps, 1), 3) if trained else None,
+                "cpu_s_per_step": round(train_cpu / max(steps, 1), 3) if trained else None,
+                "train_wall_s": round(train_s, 1) if trained else None,
+                "best_val_loss": round(loss, 3) if trained else None,
+                "best_val_step": loss_step if trained else None,
+                "val_point_rank": round(rank, 3) if trained else None,
+                "queries": s["queries"],
+                "recall": {k: s["recall"][k] for k in RECALLS},
+                "auc": {k: s["auc"][k] for k in AUCS},
+                "localize_seconds": round(loc_s, 1),
+            }
+        )
     return rows
 
 
 def table(rows: list[dict]) -> str:
     fmt = lambda v, d=1: "" if v is None else f"{v:.{d}f}"  # noqa: E731
-    out = ["| variant | steps | CPU s/step | best val loss | val point rank | R@1m/2° | R@2.5m/5° | R@5m/10° | AUC 2.5m/5° | AUC 5m/10° |",
-           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    out = [
+        "| variant | steps | CPU s/step | best val loss | val point rank | R@1m/2° | R@2.5m/5° | R@5m/10° | AUC 2.5m/5° | AUC 5m/10° |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for r in rows:
-        out.append(f"| {r['label']} | {r['steps'] if r['steps'] is not None else ''} | {fmt(r['cpu_s_per_step'], 2)} | "
-                   f"{fmt(r['best_val_loss'], 2)} | {fmt(r['val_point_rank'], 3)} | " + " | ".join(fmt(r["recall"][k], 1 if r["variant"] != "chance" else 2)
-                                                       for k in RECALLS)
-                   + " | " + " | ".join(fmt(r["auc"][k], 1 if r["variant"] != "chance" else 2) for k in AUCS) + " |")
+        out.append(
+            f"| {r['label']} | {r['steps'] if r['steps'] is not None else ''} | {fmt(r['cpu_s_per_step'], 2)} | "
+            f"{fmt(r['best_val_loss'], 2)} | {fmt(r['val_point_rank'], 3)} | "
+            + " | ".join(fmt(r["recall"][k], 1 if r["variant"] != "chance" else 2) for k in RECALLS)
+            + " | "
+            + " | ".join(fmt(r["auc"][k], 1 if r["variant"] != "chance" else 2) for k in AUCS)
+            + " |"
+        )
     return "\n".join(out)
 
 

@@ -59,8 +59,10 @@ def main() -> None:
     for threads in (torch.get_num_threads(), 1):
         torch.set_num_threads(threads)
         results[threads] = median_time(step, a.repeats, 10)
-        print(f"train step, batch {a.batch}, C={a.channels}, hidden={a.hidden}, {threads} thread(s): "
-              f"{results[threads]:.3f} s ({a.batch / results[threads]:.1f} tiles/s)")
+        print(
+            f"train step, batch {a.batch}, C={a.channels}, hidden={a.hidden}, {threads} thread(s): "
+            f"{results[threads]:.3f} s ({a.batch / results[threads]:.1f} tiles/s)"
+        )
     if len(results) == 2:
         hi, lo = results
         print(f"ratio {hi} threads / 1 thread: {results[hi] / results[lo]:.2f}")

@@ -42,26 +42,87 @@ def budget(out: Path, data: Path, minutes: float, args) -> dict:
     tag = f"{minutes:g}min"
     run, loc = out / f"pretrain-{tag}", out / f"localize-{tag}"
     if not (run / "last" / "mapper.json").is_file():
-        _run(["pretrain", "--data", str(data), "--out", str(run), "--preset", "cpu", "--max-minutes", f"{minutes:g}",
-              "--max-steps", str(args.max_steps)])
+        _run(
+            [
+                "pretrain",
+                "--data",
+                str(data),
+                "--out",
+                str(run),
+                "--preset",
+                "cpu",
+                "--max-minutes",
+                f"{minutes:g}",
+                "--max-steps",
+                str(args.max_steps),
+            ]
+        )
     if not (loc / "summary.json").is_file():
-        _run(["localize", "--data", str(data), "--mapper", str(run), "--out", str(loc), "--solver", "ransac",
-              "--modalities", ",".join(VARIANTS), "--random-control", "--num-poses", "5000", "--coarse-to-fine",
-              "--max-queries", str(args.queries), "--figures", "0"])
+        _run(
+            [
+                "localize",
+                "--data",
+                str(data),
+                "--mapper",
+                str(run),
+                "--out",
+                str(loc),
+                "--solver",
+                "ransac",
+                "--modalities",
+                ",".join(VARIANTS),
+                "--random-control",
+                "--num-poses",
+                "5000",
+                "--coarse-to-fine",
+                "--max-queries",
+                str(args.queries),
+                "--figures",
+                "0",
+            ]
+        )
     ft = {}
     for mode, flag in (("pretrained", []), ("random", ["--random-init"])):
         folder = out / f"finetune-{mode}-{tag}"
         if not (folder / "report.json").is_file():
-            _run(["finetune", "--data", str(data), "--mapper", str(run), "--out", str(folder), *flag,
-                  "--max-steps", str(args.head_steps), "--train-fraction", "0.5", "--quiet"])
+            _run(
+                [
+                    "finetune",
+                    "--data",
+                    str(data),
+                    "--mapper",
+                    str(run),
+                    "--out",
+                    str(folder),
+                    *flag,
+                    "--max-steps",
+                    str(args.head_steps),
+                    "--train-fraction",
+                    "0.5",
+                    "--quiet",
+                ]
+            )
         ft[mode] = _json(folder / "report.json")
     summary = _json(loc / "summary.json")
     best = max((int(p.stem.split("=")[1]) for p in (run / "checkpoints").glob("best-step=*.ckpt")), default=None)
     steps, val = _training_log(run)
-    return {"minutes": minutes, "steps": steps, "best_step": best, "val": val,
-            "localization": {k: {"recall": v["recall"], "auc": v["auc"], "queries": v["queries"]} for k, v in summary.items()},
-            "finetune": {m: {"mean_recall": r["mean_recall"], "steps": r["steps"],
-                             "recall": {c: v["recall"] for c, v in r["classes"].items()}} for m, r in ft.items()}}
+    return {
+        "minutes": minutes,
+        "steps": steps,
+        "best_step": best,
+        "val": val,
+        "localization": {
+            k: {"recall": v["recall"], "auc": v["auc"], "queries": v["queries"]} for k, v in summary.items()
+        },
+        "finetune": {
+            m: {
+                "mean_recall": r["mean_recall"],
+                "steps": r["steps"],
+                "recall": {c: v["recall"] for c, v in r["classes"].items()},
+            }
+            for m, r in ft.items()
+        },
+    }
 
 
 def _training_log(run: Path) -> tuple[int | None, dict]:
@@ -70,24 +131,37 @@ def _training_log(run: Path) -> tuple[int | None, dict]:
     steps = [int(r["step"]) for r in rows if r.get("step")]
     vals = [r for r in rows if r.get("val/loss")]
     best = min(vals, key=lambda r: float(r["val/loss"]), default={})
-    return max(steps, default=None), {k.split("/", 1)[1]: round(float(best[k]), 4)
-                                       for k in ("val/loss", "val/loss_chance", "val/point_rank") if best.get(k)}
+    return max(steps, default=None), {
+        k.split("/", 1)[1]: round(float(best[k]), 4)
+        for k in ("val/loss", "val/loss_chance", "val/point_rank")
+        if best.get(k)
+    }
 
 
 def table(rows: list[dict]) -> str:
-    head = ("| minutes | steps (best) | best val loss (chance) | val point rank | R@2.5m/5° multi | streetview | aerial | random-init multi | chance | "
-            "fine-tune mean recall: pretrained | random-init | difference |")
+    head = (
+        "| minutes | steps (best) | best val loss (chance) | val point rank | R@2.5m/5° multi | streetview | aerial | random-init multi | chance | "
+        "fine-tune mean recall: pretrained | random-init | difference |"
+    )
     lines = [head, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         loc = r["localization"]
-        rec = lambda k: loc.get(k, {}).get("recall", {}).get("2.5m_5deg")  # noqa: E731
+        rec = lambda k, loc=loc: loc.get(k, {}).get("recall", {}).get("2.5m_5deg")  # noqa: E731
         pre, rnd = r["finetune"]["pretrained"]["mean_recall"], r["finetune"]["random"]["mean_recall"]
-        cells = [rec("ransac-multi"), rec("ransac-streetview"), rec("ransac-aerial"), rec("random-ransac-multi"),
-                 rec("chance")]
+        cells = [
+            rec("ransac-multi"),
+            rec("ransac-streetview"),
+            rec("ransac-aerial"),
+            rec("random-ransac-multi"),
+            rec("chance"),
+        ]
         v = r["val"]
-        lines.append(f"| {r['minutes']:g} | {r['steps']} ({r['best_step']}) | {v.get('loss')} ({v.get('loss_chance')}) | "
-                     f"{v.get('point_rank')} | " + " | ".join("n/a" if c is None else f"{c:.2f}%" for c in cells)
-                     + f" | {pre:.3f} | {rnd:.3f} | {pre - rnd:+.3f} |")
+        lines.append(
+            f"| {r['minutes']:g} | {r['steps']} ({r['best_step']}) | {v.get('loss')} ({v.get('loss_chance')}) | "
+            f"{v.get('point_rank')} | "
+            + " | ".join("n/a" if c is None else f"{c:.2f}%" for c in cells)
+            + f" | {pre:.3f} | {rnd:.3f} | {pre - rnd:+.3f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -97,16 +171,31 @@ def figure(rows: list[dict], path: Path) -> None:
     fig = Figure(figsize=(10, 4), layout="constrained")
     ax1, ax2 = fig.subplots(1, 2)
     t = [r["minutes"] for r in rows]
-    for key, label in (("ransac-multi", "multi"), ("ransac-streetview", "streetview"), ("ransac-aerial", "aerial"),
-                       ("random-ransac-multi", "random-init mapper (multi)"), ("chance", "chance")):
-        ax1.plot(t, [r["localization"].get(key, {}).get("recall", {}).get("2.5m_5deg") for r in rows], "o-", label=label)
-    ax1.set(xscale="log", xlabel="pretraining minutes (2 CPU cores)", ylabel="recall at 2.5 m / 5° (%)",
-            title="held-out single-image localization")
+    for key, label in (
+        ("ransac-multi", "multi"),
+        ("ransac-streetview", "streetview"),
+        ("ransac-aerial", "aerial"),
+        ("random-ransac-multi", "random-init mapper (multi)"),
+        ("chance", "chance"),
+    ):
+        ax1.plot(
+            t, [r["localization"].get(key, {}).get("recall", {}).get("2.5m_5deg") for r in rows], "o-", label=label
+        )
+    ax1.set(
+        xscale="log",
+        xlabel="pretraining minutes (2 CPU cores)",
+        ylabel="recall at 2.5 m / 5° (%)",
+        title="held-out single-image localization",
+    )
     ax1.legend(fontsize=8)
     for mode in ("pretrained", "random"):
         ax2.plot(t, [r["finetune"][mode]["mean_recall"] for r in rows], "o-", label=f"frozen {mode} mapper")
-    ax2.set(xscale="log", xlabel="pretraining minutes (2 CPU cores)", ylabel="mean per-class recall",
-            title="semantic fine-tuning (same head, same steps)")
+    ax2.set(
+        xscale="log",
+        xlabel="pretraining minutes (2 CPU cores)",
+        ylabel="mean per-class recall",
+        title="semantic fine-tuning (same head, same steps)",
+    )
     ax2.legend(fontsize=8)
     for ax in (ax1, ax2):
         ax.set_xticks(t, [f"{m:g}" for m in t])
@@ -117,7 +206,9 @@ def figure(rows: list[dict], path: Path) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--data", type=Path, default=None, help="dataset folder with rasters (default: generate the demo city)")
+    p.add_argument(
+        "--data", type=Path, default=None, help="dataset folder with rasters (default: generate the demo city)"
+    )
     p.add_argument("--minutes", default="2,5,10,20,40", help="pretraining budgets, comma-separated")
     p.add_argument("--seed", type=int, default=0, help="city seed when --data is not given")
     p.add_argument("--max-steps", type=int, default=100_000, help="step cap (the time budget normally ends a run)")

@@ -41,9 +41,12 @@ def main() -> None:
     pts = query_grid(a.depth, 72.0, 0.2)
     rng = np.random.default_rng(0)
     solvers = {
-        f"ransac {a.num_poses} + refine": SolverConfig("ransac", num_poses=a.num_poses, log_temperature=a.log_temperature),
-        f"ransac {a.num_poses // 4} + c2f refine": SolverConfig("ransac", num_poses=a.num_poses // 4,
-                                                                log_temperature=a.log_temperature, coarse_to_fine=True),
+        f"ransac {a.num_poses} + refine": SolverConfig(
+            "ransac", num_poses=a.num_poses, log_temperature=a.log_temperature
+        ),
+        f"ransac {a.num_poses // 4} + c2f refine": SolverConfig(
+            "ransac", num_poses=a.num_poses // 4, log_temperature=a.log_temperature, coarse_to_fine=True
+        ),
         f"voting {a.rotations} rot": SolverConfig("voting", num_rotations=a.rotations, refine=False),
     }
     times = {k: [] for k in solvers}
@@ -53,8 +56,9 @@ def main() -> None:
         x, y = rng.uniform(-24, 24), rng.uniform(-6, 6)
         yaw = (math.pi / 2 if rng.random() < 0.5 else -math.pi / 2) + rng.uniform(-0.5, 0.5)
         T = Pose2.from_xy_angle(x, y, yaw)
-        pair = synthetic_pair(tile, T, dim=a.dim, noise=a.noise, query_points=pts,
-                              generator=torch.Generator().manual_seed(trial))
+        pair = synthetic_pair(
+            tile, T, dim=a.dim, noise=a.noise, query_points=pts, generator=torch.Generator().manual_seed(trial)
+        )
         for name, cfg in solvers.items():
             t0 = time.perf_counter()
             res = align(pair.query, pair.nmap, cfg, torch.Generator().manual_seed(trial))
@@ -62,14 +66,19 @@ def main() -> None:
             dt, dr = res.pose.error(T)
             errs[name][0].append(float(dt))
             errs[name][1].append(float(dr))
-            print(f"trial {trial} {name}: {times[name][-1]:.2f} s, error {float(dt):.2f} m {float(dr):.2f} deg", flush=True)
+            print(
+                f"trial {trial} {name}: {times[name][-1]:.2f} s, error {float(dt):.2f} m {float(dr):.2f} deg",
+                flush=True,
+            )
     print(f"\n{a.trials} queries, {len(pts)} query points, map {tile.shape}, torch threads {torch.get_num_threads()}")
     med = {}
     for name in solvers:
         med[name] = statistics.median(times[name])
         dt, dr = np.array(errs[name][0]), np.array(errs[name][1])
-        print(f"{name:28s} median {med[name]:7.2f} s/query  recall 1m/2deg {recall(dt, dr, 1, 2):5.1f}%  "
-              f"2.5m/5deg {recall(dt, dr, 2.5, 5):5.1f}%  median error {np.median(dt):.2f} m {np.median(dr):.2f} deg")
+        print(
+            f"{name:28s} median {med[name]:7.2f} s/query  recall 1m/2deg {recall(dt, dr, 1, 2):5.1f}%  "
+            f"2.5m/5deg {recall(dt, dr, 2.5, 5):5.1f}%  median error {np.median(dt):.2f} m {np.median(dr):.2f} deg"
+        )
     names = list(med)
     for name in names[:-1]:
         print(f"voting / {name}: {med[names[-1]] / med[name]:.1f}x")

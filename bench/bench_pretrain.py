@@ -29,7 +29,7 @@ from pretrain.data import Example, MapDataset, QueryItem, gt_pose  # noqa: E402
 from pretrain.module import PretrainModule  # noqa: E402
 from snapseg.camera import Camera  # noqa: E402
 from snapseg.data import AerialTensor, ViewTensors  # noqa: E402
-from snapseg.geometry import Pose2, Pose3, rotation_z  # noqa: E402
+from snapseg.geometry import Pose3, rotation_z  # noqa: E402
 from snapseg.tiles import Tile  # noqa: E402
 
 
@@ -37,8 +37,9 @@ def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
-def step(module: PretrainModule, opt, ex: Example, autocast: torch.dtype | None, device: str,
-         verbose: bool = False) -> float:
+def step(
+    module: PretrainModule, opt, ex: Example, autocast: torch.dtype | None, device: str, verbose: bool = False
+) -> float:
     t = time.perf_counter()
     with torch.autocast(device, dtype=autocast, enabled=autocast is not None):
         loss, _ = module.objective(module.mapper, ex, train=True)
@@ -66,13 +67,17 @@ def bench_cpu(args) -> None:
     module = PretrainModule(cfg)
     opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
     ex0 = ds[0]
-    print(f"cpu preset: tile {ex0.tile.shape} cells, {len(ex0.views)} map views "
-          f"{tuple(ex0.views.images.shape[-2:])}, {len(ex0.queries)} queries, {cfg.num_poses} poses, "
-          f"threads {torch.get_num_threads()}")
+    print(
+        f"cpu preset: tile {ex0.tile.shape} cells, {len(ex0.views)} map views "
+        f"{tuple(ex0.views.images.shape[-2:])}, {len(ex0.queries)} queries, {cfg.num_poses} poses, "
+        f"threads {torch.get_num_threads()}"
+    )
     for name, ac in (("fp32", None), ("bf16 autocast", torch.bfloat16)):
         times = [step(module, opt, ds[i % len(ds)], ac, "cpu") for i in range(args.steps + 1)][1:]
-        print(f"  {name}: {statistics.median(times):.3f} s/step (median of {args.steps}), "
-              f"peak RSS so far {peak_rss_gb():.2f} GB")
+        print(
+            f"  {name}: {statistics.median(times):.3f} s/step (median of {args.steps}), "
+            f"peak RSS so far {peak_rss_gb():.2f} GB"
+        )
 
 
 def paper_example(device: str) -> Example:
@@ -87,10 +92,18 @@ def paper_example(device: str) -> Example:
         R = rotation_z(yaw) @ torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # camera z along heading
         c = torch.tensor(tile.tile_to_world(torch.tensor([x, -9.0], dtype=torch.float64)).tolist() + [1.8])
         poses.append(Pose3(R, c))
-    views = ViewTensors(torch.rand(n, 3, h, w, generator=g), Camera.stack([cam] * n),
-                        Pose3(torch.stack([p.R for p in poses]), torch.stack([p.t for p in poses])), torch.zeros(n))
-    query = ViewTensors(torch.rand(1, 3, h, w, generator=g), Camera.stack([cam]),
-                        Pose3(poses[9].R[None], poses[9].t[None] + torch.tensor([0.5, 0.3, 0.0])), torch.zeros(1))
+    views = ViewTensors(
+        torch.rand(n, 3, h, w, generator=g),
+        Camera.stack([cam] * n),
+        Pose3(torch.stack([p.R for p in poses]), torch.stack([p.t for p in poses])),
+        torch.zeros(n),
+    )
+    query = ViewTensors(
+        torch.rand(1, 3, h, w, generator=g),
+        Camera.stack([cam]),
+        Pose3(poses[9].R[None], poses[9].t[None] + torch.tensor([0.5, 0.3, 0.0])),
+        torch.zeros(1),
+    )
     aerial = AerialTensor(torch.rand(3, 400, 400, generator=g), (-40.0, 40.0), 0.2)
     return Example("paper", tile, views, aerial, [QueryItem("q", query, gt_pose(tile, query))])
 
@@ -102,8 +115,10 @@ def bench_paper(args) -> None:
     opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
     ex = paper_example(device)
     ac = torch.bfloat16 if device == "cuda" else None
-    print(f"paper scale on {device} ({torch.cuda.get_device_name() if device == 'cuda' else 'cpu'}): "
-          f"R50, 20 views 684x456, 80x320 cells x 60 planes, {cfg.num_poses} poses, autocast {ac}")
+    print(
+        f"paper scale on {device} ({torch.cuda.get_device_name() if device == 'cuda' else 'cpu'}): "
+        f"R50, 20 views 684x456, 80x320 cells x 60 planes, {cfg.num_poses} poses, autocast {ac}"
+    )
     times = []
     for i in range(args.steps):
         if device == "cuda":

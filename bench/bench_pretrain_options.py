@@ -94,7 +94,7 @@ def score(module: PretrainModule, cfg: PretrainConfig, data: Path) -> dict[str, 
                 continue
             _, m = module.objective(module.mapper, ex, train=False, generator=torch.Generator().manual_seed(i))
             rows.append({k: float(v) for k, v in m.items()})
-        mean = lambda k: statistics.mean(r[k] for r in rows if k in r and r[k] == r[k])  # noqa: E731
+        mean = lambda k, rows=rows: statistics.mean(r[k] for r in rows if k in r and r[k] == r[k])  # noqa: E731
         out[variant] = {k: round(mean(k), 4) for k in ("loss", "loss_chance", "point_rank", "recall_2m_5deg")}
     return out
 
@@ -112,12 +112,16 @@ def main() -> None:
         cfg = config_of(name, args.steps)
         module, sec = train(cfg, args.data, args.steps, args.seed)
         res = score(module, cfg, args.data)
-        cells = "  ".join(f"{r['loss']:7.2f}/{r['loss_chance']:5.2f} {r['point_rank']:.3f} {100 * r['recall_2m_5deg']:5.1f}%"
-                          for r in res.values())
+        cells = "  ".join(
+            f"{r['loss']:7.2f}/{r['loss_chance']:5.2f} {r['point_rank']:.3f} {100 * r['recall_2m_5deg']:5.1f}%"
+            for r in res.values()
+        )
         print(f"{name:<24} {sec:6.2f}  {cells}", flush=True)
         if args.out:
             with open(args.out, "a") as f:
-                f.write(json.dumps({"variant": name, "steps": args.steps, "seconds_per_step": round(sec, 3), **res}) + "\n")
+                f.write(
+                    json.dumps({"variant": name, "steps": args.steps, "seconds_per_step": round(sec, 3), **res}) + "\n"
+                )
 
 
 if __name__ == "__main__":

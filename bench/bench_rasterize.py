@@ -28,8 +28,9 @@ def make_ply(path: Path, n: int) -> Path:
         return path
     rng = np.random.default_rng(0)
     # a 72 x 22 m box around the tile centre: most points inside the 64 x 16 m tile, some outside
-    xyz = np.column_stack([rng.uniform(-36, 36, n) + TILE["cx"], rng.uniform(-11, 11, n) + TILE["cy"],
-                           rng.uniform(-2, 8, n)])
+    xyz = np.column_stack(
+        [rng.uniform(-36, 36, n) + TILE["cx"], rng.uniform(-11, 11, n) + TILE["cy"], rng.uniform(-2, 8, n)]
+    )
     write_labelled_ply(path, xyz, rng.integers(0, 15, n))
     return path
 
@@ -82,8 +83,9 @@ def main() -> None:
     ply = make_ply(a.cache / f"rasterize_{a.points}.ply", a.points)
     out = a.cache / "bench_raster.npz"
     tile_arg = f"{TILE['cx']},{TILE['cy']},{TILE['yaw']}"
-    args = build_parser("rasterize").parse_args(["rasterize", str(ply), "--classes", "snapseg", "--tile", tile_arg,
-                                                 "--out", str(out)])
+    args = build_parser("rasterize").parse_args(
+        ["rasterize", str(ply), "--classes", "snapseg", "--tile", tile_arg, "--out", str(out)]
+    )
     n = a.points
     import contextlib
     import io

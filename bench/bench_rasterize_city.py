@@ -64,9 +64,21 @@ def write_tiles(path: Path, n: int) -> None:
     lines = street_lines()
     total = sum(float(np.hypot(*(ln[1] - ln[0]))) for ln in lines)
     geo = path.with_suffix(".geojson")
-    geo.write_text(json.dumps({"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {}, "geometry": {"type": "LineString", "coordinates": ln.tolist()}}
-        for ln in lines]}))
+    geo.write_text(
+        json.dumps(
+            {
+                "type": "FeatureCollection",
+                "features": [
+                    {
+                        "type": "Feature",
+                        "properties": {},
+                        "geometry": {"type": "LineString", "coordinates": ln.tolist()},
+                    }
+                    for ln in lines
+                ],
+            }
+        )
+    )
     tiles = tiles_along_lines(geo, total / n * 0.999)[:n]
     write_tiles_csv(path, tiles)
 
@@ -82,8 +94,11 @@ def _points(rng: np.random.Generator, n: int, bx: int, by: int) -> tuple[np.ndar
     u, v = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
     pick = rng.random(n) < 0.5  # half the points are pulled onto the nearest street (within 8 m)
     along_u = rng.random(n) < 0.5
-    snap = lambda w: (np.round((w - STREET_EVERY / 2) / STREET_EVERY) * STREET_EVERY + STREET_EVERY / 2  # noqa: E731
-                      + rng.uniform(-8, 8, n))
+    snap = lambda w: (
+        np.round((w - STREET_EVERY / 2) / STREET_EVERY) * STREET_EVERY
+        + STREET_EVERY / 2  # noqa: E731
+        + rng.uniform(-8, 8, n)
+    )
     v = np.where(pick & along_u, snap(v), v)
     u = np.where(pick & ~along_u, snap(u), u)
     xy = np.column_stack([c * u - s * v, s * u + c * v]) + [X0 + SIDE / 2, Y0 + SIDE / 2]
@@ -182,8 +197,12 @@ def measure(cmd: list[str], cwd: Path = ROOT) -> dict:
     """Run ``cmd`` (in ``cwd``) as the child of a fresh runner process: wall and CPU time, peak RSS of its
     largest process (RUSAGE_CHILDREN of the runner) and the peak summed RSS / PSS of the whole tree."""
     load = _load()
-    proc = subprocess.Popen([sys.executable, "-c", RUNNER, json.dumps(cmd), str(cwd)], stdout=subprocess.PIPE,
-                            text=True, env=dict(os.environ, PYTHONPATH=str(cwd), OMP_NUM_THREADS="1"))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", RUNNER, json.dumps(cmd), str(cwd)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(cwd), OMP_NUM_THREADS="1"),
+    )
     peak = [0.0, 0.0]
 
     def sample():
@@ -205,8 +224,20 @@ def measure(cmd: list[str], cwd: Path = ROOT) -> dict:
 
 def cli(files: list[Path], tiles: Path, out: Path, *extra: str) -> list[str]:
     shutil.rmtree(out, ignore_errors=True)
-    return [sys.executable, "-m", "snapseg", "rasterize", *map(str, files), "--classes", "asprs", "--tiles",
-            str(tiles), "--out", str(out), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "snapseg",
+        "rasterize",
+        *map(str, files),
+        "--classes",
+        "asprs",
+        "--tiles",
+        str(tiles),
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def outputs_hash(out: Path) -> str:
@@ -240,7 +271,9 @@ def exact_sample(files: list[Path], tiles_csv: Path, out: Path, k: int = 5) -> b
     for t in tiles:
         if t.id in top:
             e, g = bin_points(pts.xyz, pts.ids, t.tile), RasterResult.load(out / f"{t.id}.npz")
-            if not all(np.array_equal(getattr(e, n), getattr(g, n)) for n in ("surface", "objects", "counts", "observed")):
+            if not all(
+                np.array_equal(getattr(e, n), getattr(g, n)) for n in ("surface", "objects", "counts", "observed")
+            ):
                 return False
     return True
 
@@ -251,8 +284,12 @@ def run_size(work: Path, n: int, tiles: Path, dask: bool, repeat: int, tree: Pat
     their median reported; walls and CPU times are medians over the rounds, RSS the maximum."""
     files = make_collection(work / f"laz_{n}", n)
     size_mb = sum(f.stat().st_size for f in files) / 2**20
-    runs = {"bare_parallel": ("bare", "parallel"), "bare_single": ("bare", "single"), "w1": ("cli", "--workers", "1"),
-            "w2": ("cli", "--workers", "2")}
+    runs = {
+        "bare_parallel": ("bare", "parallel"),
+        "bare_single": ("bare", "single"),
+        "w1": ("cli", "--workers", "1"),
+        "w2": ("cli", "--workers", "2"),
+    }
     if dask:
         runs["dask"] = ("cli", "--workers", "2", "--scheduler", "local")
     got: dict[str, list[dict]] = {k: [] for k in runs}
@@ -267,10 +304,16 @@ def run_size(work: Path, n: int, tiles: Path, dask: bool, repeat: int, tree: Pat
     med = lambda v: float(np.median(v))  # noqa: E731
     row = {"points": n, "laz_mb": size_mb}
     for name, rs in got.items():
-        row[name] = {"wall": med([r["wall"] for r in rs]), "walls": [round(r["wall"], 2) for r in rs],
-                     "cpu": med([r["cpu"] for r in rs]), "pts_s": n / med([r["wall"] for r in rs]),
-                     "maxrss_mb": max(r["maxrss_mb"] for r in rs), "tree_rss_mb": max(r["tree_rss_mb"] for r in rs),
-                     "tree_pss_mb": max(r["tree_pss_mb"] for r in rs), "loads": [r["load"] for r in rs]}
+        row[name] = {
+            "wall": med([r["wall"] for r in rs]),
+            "walls": [round(r["wall"], 2) for r in rs],
+            "cpu": med([r["cpu"] for r in rs]),
+            "pts_s": n / med([r["wall"] for r in rs]),
+            "maxrss_mb": max(r["maxrss_mb"] for r in rs),
+            "tree_rss_mb": max(r["tree_rss_mb"] for r in rs),
+            "tree_pss_mb": max(r["tree_pss_mb"] for r in rs),
+            "loads": [r["load"] for r in rs],
+        }
         if name not in ("bare_parallel", "bare_single"):
             row[name]["ratio"] = med([b["wall"] / r["wall"] for b, r in zip(got["bare_parallel"], rs)])
             row[name]["ratio_single"] = med([b["wall"] / r["wall"] for b, r in zip(got["bare_single"], rs)])
@@ -305,23 +348,33 @@ def main() -> None:
         rows[n] = run_size(args.work, n, tiles, n == args.small, args.repeat, args.tree.resolve())
         rows[n]["bench_s"] = time.perf_counter() - t
         print(json.dumps({str(n): rows[n]}, indent=1), flush=True)
-    print(f"\ntree: {args.tree.resolve()}; medians of {args.repeat} rounds (ratios to the bare parallel decode, "
-          f"taken within a round)")
-    print(f"{'points':>11} {'bare par':>8} {'bare 1t':>8} {'w1 Mpt/s':>9} {'ratio':>6} {'w2 Mpt/s':>9} {'ratio':>6} "
-          f"{'w1 cpu s':>8} {'w2 cpu s':>8} {'w1 RSS':>7} {'w2 RSS':>7} {'w2 tree RSS/PSS':>16}")
-    for n, r in rows.items():
-        print(f"{r['points']:>11} {r['bare_parallel']['pts_s'] / 1e6:>8.2f} {r['bare_single']['pts_s'] / 1e6:>8.2f} "
-              f"{r['w1']['pts_s'] / 1e6:>9.2f} {r['w1']['ratio']:>6.2f} {r['w2']['pts_s'] / 1e6:>9.2f} "
-              f"{r['w2']['ratio']:>6.2f} {r['w1']['cpu']:>8.1f} {r['w2']['cpu']:>8.1f} {r['w1']['maxrss_mb']:>7.0f} "
-              f"{r['w2']['maxrss_mb']:>7.0f} {r['w2']['tree_rss_mb']:>8.0f}/{r['w2']['tree_pss_mb']:<7.0f}")
-        print(f"{'':>11} loads {r['w2']['loads']}, bare decode CPU {r['bare_single']['cpu']:.1f} s (1 thread) / "
-              f"{r['bare_parallel']['cpu']:.1f} s (parallel)")
+    print(
+        f"\ntree: {args.tree.resolve()}; medians of {args.repeat} rounds (ratios to the bare parallel decode, "
+        f"taken within a round)"
+    )
+    print(
+        f"{'points':>11} {'bare par':>8} {'bare 1t':>8} {'w1 Mpt/s':>9} {'ratio':>6} {'w2 Mpt/s':>9} {'ratio':>6} "
+        f"{'w1 cpu s':>8} {'w2 cpu s':>8} {'w1 RSS':>7} {'w2 RSS':>7} {'w2 tree RSS/PSS':>16}"
+    )
+    for r in rows.values():
+        print(
+            f"{r['points']:>11} {r['bare_parallel']['pts_s'] / 1e6:>8.2f} {r['bare_single']['pts_s'] / 1e6:>8.2f} "
+            f"{r['w1']['pts_s'] / 1e6:>9.2f} {r['w1']['ratio']:>6.2f} {r['w2']['pts_s'] / 1e6:>9.2f} "
+            f"{r['w2']['ratio']:>6.2f} {r['w1']['cpu']:>8.1f} {r['w2']['cpu']:>8.1f} {r['w1']['maxrss_mb']:>7.0f} "
+            f"{r['w2']['maxrss_mb']:>7.0f} {r['w2']['tree_rss_mb']:>8.0f}/{r['w2']['tree_pss_mb']:<7.0f}"
+        )
+        print(
+            f"{'':>11} loads {r['w2']['loads']}, bare decode CPU {r['bare_single']['cpu']:.1f} s (1 thread) / "
+            f"{r['bare_parallel']['cpu']:.1f} s (parallel)"
+        )
     small = rows[args.small]
     if "dask" in small:
         d = small["dask"]
-        print(f"dask LocalCluster (2 workers) at {args.small}: {d['wall']:.1f} s vs pool {small['w2']['wall']:.1f} s "
-              f"(overhead {d['overhead_s']:+.1f} s), tree RSS/PSS {d['tree_rss_mb']:.0f}/{d['tree_pss_mb']:.0f} MB; "
-              f"5 tiles exact vs bin_points: {small['exact_vs_bin_points']}")
+        print(
+            f"dask LocalCluster (2 workers) at {args.small}: {d['wall']:.1f} s vs pool {small['w2']['wall']:.1f} s "
+            f"(overhead {d['overhead_s']:+.1f} s), tree RSS/PSS {d['tree_rss_mb']:.0f}/{d['tree_pss_mb']:.0f} MB; "
+            f"5 tiles exact vs bin_points: {small['exact_vs_bin_points']}"
+        )
     for n, r in rows.items():
         print(f"{n}: output hashes {r['hashes']} -> identical: {r['all_same']}")
 

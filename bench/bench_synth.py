@@ -38,21 +38,29 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--full", action="store_true", help="also generate the whole preset once")
     args = ap.parse_args()
-    cpu = subprocess.run("lscpu | grep 'Model name'", shell=True, capture_output=True, text=True).stdout.split(":")[-1].strip()
+    cpu = (
+        subprocess.run("lscpu | grep 'Model name'", shell=True, capture_output=True, text=True)
+        .stdout.split(":")[-1]
+        .strip()
+    )
     print(f"nproc {os.cpu_count()}, CPU {cpu}, preset {args.preset}, workers {args.workers}")
     spec = get_preset(args.preset)
     for workers in sorted({1, args.workers}):
         runs = [_run(args.preset, args.segments, workers, seed) for seed in range(args.repeat)]
         secs = statistics.median(r[0] for r in runs)
         mb = statistics.median(r[1] for r in runs) / args.segments
-        print(f"workers {workers}: {args.segments} segments in {secs:.1f} s (median of {args.repeat}) -> "
-              f"{60 * args.segments / secs:.1f} segments/min, {mb:.2f} MB/segment; whole preset "
-              f"({spec.segments} segments) ~ {spec.segments * secs / args.segments / 60:.1f} min, "
-              f"~{spec.segments * mb:.0f} MB")
+        print(
+            f"workers {workers}: {args.segments} segments in {secs:.1f} s (median of {args.repeat}) -> "
+            f"{60 * args.segments / secs:.1f} segments/min, {mb:.2f} MB/segment; whole preset "
+            f"({spec.segments} segments) ~ {spec.segments * secs / args.segments / 60:.1f} min, "
+            f"~{spec.segments * mb:.0f} MB"
+        )
     if args.full:
         secs, mb = _run(args.preset, spec.segments, args.workers, 0)
-        print(f"full preset, workers {args.workers}: {spec.segments} segments in {secs:.1f} s "
-              f"({60 * spec.segments / secs:.1f} segments/min), {mb:.0f} MB on disk")
+        print(
+            f"full preset, workers {args.workers}: {spec.segments} segments in {secs:.1f} s "
+            f"({60 * spec.segments / secs:.1f} segments/min), {mb:.0f} MB on disk"
+        )
 
 
 if __name__ == "__main__":

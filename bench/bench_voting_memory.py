@@ -43,17 +43,23 @@ def child(algorithm: str, num_rotations: int, chunk: int) -> None:
     """One voting call on the default tile; prints {"peak", "base", "seconds", "cpu"} (bytes, s) as JSON."""
     sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
     import torch
+    from test_voting import _voting_all_at_once
 
     from pretrain.localize import synthetic_pair
     from pretrain.voting import exhaustive_voting
     from snapseg.geometry import Pose2
     from snapseg.model import query_grid
     from snapseg.tiles import Tile
-    from test_voting import _voting_all_at_once
 
     tile = Tile(0.0, 0.0, 0.0)  # 64 x 16 m at 0.2 m: 80 x 320
-    pair = synthetic_pair(tile, Pose2.from_xy_angle(3.0, 1.0, 1.3), dim=CM, noise=1.0,
-                          query_points=query_grid(16.0, 72.0, 0.2), generator=torch.Generator().manual_seed(0))
+    pair = synthetic_pair(
+        tile,
+        Pose2.from_xy_angle(3.0, 1.0, 1.3),
+        dim=CM,
+        noise=1.0,
+        query_points=query_grid(16.0, 72.0, 0.2),
+        generator=torch.Generator().manual_seed(0),
+    )
     vote = exhaustive_voting if algorithm == "after" else _voting_all_at_once
     q, m = pair.query, pair.nmap
     cpu = lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2])  # noqa: E731  user + sys
@@ -67,21 +73,32 @@ def child(algorithm: str, num_rotations: int, chunk: int) -> None:
 
 def run_child(algorithm: str, num_rotations: int, chunk: int) -> dict[str, float]:
     """One fresh child: {"peak", "base" (bytes), "seconds", "cpu" (s)}."""
-    out = subprocess.run([sys.executable, __file__, "--child", algorithm, str(num_rotations), str(chunk)],
-                         capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", algorithm, str(num_rotations), str(chunk)],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=ROOT,
+    ).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
 def medians(runs: list[dict[str, float]]) -> dict[str, float]:
     """Medians over children of peak RSS, peak above the pre-call RSS (bytes), wall and CPU seconds."""
     med = lambda f: statistics.median(f(r) for r in runs)  # noqa: E731
-    return {"peak": med(lambda r: r["peak"]), "above": med(lambda r: r["peak"] - r["base"]),
-            "seconds": med(lambda r: r["seconds"]), "cpu": med(lambda r: r["cpu"])}
+    return {
+        "peak": med(lambda r: r["peak"]),
+        "above": med(lambda r: r["peak"] - r["base"]),
+        "seconds": med(lambda r: r["seconds"]),
+        "cpu": med(lambda r: r["cpu"]),
+    }
 
 
 def line(label: str, m: dict[str, float]) -> str:
-    return (f"{label}: peak {m['peak'] / 1e9:6.2f} GB  above base {m['above'] / 1e9:6.2f} GB  "
-            f"{m['seconds']:6.1f} s wall  {m['cpu']:6.1f} s CPU")
+    return (
+        f"{label}: peak {m['peak'] / 1e9:6.2f} GB  above base {m['above'] / 1e9:6.2f} GB  "
+        f"{m['seconds']:6.1f} s wall  {m['cpu']:6.1f} s CPU"
+    )
 
 
 def main() -> None:
@@ -90,8 +107,12 @@ def main() -> None:
     p.add_argument("--rotations", type=int, nargs="+", default=[360, 1440])
     p.add_argument("--chunk", type=int, default=8, help="rotations correlated at a time (both algorithms)")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--max-gb", type=float, default=12.0,
-                   help="skip 'before' runs whose templates alone are estimated above this (GB)")
+    p.add_argument(
+        "--max-gb",
+        type=float,
+        default=12.0,
+        help="skip 'before' runs whose templates alone are estimated above this (GB)",
+    )
     p.add_argument("--sweep", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32], help="chunks of the 'after' sweep")
     p.add_argument("--sweep-rotations", type=int, default=360)
     a = p.parse_args()
@@ -99,10 +120,12 @@ def main() -> None:
         child(a.child[0], int(a.child[1]), int(a.child[2]))
         return
 
-    print(f"tile 80 x 320 cells, Cm {CM}, template {TEMPLATE} x {TEMPLATE}, chunk {a.chunk}, "
-          f"median of {a.repeats} child processes")
+    print(
+        f"tile 80 x 320 cells, Cm {CM}, template {TEMPLATE} x {TEMPLATE}, chunk {a.chunk}, "
+        f"median of {a.repeats} child processes"
+    )
     for r in a.rotations:
-        estimate = 2.25 * r * CM * TEMPLATE ** 2 * 4
+        estimate = 2.25 * r * CM * TEMPLATE**2 * 4
         run_before = estimate <= a.max_gb * 1e9
         runs: dict[str, list] = {"after": [], "before": []}
         for _ in range(a.repeats):
@@ -115,9 +138,12 @@ def main() -> None:
             continue
         before = medians(runs["before"])
         print(line(f"R {r:5d} before", before))
-        print(f"R {r:5d} before / after: peak {before['peak'] / after['peak']:.2f}x, above base "
-              f"{before['above'] / after['above']:.2f}x, wall {before['seconds'] / after['seconds']:.2f}x, "
-              f"CPU {before['cpu'] / after['cpu']:.2f}x", flush=True)
+        print(
+            f"R {r:5d} before / after: peak {before['peak'] / after['peak']:.2f}x, above base "
+            f"{before['above'] / after['above']:.2f}x, wall {before['seconds'] / after['seconds']:.2f}x, "
+            f"CPU {before['cpu'] / after['cpu']:.2f}x",
+            flush=True,
+        )
     sweep: dict[int, list] = {c: [] for c in a.sweep}
     for _ in range(a.repeats):
         for c in a.sweep:

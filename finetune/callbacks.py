@@ -32,8 +32,12 @@ class KeepBest(L.Callback):
         return {"best": self.best, "best_step": self.best_step, "state": self.state, "history": self.history}
 
     def load_state_dict(self, state: dict) -> None:
-        self.best, self.best_step, self.state, self.history = (state["best"], state["best_step"], state["state"],
-                                                               state["history"])
+        self.best, self.best_step, self.state, self.history = (
+            state["best"],
+            state["best_step"],
+            state["state"],
+            state["history"],
+        )
 
     def restore(self, module: L.LightningModule, trainer: L.Trainer) -> None:
         if self.state is None:

@@ -28,16 +28,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mapper", required=True, type=Path, help="mapper run folder (mapper.json + mapper.safetensors)")
     p.add_argument("--out", required=True, type=Path, help="output run folder (an existing one is resumed)")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--from-scratch", dest="settings.mode", action="store_const", const="scratch",
-                      default=argparse.SUPPRESS,
-                      help="baseline (= --mode scratch): the same head on a fresh mapper of the same config, trained end to end")
-    mode.add_argument("--random-init", dest="settings.mode", action="store_const", const="random",
-                      default=argparse.SUPPRESS,
-                      help="control (= --mode random): the same head on a FROZEN fresh mapper of the same config")
-    p.add_argument("--sweep", type=_fractions, default=None, metavar="F1,F2,...",
-                   help="label-efficiency sweep: train pretrained, random and scratch at each fraction into OUT/<mode>_f<F>/")
-    p.add_argument("--fallback-checkpoint", action="store_true",
-                   help="if OUT/checkpoints/last.ckpt is unreadable, train afresh instead of stopping")
+    mode.add_argument(
+        "--from-scratch",
+        dest="settings.mode",
+        action="store_const",
+        const="scratch",
+        default=argparse.SUPPRESS,
+        help="baseline (= --mode scratch): the same head on a fresh mapper of the same config, trained end to end",
+    )
+    mode.add_argument(
+        "--random-init",
+        dest="settings.mode",
+        action="store_const",
+        const="random",
+        default=argparse.SUPPRESS,
+        help="control (= --mode random): the same head on a FROZEN fresh mapper of the same config",
+    )
+    p.add_argument(
+        "--sweep",
+        type=_fractions,
+        default=None,
+        metavar="F1,F2,...",
+        help="label-efficiency sweep: train pretrained, random and scratch at each fraction into OUT/<mode>_f<F>/",
+    )
+    p.add_argument(
+        "--fallback-checkpoint",
+        action="store_true",
+        help="if OUT/checkpoints/last.ckpt is unreadable, train afresh instead of stopping",
+    )
     add_settings_arguments(p, FinetuneOptions, FinetuneOptions(), exclude=("progress",))
 
 

@@ -40,16 +40,16 @@ def select_fraction(keys: list[str], fraction: float, seed: int = 0) -> list[str
     return sorted(keys[i] for i in order[:n])
 
 
-def label_tensors(surface: np.ndarray, objects: np.ndarray, observed: np.ndarray,
-                  valid: np.ndarray | Tensor | None = None) -> dict[str, Tensor]:
+def label_tensors(
+    surface: np.ndarray, objects: np.ndarray, observed: np.ndarray, valid: np.ndarray | Tensor | None = None
+) -> dict[str, Tensor]:
     """GT in raster layout -> training targets; ``valid`` (map validity) may be applied later."""
     scored = torch.from_numpy(observed.copy())
     if valid is not None:
         scored &= torch.as_tensor(valid).bool()
     s = torch.from_numpy(surface.astype(np.int64))
     s[~scored] = NO_SURFACE
-    return {"surface": s, "objects": torch.from_numpy(objects.copy()).permute(2, 0, 1).float(),
-            "object_mask": scored}
+    return {"surface": s, "objects": torch.from_numpy(objects.copy()).permute(2, 0, 1).float(), "object_mask": scored}
 
 
 class CachedTileDataset(Dataset):
@@ -72,8 +72,9 @@ class CachedTileDataset(Dataset):
     def __getitem__(self, i: int) -> dict:
         t = self.tiles[i]
         item = self.labels(i)
-        item.update(key=t.key, features=torch.from_numpy(t.features.astype(np.float32)),
-                    valid=torch.from_numpy(t.valid.copy()))
+        item.update(
+            key=t.key, features=torch.from_numpy(t.features.astype(np.float32)), valid=torch.from_numpy(t.valid.copy())
+        )
         return item
 
 
@@ -133,8 +134,17 @@ class SemanticDataModule(L.LightningDataModule):
     the all-reduced gradient is that of the one-process batch (``batch_size`` is rounded down to a
     multiple of ``ranks``). Validation is not sharded: every rank scores all val tiles."""
 
-    def __init__(self, train: Dataset, val: Dataset | None, batch_size: int = 4, steps: int = 5000,
-                 seed: int = 0, num_workers: int = 0, epoch_steps: int | None = None, ranks: int = 1):
+    def __init__(
+        self,
+        train: Dataset,
+        val: Dataset | None,
+        batch_size: int = 4,
+        steps: int = 5000,
+        seed: int = 0,
+        num_workers: int = 0,
+        epoch_steps: int | None = None,
+        ranks: int = 1,
+    ):
         super().__init__()
         self.train_set, self.val_set = train, val
         # at most the train set, a whole number of items per rank
@@ -151,16 +161,27 @@ class SemanticDataModule(L.LightningDataModule):
         done = self.trainer.global_step if self.trainer is not None else 0
         rank = self.trainer.global_rank if self.trainer is not None else 0
         bs = self.batch_size // self.ranks
-        block = self.train_order()[done:done + self.epoch_steps, rank::self.ranks].flatten().tolist()
-        return DataLoader(self.train_set, batch_size=bs, sampler=block, collate_fn=collate,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+        block = self.train_order()[done : done + self.epoch_steps, rank :: self.ranks].flatten().tolist()
+        return DataLoader(
+            self.train_set,
+            batch_size=bs,
+            sampler=block,
+            collate_fn=collate,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
 
     def val_dataloader(self) -> DataLoader:
         # persistent workers: a validation reuses the workers (and the tiles they decoded) of the last one, and
         # Lightning shuts them down when fitting ends or fails (a worker's error would otherwise leave them to the
         # garbage collector, whose teardown of the queues can wait 5 s per worker)
-        return DataLoader(self.val_set if self.val_set is not None else [], batch_size=1, collate_fn=collate,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+        return DataLoader(
+            self.val_set if self.val_set is not None else [],
+            batch_size=1,
+            collate_fn=collate,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
 
     def transfer_batch_to_device(self, batch: dict, device: torch.device, dataloader_idx: int) -> dict:
         """Move the batch's tensors; mapper inputs (tiles, views, aerial) stay put: the mapper moves them."""

@@ -66,7 +66,9 @@ def load_raster(path: Path, expected: Tile | None = None) -> Labels:
         raise InputError(path, f"surface must be (rows, cols) uint8, got {surface.shape} {surface.dtype}")
     rows, cols = surface.shape
     if objects.shape != (rows, cols, NUM_OBJECT) or observed.shape != (rows, cols):
-        raise InputError(path, f"objects {objects.shape} / observed {observed.shape} do not match surface {surface.shape}")
+        raise InputError(
+            path, f"objects {objects.shape} / observed {observed.shape} do not match surface {surface.shape}"
+        )
     bad = (surface != NO_SURFACE) & (surface >= NUM_SURFACE)
     if bad.any():
         raise InputError(path, f"surface holds ids outside 0-{NUM_SURFACE - 1} and {NO_SURFACE}")
@@ -135,9 +137,17 @@ def load_cached(path: Path) -> CachedTile:
     try:
         with np.load(path, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files}
-        return CachedTile(str(a["key"]), str(a["segment"]), str(a["tile_id"]), Tile.from_array(a["tile"]),
-                          a["features"], a["valid"].astype(bool), a["surface"], a["objects"].astype(bool),
-                          a["observed"].astype(bool))
+        return CachedTile(
+            str(a["key"]),
+            str(a["segment"]),
+            str(a["tile_id"]),
+            Tile.from_array(a["tile"]),
+            a["features"],
+            a["valid"].astype(bool),
+            a["surface"],
+            a["objects"].astype(bool),
+            a["observed"].astype(bool),
+        )
     except (OSError, ValueError, KeyError) as e:
         raise InputError(path, f"not a readable feature cache file: {e}") from None
 
@@ -161,8 +171,11 @@ def _cache_is_fresh(path: Path, mapper_digest: str, raster_digest: str) -> bool:
         with np.load(path, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files}
         stored = str(a.pop("content_digest"))
-        return (str(a["mapper_digest"]) == mapper_digest and str(a["raster_digest"]) == raster_digest
-                and stored == content_digest(a))
+        return (
+            str(a["mapper_digest"]) == mapper_digest
+            and str(a["raster_digest"]) == raster_digest
+            and stored == content_digest(a)
+        )
     except Exception:  # noqa: BLE001 -- np.load raises zipfile, EOF, OS and value errors on damaged files
         return False
 
@@ -210,9 +223,15 @@ def tile_inputs(reader: DatasetReader, segment: str, tile_id: str, choice: ViewC
     return views, aerial
 
 
-def extract_split(reader: DatasetReader, mapper: torch.nn.Module, split: str, cache_dir: Path,
-                  progress: bool = True, items: list[tuple[str, str]] | None = None,
-                  views: ViewChoice = ViewChoice()) -> list[Path]:
+def extract_split(
+    reader: DatasetReader,
+    mapper: torch.nn.Module,
+    split: str,
+    cache_dir: Path,
+    progress: bool = True,
+    items: list[tuple[str, str]] | None = None,
+    views: ViewChoice = ViewChoice(),
+) -> list[Path]:
     """Cache the frozen neural maps of every labelled tile of ``split`` (or of ``items``, (segment, tile)
     pairs) under ``cache_dir/split``.
 
@@ -242,13 +261,22 @@ def extract_split(reader: DatasetReader, mapper: torch.nn.Module, split: str, ca
                 nm = mapper.build_map(tile, *tile_inputs(reader, seg_id, tile_id, views), train=False)
             feats, valid = nm.features, nm.valid
             if tuple(valid.shape) != labels.surface.shape:
-                raise InputError(raster_path, f"raster shape {labels.surface.shape} differs from the neural map "
-                                 f"{tuple(valid.shape)}")
-            arrays = dict(features=feats.detach().cpu().to(torch.float16).numpy(),
-                          valid=valid.cpu().numpy().astype(bool), surface=labels.surface, objects=labels.objects,
-                          observed=labels.observed, tile=tile.to_array(), key=np.array(key),
-                          segment=np.array(seg_id), tile_id=np.array(tile_id), mapper_digest=np.array(digest),
-                          raster_digest=np.array(raster_digest))
+                raise InputError(
+                    raster_path, f"raster shape {labels.surface.shape} differs from the neural map {tuple(valid.shape)}"
+                )
+            arrays = dict(
+                features=feats.detach().cpu().to(torch.float16).numpy(),
+                valid=valid.cpu().numpy().astype(bool),
+                surface=labels.surface,
+                objects=labels.objects,
+                observed=labels.observed,
+                tile=tile.to_array(),
+                key=np.array(key),
+                segment=np.array(seg_id),
+                tile_id=np.array(tile_id),
+                mapper_digest=np.array(digest),
+                raster_digest=np.array(raster_digest),
+            )
             save_npz(out, content_digest=np.array(content_digest(arrays)), **arrays)
     finally:
         mapper.train(was_training)

@@ -6,7 +6,7 @@ the left. Class colours come from snapseg.classes.CLASS_COLORS; cells not scored
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -43,8 +43,13 @@ def cell_classes(surface: np.ndarray, objects: np.ndarray) -> np.ndarray:
 
 
 def _legend(fig: Figure, names: Sequence[str] = CLASSES) -> None:
-    fig.legend(handles=[Patch(color=_rgb01(n), label=n) for n in names], loc="lower center",
-               ncol=min(len(names), 5), fontsize=8, frameon=False)
+    fig.legend(
+        handles=[Patch(color=_rgb01(n), label=n) for n in names],
+        loc="lower center",
+        ncol=min(len(names), 5),
+        fontsize=8,
+        frameon=False,
+    )
 
 
 def recall_bars(reports: dict[str, dict], metric: str = "recall") -> Figure:
@@ -58,7 +63,12 @@ def recall_bars(reports: dict[str, dict], metric: str = "recall") -> Figure:
     for i, (label, rep) in enumerate(reports.items()):
         vals = [rep["classes"][c][metric] for c in CLASSES]
         pos = x - 0.4 + width * (i + 0.5)
-        ax.bar(pos, [np.nan if v is None else v for v in vals], width, label=f"{label} (mean {_fmt(rep.get('mean_' + metric))})")
+        ax.bar(
+            pos,
+            [np.nan if v is None else v for v in vals],
+            width,
+            label=f"{label} (mean {_fmt(rep.get('mean_' + metric))})",
+        )
         for p, v in zip(pos, vals):
             if v is None:
                 ax.text(p, 0.01, "n/a", ha="center", va="bottom", fontsize=7, rotation=90)
@@ -108,7 +118,7 @@ def pca_rgb(maps: Sequence[tuple[np.ndarray, np.ndarray]], seed: int = 0) -> lis
     pca = PCA(n_components=min(3, stacked.shape[1]), random_state=seed).fit(stacked)
     proj = pca.transform(stacked)
     lo, hi = np.percentile(proj, 1, axis=0), np.percentile(proj, 99, axis=0)
-    for (f, v), c in zip(maps, cells):
+    for (_f, v), c in zip(maps, cells):
         img = np.zeros(v.shape + (3,))
         p = np.clip((pca.transform(c) - lo) / np.maximum(hi - lo, 1e-12), 0, 1)
         img.reshape(-1, 3)[v.reshape(-1), : p.shape[1]] = p
@@ -129,8 +139,9 @@ def neural_map_pca(maps: Sequence[tuple[np.ndarray, np.ndarray]], titles: Sequen
     return fig
 
 
-def tsne_points(maps: Sequence[tuple[np.ndarray, np.ndarray]], per_class: int = 200,
-                seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def tsne_points(
+    maps: Sequence[tuple[np.ndarray, np.ndarray]], per_class: int = 200, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Sample up to ``per_class`` cells of every class from [(features (C, R, W), class ids (R, W), -1 =
     skip)] -> (features (N, C) float32, class ids (N,))."""
     feats = np.concatenate([f.reshape(f.shape[0], -1).T for f, _ in maps]) if maps else np.zeros((0, 1))
@@ -152,13 +163,21 @@ def tsne_figure(features: np.ndarray, class_ids: np.ndarray, seed: int = 0, max_
     ax = fig.add_subplot()
     n = len(features)
     if n >= 5:
-        emb = TSNE(n_components=2, perplexity=min(30.0, (n - 1) / 3), init="pca", max_iter=max_iter,
-                   random_state=seed).fit_transform(features)
+        emb = TSNE(
+            n_components=2, perplexity=min(30.0, (n - 1) / 3), init="pca", max_iter=max_iter, random_state=seed
+        ).fit_transform(features)
         for k, name in enumerate(CLASSES):
             m = class_ids == k
             if m.any():
-                ax.scatter(emb[m, 0], emb[m, 1], s=4, color=_rgb01(name), label=f"{name} ({m.sum()})",
-                           edgecolors="0.3" if name == "crosswalk" else "none", linewidths=0.2)
+                ax.scatter(
+                    emb[m, 0],
+                    emb[m, 1],
+                    s=4,
+                    color=_rgb01(name),
+                    label=f"{name} ({m.sum()})",
+                    edgecolors="0.3" if name == "crosswalk" else "none",
+                    linewidths=0.2,
+                )
         ax.legend(fontsize=7, markerscale=3, loc="best")
     else:
         ax.text(0.5, 0.5, "too few labelled cells for t-SNE", ha="center", va="center", transform=ax.transAxes)
@@ -185,4 +204,3 @@ def label_efficiency(rows: Sequence[dict], metric: str = "mean_recall") -> Figur
     ax.legend()
     ax.set_title("label efficiency")
     return fig
-

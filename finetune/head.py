@@ -49,8 +49,12 @@ class SemanticHead(nn.Module):
         self.config = config
         c, h = config.in_dim, config.hidden
         self.body = nn.Sequential(
-            nn.Conv2d(c, h, 3, padding=1), nn.GroupNorm(config.groups, h), nn.ReLU(inplace=True),
-            nn.Conv2d(h, h, 3, padding=1), nn.GroupNorm(config.groups, h), nn.ReLU(inplace=True),
+            nn.Conv2d(c, h, 3, padding=1),
+            nn.GroupNorm(config.groups, h),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(h, h, 3, padding=1),
+            nn.GroupNorm(config.groups, h),
+            nn.ReLU(inplace=True),
         )
         self.out = nn.Conv2d(h, NUM_SURFACE + NUM_OBJECT, 1)
 
@@ -85,13 +89,18 @@ class ClassWeights:
         fs = (fs / fs.sum().clamp_min(1e-12)).clamp_min(EPS_FREQUENCY)
         fo = object_freq.double().clamp_min(EPS_FREQUENCY)
         k = len(fo)
-        return cls((1.0 / (fs * len(fs))).float(),
-                   (1.0 / (fo * k)).float(),
-                   (1.0 / ((1 - fo).clamp_min(EPS_FREQUENCY) * k)).float())
+        return cls(
+            (1.0 / (fs * len(fs))).float(),
+            (1.0 / (fo * k)).float(),
+            (1.0 / ((1 - fo).clamp_min(EPS_FREQUENCY) * k)).float(),
+        )
 
     def to_dict(self) -> dict:
-        return {"surface": self.surface.tolist(), "object_pos": self.object_pos.tolist(),
-                "object_neg": self.object_neg.tolist()}
+        return {
+            "surface": self.surface.tolist(),
+            "object_pos": self.object_pos.tolist(),
+            "object_neg": self.object_neg.tolist(),
+        }
 
     @classmethod
     def from_json(cls, d: dict) -> ClassWeights:
@@ -117,8 +126,14 @@ def _masked_mean(x: Tensor, mask: Tensor) -> Tensor:
     return (x * mask).sum() / mask.sum().clamp_min(1)
 
 
-def semantic_losses(surface_logits: Tensor, object_logits: Tensor, surface: Tensor, objects: Tensor,
-                    object_mask: Tensor, weights: ClassWeights | None = None) -> dict[str, Tensor]:
+def semantic_losses(
+    surface_logits: Tensor,
+    object_logits: Tensor,
+    surface: Tensor,
+    objects: Tensor,
+    object_mask: Tensor,
+    weights: ClassWeights | None = None,
+) -> dict[str, Tensor]:
     """Weighted, masked losses of one batch -> {"surface", "objects", "total"} scalars.
 
     surface: per-cell softmax CE x w[label], averaged over cells with a label (255 ignored).

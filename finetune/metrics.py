@@ -21,8 +21,10 @@ from torchmetrics.classification import MulticlassStatScores, MultilabelStatScor
 
 from snapseg.classes import NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
 
-AGGREGATION = ("micro over the split: TP/FP/FN of each class summed over all scored cells of all tiles; "
-               "classes with no support are null and excluded from the means")
+AGGREGATION = (
+    "micro over the split: TP/FP/FN of each class summed over all scored cells of all tiles; "
+    "classes with no support are null and excluded from the means"
+)
 
 
 def _t(a) -> Tensor:
@@ -48,7 +50,10 @@ class SemanticMetrics:
     def counts(self) -> dict[str, dict[str, int]]:
         """class -> {"tp", "fp", "fn"} (ints; zeros for a group with no scored cell)."""
         out = {}
-        for names, metric, n in ((SURFACE_CLASSES, self.surface, NUM_SURFACE), (OBJECT_CLASSES, self.objects, NUM_OBJECT)):
+        for names, metric, n in (
+            (SURFACE_CLASSES, self.surface, NUM_SURFACE),
+            (OBJECT_CLASSES, self.objects, NUM_OBJECT),
+        ):
             stats = metric.compute() if metric.update_called else torch.zeros(n, 5, dtype=torch.long)
             for name, row in zip(names, stats.tolist()):
                 out[name] = {"tp": int(row[0]), "fp": int(row[1]), "fn": int(row[3])}
@@ -69,9 +74,16 @@ def _mean(values: list[float | None]) -> float | None:
 
 def class_entry(tp: int, fp: int, fn: int, kind: str) -> dict:
     support = tp + fn
-    return {"kind": kind, "tp": tp, "fp": fp, "fn": fn, "support": support,
-            "recall": _ratio(tp, support), "precision": _ratio(tp, tp + fp),
-            "iou": _ratio(tp, tp + fp + fn) if support > 0 else None}
+    return {
+        "kind": kind,
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "support": support,
+        "recall": _ratio(tp, support),
+        "precision": _ratio(tp, tp + fp),
+        "iou": _ratio(tp, tp + fp + fn) if support > 0 else None,
+    }
 
 
 def summarize(counts: dict[str, dict[str, int]]) -> dict:
@@ -82,12 +94,16 @@ def summarize(counts: dict[str, dict[str, int]]) -> dict:
         for name in names:
             c = counts[name]
             classes[name] = class_entry(c["tp"], c["fp"], c["fn"], kind)
-    out = {"classes": classes,
-           "mean_recall": _mean([c["recall"] for c in classes.values()]),
-           "mean_iou": _mean([c["iou"] for c in classes.values()])}
+    out = {
+        "classes": classes,
+        "mean_recall": _mean([c["recall"] for c in classes.values()]),
+        "mean_iou": _mean([c["iou"] for c in classes.values()]),
+    }
     for kind, names in (("surface", SURFACE_CLASSES), ("object", OBJECT_CLASSES)):
-        out[kind] = {"mean_recall": _mean([classes[n]["recall"] for n in names]),
-                     "mean_iou": _mean([classes[n]["iou"] for n in names])}
+        out[kind] = {
+            "mean_recall": _mean([classes[n]["recall"] for n in names]),
+            "mean_iou": _mean([classes[n]["iou"] for n in names]),
+        }
     surf = [classes[n] for n in SURFACE_CLASSES]
     out["surface"]["accuracy"] = _ratio(sum(c["tp"] for c in surf), sum(c["support"] for c in surf))
     return out

@@ -23,8 +23,15 @@ class SemanticModule(L.LightningModule):
     Random x/y flips (per example) are applied to the neural map, its validity and the labels together.
     """
 
-    def __init__(self, head: SemanticHead, weights: ClassWeights | None = None, lr: float = 1e-3,
-                 mapper: torch.nn.Module | None = None, flips: bool = True, seed: int = 0):
+    def __init__(
+        self,
+        head: SemanticHead,
+        weights: ClassWeights | None = None,
+        lr: float = 1e-3,
+        mapper: torch.nn.Module | None = None,
+        flips: bool = True,
+        seed: int = 0,
+    ):
         super().__init__()
         self.head, self.mapper = head, mapper
         self.weights = weights or ClassWeights.uniform()
@@ -43,7 +50,9 @@ class SemanticModule(L.LightningModule):
         """(B, C, R, W) features and (B, R, W) validity of a batch (cached, or built by the mapper)."""
         if "features" in batch:
             return batch["features"], batch["valid"]
-        maps = [self.mapper.build_map(tile, views, aerial, train=self.training) for tile, views, aerial in batch["inputs"]]
+        maps = [
+            self.mapper.build_map(tile, views, aerial, train=self.training) for tile, views, aerial in batch["inputs"]
+        ]
         return torch.stack([m.features for m in maps]), torch.stack([m.valid for m in maps])
 
     def step(self, batch: dict, flip: bool) -> dict[str, Tensor]:
@@ -66,8 +75,13 @@ class SemanticModule(L.LightningModule):
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         losses = self.step(batch, False)
         for k, v in losses.items():
-            self.log(f"val/{k if k != 'total' else 'loss'}", v, batch_size=len(batch["key"]), prog_bar=k == "total",
-                     sync_dist=True)
+            self.log(
+                f"val/{k if k != 'total' else 'loss'}",
+                v,
+                batch_size=len(batch["key"]),
+                prog_bar=k == "total",
+                sync_dist=True,
+            )
 
     def configure_optimizers(self):
         return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.lr)

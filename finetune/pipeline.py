@@ -20,12 +20,10 @@ from snapseg.errors import InputError
 
 from .callbacks import KeepBest
 from .data import CachedTileDataset, RawTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
-from .features import (ViewChoice, extract_split, file_digest, labelled_tiles, load_raster, module_digest,
-                       tile_key)
+from .features import ViewChoice, extract_split, file_digest, labelled_tiles, load_raster, module_digest, tile_key
 from .head import ClassWeights, HeadConfig, SemanticHead
 from .metrics import AGGREGATION, SemanticMetrics
 from .module import SemanticModule
-
 
 MODES = ("pretrained", "random", "scratch")
 REPORT_FORMAT = "snapseg.finetune.report"
@@ -110,9 +108,19 @@ def write_predictions(head: SemanticHead, test: CachedTileDataset, out_dir: Path
         for t in test.tiles:
             surface, objects = predict_tile(head, t.features, t.valid)
             valid, valid_objects = t.scored()
-            arrays = dict(surface=surface, objects=objects, gt_surface=t.surface, gt_objects=t.objects,
-                          valid=valid, valid_objects=valid_objects, map_valid=t.valid, observed=t.observed,
-                          tile=t.tile.to_array(), segment=np.array(t.segment), tile_id=np.array(t.tile_id))
+            arrays = dict(
+                surface=surface,
+                objects=objects,
+                gt_surface=t.surface,
+                gt_objects=t.objects,
+                valid=valid,
+                valid_objects=valid_objects,
+                map_valid=t.valid,
+                observed=t.observed,
+                tile=t.tile.to_array(),
+                segment=np.array(t.segment),
+                tile_id=np.array(t.tile_id),
+            )
             save_npz(tmp / f"{t.key}.npz", **arrays)
             metrics.update(surface, t.surface, valid, objects, t.objects, valid_objects)
     head.train(was_training)
@@ -128,7 +136,9 @@ def metrics_from_predictions(pred_dir: Path) -> tuple[SemanticMetrics, int]:
     for p in files:
         try:
             with np.load(p, allow_pickle=False) as z:
-                metrics.update(z["surface"], z["gt_surface"], z["valid"], z["objects"], z["gt_objects"], z["valid_objects"])
+                metrics.update(
+                    z["surface"], z["gt_surface"], z["valid"], z["objects"], z["gt_objects"], z["valid_objects"]
+                )
         except (OSError, ValueError, KeyError) as e:
             raise InputError(p, f"not a readable prediction file: {e}") from None
     return metrics, len(files)
@@ -170,19 +180,44 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Pat
         from lightning.pytorch.strategies import DDPStrategy
 
         strategy = DDPStrategy(find_unused_parameters=False)
-    return L.Trainer(max_steps=opts.max_steps, max_epochs=-1, max_time=max_time, accelerator=opts.accelerator,
-                     devices=opts.devices, strategy=strategy, use_distributed_sampler=False,
-                     logger=[CSVLogger(out, name="logs", flush_logs_every_n_steps=log_every),  # a resume: version_1
-                             TensorBoardLogger(out, name="tensorboard", version="")],
-                     log_every_n_steps=log_every, default_root_dir=out, enable_checkpointing=False,
-                     plugins=[AtomicCheckpointIO()], enable_progress_bar=show_bar, enable_model_summary=False,
-                     num_sanity_val_steps=0, callbacks=callbacks, limit_val_batches=1.0 if has_val else 0,
-                     reload_dataloaders_every_n_epochs=1, check_val_every_n_epoch=1)
+    return L.Trainer(
+        max_steps=opts.max_steps,
+        max_epochs=-1,
+        max_time=max_time,
+        accelerator=opts.accelerator,
+        devices=opts.devices,
+        strategy=strategy,
+        use_distributed_sampler=False,
+        logger=[
+            CSVLogger(out, name="logs", flush_logs_every_n_steps=log_every),  # a resume: version_1
+            TensorBoardLogger(out, name="tensorboard", version=""),
+        ],
+        log_every_n_steps=log_every,
+        default_root_dir=out,
+        enable_checkpointing=False,
+        plugins=[AtomicCheckpointIO()],
+        enable_progress_bar=show_bar,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        callbacks=callbacks,
+        limit_val_batches=1.0 if has_val else 0,
+        reload_dataloaders_every_n_epochs=1,
+        check_val_every_n_epoch=1,
+    )
 
 
 # options that change how long or where a run trains, not what one step does: they may differ on resume
-RUNTIME_OPTIONS = ("max_steps", "max_minutes", "val_every", "patience", "workers", "accelerator", "devices",
-                   "strategy", "progress")
+RUNTIME_OPTIONS = (
+    "max_steps",
+    "max_minutes",
+    "val_every",
+    "patience",
+    "workers",
+    "accelerator",
+    "devices",
+    "strategy",
+    "progress",
+)
 
 
 def resume_point(ckpt_dir: Path, identity: dict, fallback: bool = False) -> Path | None:
@@ -248,12 +283,16 @@ def _check_options(opts: FinetuneOptions) -> None:
     if not 0 < opts.train_fraction <= 1:
         raise InputError(None, f"--train-fraction must be in (0, 1], got {opts.train_fraction}")
     if opts.devices < 1 or opts.batch_size % opts.devices:
-        raise InputError("--batch-size", f"the global batch ({opts.batch_size}) must be a multiple of --devices "
-                                         f"({opts.devices}): each device takes an equal share")
+        raise InputError(
+            "--batch-size",
+            f"the global batch ({opts.batch_size}) must be a multiple of --devices "
+            f"({opts.devices}): each device takes an equal share",
+        )
 
 
-def _check_inputs(data: Path, mapper_run: Path, opts: FinetuneOptions
-                  ) -> tuple[DatasetReader, Path, dict[str, list[tuple[str, str]]]]:
+def _check_inputs(
+    data: Path, mapper_run: Path, opts: FinetuneOptions
+) -> tuple[DatasetReader, Path, dict[str, list[tuple[str, str]]]]:
     """(reader, mapper.json, labelled tiles of each split): every train/val/test raster is read once, and the
     train and test splits must have tiles, so that bad input stops the run before it writes anything."""
     reader = DatasetReader(data)
@@ -269,8 +308,9 @@ def _check_inputs(data: Path, mapper_run: Path, opts: FinetuneOptions
     return reader, cfg, items
 
 
-def _select_train_tiles(items: dict[str, list[tuple[str, str]]], opts: FinetuneOptions
-                        ) -> tuple[list[tuple[str, str]], set[str]]:
+def _select_train_tiles(
+    items: dict[str, list[tuple[str, str]]], opts: FinetuneOptions
+) -> tuple[list[tuple[str, str]], set[str]]:
     """The train tiles used (``opts.train_fraction`` of the train split, :func:`select_fraction`) and their keys."""
     train = items[opts.splits[0]]
     chosen = set(select_fraction([tile_key(*i) for i in train], opts.train_fraction, opts.seed))
@@ -284,28 +324,36 @@ def _plan(data: Path, mapper_run: Path, opts: FinetuneOptions) -> _Plan:
     return _Plan(reader, cfg, items, train_items, chosen)
 
 
-def _datasets(plan: _Plan, mapper, views: ViewChoice, opts: FinetuneOptions, features_dir: Path
-              ) -> tuple[CachedTileDataset | RawTileDataset, CachedTileDataset | RawTileDataset]:
+def _datasets(
+    plan: _Plan, mapper, views: ViewChoice, opts: FinetuneOptions, features_dir: Path
+) -> tuple[CachedTileDataset | RawTileDataset, CachedTileDataset | RawTileDataset]:
     """Train and val datasets: raw tiles for the mapper in scratch mode; else the mapper is frozen and its
     neural maps are cached in ``features_dir`` (reused when already there)."""
     train_split, val_split, _ = opts.splits
     if opts.mode == "scratch":
-        return (RawTileDataset(plan.reader, plan.train_items, views),
-                RawTileDataset(plan.reader, plan.items[val_split], views))
+        return (
+            RawTileDataset(plan.reader, plan.train_items, views),
+            RawTileDataset(plan.reader, plan.items[val_split], views),
+        )
     mapper.requires_grad_(False)
     mapper.eval()
-    train_set = CachedTileDataset.from_files(extract_split(plan.reader, mapper, train_split, features_dir,
-                                                           opts.progress, plan.train_items, views))
-    val_set = CachedTileDataset.from_files(extract_split(plan.reader, mapper, val_split, features_dir, opts.progress,
-                                                         views=views))
+    train_set = CachedTileDataset.from_files(
+        extract_split(plan.reader, mapper, train_split, features_dir, opts.progress, plan.train_items, views)
+    )
+    val_set = CachedTileDataset.from_files(
+        extract_split(plan.reader, mapper, val_split, features_dir, opts.progress, views=views)
+    )
     return train_set, val_set
 
 
 def _semantic_module(mapper, train_set, opts: FinetuneOptions) -> SemanticModule:
     """The loss weights (from the train labels' frequencies, or uniform) and a fresh head (seeded by
     ``opts.seed``) in a :class:`SemanticModule`, which also trains the mapper in scratch mode."""
-    weights = ClassWeights.from_frequencies(*dataset_frequencies(train_set)) if opts.class_weighting \
+    weights = (
+        ClassWeights.from_frequencies(*dataset_frequencies(train_set))
+        if opts.class_weighting
         else ClassWeights.uniform()
+    )
     torch.manual_seed(opts.seed)
     head = SemanticHead(HeadConfig(in_dim=mapper.config.feature_dim, hidden=opts.hidden))
     return SemanticModule(head, weights, opts.lr, mapper if opts.mode == "scratch" else None, opts.flips, opts.seed)
@@ -316,20 +364,40 @@ def _data_module(plan: _Plan, train_set, val_set, opts: FinetuneOptions) -> Sema
     stack)."""
     shapes = {plan.reader.segment(s).tile(t).tile.shape for s, t in plan.train_items}
     batch_size = opts.batch_size if len(shapes) == 1 else opts.devices
-    return SemanticDataModule(train_set, val_set if len(val_set) else None, batch_size, opts.max_steps, opts.seed,
-                              opts.workers, epoch_steps=opts.val_every, ranks=opts.devices)
+    return SemanticDataModule(
+        train_set,
+        val_set if len(val_set) else None,
+        batch_size,
+        opts.max_steps,
+        opts.seed,
+        opts.workers,
+        epoch_steps=opts.val_every,
+        ranks=opts.devices,
+    )
 
 
 def _identity(plan: _Plan, opts: FinetuneOptions, init_digest: str) -> dict:
     """What a checkpoint must match to be resumed (see :func:`resume_point`)."""
     val_items = plan.items[opts.splits[1]]
-    return {"options": {k: v for k, v in opts.to_dict().items() if k not in RUNTIME_OPTIONS},
-            "mapper_digest": init_digest, "train_tiles": sorted(plan.chosen),
-            "rasters": {tile_key(*i): file_digest(plan.reader.raster_path(*i)) for i in plan.train_items + val_items}}
+    return {
+        "options": {k: v for k, v in opts.to_dict().items() if k not in RUNTIME_OPTIONS},
+        "mapper_digest": init_digest,
+        "train_tiles": sorted(plan.chosen),
+        "rasters": {tile_key(*i): file_digest(plan.reader.raster_path(*i)) for i in plan.train_items + val_items},
+    }
 
 
-def _fit(module: SemanticModule, dm: SemanticDataModule, keep: KeepBest, identity: dict, has_val: bool, out: Path,
-         created: bool, opts: FinetuneOptions, fallback: bool):
+def _fit(
+    module: SemanticModule,
+    dm: SemanticDataModule,
+    keep: KeepBest,
+    identity: dict,
+    has_val: bool,
+    out: Path,
+    created: bool,
+    opts: FinetuneOptions,
+    fallback: bool,
+):
     """Train (resuming ``out/checkpoints/last.ckpt`` when it has this ``identity``); returns the trainer. A
     failure before the first checkpoint leaves no partial output (:func:`_discard_if_not_started`)."""
     ckpt = resume_point(out / "checkpoints", identity, fallback)
@@ -342,21 +410,41 @@ def _fit(module: SemanticModule, dm: SemanticDataModule, keep: KeepBest, identit
     return trainer
 
 
-def _test(plan: _Plan, module: SemanticModule, mapper, init_digest: str, views: ViewChoice, opts: FinetuneOptions,
-          test_cache: Path, out: Path) -> tuple[CachedTileDataset, SemanticMetrics]:
+def _test(
+    plan: _Plan,
+    module: SemanticModule,
+    mapper,
+    init_digest: str,
+    views: ViewChoice,
+    opts: FinetuneOptions,
+    test_cache: Path,
+    out: Path,
+) -> tuple[CachedTileDataset, SemanticMetrics]:
     """The test maps (the frozen mapper's cache, or the trained scratch mapper's own maps) and the metrics of
     the predictions written to ``out/predictions``; the module must hold its kept (best) state."""
     module.cpu().eval()
     if opts.mode != "scratch" and module_digest(mapper) != init_digest:
         raise RuntimeError("the frozen mapper changed during fine-tuning")
-    test_set = CachedTileDataset.from_files(extract_split(plan.reader, mapper, opts.splits[2], test_cache,
-                                                          opts.progress, views=views))
+    test_set = CachedTileDataset.from_files(
+        extract_split(plan.reader, mapper, opts.splits[2], test_cache, opts.progress, views=views)
+    )
     return test_set, write_predictions(module.head, test_set, out / "predictions")
 
 
-def _write_run(out: Path, plan: _Plan, opts: FinetuneOptions, module: SemanticModule, mapper, keep: KeepBest,
-               steps: int, init_seed: int, views: ViewChoice, test_set: CachedTileDataset, metrics: SemanticMetrics,
-               test_cache: Path) -> dict:
+def _write_run(
+    out: Path,
+    plan: _Plan,
+    opts: FinetuneOptions,
+    module: SemanticModule,
+    mapper,
+    keep: KeepBest,
+    steps: int,
+    init_seed: int,
+    views: ViewChoice,
+    test_set: CachedTileDataset,
+    metrics: SemanticMetrics,
+    test_cache: Path,
+) -> dict:
     """The head (head.safetensors, head.json), the scratch mapper (mapper/), then the report (report.json last);
     returns the report dict."""
     from safetensors.torch import save_file
@@ -372,27 +460,55 @@ def _write_run(out: Path, plan: _Plan, opts: FinetuneOptions, module: SemanticMo
     if opts.mode == "scratch":
         mapper.save(out / "mapper")
     keys = {s: [tile_key(*i) for i in v] for s, v in plan.items.items()}
-    write_json(out / "head.json", {
-        "format": HEAD_FORMAT, "version": 1, "config": head.config.to_dict(), "options": opts.to_dict(),
-        "mapper": str(plan.cfg), "mapper_digest": module_digest(mapper), "class_weights": weights.to_dict(),
-        "train_tiles": sorted(plan.chosen), "val_tiles": keys[val_split], "test_tiles": keys[test_split],
-        "steps": steps, "best_step": keep.best_step,
-        "best_val_loss": keep.best if keep.state is not None else None, "val_history": keep.history,
-    })
+    write_json(
+        out / "head.json",
+        {
+            "format": HEAD_FORMAT,
+            "version": 1,
+            "config": head.config.to_dict(),
+            "options": opts.to_dict(),
+            "mapper": str(plan.cfg),
+            "mapper_digest": module_digest(mapper),
+            "class_weights": weights.to_dict(),
+            "train_tiles": sorted(plan.chosen),
+            "val_tiles": keys[val_split],
+            "test_tiles": keys[test_split],
+            "steps": steps,
+            "best_step": keep.best_step,
+            "best_val_loss": keep.best if keep.state is not None else None,
+            "val_history": keep.history,
+        },
+    )
     mapper_weights = "pretrained" if opts.mode == "pretrained" else f"fresh (seed {init_seed})"
-    report = build_report(metrics, mode=opts.mode, data=str(plan.reader.root), mapper=str(plan.cfg),
-                          mapper_weights=mapper_weights, mapper_digest=module_digest(mapper), map_inputs=views.tag,
-                          split=test_split,
-                          num_test_tiles=len(test_set), num_train_tiles=len(plan.chosen),
-                          num_labelled_train_tiles=len(plan.items[train_split]), train_fraction=opts.train_fraction,
-                          steps=steps, best_step=keep.best_step,
-                          features=os.path.relpath(test_cache / test_split, out))
+    report = build_report(
+        metrics,
+        mode=opts.mode,
+        data=str(plan.reader.root),
+        mapper=str(plan.cfg),
+        mapper_weights=mapper_weights,
+        mapper_digest=module_digest(mapper),
+        map_inputs=views.tag,
+        split=test_split,
+        num_test_tiles=len(test_set),
+        num_train_tiles=len(plan.chosen),
+        num_labelled_train_tiles=len(plan.items[train_split]),
+        train_fraction=opts.train_fraction,
+        steps=steps,
+        best_step=keep.best_step,
+        features=os.path.relpath(test_cache / test_split, out),
+    )
     write_report(out, report)
     return report
 
 
-def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
-             features_dir: Path | None = None, fallback: bool = False) -> dict:
+def finetune(
+    data: Path,
+    mapper_run: Path,
+    out: Path,
+    opts: FinetuneOptions,
+    features_dir: Path | None = None,
+    fallback: bool = False,
+) -> dict:
     """Train and evaluate one head; write the run folder ``out``; return the report dict.
 
     ``features_dir``: where cached frozen neural maps live (default ``out/features``; a sweep shares one).
@@ -415,15 +531,15 @@ def finetune(data: Path, mapper_run: Path, out: Path, opts: FinetuneOptions,
     module = _semantic_module(mapper, train_set, opts)
     dm = _data_module(plan, train_set, val_set, opts)
     keep = KeepBest()
-    trainer = _fit(module, dm, keep, _identity(plan, opts, init_digest), len(val_set) > 0, out, created, opts,
-                   fallback)
+    trainer = _fit(module, dm, keep, _identity(plan, opts, init_digest), len(val_set) > 0, out, created, opts, fallback)
     if trainer.global_rank != 0:  # DDP: the other ranks only train; rank 0 evaluates and writes
         return {}
     keep.restore(module, trainer)
     test_cache = features_dir if opts.mode != "scratch" else out / "features"
     test_set, metrics = _test(plan, module, mapper, init_digest, views, opts, test_cache, out)
-    return _write_run(out, plan, opts, module, mapper, keep, int(trainer.global_step), init_seed, views, test_set,
-                      metrics, test_cache)
+    return _write_run(
+        out, plan, opts, module, mapper, keep, int(trainer.global_step), init_seed, views, test_set, metrics, test_cache
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -441,12 +557,25 @@ class SweepRow:
 
 
 def sweep_row(report: dict, run: str) -> SweepRow:
-    return SweepRow(report["mode"], report["train_fraction"], report["num_train_tiles"], report["mean_recall"],
-                    report["mean_iou"], {k: v["recall"] for k, v in report["classes"].items()}, run)
+    return SweepRow(
+        report["mode"],
+        report["train_fraction"],
+        report["num_train_tiles"],
+        report["mean_recall"],
+        report["mean_iou"],
+        {k: v["recall"] for k, v in report["classes"].items()},
+        run,
+    )
 
 
-def sweep(data: Path, mapper_run: Path, out: Path, fractions: list[float], opts: FinetuneOptions,
-          modes: tuple[str, ...] = MODES) -> list[SweepRow]:
+def sweep(
+    data: Path,
+    mapper_run: Path,
+    out: Path,
+    fractions: list[float],
+    opts: FinetuneOptions,
+    modes: tuple[str, ...] = MODES,
+) -> list[SweepRow]:
     """Run :func:`finetune` for every (mode, fraction) into ``out/<mode>_f<fraction>/`` (frozen features
     shared in ``out/features``, ``out/features-random`` for the random control), then write
     ``out/sweep.json``. Returns the rows."""
@@ -455,8 +584,13 @@ def sweep(data: Path, mapper_run: Path, out: Path, fractions: list[float], opts:
     for mode in modes:
         for f in sorted(fractions):
             name = f"{mode}_f{f:g}"
-            report = finetune(data, mapper_run, out / name, replace(opts, mode=mode, train_fraction=f),
-                              features_dir=out / ("features" if mode == "pretrained" else f"features-{mode}"))
+            report = finetune(
+                data,
+                mapper_run,
+                out / name,
+                replace(opts, mode=mode, train_fraction=f),
+                features_dir=out / ("features" if mode == "pretrained" else f"features-{mode}"),
+            )
             rows.append(sweep_row(report, name))
     from .report import write_sweep_report
 
@@ -464,4 +598,3 @@ def sweep(data: Path, mapper_run: Path, out: Path, fractions: list[float], opts:
     write_sweep_report(out, dicts)
     write_json(out / "sweep.json", {"format": "snapseg.finetune.sweep", "version": 1, "rows": dicts})
     return rows
-

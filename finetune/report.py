@@ -25,9 +25,13 @@ def markdown_table(report: dict) -> str:
     lines = ["| class | kind | recall | precision | IoU | support |", "|---|---|---:|---:|---:|---:|"]
     for name in CLASSES:
         c = report["classes"][name]
-        lines.append(f"| {name} | {c['kind']} | {_fmt(c['recall'])} | {_fmt(c['precision'])} | {_fmt(c['iou'])} "
-                     f"| {c['support']} |")
-    lines.append(f"| **mean** (classes with support) | | {_fmt(report['mean_recall'])} | | {_fmt(report['mean_iou'])} | |")
+        lines.append(
+            f"| {name} | {c['kind']} | {_fmt(c['recall'])} | {_fmt(c['precision'])} | {_fmt(c['iou'])} "
+            f"| {c['support']} |"
+        )
+    lines.append(
+        f"| **mean** (classes with support) | | {_fmt(report['mean_recall'])} | | {_fmt(report['mean_iou'])} | |"
+    )
     for kind in ("surface", "object"):
         g = report[kind]
         lines.append(f"| mean {kind}s | | {_fmt(g['mean_recall'])} | | {_fmt(g['mean_iou'])} | |")
@@ -56,17 +60,23 @@ def _labelled(report: dict, baselines: list[dict]) -> dict[str, dict]:
 
 
 def report_markdown(report: dict, baselines: list[dict] = ()) -> str:
-    head = (f"# Semantic fine-tuning report ({report['mode']})\n\n"
-            f"- data: `{report['data']}`, test split `{report['split']}` ({report['num_test_tiles']} tiles)\n"
-            f"- mapper: `{report['mapper']}` ({report.get('mapper_weights', 'pretrained')} weights); head trained on "
-            f"{report['num_train_tiles']} of {report['num_labelled_train_tiles']} labelled train tiles (fraction "
-            f"{report['train_fraction']:g}), {report['steps']} steps, kept step {report['best_step']}\n"
-            f"- metrics in %: {report['aggregation']}\n\n")
+    head = (
+        f"# Semantic fine-tuning report ({report['mode']})\n\n"
+        f"- data: `{report['data']}`, test split `{report['split']}` ({report['num_test_tiles']} tiles)\n"
+        f"- mapper: `{report['mapper']}` ({report.get('mapper_weights', 'pretrained')} weights); head trained on "
+        f"{report['num_train_tiles']} of {report['num_labelled_train_tiles']} labelled train tiles (fraction "
+        f"{report['train_fraction']:g}), {report['steps']} steps, kept step {report['best_step']}\n"
+        f"- metrics in %: {report['aggregation']}\n\n"
+    )
     text = head + markdown_table(report)
     if baselines:
-        text += ("\n## Recall: this run and its baselines\n\n"
-                 + "Each run's steps: " + ", ".join(f"{k} {r['steps']}" for k, r in _labelled(report, baselines).items())
-                 + "\n\n" + comparison_table(_labelled(report, baselines)))
+        text += (
+            "\n## Recall: this run and its baselines\n\n"
+            + "Each run's steps: "
+            + ", ".join(f"{k} {r['steps']}" for k, r in _labelled(report, baselines).items())
+            + "\n\n"
+            + comparison_table(_labelled(report, baselines))
+        )
     return text
 
 
@@ -87,8 +97,9 @@ def load_predictions(pred_dir: Path, limit: int | None = None) -> list[tuple[str
     return out
 
 
-def render_figures(run: Path, report: dict, baselines: list[dict] = (), tiles: int = 3,
-                   tsne_per_class: int = 150, seed: int = 0) -> list[Path]:
+def render_figures(
+    run: Path, report: dict, baselines: list[dict] = (), tiles: int = 3, tsne_per_class: int = 150, seed: int = 0
+) -> list[Path]:
     """Write figures/*.png of a run from its predictions/ and cached test features."""
     from . import figures
     from .features import load_cached
@@ -133,8 +144,10 @@ def write_report(run: Path, report: dict, baselines: list[dict] = (), **figure_k
 def sweep_markdown(rows: list[dict]) -> str:
     lines = ["| mode | fraction | labelled tiles | mean recall | mean IoU |", "|---|---:|---:|---:|---:|"]
     for r in sorted(rows, key=lambda r: (r["mode"], r["fraction"])):
-        lines.append(f"| {r['mode']} | {r['fraction']:g} | {r['num_train_tiles']} | {_fmt(r['mean_recall'])} "
-                     f"| {_fmt(r['mean_iou'])} |")
+        lines.append(
+            f"| {r['mode']} | {r['fraction']:g} | {r['num_train_tiles']} | {_fmt(r['mean_recall'])} "
+            f"| {_fmt(r['mean_iou'])} |"
+        )
     return "# Label efficiency sweep\n\n" + "\n".join(lines) + "\n"
 
 
@@ -154,14 +167,21 @@ def rebuild_sweep(run_dir: Path) -> list[dict]:
     rows = []
     for r in sweep.get("rows", []):
         rep = read_json(run_dir / r["run"] / "report.json")
-        rows.append({**r, "mean_recall": rep["mean_recall"], "mean_iou": rep["mean_iou"],
-                     "recall": {k: v["recall"] for k, v in rep["classes"].items()}})
+        rows.append(
+            {
+                **r,
+                "mean_recall": rep["mean_recall"],
+                "mean_iou": rep["mean_iou"],
+                "recall": {k: v["recall"] for k, v in rep["classes"].items()},
+            }
+        )
     write_sweep_report(run_dir, rows)
     return rows
 
 
-def rebuild(run_dir: Path, baselines: list[Path] = (), tiles: int = 3, tsne_per_class: int = 150,
-            seed: int = 0) -> dict:
+def rebuild(
+    run_dir: Path, baselines: list[Path] = (), tiles: int = 3, tsne_per_class: int = 150, seed: int = 0
+) -> dict:
     """Rebuild a fine-tuning run's figures, report.md and report.json from its saved outputs; returns the report.
 
     The metrics are recomputed from predictions/*.npz alone; report.json keeps its run information and gets

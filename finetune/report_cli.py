@@ -23,9 +23,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from snapseg.config import add_settings_arguments
 
     p.add_argument("--run", required=True, type=Path, help="run folder of `snapseg finetune` (or a --sweep folder)")
-    p.add_argument("--baseline", nargs="+", default=[], metavar="RUN",
-                   help="other run folders to compare against, space- or comma-separated (e.g. the random-init "
-                        "and scratch runs)")
+    p.add_argument(
+        "--baseline",
+        nargs="+",
+        default=[],
+        metavar="RUN",
+        help="other run folders to compare against, space- or comma-separated (e.g. the random-init and scratch runs)",
+    )
     add_settings_arguments(p, ReportOptions, ReportOptions())
 
 

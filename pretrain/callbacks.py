@@ -18,8 +18,13 @@ def export(pl_module: L.LightningModule, folder: Path) -> None:
     """folder/mapper.safetensors + mapper.json, and folder/objective.json with the learned
     ``log_temperature`` and ``clip_negative_scores`` (localization scores poses the same way)."""
     pl_module.mapper.save(folder)
-    write_json(folder / "objective.json", {"log_temperature": float(pl_module.objective.log_temperature.detach()),
-                                           "clip_negative_scores": pl_module.objective.config.clip_negative_scores})
+    write_json(
+        folder / "objective.json",
+        {
+            "log_temperature": float(pl_module.objective.log_temperature.detach()),
+            "clip_negative_scores": pl_module.objective.config.clip_negative_scores,
+        },
+    )
 
 
 class ExportMapper(L.Callback):
@@ -68,8 +73,10 @@ class ShareErrors(L.Callback):
         if trainer.world_size < 2:
             return
         if isinstance(exception, SnapsegError):
-            write_json(self.folder / f"rank{trainer.global_rank}.json",
-                       {"kind": type(exception).__name__, "path": exception.path, "problem": exception.problem})
+            write_json(
+                self.folder / f"rank{trainer.global_rank}.json",
+                {"kind": type(exception).__name__, "path": exception.path, "problem": exception.problem},
+            )
         launcher = trainer.strategy.launcher
         if trainer.global_rank == 0 and hasattr(launcher, "procs"):  # the subprocess launcher's children
             launcher.kill(signal.SIGKILL)

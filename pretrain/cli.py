@@ -30,20 +30,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--data", required=True, type=Path, help="dataset folder (snapseg format)")
     p.add_argument("--out", required=True, type=Path, help="run folder (created; an existing one is resumed)")
-    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
-                   help="settings every other source overrides: cpu (2 cores, minutes), paper (SNAP's recipe, GPU), tiny (tests)")
-    p.add_argument("--modalities", default=None,
-                   help="map modalities, comma-separated subset of streetview,aerial (= --set mapper.modalities=[...])")
+    p.add_argument(
+        "--preset",
+        default="cpu",
+        choices=sorted(PRESETS),
+        help="settings every other source overrides: cpu (2 cores, minutes), paper (SNAP's recipe, GPU), tiny (tests)",
+    )
+    p.add_argument(
+        "--modalities",
+        default=None,
+        help="map modalities, comma-separated subset of streetview,aerial (= --set mapper.modalities=[...])",
+    )
     r = p.add_argument_group("run (not part of the settings; may change on resume)")
     r.add_argument("--devices", type=int, default=1, help="devices (processes) per node")
     r.add_argument("--num-nodes", type=int, default=1, help="nodes (multi-node through Lightning's launcher)")
     r.add_argument("--strategy", default="auto", help="Lightning strategy, e.g. ddp")
     r.add_argument("--accelerator", default="auto", help="Lightning accelerator: auto, cpu, gpu")
     r.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
-    r.add_argument("--fallback-checkpoint", action="store_true",
-                   help="if checkpoints/last.ckpt is unreadable, resume from the newest readable checkpoint")
-    add_settings_arguments(p, PretrainConfig, PretrainConfig.preset("cpu"), FLAG_NAMES, exclude=("mapper",),
-                           base_name="the cpu preset")
+    r.add_argument(
+        "--fallback-checkpoint",
+        action="store_true",
+        help="if checkpoints/last.ckpt is unreadable, resume from the newest readable checkpoint",
+    )
+    add_settings_arguments(
+        p, PretrainConfig, PretrainConfig.preset("cpu"), FLAG_NAMES, exclude=("mapper",), base_name="the cpu preset"
+    )
 
 
 def settings(args: argparse.Namespace):
@@ -66,9 +77,19 @@ def settings(args: argparse.Namespace):
     return cfg
 
 
-def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto", accelerator: str = "auto",
-          num_nodes: int = 1, callbacks: list | None = None, progress: bool = True,
-          max_minutes: float | None = None, fallback: bool = False):
+def train(
+    data: Path,
+    out: Path,
+    config,
+    devices: int = 1,
+    strategy: str = "auto",
+    accelerator: str = "auto",
+    num_nodes: int = 1,
+    callbacks: list | None = None,
+    progress: bool = True,
+    max_minutes: float | None = None,
+    fallback: bool = False,
+):
     """Fit (or resume) a run; returns the Trainer. Lightning is imported here, not at CLI start-up.
     ``fallback``: resume from the newest readable checkpoint when last.ckpt is unreadable."""
     import lightning as L
@@ -104,25 +125,48 @@ def train(data: Path, out: Path, config, devices: int = 1, strategy: str = "auto
         from lightning.pytorch.strategies import DDPStrategy
 
         strategy = DDPStrategy(find_unused_parameters=True)
-    ckpt = ModelCheckpoint(dirpath=out / "checkpoints", filename="best-{step}", monitor=MONITOR if has_val else None,
-                           mode="min", save_top_k=1, save_last=True,
-                           every_n_train_steps=None if has_val else config.val_every_steps,
-                           enable_version_counter=False)  # last.ckpt is rewritten, never last-v1.ckpt
+    ckpt = ModelCheckpoint(
+        dirpath=out / "checkpoints",
+        filename="best-{step}",
+        monitor=MONITOR if has_val else None,
+        mode="min",
+        save_top_k=1,
+        save_last=True,
+        every_n_train_steps=None if has_val else config.val_every_steps,
+        enable_version_counter=False,
+    )  # last.ckpt is rewritten, never last-v1.ckpt
     from snapseg.progress import trainer_progress
 
     show_bar, lines = trainer_progress(progress)
     trainer = L.Trainer(
-        default_root_dir=out, max_steps=config.max_steps,
+        default_root_dir=out,
+        max_steps=config.max_steps,
         max_time=None if max_minutes is None else {"seconds": max(1, round(max_minutes * 60))},
-        accelerator=accelerator, devices=devices,
-        num_nodes=num_nodes, strategy=strategy, precision=config.precision, gradient_clip_val=config.grad_clip,
-        logger=[CSVLogger(out, name="logs", flush_logs_every_n_steps=config.log_every_steps),  # a kill loses little
-                TensorBoardLogger(out, name="tensorboard", version="")],
-        callbacks=[ckpt, ExportMapper(out, MONITOR if has_val else None), share,
-                   LastCheckpoint(out / "checkpoints" / "last.ckpt"), *lines, *(callbacks or [])],
-        val_check_interval=config.val_every_steps if has_val else None, check_val_every_n_epoch=None,
-        limit_val_batches=None if has_val else 0, num_sanity_val_steps=0,
-        log_every_n_steps=config.log_every_steps, enable_progress_bar=show_bar, enable_model_summary=False,
+        accelerator=accelerator,
+        devices=devices,
+        num_nodes=num_nodes,
+        strategy=strategy,
+        precision=config.precision,
+        gradient_clip_val=config.grad_clip,
+        logger=[
+            CSVLogger(out, name="logs", flush_logs_every_n_steps=config.log_every_steps),  # a kill loses little
+            TensorBoardLogger(out, name="tensorboard", version=""),
+        ],
+        callbacks=[
+            ckpt,
+            ExportMapper(out, MONITOR if has_val else None),
+            share,
+            LastCheckpoint(out / "checkpoints" / "last.ckpt"),
+            *lines,
+            *(callbacks or []),
+        ],
+        val_check_interval=config.val_every_steps if has_val else None,
+        check_val_every_n_epoch=None,
+        limit_val_batches=None if has_val else 0,
+        num_sanity_val_steps=0,
+        log_every_n_steps=config.log_every_steps,
+        enable_progress_bar=show_bar,
+        enable_model_summary=False,
         plugins=[AtomicCheckpointIO()],
     )
     if trainer.is_global_zero:
@@ -144,8 +188,16 @@ def run(args: argparse.Namespace) -> int:
     config = settings(args)
     if args.max_minutes is not None and args.max_minutes <= 0:
         raise InputError(None, "--max-minutes must be positive")
-    train(args.data, args.out, config, devices=args.devices, strategy=args.strategy,
-          accelerator=args.accelerator, num_nodes=args.num_nodes, max_minutes=args.max_minutes,
-          fallback=args.fallback_checkpoint)
+    train(
+        args.data,
+        args.out,
+        config,
+        devices=args.devices,
+        strategy=args.strategy,
+        accelerator=args.accelerator,
+        num_nodes=args.num_nodes,
+        max_minutes=args.max_minutes,
+        fallback=args.fallback_checkpoint,
+    )
     print(f"mapper written to {args.out / 'mapper.json'}")
     return 0

@@ -102,7 +102,9 @@ class MapDataset(Dataset):
             if q.segment in ids:
                 by_tile.setdefault((q.segment, q.tile), []).append(q)
         k = config.queries_per_map
-        self.items = [_MapItem(s, t, qs[i:i + k]) for (s, t), qs in sorted(by_tile.items()) for i in range(0, len(qs), k)]
+        self.items = [
+            _MapItem(s, t, qs[i : i + k]) for (s, t), qs in sorted(by_tile.items()) for i in range(0, len(qs), k)
+        ]
         self._views: dict[tuple[str, str], list[int]] = {}
         for it in self.items:
             if (it.segment, it.tile) not in self._views:
@@ -117,9 +119,12 @@ class MapDataset(Dataset):
         mods = self.config.mapper.modalities
         if (near and "streetview" in mods) or (seg.aerial and "aerial" in mods):
             return
-        missing = ([f"no view sees it within {self.config.view_margin} m"] if "streetview" in mods else []) \
-            + (["no aerial image"] if "aerial" in mods else [])
-        raise InputError(self.reader.path(f"segments/{seg.id}/segment.json"), f"tile {tile_id}: {' and '.join(missing)}")
+        missing = ([f"no view sees it within {self.config.view_margin} m"] if "streetview" in mods else []) + (
+            ["no aerial image"] if "aerial" in mods else []
+        )
+        raise InputError(
+            self.reader.path(f"segments/{seg.id}/segment.json"), f"tile {tile_id}: {' and '.join(missing)}"
+        )
 
     @property
     def num_queries(self) -> int:
@@ -135,7 +140,7 @@ class MapDataset(Dataset):
             return evenly_spaced(near, k), []
         order = torch.randperm(len(near)).tolist()
         picks = sorted(near[i] for i in order[:k])
-        held = [near[i] for i in order[k:k + self.config.view_queries]]
+        held = [near[i] for i in order[k : k + self.config.view_queries]]
         return picks, held
 
     def _load(self, views: list[View], where: str) -> ViewTensors:
@@ -195,8 +200,9 @@ class MapDataModule(L.LightningDataModule):
         val = evenly(MapDataset(self.root, "val", self.config, train=False), self.config.val_examples)
         self.val_sets = [val] if len(val) else []
         if self.val_sets and self.config.train_eval_examples > 0:
-            self.val_sets.append(evenly(MapDataset(self.root, "train", self.config, train=False),
-                                        self.config.train_eval_examples))
+            self.val_sets.append(
+                evenly(MapDataset(self.root, "train", self.config, train=False), self.config.train_eval_examples)
+            )
 
     @property
     def has_val(self) -> bool:
@@ -208,8 +214,14 @@ class MapDataModule(L.LightningDataModule):
 
     def _loader(self, ds: Dataset, shuffle: bool) -> DataLoader:
         w = self.config.num_workers
-        return DataLoader(ds, batch_size=self.config.batch_size, shuffle=shuffle, num_workers=w,
-                          collate_fn=collate_examples, persistent_workers=w > 0)
+        return DataLoader(
+            ds,
+            batch_size=self.config.batch_size,
+            shuffle=shuffle,
+            num_workers=w,
+            collate_fn=collate_examples,
+            persistent_workers=w > 0,
+        )
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self.train_set, True)

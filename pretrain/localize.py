@@ -18,8 +18,8 @@ from __future__ import annotations
 import itertools
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
-from typing import Iterator
 
 import numpy as np
 import torch
@@ -79,8 +79,9 @@ class Alignment:
     seconds: float
 
 
-def align(query: QueryBEV, nmap: NeuralMap, config: SolverConfig,
-          generator: torch.Generator | None = None) -> Alignment:
+def align(
+    query: QueryBEV, nmap: NeuralMap, config: SolverConfig, generator: torch.Generator | None = None
+) -> Alignment:
     """Localize one query BEV in one neural map with ``config.solver``; returns tile_T_q."""
     t0 = time.perf_counter()
     with torch.no_grad():
@@ -93,35 +94,66 @@ def align(query: QueryBEV, nmap: NeuralMap, config: SolverConfig,
             logits = sim * math.exp(config.log_temperature)
             if observed is not None:
                 logits = logits.masked_fill(~observed[None], -math.inf)
-            cands = sample_poses_ransac(logits, query.points, query.valid, nmap.tile, config.num_poses,
-                                        config.retries, generator)
+            cands = sample_poses_ransac(
+                logits, query.points, query.valid, nmap.tile, config.num_poses, config.retries, generator
+            )
             scores = score_poses(sim, query.points, query.valid, cands, nmap.tile, config.chunk, map_valid)
             best = int(scores.argmax())
             coarse, score = cands[best], float(scores[best])
         else:
-            vote = exhaustive_voting(query.points, query.matching, query.valid, nmap.matching, nmap.valid,
-                                     nmap.tile, config.num_rotations, config.min_overlap)
+            vote = exhaustive_voting(
+                query.points,
+                query.matching,
+                query.valid,
+                nmap.matching,
+                nmap.valid,
+                nmap.tile,
+                config.num_rotations,
+                config.min_overlap,
+            )
             coarse = vote.pose
             score = float(score_poses(sim, query.points, query.valid, coarse, nmap.tile, map_valid=map_valid))
         pose = coarse
         if config.refine and config.coarse_to_fine:
-            pose, score = refine_coarse_to_fine(sim, query.points, query.valid, nmap.tile, coarse, config.xy_range,
-                                                config.xy_step, config.deg_range, config.deg_step,
-                                                chunk=config.chunk, map_valid=map_valid)
+            pose, score = refine_coarse_to_fine(
+                sim,
+                query.points,
+                query.valid,
+                nmap.tile,
+                coarse,
+                config.xy_range,
+                config.xy_step,
+                config.deg_range,
+                config.deg_step,
+                chunk=config.chunk,
+                map_valid=map_valid,
+            )
         elif config.refine:
-            pose, vol = refine_on_grid(sim, query.points, query.valid, nmap.tile, coarse, config.xy_range,
-                                       config.xy_step, config.deg_range, config.deg_step, config.chunk, map_valid)
+            pose, vol = refine_on_grid(
+                sim,
+                query.points,
+                query.valid,
+                nmap.tile,
+                coarse,
+                config.xy_range,
+                config.xy_step,
+                config.deg_range,
+                config.deg_step,
+                config.chunk,
+                map_valid,
+            )
             score = float(vol.max())
     return Alignment(pose, score, coarse, time.perf_counter() - t0)
 
 
-def map_as_query(nmap: NeuralMap, stride: int = 2, max_points: int = 4096,
-                 generator: torch.Generator | None = None) -> QueryBEV:
+def map_as_query(
+    nmap: NeuralMap, stride: int = 2, max_points: int = 4096, generator: torch.Generator | None = None
+) -> QueryBEV:
     """A neural map seen as a query for map-to-map alignment: every ``stride``-th cell (both axes), at
     most ``max_points`` of the valid ones (random subset), points = cell centres in ITS tile frame."""
     rows, cols = nmap.valid.shape
     sel = torch.zeros(rows, cols, dtype=torch.bool, device=nmap.valid.device)
-    sel[stride // 2::stride, stride // 2::stride] = True
+    sel[stride // 2 :: stride, stride // 2 :: stride] = True
     idx = torch.nonzero((sel & nmap.valid).reshape(-1), as_tuple=True)[0]
     if idx.numel() > max_points:
         idx = idx[torch.randperm(idx.numel(), generator=generator)[:max_points].to(idx.device).sort().values]
@@ -148,9 +180,16 @@ class MatchingPair:
     tile_T_q: Pose2
 
 
-def synthetic_pair(tile: Tile, tile_T_q: Pose2, dim: int = 16, smooth: float = 1.0, noise: float = 0.0,
-                   query_points: Tensor | None = None, map_invalid: float = 0.0,
-                   generator: torch.Generator | None = None) -> MatchingPair:
+def synthetic_pair(
+    tile: Tile,
+    tile_T_q: Pose2,
+    dim: int = 16,
+    smooth: float = 1.0,
+    noise: float = 0.0,
+    query_points: Tensor | None = None,
+    map_invalid: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> MatchingPair:
     """Matching maps of a random texture (features correlated over about ``smooth`` metres), L2-normalised.
 
     The texture covers the tile plus a 20 m margin, so query points may see beyond the map. Query points
@@ -166,7 +205,7 @@ def synthetic_pair(tile: Tile, tile_T_q: Pose2, dim: int = 16, smooth: float = 1
     tex = torch.randn(1, dim, *low, generator=generator)
     tex = F.interpolate(tex, size=(rows + 2 * pad, cols + 2 * pad), mode="bicubic", align_corners=False)[0]
     m_valid = torch.rand(rows, cols, generator=generator) >= map_invalid
-    m_feat = tex[:, pad:pad + rows, pad:pad + cols] * m_valid
+    m_feat = tex[:, pad : pad + rows, pad : pad + cols] * m_valid
     pts = query_grid(16.0, 72.0, tile.cell) if query_points is None else query_points.float()
     uv = tile.tile_to_grid(tile_T_q.to(torch.float32).transform(pts)) + pad
     big = torch.tensor([cols + 2 * pad, rows + 2 * pad], dtype=torch.float32)
@@ -176,8 +215,9 @@ def synthetic_pair(tile: Tile, tile_T_q: Pose2, dim: int = 16, smooth: float = 1
     q_match = F.normalize(q_feat, dim=-1)
     q_valid = torch.ones(len(pts), dtype=torch.bool)
     m_match = F.normalize(m_feat, dim=0) * m_valid
-    return MatchingPair(QueryBEV(pts, q_feat, q_valid, q_match), NeuralMap(m_feat, m_valid, m_match, tile),
-                        tile_T_q.to(torch.float32))
+    return MatchingPair(
+        QueryBEV(pts, q_feat, q_valid, q_match), NeuralMap(m_feat, m_valid, m_match, tile), tile_T_q.to(torch.float32)
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -255,8 +295,9 @@ def select_queries(reader: DatasetReader, split: str, max_queries: int | None) -
     return sorted(qs, key=lambda q: (q.segment, q.tile, q.id))
 
 
-def chance_errors(records: list[QueryRecord], tiles: dict[tuple[str, str], Tile], draws: int = 1000,
-                  seed: int = 0) -> dict[str, np.ndarray]:
+def chance_errors(
+    records: list[QueryRecord], tiles: dict[tuple[str, str], Tile], draws: int = 1000, seed: int = 0
+) -> dict[str, np.ndarray]:
     """The chance-level reference: for every distinct query of ``records``, ``draws`` poses drawn uniformly
     on its tile (position uniform over the rectangle, yaw uniform) -> per-draw arrays err_m, err_deg,
     closest_view_m, closest_view_deg, seconds (0), so that summaries over them are expected recalls/AUCs."""
@@ -287,21 +328,24 @@ class TileMaps:
     view_times: np.ndarray
 
 
-def _build_map(mapper, tile: Tile, views: ViewTensors | None, aerial, variant: str,
-               device: torch.device) -> tuple[NeuralMap, float] | None:
+def _build_map(
+    mapper, tile: Tile, views: ViewTensors | None, aerial, variant: str, device: torch.device
+) -> tuple[NeuralMap, float] | None:
     """The map of one modality variant and its build seconds; None if the segment lacks one of its inputs."""
     need = VARIANTS[variant]
     if ("streetview" in need and views is None) or ("aerial" in need and aerial is None):
         return None
     t0 = time.perf_counter()
     with torch.no_grad():
-        nm = mapper.build_map(tile, _to(views, device) if "streetview" in need else None,
-                              aerial if "aerial" in need else None)
+        nm = mapper.build_map(
+            tile, _to(views, device) if "streetview" in need else None, aerial if "aerial" in need else None
+        )
     return nm, time.perf_counter() - t0
 
 
-def tile_maps(reader: DatasetReader, mapper, plan: EvalPlan, segment_id: str, tile_id: str, device: torch.device,
-              on_map=None) -> TileMaps:
+def tile_maps(
+    reader: DatasetReader, mapper, plan: EvalPlan, segment_id: str, tile_id: str, device: torch.device, on_map=None
+) -> TileMaps:
     """Load a tile's map views (``plan.map_views`` evenly spread over those near it) and aerial image once, and
     build the map of each of ``plan.variants`` (``on_map(segment_id, tile_id, variant, nmap)`` for each)."""
     seg = reader.segment(segment_id)
@@ -309,8 +353,11 @@ def tile_maps(reader: DatasetReader, mapper, plan: EvalPlan, segment_id: str, ti
     picks = evenly_spaced(views_for_tile(seg, tile, plan.view_margin, plan.min_view_overlap), plan.map_views)
     views = load_views(reader, [seg.views[i] for i in picks], f"segment {seg.id}") if picks else None
     aerial = load_aerial(reader, seg.aerial[0]) if seg.aerial else None
-    view_poses = Pose3.from_matrix(torch.as_tensor(np.stack([seg.views[i].world_T_cam for i in picks]))
-                                   if picks else torch.zeros(0, 4, 4, dtype=torch.float64))
+    view_poses = Pose3.from_matrix(
+        torch.as_tensor(np.stack([seg.views[i].world_T_cam for i in picks]))
+        if picks
+        else torch.zeros(0, 4, 4, dtype=torch.float64)
+    )
     view_times = np.array([seg.views[i].time for i in picks], np.float64)
     maps: dict[str, tuple[NeuralMap, float]] = {}
     for v in plan.variants:
@@ -332,9 +379,18 @@ def _query_truth(reader: DatasetReader, q: Query, maps: TileMaps) -> tuple[ViewT
     dist, ang = closest_view(qv.world_T_cam.to(torch.float64)[0], maps.view_poses)
     times = maps.view_times
     ref_time = float(np.median(times)) if times.size else (seg.aerial[0].time if seg.aerial else q.view.time)
-    shared = dict(query=q.id, segment=q.segment, tile=q.tile, closest_view_m=dist, closest_view_deg=ang,
-                  platform=q.view.platform, gap_days=abs(q.view.time - ref_time) / 86400.0,
-                  gt_x=float(gt.t[0]), gt_y=float(gt.t[1]), gt_yaw_deg=math.degrees(float(gt.angle)))
+    shared = dict(
+        query=q.id,
+        segment=q.segment,
+        tile=q.tile,
+        closest_view_m=dist,
+        closest_view_deg=ang,
+        platform=q.view.platform,
+        gap_days=abs(q.view.time - ref_time) / 86400.0,
+        gt_x=float(gt.t[0]),
+        gt_y=float(gt.t[1]),
+        gt_yaw_deg=math.degrees(float(gt.angle)),
+    )
     return qv, gt, shared
 
 
@@ -352,12 +408,26 @@ def _solve(qb: QueryBEV, nm: NeuralMap, cfg: SolverConfig, query_index: int, gt:
     res = align(qb, nm, cfg, g)
     pose = res.pose.to("cpu")
     dt, dr = pose.error(gt)
-    return dict(solver=cfg.solver, err_m=float(dt), err_deg=float(dr), score=res.score, solver_seconds=res.seconds,
-                pred_x=float(pose.t[0]), pred_y=float(pose.t[1]), pred_yaw_deg=math.degrees(float(pose.angle)))
+    return dict(
+        solver=cfg.solver,
+        err_m=float(dt),
+        err_deg=float(dr),
+        score=res.score,
+        solver_seconds=res.seconds,
+        pred_x=float(pose.t[0]),
+        pred_y=float(pose.t[1]),
+        pred_yaw_deg=math.degrees(float(pose.angle)),
+    )
 
 
-def _sequence_bev(reader: DatasetReader, mapper, frames: list[Query], qv: ViewTensors, device: torch.device,
-                  cache: dict[str, tuple[QueryBEV, float]]) -> tuple[QueryBEV, float]:
+def _sequence_bev(
+    reader: DatasetReader,
+    mapper,
+    frames: list[Query],
+    qv: ViewTensors,
+    device: torch.device,
+    cache: dict[str, tuple[QueryBEV, float]],
+) -> tuple[QueryBEV, float]:
     """The fused query BEV of a sequence query (``frames``, the query last, its tensors ``qv``) in the last
     frame's gravity frame, and its seconds: every frame's BEV build (``cache``d by query id, but counted for
     every sequence it is part of) plus the fusion."""
@@ -373,14 +443,27 @@ def _sequence_bev(reader: DatasetReader, mapper, frames: list[Query], qv: ViewTe
     t0 = time.perf_counter()
     cfg = getattr(mapper, "config", None)
     with torch.no_grad():
-        fused = fuse_queries(bevs, relative_poses(frames_world_T_cam(frames)), getattr(cfg, "query_cell", None),
-                             getattr(mapper, "match", None))
+        fused = fuse_queries(
+            bevs,
+            relative_poses(frames_world_T_cam(frames)),
+            getattr(cfg, "query_cell", None),
+            getattr(mapper, "match", None),
+        )
     return fused, seconds + time.perf_counter() - t0
 
 
-def _localize_query(reader: DatasetReader, mapper, plan: EvalPlan, q: Query, query_index: int, maps: TileMaps,
-                    device: torch.device, mapper_name: str, frames: list[Query] | None = None,
-                    cache: dict | None = None) -> Iterator[QueryRecord]:
+def _localize_query(
+    reader: DatasetReader,
+    mapper,
+    plan: EvalPlan,
+    q: Query,
+    query_index: int,
+    maps: TileMaps,
+    device: torch.device,
+    mapper_name: str,
+    frames: list[Query] | None = None,
+    cache: dict | None = None,
+) -> Iterator[QueryRecord]:
     """The records of one query: its BEV (built once, if any variant has a map; with ``frames``, the fused BEV
     of that sequence, the query last) aligned in the map of every variant by every solver, in the order of
     ``plan.variants`` then ``plan.solvers``."""
@@ -392,18 +475,23 @@ def _localize_query(reader: DatasetReader, mapper, plan: EvalPlan, q: Query, que
             continue
         nm, map_sec = maps.maps[v]
         if bev is None:
-            bev = (_query_bev(mapper, qv, device) if plan.sequence == 1
-                   else _sequence_bev(reader, mapper, frames, qv, device, cache if cache is not None else {}))
+            bev = (
+                _query_bev(mapper, qv, device)
+                if plan.sequence == 1
+                else _sequence_bev(reader, mapper, frames, qv, device, cache if cache is not None else {})
+            )
         qb, q_sec = bev
         for cfg in plan.solvers:
             solved = _solve(qb, nm, cfg, query_index, gt)
             seconds = q_sec + solved.pop("solver_seconds")
-            yield QueryRecord(**shared, **solved, modality=v, seconds=seconds, map_seconds=map_sec,
-                              mapper=mapper_name, **seq)
+            yield QueryRecord(
+                **shared, **solved, modality=v, seconds=seconds, map_seconds=map_sec, mapper=mapper_name, **seq
+            )
 
 
-def evaluate(reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_map=None,
-             mapper_name: str = "trained") -> Iterator[QueryRecord]:
+def evaluate(
+    reader: DatasetReader, mapper, plan: EvalPlan, progress=None, on_map=None, mapper_name: str = "trained"
+) -> Iterator[QueryRecord]:
     """Localize every selected query of ``plan.split`` with every solver and modality variant.
 
     ``mapper`` satisfies the NeuralMapper contract (``build_map(tile, views, aerial)``,

@@ -56,8 +56,12 @@ def run(args: argparse.Namespace) -> int:
     result = localize(args.data, args.mapper, args.out, opts)
     for k, s in result.summaries.items():
         r, a = s["recall"], s["auc"]
-        print(f"{k}: {s['queries']} queries, {s['seconds_per_query']:.2f} s/query, recall "
-              + ", ".join(f"{t} {_fmt(v)}" for t, v in r.items()) + "; AUC " + ", ".join(f"{t} {_fmt(v)}" for t, v in a.items()))
+        print(
+            f"{k}: {s['queries']} queries, {s['seconds_per_query']:.2f} s/query, recall "
+            + ", ".join(f"{t} {_fmt(v)}" for t, v in r.items())
+            + "; AUC "
+            + ", ".join(f"{t} {_fmt(v)}" for t, v in a.items())
+        )
     print(f"results written to {args.out}")
     return 0
 

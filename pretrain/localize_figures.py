@@ -60,8 +60,7 @@ def map_figure(nmap, records: list[QueryRecord], title: str = ""):
         for x, y, yaw, color in ((r.gt_x, r.gt_y, r.gt_yaw_deg, "lime"), (r.pred_x, r.pred_y, r.pred_yaw_deg, "red")):
             a = math.radians(yaw)
             dx, dy = -math.sin(a) * arrow, math.cos(a) * arrow  # R(yaw) @ (0, 1)
-            ax.annotate("", xy=(x + dx, y + dy), xytext=(x, y),
-                        arrowprops=dict(arrowstyle="->", color=color, lw=1.5))
+            ax.annotate("", xy=(x + dx, y + dy), xytext=(x, y), arrowprops=dict(arrowstyle="->", color=color, lw=1.5))
             ax.plot([x], [y], "o", color=color, ms=3)
         ax.plot([r.gt_x, r.pred_x], [r.gt_y, r.pred_y], "-", color="white", lw=0.5)
     ax.set_xlim(-tile.length / 2 - arrow, tile.length / 2 + arrow)

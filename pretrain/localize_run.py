@@ -15,11 +15,11 @@ import numpy as np
 
 from snapseg.atomic import read_json
 from snapseg.errors import InputError
+from snapseg.progress import log
 
 from .config import PretrainConfig
 from .localize import BASELINES, SOLVERS, VARIANTS, EvalPlan, QueryRecord, SolverConfig
 from .metrics import AUC_THRESHOLDS, slices, summarize, threshold_key
-from snapseg.progress import log
 
 
 @dataclass
@@ -100,23 +100,43 @@ def _json_object(path: Path) -> dict:
 def solver_configs(opts: LocalizeOptions, run: RunSettings) -> list[SolverConfig]:
     log_t = opts.log_temperature if opts.log_temperature is not None else run.log_temperature
     try:
-        return [SolverConfig(s, num_poses=opts.num_poses, retries=opts.retries, log_temperature=log_t,
-                             num_rotations=opts.num_rotations, refine=opts.refine, coarse_to_fine=opts.coarse_to_fine,
-                             xy_range=opts.refine_range[0], deg_range=opts.refine_range[1],
-                             xy_step=opts.refine_step[0], deg_step=opts.refine_step[1],
-                             mask_out_of_map=opts.mask_out_of_map, seed=opts.seed,
-                             clip_negative_scores=run.config.clip_negative_scores,
-                             mask_invalid_cells=run.config.mask_invalid_cells) for s in opts.solvers if s in SOLVERS]
+        return [
+            SolverConfig(
+                s,
+                num_poses=opts.num_poses,
+                retries=opts.retries,
+                log_temperature=log_t,
+                num_rotations=opts.num_rotations,
+                refine=opts.refine,
+                coarse_to_fine=opts.coarse_to_fine,
+                xy_range=opts.refine_range[0],
+                deg_range=opts.refine_range[1],
+                xy_step=opts.refine_step[0],
+                deg_step=opts.refine_step[1],
+                mask_out_of_map=opts.mask_out_of_map,
+                seed=opts.seed,
+                clip_negative_scores=run.config.clip_negative_scores,
+                mask_invalid_cells=run.config.mask_invalid_cells,
+            )
+            for s in opts.solvers
+            if s in SOLVERS
+        ]
     except ValueError as e:
         raise InputError(None, str(e)) from None
 
 
 def eval_plan(opts: LocalizeOptions, run: RunSettings) -> EvalPlan:
     c = run.config
-    return EvalPlan(solver_configs(opts, run), opts.modalities, opts.split,
-                    opts.map_views if opts.map_views is not None else c.map_views,
-                    opts.view_margin if opts.view_margin is not None else c.view_margin,
-                    c.min_view_overlap, opts.max_queries, opts.sequence)
+    return EvalPlan(
+        solver_configs(opts, run),
+        opts.modalities,
+        opts.split,
+        opts.map_views if opts.map_views is not None else c.map_views,
+        opts.view_margin if opts.view_margin is not None else c.view_margin,
+        c.min_view_overlap,
+        opts.max_queries,
+        opts.sequence,
+    )
 
 
 def torch_device(accelerator: str):
@@ -156,8 +176,10 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeOptions, pr
     have = set(mapper.config.modalities)
     for v in opts.modalities:
         if not set(VARIANTS[v]) <= have:
-            raise InputError(mapper_path, f"modality variant {v!r} needs {list(VARIANTS[v])} but the mapper was "
-                                          f"trained with {sorted(have)}")
+            raise InputError(
+                mapper_path,
+                f"modality variant {v!r} needs {list(VARIANTS[v])} but the mapper was trained with {sorted(have)}",
+            )
     run = read_run(Path(mapper_path))
     plan = eval_plan(opts, run)
     source = "--log-temperature" if opts.log_temperature is not None else run.log_temperature_source
@@ -186,25 +208,36 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeOptions, pr
             storage[(seg, tile, solver)] = smap.storage_bytes()
 
         with tqdm(total=n, desc="localize (sfm-sift)", unit="query", disable=None if progress else True) as bar:
-            records.extend(evaluate_sfm(reader, plan, SfmConfig(seed=opts.seed), progress=bar.update,
-                                        on_map=keep_sfm))
+            records.extend(evaluate_sfm(reader, plan, SfmConfig(seed=opts.seed), progress=bar.update, on_map=keep_sfm))
     if not records:
         raise InputError(data, "no query could be evaluated (missing modalities for every variant)")
     # the same solver on a frozen, freshly initialised mapper: what training added
     if opts.random_control and plan.solvers:
         fresh = NeuralMapper.fresh(mapper.config, opts.seed).to(device).eval()
         untrained = replace(plan.solvers[0], log_temperature=run.config.init_log_temperature)
-        with tqdm(total=n, desc="localize (random-init control)", unit="query", disable=None if progress else True) as bar:
-            records.extend(evaluate(reader, fresh, replace(plan, solvers=[untrained], variants=opts.modalities[:1]),
-                                    progress=bar.update, mapper_name="random"))
+        with tqdm(
+            total=n, desc="localize (random-init control)", unit="query", disable=None if progress else True
+        ) as bar:
+            records.extend(
+                evaluate(
+                    reader,
+                    fresh,
+                    replace(plan, solvers=[untrained], variants=opts.modalities[:1]),
+                    progress=bar.update,
+                    mapper_name="random",
+                )
+            )
     by_name = group_records(records)
     summaries = {k: variant_summary(v) for k, v in by_name.items()}
     for k, v in by_name.items():
         summaries[k]["mb_per_tile"] = mb_per_tile(v, storage)
     if opts.chance_draws > 0:
         summaries["chance"] = chance_summary(reader, next(iter(by_name.values())), opts.chance_draws, opts.seed)
-    first = (f"{plan.solvers[0].solver}-{opts.modalities[0]}" + (f"-seq{opts.sequence}" if opts.sequence > 1 else "")
-             if plan.solvers else "")
+    first = (
+        f"{plan.solvers[0].solver}-{opts.modalities[0]}" + (f"-seq{opts.sequence}" if opts.sequence > 1 else "")
+        if plan.solvers
+        else ""
+    )
     from snapseg.config import dump
 
     write_outputs(out, reader, records, by_name, summaries, kept, first, opts.figures > 0, dump(opts))
@@ -231,8 +264,14 @@ def mb_per_tile(records: list[QueryRecord], storage: dict[tuple[str, str, str], 
 def variant_summary(records: list[QueryRecord]) -> dict:
     a = lambda k: np.array([getattr(r, k) for r in records], np.float64)  # noqa: E731
     out = summarize(a("err_m"), a("err_deg"), a("closest_view_m"), a("closest_view_deg"), a("seconds"))
-    out["slices"] = slices(a("err_m"), a("err_deg"), [r.platform for r in records], a("gap_days"),
-                           a("closest_view_m"), a("closest_view_deg"))
+    out["slices"] = slices(
+        a("err_m"),
+        a("err_deg"),
+        [r.platform for r in records],
+        a("gap_days"),
+        a("closest_view_m"),
+        a("closest_view_deg"),
+    )
     return out
 
 
@@ -261,8 +300,20 @@ def poses_crs_csv(records: list[QueryRecord], reader) -> str:
     g = reader.georef
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["query", "solver", "modality", "mapper", "easting", "northing", "heading_deg",
-                "gt_easting", "gt_northing", "gt_heading_deg"])
+    w.writerow(
+        [
+            "query",
+            "solver",
+            "modality",
+            "mapper",
+            "easting",
+            "northing",
+            "heading_deg",
+            "gt_easting",
+            "gt_northing",
+            "gt_heading_deg",
+        ]
+    )
     for r in records:
         tile = reader.segment(r.segment).tile(r.tile).tile
         row = [r.query, r.solver, r.modality, r.mapper]
@@ -274,8 +325,17 @@ def poses_crs_csv(records: list[QueryRecord], reader) -> str:
     return buf.getvalue()
 
 
-def write_outputs(out: Path, reader, records: list[QueryRecord], by_name: dict[str, list[QueryRecord]],
-                  summaries: dict, maps: dict, first: str, figures: bool, settings_yaml: str) -> None:
+def write_outputs(
+    out: Path,
+    reader,
+    records: list[QueryRecord],
+    by_name: dict[str, list[QueryRecord]],
+    summaries: dict,
+    maps: dict,
+    first: str,
+    figures: bool,
+    settings_yaml: str,
+) -> None:
     """The output folder, built whole and swapped in (see pretrain.localize_cli for its files)."""
     from snapseg.atomic import atomic_dir
 
@@ -301,4 +361,5 @@ def write_outputs(out: Path, reader, records: list[QueryRecord], by_name: dict[s
         for (seg, tile), nmap in maps.items():
             recs = [r for r in by_name.get(first, []) if r.segment == seg and r.tile == tile][:8]
             figs.map_figure(nmap, recs, f"{seg}/{tile}: {first}, GT green, predicted red").savefig(
-                tmp / "figures" / f"map_{seg}_{tile}.png", dpi=110)
+                tmp / "figures" / f"map_{seg}_{tile}.png", dpi=110
+            )

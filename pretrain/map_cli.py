@@ -57,8 +57,11 @@ def run(args: argparse.Namespace) -> int:
     reader = DatasetReader(args.data)
     mapper = NeuralMapper.load(args.mapper).to(torch_device(opts.accelerator)).eval()
     if not set(VARIANTS[opts.modality]) <= set(mapper.config.modalities):
-        raise InputError(args.mapper, f"modality {opts.modality!r} needs {list(VARIANTS[opts.modality])} but the "
-                                      f"mapper was trained with {sorted(mapper.config.modalities)}")
+        raise InputError(
+            args.mapper,
+            f"modality {opts.modality!r} needs {list(VARIANTS[opts.modality])} but the "
+            f"mapper was trained with {sorted(mapper.config.modalities)}",
+        )
     c = read_run(Path(args.mapper)).config
     st = build_stitched(reader, mapper, opts, c.map_views, c.view_margin, c.min_view_overlap, progress=True)
     st.meta["mapper"]["path"] = str(args.mapper)
@@ -67,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         (tmp / "map.yaml").write_text(dump(opts))
     g = st.grid
     log.info(f"{len(st.meta['tiles'])} tiles stitched in {st.meta['seconds']:.1f} s")
-    print(f"map of {g.rows} x {g.cols} cells at {g.cell:g} m ({st.meta['valid_cells']} valid), top-left corner "
-          f"({g.x0:.2f}, {g.y0:.2f}) local, written to {args.out}")
+    print(
+        f"map of {g.rows} x {g.cols} cells at {g.cell:g} m ({st.meta['valid_cells']} valid), top-left corner "
+        f"({g.x0:.2f}, {g.y0:.2f}) local, written to {args.out}"
+    )
     return 0

@@ -41,8 +41,9 @@ def recall(err_m: np.ndarray, err_deg: np.ndarray, max_m: float, max_deg: float)
     return float(100.0 * np.mean((err_m < max_m) & (err_deg < max_deg)))
 
 
-def recall_curve(err_m: np.ndarray, err_deg: np.ndarray, max_m: float, max_deg: float,
-                 steps: int = 101) -> tuple[np.ndarray, np.ndarray]:
+def recall_curve(
+    err_m: np.ndarray, err_deg: np.ndarray, max_m: float, max_deg: float, steps: int = 101
+) -> tuple[np.ndarray, np.ndarray]:
     """(s (steps,) in [0, 1], recall % at (s*max_m, s*max_deg)) for plotting."""
     s = np.linspace(0.0, 1.0, steps)
     return s, np.array([recall(err_m, err_deg, t * max_m, t * max_deg) for t in s])
@@ -79,8 +80,9 @@ def metrics_block(err_m: np.ndarray, err_deg: np.ndarray) -> dict:
     }
 
 
-def summarize(err_m: np.ndarray, err_deg: np.ndarray, closest_m: np.ndarray, closest_deg: np.ndarray,
-              seconds: np.ndarray) -> dict:
+def summarize(
+    err_m: np.ndarray, err_deg: np.ndarray, closest_m: np.ndarray, closest_deg: np.ndarray, seconds: np.ndarray
+) -> dict:
     """The summary.json layout of one solver/modality: overall block + seconds_per_query + splits."""
     err_m, err_deg = np.asarray(err_m, np.float64), np.asarray(err_deg, np.float64)
     split = difficulty(closest_m, closest_deg)
@@ -101,14 +103,25 @@ def gap_slice(gap_days: np.ndarray) -> np.ndarray:
     return out
 
 
-def slices(err_m: np.ndarray, err_deg: np.ndarray, platform, gap_days: np.ndarray, closest_m: np.ndarray,
-           closest_deg: np.ndarray) -> dict:
+def slices(
+    err_m: np.ndarray,
+    err_deg: np.ndarray,
+    platform,
+    gap_days: np.ndarray,
+    closest_m: np.ndarray,
+    closest_deg: np.ndarray,
+) -> dict:
     """{"platform": {"car", "backpack"}, "gap": {"same_day", "days", "months"}, "difficulty": {"easy",
     "medium", "hard"}} -> :func:`metrics_block` of the queries in each slice (per-query arrays, one entry per
     query). Every slice is present; an empty one has queries 0 and null recall/AUC."""
     err_m, err_deg = np.asarray(err_m, np.float64), np.asarray(err_deg, np.float64)
     platform = np.asarray(platform, dtype=str).reshape(err_m.shape)
-    by = {"platform": (platform, PLATFORM_SLICES), "gap": (gap_slice(gap_days), [g[0] for g in GAP_SLICES]),
-          "difficulty": (difficulty(closest_m, closest_deg), SPLITS)}
-    return {axis: {name: metrics_block(err_m[label == name], err_deg[label == name]) for name in names}
-            for axis, (label, names) in by.items()}
+    by = {
+        "platform": (platform, PLATFORM_SLICES),
+        "gap": (gap_slice(gap_days), [g[0] for g in GAP_SLICES]),
+        "difficulty": (difficulty(closest_m, closest_deg), SPLITS),
+    }
+    return {
+        axis: {name: metrics_block(err_m[label == name], err_deg[label == name]) for name in names}
+        for axis, (label, names) in by.items()
+    }

@@ -18,8 +18,9 @@ from .objective import PoseObjective
 VAL_PREFIXES = ("val", "trainval")  # validation dataloader 0: the val split; 1: train maps scored the same way
 
 
-def lr_factor(step: int, max_steps: int, schedule: str = "half-cosine", warmup: int = 0,
-              progress: float | None = None) -> float:
+def lr_factor(
+    step: int, max_steps: int, schedule: str = "half-cosine", warmup: int = 0, progress: float | None = None
+) -> float:
     """Learning-rate multiplier at ``step``: a linear warm-up over ``warmup`` steps, then
     ``half-cosine`` (the paper: 1 for the first half of training, cosine decay to 0 over the second) or
     ``cosine`` (cosine decay to 0 from the end of the warm-up to the end). ``progress`` in [0, 1] is the
@@ -80,7 +81,9 @@ class PretrainModule(L.LightningModule):
         log = dict(batch_size=n, sync_dist=not train, add_dataloader_idx=False)
         self.log(f"{prefix}/objective", loss, prog_bar=train, **log)
         for k, v in metrics.items():
-            self.log(f"{prefix}/{k}", torch.stack(v).mean(), prog_bar=k == "recall_2m_5deg" and prefix != "trainval", **log)
+            self.log(
+                f"{prefix}/{k}", torch.stack(v).mean(), prog_bar=k == "recall_2m_5deg" and prefix != "trainval", **log
+            )
         return loss
 
     def training_step(self, batch: list[Example], batch_idx: int) -> torch.Tensor:
@@ -92,9 +95,12 @@ class PretrainModule(L.LightningModule):
 
     def configure_optimizers(self):
         cfg = self.config
-        groups = [{"params": list(self.mapper.parameters()), "lr": cfg.lr},
-                  {"params": [self.objective.log_temperature], "lr": cfg.temperature_lr or cfg.lr}]
+        groups = [
+            {"params": list(self.mapper.parameters()), "lr": cfg.lr},
+            {"params": [self.objective.log_temperature], "lr": cfg.temperature_lr or cfg.lr},
+        ]
         opt = torch.optim.Adam(groups)
         sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, lambda s: lr_factor(s, cfg.max_steps, cfg.lr_schedule, cfg.warmup_steps, self.progress(s)))
+            opt, lambda s: lr_factor(s, cfg.max_steps, cfg.lr_schedule, cfg.warmup_steps, self.progress(s))
+        )
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

@@ -42,8 +42,9 @@ def pose_metrics(pred: Pose2, samples: Pose2, gt: Pose2) -> dict[str, Tensor]:
     return out
 
 
-def point_loss(sim: Tensor, q_points: Tensor, q_valid: Tensor, gt: Pose2, tile: Tile,
-               map_valid: Tensor | None = None) -> Tensor:
+def point_loss(
+    sim: Tensor, q_points: Tensor, q_valid: Tensor, gt: Pose2, tile: Tile, map_valid: Tensor | None = None
+) -> Tensor:
     """Dense correspondence NLL: mean over valid query cells whose GT location lies inside the map of
     -bilinear(log_softmax over map cells of sim[n], grid(gt p_n)). sim (N, rows, cols) scaled logits.
     With ``map_valid`` (rows, cols), the softmax runs over the valid cells only and query cells whose GT
@@ -62,8 +63,9 @@ def point_loss(sim: Tensor, q_points: Tensor, q_valid: Tensor, gt: Pose2, tile: 
     return -score_poses(logp, q_points, keep, gt, tile)
 
 
-def point_rank(sim: Tensor, q_points: Tensor, q_valid: Tensor, gt: Pose2, tile: Tile,
-               map_valid: Tensor | None = None) -> Tensor:
+def point_rank(
+    sim: Tensor, q_points: Tensor, q_valid: Tensor, gt: Pose2, tile: Tile, map_valid: Tensor | None = None
+) -> Tensor:
     """Mean over valid query points whose GT location lies on an observed map cell of the share of observed
     cells whose similarity beats that point's similarity at its GT cell (0 = perfect, 0.5 = chance).
     A smooth read-out of how far the matching features are from localizing."""
@@ -107,8 +109,9 @@ class PoseObjective(nn.Module):
         full = math.hypot(tile.length, tile.width)
         return cfg.curriculum_radius + (full - cfg.curriculum_radius) * step / max(1, cfg.curriculum_steps)
 
-    def forward(self, mapper: NeuralMapper, ex: Example, train: bool, generator: torch.Generator | None = None,
-                step: int = 0) -> tuple[Tensor, dict[str, Tensor]]:
+    def forward(
+        self, mapper: NeuralMapper, ex: Example, train: bool, generator: torch.Generator | None = None, step: int = 0
+    ) -> tuple[Tensor, dict[str, Tensor]]:
         """Loss = mean over the example's queries; metrics averaged over its "query" queries, with
         ``view_loss`` / ``view_recall_*`` for held-out map views."""
         nm = mapper.build_map(ex.tile, ex.views, ex.aerial, train=train)
@@ -143,7 +146,9 @@ class PoseObjective(nn.Module):
         both = torch.nonzero(vs & va, as_tuple=True)[0]
         if both.numel() == 0:
             return ms.sum() * 0
-        pick = both[torch.randperm(both.numel(), generator=generator, device=both.device)[:self.config.cross_modal_cells]]
+        pick = both[
+            torch.randperm(both.numel(), generator=generator, device=both.device)[: self.config.cross_modal_cells]
+        ]
         scale = self.log_temperature.float().exp()
 
         def nll(src: Tensor, dst: Tensor, dst_valid: Tensor) -> Tensor:
@@ -152,8 +157,15 @@ class PoseObjective(nn.Module):
 
         return (nll(ms, ma, va) + nll(ma, ms, vs)) / 2
 
-    def align(self, nm: NeuralMap, qb: QueryBEV, gt: Pose2, train: bool, generator: torch.Generator | None = None,
-              step: int = 0) -> tuple[Tensor, dict[str, Tensor]]:
+    def align(
+        self,
+        nm: NeuralMap,
+        qb: QueryBEV,
+        gt: Pose2,
+        train: bool,
+        generator: torch.Generator | None = None,
+        step: int = 0,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
         """(loss, metrics) of one query BEV against one neural map with GT tile_T_q ``gt``."""
         cfg = self.config
         map_valid = nm.valid if cfg.mask_invalid_cells else None
@@ -176,8 +188,15 @@ class PoseObjective(nn.Module):
         samples = sample_poses_ransac(logits, qb.points, qb.valid, nm.tile, n, cfg.retries, generator)
         cands = Pose2(torch.cat([gt.angle[None], samples.angle]), torch.cat([gt.t[None], samples.t]))
         off_map = sim.detach().mean((1, 2)) if cfg.off_map == "neutral" else None
-        scores = score_poses(sim, qb.points, qb.valid, cands, nm.tile, map_valid=nm.valid if cfg.mask_out_of_map else None,
-                             off_map=off_map)
+        scores = score_poses(
+            sim,
+            qb.points,
+            qb.valid,
+            cands,
+            nm.tile,
+            map_valid=nm.valid if cfg.mask_out_of_map else None,
+            off_map=off_map,
+        )
         contrast = scores
         if cfg.exclude_near_gt is not None:
             dt, dr = samples.error(Pose2(gt.angle.expand(samples.shape), gt.t.expand(*samples.shape, 2)))

@@ -23,8 +23,9 @@ from snapseg.geometry import Pose2
 from snapseg.tiles import Tile
 
 
-def similarity_maps(q_matching: Tensor, m_matching: Tensor, clip_negative: bool = True,
-                    map_valid: Tensor | None = None) -> Tensor:
+def similarity_maps(
+    q_matching: Tensor, m_matching: Tensor, clip_negative: bool = True, map_valid: Tensor | None = None
+) -> Tensor:
     """Per-query-point similarity maps ``relu(q_n . M[:, i, j])`` (plain dot products if not
     ``clip_negative``).
 
@@ -89,8 +90,17 @@ def footprint_valid(map_valid: Tensor, uv: Tensor) -> Tensor:
     return inside & (_bilinear(flat, 0, x.clone(), y.clone(), rows, cols) >= 1 - 1e-4)
 
 
-def _score_chunk(sim_flat: Tensor, base: Tensor, weight: Tensor, x: Tensor, y: Tensor, rows: int, cols: int,
-                 valid_flat: Tensor | None, off_map: Tensor | None) -> Tensor:
+def _score_chunk(
+    sim_flat: Tensor,
+    base: Tensor,
+    weight: Tensor,
+    x: Tensor,
+    y: Tensor,
+    rows: int,
+    cols: int,
+    valid_flat: Tensor | None,
+    off_map: Tensor | None,
+) -> Tensor:
     """Sum over points of weight[n] * bilinear(sim[n], (x, y)[s, n]) for one chunk of poses -> (S,).
 
     base (V,) offsets of each point's map in ``sim_flat``; valid_flat (rows*cols,) float map validity or None;
@@ -108,8 +118,16 @@ def _score_chunk(sim_flat: Tensor, base: Tensor, weight: Tensor, x: Tensor, y: T
     return e @ weight
 
 
-def score_poses(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile_T_q: Pose2, tile: Tile,
-                chunk: int = 1024, map_valid: Tensor | None = None, off_map: Tensor | None = None) -> Tensor:
+def score_poses(
+    sim: Tensor,
+    q_points: Tensor,
+    q_valid: Tensor,
+    tile_T_q: Pose2,
+    tile: Tile,
+    chunk: int = 1024,
+    map_valid: Tensor | None = None,
+    off_map: Tensor | None = None,
+) -> Tensor:
     """Featuremetric pose score E(T) = mean over valid query points n of bilinear(sim[n], grid(T p_n)).
 
     sim (N, rows, cols) per-point similarity maps (any scaling, e.g. times exp(tau)); q_points (N, 2)
@@ -138,7 +156,7 @@ def score_poses(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile_T_q: Pose2,
         off_map = off_map.to(device=sim.device, dtype=sim.dtype)[idx]
     out = []
     for s in range(0, poses.shape[0], chunk):
-        x, y = _pixel_coords(poses[s:s + chunk], pts, tile)  # (S_c, V) each
+        x, y = _pixel_coords(poses[s : s + chunk], pts, tile)  # (S_c, V) each
         out.append(_score_chunk(sim_flat, base, weight, x, y, rows, cols, valid_flat, off_map))
     scores = torch.cat(out) if out else sim.new_zeros(0)
     return scores[0] if single else scores
@@ -161,8 +179,9 @@ def kabsch_2d(q: Tensor, m: Tensor) -> Pose2:
     return Pose2(angle, mu_m - rot_mu_q)
 
 
-def sample_correspondences(logits: Tensor, q_valid: Tensor, num: int,
-                           generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+def sample_correspondences(
+    logits: Tensor, q_valid: Tensor, num: int, generator: torch.Generator | None = None
+) -> tuple[Tensor, Tensor]:
     """Draw ``num`` iid (query point, map cell) pairs from p(n, cell) = 1/|V| * softmax_cells(logits[n]).
 
     Two-stage exact sampling: n uniform over the usable query points V (valid, with at least one finite
@@ -190,8 +209,15 @@ def sample_correspondences(logits: Tensor, q_valid: Tensor, num: int,
     return valid_idx[pick], cells[slot[pick], rank]
 
 
-def sample_poses_ransac(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile: Tile, num_poses: int,
-                        retries: int = 8, generator: torch.Generator | None = None) -> Pose2:
+def sample_poses_ransac(
+    sim: Tensor,
+    q_points: Tensor,
+    q_valid: Tensor,
+    tile: Tile,
+    num_poses: int,
+    retries: int = 8,
+    generator: torch.Generator | None = None,
+) -> Pose2:
     """RANSAC-style pose hypotheses from 2-point minimal sets drawn from the similarity softmax.
 
     sim (N, rows, cols) logits (already temperature-scaled; cells at -inf are never drawn); q_points
@@ -228,8 +254,13 @@ def _offsets(half_range: float, step: float) -> Tensor:
     return torch.arange(-n, n + 1, dtype=torch.float64) * step
 
 
-def grid_offsets(xy_range: float = 4.0, xy_step: float = 0.2, deg_range: float = 5.0,
-                 deg_step: float = 0.25, center: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Pose2:
+def grid_offsets(
+    xy_range: float = 4.0,
+    xy_step: float = 0.2,
+    deg_range: float = 5.0,
+    deg_step: float = 0.25,
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> Pose2:
     """Regular offset poses, batch (A, X, Y): angle (radians) in [-deg_range, deg_range] deg, x and y in
     [-xy_range, xy_range] m, endpoints included (paper: 41 x 41 x 41), around ``center`` = (angle rad, x, y)."""
     a = torch.deg2rad(_offsets(deg_range, deg_step)) + center[0]
@@ -238,8 +269,16 @@ def grid_offsets(xy_range: float = 4.0, xy_step: float = 0.2, deg_range: float =
     return Pose2(A.float(), torch.stack([X, Y], -1).float())
 
 
-def _refine(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile: Tile, init: Pose2, offsets: Pose2,
-            chunk: int, map_valid: Tensor | None) -> tuple[int, Pose2, Tensor]:
+def _refine(
+    sim: Tensor,
+    q_points: Tensor,
+    q_valid: Tensor,
+    tile: Tile,
+    init: Pose2,
+    offsets: Pose2,
+    chunk: int,
+    map_valid: Tensor | None,
+) -> tuple[int, Pose2, Tensor]:
     """Score init @ offset for every offset (batch (A, X, Y)) -> (flat argmax, candidates (A*X*Y,), scores)."""
     flat = Pose2(offsets.angle.reshape(-1).to(sim.device), offsets.t.reshape(-1, 2).to(sim.device))
     init = init.to(device=sim.device, dtype=torch.float32)
@@ -248,10 +287,19 @@ def _refine(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile: Tile, init: Po
     return int(scores.argmax()), cands, scores.view(offsets.shape)
 
 
-def refine_on_grid(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile: Tile, init: Pose2,
-                   xy_range: float = 4.0, xy_step: float = 0.2, deg_range: float = 5.0,
-                   deg_step: float = 0.25, chunk: int = 4096,
-                   map_valid: Tensor | None = None) -> tuple[Pose2, Tensor]:
+def refine_on_grid(
+    sim: Tensor,
+    q_points: Tensor,
+    q_valid: Tensor,
+    tile: Tile,
+    init: Pose2,
+    xy_range: float = 4.0,
+    xy_step: float = 0.2,
+    deg_range: float = 5.0,
+    deg_step: float = 0.25,
+    chunk: int = 4096,
+    map_valid: Tensor | None = None,
+) -> tuple[Pose2, Tensor]:
     """Local exhaustive refinement around ``init`` (tile_T_q, batch ()).
 
     Candidates are ``init @ offset`` for the offsets of ``grid_offsets`` (applied on the right: in the
@@ -264,10 +312,20 @@ def refine_on_grid(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile: Tile, i
         return cands[best], vol
 
 
-def refine_coarse_to_fine(sim: Tensor, q_points: Tensor, q_valid: Tensor, tile: Tile, init: Pose2,
-                          xy_range: float = 4.0, xy_step: float = 0.2, deg_range: float = 5.0,
-                          deg_step: float = 0.25, factor: int = 4, chunk: int = 4096,
-                          map_valid: Tensor | None = None) -> tuple[Pose2, float]:
+def refine_coarse_to_fine(
+    sim: Tensor,
+    q_points: Tensor,
+    q_valid: Tensor,
+    tile: Tile,
+    init: Pose2,
+    xy_range: float = 4.0,
+    xy_step: float = 0.2,
+    deg_range: float = 5.0,
+    deg_step: float = 0.25,
+    factor: int = 4,
+    chunk: int = 4096,
+    map_valid: Tensor | None = None,
+) -> tuple[Pose2, float]:
     """Two-level version of ``refine_on_grid`` on the same offset lattice at a fraction of the poses:
     the full range at ``factor`` x the steps, then +-one coarse step at the fine steps around the coarse
     optimum (paper ranges: 11^3 + 7^3 = 1,674 poses instead of 41^3 = 68,921). Offsets on the right of

@@ -21,8 +21,16 @@ from snapseg.errors import InputError
 # settings that shape how long and how observably a run trains, not what it learns per step
 RUNTIME_KEYS = frozenset({"max_steps", "num_workers", "val_every_steps", "log_every_steps"})
 # what an attempt writes into RUN/ (docs/pretrain.md); removed when the folder turns out not started
-BY_PRODUCTS = ("pretrain.json", "logs", "tensorboard", "checkpoints", "last", "mapper.json", "mapper.safetensors",
-               "objective.json")
+BY_PRODUCTS = (
+    "pretrain.json",
+    "logs",
+    "tensorboard",
+    "checkpoints",
+    "last",
+    "mapper.json",
+    "mapper.safetensors",
+    "objective.json",
+)
 
 
 @dataclass
@@ -69,8 +77,11 @@ def plan_resume(out: Path, config, fallback: bool = False) -> Resume:
     out = Path(out)
     ckpt_dir = out / "checkpoints"
     last = ckpt_dir / "last.ckpt"
-    others = sorted(p for p in ckpt_dir.glob("*.ckpt") if not p.name.startswith(".") and p != last) \
-        if ckpt_dir.is_dir() else []
+    others = (
+        sorted(p for p in ckpt_dir.glob("*.ckpt") if not p.name.startswith(".") and p != last)
+        if ckpt_dir.is_dir()
+        else []
+    )
     notes: list[str] = []
     resume_from: Path | None = None
     if last.is_file():
@@ -83,8 +94,14 @@ def plan_resume(out: Path, config, fallback: bool = False) -> Resume:
                 alt = f"resume from {good[0][1]} (step {good[0][0]})" if good else "start afresh"
                 raise InputError(last, f"{e.problem}; rerun with --fallback-checkpoint to {alt}") from None
             resume_from = good[0][1] if good else None
-            notes.append(f"{last} is unreadable: " + (f"resuming from {resume_from} (step {good[0][0]})" if good
-                                                      else "no other readable checkpoint, starting afresh"))
+            notes.append(
+                f"{last} is unreadable: "
+                + (
+                    f"resuming from {resume_from} (step {good[0][0]})"
+                    if good
+                    else "no other readable checkpoint, starting afresh"
+                )
+            )
     elif others:
         good = _readable(others)
         resume_from = good[0][1] if good else None
@@ -101,10 +118,15 @@ def plan_resume(out: Path, config, fallback: bool = False) -> Resume:
     diff = config_diff(old, json.loads(config.to_json()))
     refused = [k for k in diff if k not in RUNTIME_KEYS]
     if refused:
-        raise InputError(saved, f"the run folder was made with another config (differs in {refused}); "
-                                "use a new --out or the same model and objective options")
+        raise InputError(
+            saved,
+            f"the run folder was made with another config (differs in {refused}); "
+            "use a new --out or the same model and objective options",
+        )
     if diff:
-        notes.append(f"resuming with changed runtime settings: {', '.join(f'{k} {old.get(k)} -> {getattr(config, k)}' for k in diff)}")
+        notes.append(
+            f"resuming with changed runtime settings: {', '.join(f'{k} {old.get(k)} -> {getattr(config, k)}' for k in diff)}"
+        )
     return Resume(resume_from, notes)
 
 

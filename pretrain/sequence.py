@@ -37,10 +37,16 @@ def sequence_frames(queries: Sequence[Query], query: Query, n: int) -> list[Quer
     if n < 1:
         raise ValueError(f"a sequence has at least one frame, not {n}")
     key = (query.view.time, query.id)
-    before = [f for f in queries if f.segment == query.segment and f.tile == query.tile
-              and f.view.sequence == query.view.sequence and (f.view.time, f.id) < key]
+    before = [
+        f
+        for f in queries
+        if f.segment == query.segment
+        and f.tile == query.tile
+        and f.view.sequence == query.view.sequence
+        and (f.view.time, f.id) < key
+    ]
     before.sort(key=lambda f: (f.view.time, f.id))
-    return (before[len(before) - (n - 1):] if n > 1 else []) + [query]
+    return (before[len(before) - (n - 1) :] if n > 1 else []) + [query]
 
 
 def relative_poses(world_T_cam: Pose3) -> Pose2:
@@ -95,8 +101,13 @@ def _pool(values: list[Tensor], valid: Tensor, fallback: Tensor) -> Tensor:
     return torch.where(valid.any(0)[:, None], pooled, fallback)
 
 
-def fuse_queries(bevs: Sequence[QueryBEV], last_T_frame: Pose2, cell: float | None = None,
-                 match: Callable[[Tensor, Tensor], Tensor] | None = None, extend: bool = True) -> QueryBEV:
+def fuse_queries(
+    bevs: Sequence[QueryBEV],
+    last_T_frame: Pose2,
+    cell: float | None = None,
+    match: Callable[[Tensor, Tensor], Tensor] | None = None,
+    extend: bool = True,
+) -> QueryBEV:
     """Fuse the query BEVs of a sequence (the last one is the reference) into one query in the LAST frame's
     gravity frame.
 
@@ -142,7 +153,7 @@ def fuse_queries(bevs: Sequence[QueryBEV], last_T_frame: Pose2, cell: float | No
     ok = torch.stack(ok)
     valid = ok.any(0)
     keep = torch.ones(len(target), dtype=torch.bool)
-    keep[len(k_last):] = valid[len(k_last):]  # extension cells: only where some frame sees them
+    keep[len(k_last) :] = valid[len(k_last) :]  # extension cells: only where some frame sees them
     n_out = int(keep.sum())
     sel = torch.nonzero(keep, as_tuple=True)[0]
     ok, valid = ok[:, sel].to(device), valid[sel].to(device)
@@ -150,7 +161,7 @@ def fuse_queries(bevs: Sequence[QueryBEV], last_T_frame: Pose2, cell: float | No
 
     def fallback(x: Tensor) -> Tensor:
         out = x.new_zeros(n_out, x.shape[1])
-        out[:len(k_last)] = x
+        out[: len(k_last)] = x
         return out
 
     features = _pool([b.features[j] for b, j in zip(bevs, idx)], ok, fallback(last.features))
@@ -158,7 +169,7 @@ def fuse_queries(bevs: Sequence[QueryBEV], last_T_frame: Pose2, cell: float | No
         matching = match(features, valid)
     else:
         matching = _pool([b.matching[j] for b, j in zip(bevs, idx)], ok, fallback(last.matching))
-    points = torch.cat([last.points, (target[sel[len(k_last):]].double() + 0.5).mul(cell).to(last.points)])
+    points = torch.cat([last.points, (target[sel[len(k_last) :]].double() + 0.5).mul(cell).to(last.points)])
     return QueryBEV(points.to(device), features, valid, matching)
 
 

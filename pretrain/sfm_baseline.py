@@ -45,9 +45,9 @@ import itertools
 import math
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import torch
@@ -140,8 +140,12 @@ def require_pycolmap():
     matching with cameras); RuntimeError naming the installed version otherwise."""
     import pycolmap
 
-    need = [(pycolmap.Reconstruction, "add_image_with_trivial_frame"), (pycolmap, "FeatureExtractor"),
-            (pycolmap, "FeatureMatcher"), (pycolmap.Bitmap, "from_array")]
+    need = [
+        (pycolmap.Reconstruction, "add_image_with_trivial_frame"),
+        (pycolmap, "FeatureExtractor"),
+        (pycolmap, "FeatureMatcher"),
+        (pycolmap.Bitmap, "from_array"),
+    ]
     if not all(hasattr(obj, name) for obj, name in need):
         raise RuntimeError(f"the sfm-sift baseline needs pycolmap 4.x, found {getattr(pycolmap, '__version__', '?')}")
     return pycolmap
@@ -235,9 +239,12 @@ class SfmMap:
         import pycolmap
 
         if len(self._descriptors) != len(self.images):
-            self._descriptors = [pycolmap.FeatureDescriptors(type=pycolmap.FeatureExtractorType.SIFT,
-                                                             data=np.ascontiguousarray(im.descriptors))
-                                 for im in self.images]
+            self._descriptors = [
+                pycolmap.FeatureDescriptors(
+                    type=pycolmap.FeatureExtractorType.SIFT, data=np.ascontiguousarray(im.descriptors)
+                )
+                for im in self.images
+            ]
         return self._descriptors
 
 
@@ -271,8 +278,9 @@ def spatial_pairs(centres: np.ndarray, neighbors: int) -> list[tuple[int, int]]:
     return sorted(pairs)
 
 
-def match_with_poses(db_path: Path, names: list[str], map_T_cam: np.ndarray, pairs: list[tuple[int, int]],
-                     config: SfmConfig) -> int:
+def match_with_poses(
+    db_path: Path, names: list[str], map_T_cam: np.ndarray, pairs: list[tuple[int, int]], config: SfmConfig
+) -> int:
     """Match the image ``pairs`` (indices into ``names``) of a COLMAP database whose features are extracted,
     guided by the KNOWN poses ``map_T_cam`` (V, 4, 4): the essential matrix of each pair's relative pose
     restricts every keypoint's candidates to those within ``config.epipolar_max_error`` pixels of its epipolar
@@ -289,8 +297,9 @@ def match_with_poses(db_path: Path, names: list[str], map_T_cam: np.ndarray, pai
         feats = {}
         for name, im in images.items():
             k = np.asarray(db.read_keypoints(im.image_id), np.float32).reshape(-1, 6)[:, :2]
-            kp = pycolmap.keypoints_from_matrix(np.ascontiguousarray(np.c_[k, np.ones((len(k), 1), np.float32),
-                                                                            np.zeros((len(k), 1), np.float32)]))
+            kp = pycolmap.keypoints_from_matrix(
+                np.ascontiguousarray(np.c_[k, np.ones((len(k), 1), np.float32), np.zeros((len(k), 1), np.float32)])
+            )
             feats[name] = (kp, db.read_descriptors(im.image_id), cams[im.camera_id], im.image_id)
         matched = 0
         for i, j in pairs:
@@ -300,8 +309,11 @@ def match_with_poses(db_path: Path, names: list[str], map_T_cam: np.ndarray, pai
                 continue
             cam2_T_cam1 = np.linalg.inv(map_T_cam[j]) @ map_T_cam[i]
             rel = pycolmap.Rigid3d(cam2_T_cam1[:3])
-            tvg = pycolmap.TwoViewGeometry(config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
-                                           E=pycolmap.essential_matrix_from_pose(rel), cam2_from_cam1=rel)
+            tvg = pycolmap.TwoViewGeometry(
+                config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
+                E=pycolmap.essential_matrix_from_pose(rel),
+                cam2_from_cam1=rel,
+            )
             matcher.match_guided(config.epipolar_max_error, kp1, d1, c1, kp2, d2, c2, tvg)
             m = np.asarray(tvg.inlier_matches, np.uint32).reshape(-1, 2)
             if len(m) == 0:
@@ -346,22 +358,33 @@ def build_sfm_map(views: ViewTensors, world_T_cam: Pose3, work: Path, config: Sf
             reader = pycolmap.ImageReaderOptions()
             reader.camera_model = key[0]
             reader.camera_params = ",".join(repr(p) for p in key[1])
-            pycolmap.extract_features(db_path, img_dir, image_names=[names[i] for i in idx],
-                                      camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                      extraction_options=_extraction_options(config), device=pycolmap.Device.cpu)
+            pycolmap.extract_features(
+                db_path,
+                img_dir,
+                image_names=[names[i] for i in idx],
+                camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader,
+                extraction_options=_extraction_options(config),
+                device=pycolmap.Device.cpu,
+            )
             expected.update({names[i]: key for i in idx})
-        pairs = (list(itertools.combinations(range(n), 2)) if n <= config.exhaustive_max_images
-                 else spatial_pairs(T[:, :3, 3], config.spatial_neighbors))
+        pairs = (
+            list(itertools.combinations(range(n), 2))
+            if n <= config.exhaustive_max_images
+            else spatial_pairs(T[:, :3, 3], config.spatial_neighbors)
+        )
         if config.guided:
             match_with_poses(db_path, names, map_T_cam, pairs, config)
         elif n <= config.exhaustive_max_images:
             pycolmap.match_exhaustive(db_path, matching_options=_matching_options(config), device=pycolmap.Device.cpu)
         else:
             (work / "pairs.txt").write_text("".join(f"{names[i]} {names[j]}\n" for i, j in pairs))
-            pycolmap.match_image_pairs(db_path, matching_options=_matching_options(config),
-                                       pairing_options=pycolmap.ImportedPairingOptions(
-                                           match_list_path=str(work / "pairs.txt")),
-                                       device=pycolmap.Device.cpu)
+            pycolmap.match_image_pairs(
+                db_path,
+                matching_options=_matching_options(config),
+                pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(work / "pairs.txt")),
+                device=pycolmap.Device.cpu,
+            )
 
         db = pycolmap.Database.open(db_path)
         try:
@@ -375,13 +398,13 @@ def build_sfm_map(views: ViewTensors, world_T_cam: Pose3, work: Path, config: Sf
                 if got != expected[im.name]:
                     raise RuntimeError(f"COLMAP gave {im.name} the camera {got}, expected {expected[im.name]}")
                 cam_T_map = np.linalg.inv(map_T_cam[names.index(im.name)])
-                rec.add_image_with_trivial_frame(pycolmap.Image(name=im.name, camera_id=im.camera_id,
-                                                                image_id=im.image_id),
-                                                 pycolmap.Rigid3d(cam_T_map[:3]))
+                rec.add_image_with_trivial_frame(
+                    pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id),
+                    pycolmap.Rigid3d(cam_T_map[:3]),
+                )
             keypoints = int(db.num_keypoints())
             verified = int(db.num_verified_image_pairs())
-            descriptors = {im.image_id: np.asarray(db.read_descriptors(im.image_id).data, np.uint8)
-                           for im in db_images}
+            descriptors = {im.image_id: np.asarray(db.read_descriptors(im.image_id).data, np.uint8) for im in db_images}
             kps = {im.image_id: np.asarray(db.read_keypoints(im.image_id), np.float64)[:, :2] for im in db_images}
         finally:
             db.close()
@@ -394,8 +417,9 @@ def build_sfm_map(views: ViewTensors, world_T_cam: Pose3, work: Path, config: Sf
         opts.triangulation.min_angle = config.min_tri_angle
         opts.triangulation.random_seed = config.seed
         opts.mapper.filter_min_tri_angle = config.min_tri_angle
-        tri = pycolmap.triangulate_points(rec, db_path, img_dir, out_dir, clear_points=True, options=opts,
-                                          refine_intrinsics=False)
+        tri = pycolmap.triangulate_points(
+            rec, db_path, img_dir, out_dir, clear_points=True, options=opts, refine_intrinsics=False
+        )
 
     pids = sorted(int(p) for p in tri.points3D)
     index = {p: k for k, p in enumerate(pids)}
@@ -468,6 +492,7 @@ class QueryLocalizer:
         c = self.config
         with _colmap_log(c.quiet):
             p2d, p3d, nkp = self.correspondences(smap, image)
+
             def fail(why: str, inliers: int = 0) -> SfmQueryResult:
                 return SfmQueryResult(None, nkp, len(p2d), inliers, time.perf_counter() - t0, why)
 
@@ -518,8 +543,14 @@ class _ViewCollector:
         return views
 
 
-def evaluate_sfm(reader: DatasetReader, plan, config: SfmConfig | None = None, progress=None, on_map=None,
-                 workdir: Path | None = None) -> Iterator:
+def evaluate_sfm(
+    reader: DatasetReader,
+    plan,
+    config: SfmConfig | None = None,
+    progress=None,
+    on_map=None,
+    workdir: Path | None = None,
+) -> Iterator:
     """Localize every selected query of ``plan`` (a :class:`pretrain.localize.EvalPlan`: split, query cap, map
     view selection) with the SfM+SIFT baseline -> :class:`pretrain.localize.QueryRecord` rows (solver
     ``sfm-sift``, modality ``streetview``, score = PnP inliers).
@@ -558,11 +589,23 @@ def evaluate_sfm(reader: DatasetReader, plan, config: SfmConfig | None = None, p
             if res.ok:
                 pose = tile_T_query(tile, res.world_T_cam)
                 dt, dr = pose.error(gt)
-                est = dict(err_m=float(dt), err_deg=float(dr), pred_x=float(pose.t[0]), pred_y=float(pose.t[1]),
-                           pred_yaw_deg=math.degrees(float(pose.angle)))
+                est = dict(
+                    err_m=float(dt),
+                    err_deg=float(dr),
+                    pred_x=float(pose.t[0]),
+                    pred_y=float(pose.t[1]),
+                    pred_yaw_deg=math.degrees(float(pose.angle)),
+                )
             else:
                 est = dict(err_m=math.inf, err_deg=180.0, pred_x=math.nan, pred_y=math.nan, pred_yaw_deg=math.nan)
-            yield QueryRecord(**shared, **est, solver=SOLVER, modality=MODALITY, score=float(res.inliers),
-                              seconds=res.seconds, map_seconds=smap.seconds)
+            yield QueryRecord(
+                **shared,
+                **est,
+                solver=SOLVER,
+                modality=MODALITY,
+                score=float(res.inliers),
+                seconds=res.seconds,
+                map_seconds=smap.seconds,
+            )
             if progress is not None:
                 progress()

@@ -71,9 +71,22 @@ class WorldGrid:
             raise ValueError("a stitched grid needs at least one tile")
         if not (cell > 0 and math.isfinite(cell)):
             raise ValueError("the grid cell must be positive")
-        corners = np.concatenate([t.tile_to_world(np.array([[-t.length / 2, -t.width / 2], [t.length / 2, -t.width / 2],
-                                                             [t.length / 2, t.width / 2], [-t.length / 2, t.width / 2]],
-                                                            np.float64)) for t in tiles])
+        corners = np.concatenate(
+            [
+                t.tile_to_world(
+                    np.array(
+                        [
+                            [-t.length / 2, -t.width / 2],
+                            [t.length / 2, -t.width / 2],
+                            [t.length / 2, t.width / 2],
+                            [-t.length / 2, t.width / 2],
+                        ],
+                        np.float64,
+                    )
+                )
+                for t in tiles
+            ]
+        )
         lo, hi = corners.min(0), corners.max(0)
         i0, j1 = math.floor(lo[0] / cell + 1e-9), math.ceil(hi[1] / cell - 1e-9)
         i1, j0 = math.ceil(hi[0] / cell - 1e-9), math.floor(lo[1] / cell + 1e-9)
@@ -95,8 +108,10 @@ class WorldGrid:
         """Rows and columns of the cells whose centres may fall inside ``tile`` (its bounding box)."""
         g = WorldGrid.covering([tile], self.cell)
         r0, c0 = round((self.y0 - g.y0) / self.cell), round((g.x0 - self.x0) / self.cell)
-        return (slice(max(0, r0), max(0, min(self.rows, r0 + g.rows))),
-                slice(max(0, c0), max(0, min(self.cols, c0 + g.cols))))
+        return (
+            slice(max(0, r0), max(0, min(self.rows, r0 + g.rows))),
+            slice(max(0, c0), max(0, min(self.cols, c0 + g.cols))),
+        )
 
     def to_dict(self) -> dict:
         return {"x0": self.x0, "y0": self.y0, "cell": self.cell, "rows": self.rows, "cols": self.cols}
@@ -200,23 +215,44 @@ def crop_tile(st: Stitched, tile: Tile) -> tuple[Tensor, Tensor]:
 # --------------------------------------------------------------------------------------------
 # files
 # --------------------------------------------------------------------------------------------
-def map_meta(grid: WorldGrid, georef: Georef, channels: int, modality: str, tiles: list[dict], mapper: dict,
-             valid_cells: int, dataset: str = "", split: str | None = None) -> dict:
+def map_meta(
+    grid: WorldGrid,
+    georef: Georef,
+    channels: int,
+    modality: str,
+    tiles: list[dict],
+    mapper: dict,
+    valid_cells: int,
+    dataset: str = "",
+    split: str | None = None,
+) -> dict:
     """The map.json object. ``origin_local``: (x, y) of the grid's top-left corner in local metres;
     ``origin_crs``: the same point in the dataset's CRS (local + the dataset origin); ``crs``: the dataset's CRS
     (None: an unreferenced local frame)."""
     origin_crs = georef.to_crs(np.array([[grid.x0, grid.y0]], np.float64))[0]
     return {
-        "format": FORMAT, "version": VERSION,
-        "origin_local": [grid.x0, grid.y0], "origin_crs": [float(origin_crs[0]), float(origin_crs[1])],
-        "crs": georef.crs, "dataset_origin": [float(v) for v in georef.origin],
-        "cell": grid.cell, "shape": [grid.rows, grid.cols], "channels": channels,
+        "format": FORMAT,
+        "version": VERSION,
+        "origin_local": [grid.x0, grid.y0],
+        "origin_crs": [float(origin_crs[0]), float(origin_crs[1])],
+        "crs": georef.crs,
+        "dataset_origin": [float(v) for v in georef.origin],
+        "cell": grid.cell,
+        "shape": [grid.rows, grid.cols],
+        "channels": channels,
         "layout": "north-up: row i covers y in (y0-(i+1)*cell, y0-i*cell], column j covers x in "
-                  "[x0+j*cell, x0+(j+1)*cell), (x0, y0) = origin_local",
-        "resampling": {"features": "bilinear over the valid neighbours", "valid": "nearest cell",
-                       "stitching": "cell-wise max over the valid tiles"},
-        "modality": modality, "dataset": dataset, "split": split,
-        "valid_cells": int(valid_cells), "tiles": tiles, "mapper": mapper,
+        "[x0+j*cell, x0+(j+1)*cell), (x0, y0) = origin_local",
+        "resampling": {
+            "features": "bilinear over the valid neighbours",
+            "valid": "nearest cell",
+            "stitching": "cell-wise max over the valid tiles",
+        },
+        "modality": modality,
+        "dataset": dataset,
+        "split": split,
+        "valid_cells": int(valid_cells),
+        "tiles": tiles,
+        "mapper": mapper,
     }
 
 
@@ -225,8 +261,11 @@ def save_stitched(out: Path, st: Stitched, preview: bool = True) -> None:
     from safetensors.torch import save_file
 
     out = Path(out)
-    save_file({"features": st.features.to(torch.float16).contiguous(), "valid": st.valid.contiguous()},
-              str(out / MAP_FILE), metadata={"format": FORMAT, "version": str(VERSION)})
+    save_file(
+        {"features": st.features.to(torch.float16).contiguous(), "valid": st.valid.contiguous()},
+        str(out / MAP_FILE),
+        metadata={"format": FORMAT, "version": str(VERSION)},
+    )
     (out / META_FILE).write_text(json.dumps(st.meta, indent=2, sort_keys=True) + "\n")
     if preview:
         from snapseg.data import write_image
@@ -265,9 +304,17 @@ def load_stitched(folder: str | Path) -> Stitched:
     except (SafetensorError, OSError) as e:
         raise InputError(map_path, f"unreadable safetensors file: {e}") from None
     f, v = arrays.get("features"), arrays.get("valid")
-    if f is None or v is None or f.ndim != 3 or tuple(f.shape[1:]) != grid.shape or tuple(v.shape) != grid.shape \
-            or v.dtype != torch.bool:
-        raise InputError(map_path, f"expected features (C, {rows}, {cols}) and bool valid ({rows}, {cols}) as map.json says")
+    if (
+        f is None
+        or v is None
+        or f.ndim != 3
+        or tuple(f.shape[1:]) != grid.shape
+        or tuple(v.shape) != grid.shape
+        or v.dtype != torch.bool
+    ):
+        raise InputError(
+            map_path, f"expected features (C, {rows}, {cols}) and bool valid ({rows}, {cols}) as map.json says"
+        )
     return Stitched(f.float(), v, grid, meta, folder)
 
 
@@ -304,8 +351,15 @@ def mapper_digest(mapper) -> str:
     return module_digest(mapper)
 
 
-def build_stitched(reader, mapper, opts: MapOptions, map_views: int = 20, view_margin: float = 16.0,
-                   min_view_overlap: float = 0.0, progress: bool = False) -> Stitched:
+def build_stitched(
+    reader,
+    mapper,
+    opts: MapOptions,
+    map_views: int = 20,
+    view_margin: float = 16.0,
+    min_view_overlap: float = 0.0,
+    progress: bool = False,
+) -> Stitched:
     """Build every tile map of the chosen segments with localization's view selection
     (:func:`pretrain.localize.tile_maps`; ``map_views``, ``view_margin``, ``min_view_overlap`` as its EvalPlan,
     where ``opts`` leaves them None) and stitch them; ``meta`` is filled in."""
@@ -331,13 +385,19 @@ def build_stitched(reader, mapper, opts: MapOptions, map_views: int = 20, view_m
     c = mapper.config.feature_dim
     gb = c * grid.rows * grid.cols * 4 / 2**30
     if gb > opts.max_gigabytes:
-        raise InputError("--segments", f"the grid over these tiles is {grid.rows} x {grid.cols} cells at {cell:g} m "
-                                       f"({gb:.1f} GB of float32 features > max_gigabytes {opts.max_gigabytes:g}): "
-                                       f"map fewer segments (--segments) or a coarser --cell")
-    plan = EvalPlan(variants=[opts.modality], split=opts.split,
-                    map_views=opts.map_views if opts.map_views is not None else map_views,
-                    view_margin=opts.view_margin if opts.view_margin is not None else view_margin,
-                    min_view_overlap=min_view_overlap)
+        raise InputError(
+            "--segments",
+            f"the grid over these tiles is {grid.rows} x {grid.cols} cells at {cell:g} m "
+            f"({gb:.1f} GB of float32 features > max_gigabytes {opts.max_gigabytes:g}): "
+            f"map fewer segments (--segments) or a coarser --cell",
+        )
+    plan = EvalPlan(
+        variants=[opts.modality],
+        split=opts.split,
+        map_views=opts.map_views if opts.map_views is not None else map_views,
+        view_margin=opts.view_margin if opts.view_margin is not None else view_margin,
+        min_view_overlap=min_view_overlap,
+    )
     device = next(iter(mapper.parameters()), torch.zeros(0)).device
     stitcher, used = Stitcher(grid, c), []
     t0 = time.perf_counter()
@@ -348,16 +408,33 @@ def build_stitched(reader, mapper, opts: MapOptions, map_views: int = 20, view_m
         nm, sec = tm.maps[opts.modality]
         stitcher.add(nm.features, nm.valid, nm.tile)
         t = nm.tile
-        used.append({"segment": seg_id, "tile": tile_id, "center": [t.cx, t.cy], "yaw": t.yaw, "length": t.length,
-                     "width": t.width, "cell": t.cell, "views": int(tm.view_poses.shape[0]),
-                     "valid_cells": int(nm.valid.sum()), "seconds": round(sec, 3)})
+        used.append(
+            {
+                "segment": seg_id,
+                "tile": tile_id,
+                "center": [t.cx, t.cy],
+                "yaw": t.yaw,
+                "length": t.length,
+                "width": t.width,
+                "cell": t.cell,
+                "views": int(tm.view_poses.shape[0]),
+                "valid_cells": int(nm.valid.sum()),
+                "seconds": round(sec, 3),
+            }
+        )
     if not used:
         raise InputError(Path(reader.root), f"no tile of the chosen segments has the inputs of {opts.modality!r}")
     st = stitcher.result()
-    info = {"digest": mapper_digest(mapper), "config": mapper.config.to_dict(),
-            "map_views": plan.map_views, "view_margin": plan.view_margin, "min_view_overlap": plan.min_view_overlap}
-    st.meta = map_meta(grid, reader.georef, c, opts.modality, used, info, int(st.valid.sum()),
-                       getattr(reader, "name", ""), opts.split)
+    info = {
+        "digest": mapper_digest(mapper),
+        "config": mapper.config.to_dict(),
+        "map_views": plan.map_views,
+        "view_margin": plan.view_margin,
+        "min_view_overlap": plan.min_view_overlap,
+    }
+    st.meta = map_meta(
+        grid, reader.georef, c, opts.modality, used, info, int(st.valid.sum()), getattr(reader, "name", ""), opts.split
+    )
     st.meta["seconds"] = round(time.perf_counter() - t0, 2)
     return st
 
@@ -386,7 +463,9 @@ class StitchedMapper:
         return getattr(self.mapper, name)
 
     def build_map(self, tile: Tile, views, aerial, train: bool = False) -> NeuralMap:
-        given = ({"streetview"} if views is not None and len(views) > 0 else set()) | ({"aerial"} if aerial is not None else set())
+        given = ({"streetview"} if views is not None and len(views) > 0 else set()) | (
+            {"aerial"} if aerial is not None else set()
+        )
         if given != self.needs:
             raise ValueError(f"the stitched map is the {self.modality!r} variant; asked for inputs {sorted(given)}")
         dev = self.mapper.matching_head.weight.device if hasattr(self.mapper, "matching_head") else torch.device("cpu")
@@ -408,8 +487,10 @@ def stitched_localization(mapper, reader, opts):
     st = load_stitched(opts.stitched)
     wrapped = StitchedMapper(mapper, st)
     if list(opts.modalities) != [wrapped.modality]:
-        log.info(f"note: --stitched: the map is the {wrapped.modality!r} variant, which replaces --modalities "
-                 f"{','.join(opts.modalities)}")
+        log.info(
+            f"note: --stitched: the map is the {wrapped.modality!r} variant, which replaces --modalities "
+            f"{','.join(opts.modalities)}"
+        )
         opts = replace(opts, modalities=[wrapped.modality])
     segs = {t["segment"] for t in st.meta.get("tiles", [])}
     if opts.split in reader.splits:

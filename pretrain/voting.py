@@ -15,8 +15,8 @@ score E of ``pretrain.poses`` the correlation has no ReLU (it is linear, as FFT 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -73,8 +73,9 @@ def rotate_template(t: Template, angles: Tensor) -> tuple[Tensor, Tensor]:
     cm, size, _ = t.features.shape
     c, s = torch.cos(angles).float(), torch.sin(angles).float()
     # affine_grid works in normalised coords; the template is square, so R(-angle) applies unchanged
-    theta = torch.stack([torch.stack([c, s, torch.zeros_like(c)], -1),
-                         torch.stack([-s, c, torch.zeros_like(c)], -1)], -2).to(t.features.device)
+    theta = torch.stack(
+        [torch.stack([c, s, torch.zeros_like(c)], -1), torch.stack([-s, c, torch.zeros_like(c)], -1)], -2
+    ).to(t.features.device)
     grid = F.affine_grid(theta, [len(angles), 1, size, size], align_corners=False)
     src = torch.cat([t.features * t.valid, t.valid[None].to(t.features.dtype)])[None].expand(len(angles), -1, -1, -1)
     out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
@@ -151,9 +152,17 @@ def _fft_size(n: int) -> int:
 CHUNK = 8  # rotations per correlation batch: ~0.7 GB on the paper tile, as fast as 4-32 (bench_voting_memory)
 
 
-def exhaustive_voting(q_points: Tensor, q_matching: Tensor, q_valid: Tensor, m_matching: Tensor,
-                      m_valid: Tensor, tile: Tile, num_rotations: int = 360, min_overlap: float = 0.3,
-                      chunk: int = CHUNK) -> VotingResult:
+def exhaustive_voting(
+    q_points: Tensor,
+    q_matching: Tensor,
+    q_valid: Tensor,
+    m_matching: Tensor,
+    m_valid: Tensor,
+    tile: Tile,
+    num_rotations: int = 360,
+    min_overlap: float = 0.3,
+    chunk: int = CHUNK,
+) -> VotingResult:
     """Exhaustive search over R rotations x all translations at the map cell size.
 
     q_points (N, 2) gravity-frame xy (m), q_matching (N, Cm), q_valid (N,); m_matching (Cm, rows, cols),

@@ -20,7 +20,6 @@ from snapseg.errors import InputError
 from .readers import FORMATS
 
 
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="*", metavar="INPUT", help="labelled point files (file mode)")
     p.add_argument("--classes", help="class map: a name (snapseg, semantickitti, asprs) or a JSON file")
@@ -38,18 +37,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d = p.add_argument_group("dataset mode")
     d.add_argument("--data", type=Path, help="dataset folder: rasterize every segment's tiles into DIR/rasters")
     d.add_argument("--kind", default="lidar", choices=("lidar", "sfm"), help="which point files to rasterize")
-    d.add_argument("--workers", type=int, help="processes (dataset mode: one segment each, default 1; "
-                                                "tiles mode: default all CPUs)")
+    d.add_argument(
+        "--workers",
+        type=int,
+        help="processes (dataset mode: one segment each, default 1; tiles mode: default all CPUs)",
+    )
     d.add_argument("--overwrite", action="store_true", help="redo tiles whose raster already exists")
     m = p.add_argument_group("tiles mode (many tiles in one streaming pass)")
     m.add_argument("--tiles", type=Path, help="tile list: CSV id,cx,cy,yaw[,length,width,cell] or GeoJSON rectangles")
-    m.add_argument("--tiles-from-line", type=Path, metavar="LINE",
-                   help="GeoJSON LineString(s): tiles every --spacing m along them (written to OUT/tiles.csv)")
-    m.add_argument("--tiles-from-trajectory", type=Path, metavar="DATASET",
-                   help="a snapseg dataset: tiles every --spacing m along each sequence's camera trajectory "
-                        "(written to OUT/tiles.csv)")
-    m.add_argument("--spacing", type=float, default=16.0,
-                   help="metres between tiles along --tiles-from-line / --tiles-from-trajectory")
+    m.add_argument(
+        "--tiles-from-line",
+        type=Path,
+        metavar="LINE",
+        help="GeoJSON LineString(s): tiles every --spacing m along them (written to OUT/tiles.csv)",
+    )
+    m.add_argument(
+        "--tiles-from-trajectory",
+        type=Path,
+        metavar="DATASET",
+        help="a snapseg dataset: tiles every --spacing m along each sequence's camera trajectory "
+        "(written to OUT/tiles.csv)",
+    )
+    m.add_argument(
+        "--spacing",
+        type=float,
+        default=16.0,
+        help="metres between tiles along --tiles-from-line / --tiles-from-trajectory",
+    )
     m.add_argument("--chunk-points", type=int, default=500_000, help="points read and binned at a time")
     m.add_argument("--scheduler", help="dask: 'local' (a LocalCluster of --workers processes) or a scheduler address")
     m.add_argument("--geotiff", action="store_true", help="also write OUT/<id>.tif (surface + object bands)")
@@ -115,8 +129,15 @@ def _run_tiles(args: argparse.Namespace) -> int:
     from .stream import default_workers, rasterize_tiles
     from .tiles_list import TileDefaults, read_tiles, tiles_along_lines, tiles_along_trajectory, write_tiles_csv
 
-    lists = [f for f, v in (("--tiles", args.tiles), ("--tiles-from-line", args.tiles_from_line),
-                            ("--tiles-from-trajectory", args.tiles_from_trajectory)) if v is not None]
+    lists = [
+        f
+        for f, v in (
+            ("--tiles", args.tiles),
+            ("--tiles-from-line", args.tiles_from_line),
+            ("--tiles-from-trajectory", args.tiles_from_trajectory),
+        )
+        if v is not None
+    ]
     if len(lists) > 1:
         raise InputError(lists[0], f"give one of {', '.join(lists)}, not several")
     for flag, value in (("--tile", args.tile), ("--poses", args.poses), ("--preview", args.preview)):
@@ -145,13 +166,25 @@ def _run_tiles(args: argparse.Namespace) -> int:
             return 0
     if not args.inputs:
         raise InputError(None, "no INPUT files")
-    summary = rasterize_tiles(args.inputs, tiles, get_class_map(args.classes), args.out, params=params,
-                              fmt=args.format, label_attribute=args.label_attribute,
-                              workers=args.workers or default_workers(), scheduler=args.scheduler,
-                              chunk_points=args.chunk_points, geotiff=args.geotiff, tiles_crs=tiles_crs)
+    summary = rasterize_tiles(
+        args.inputs,
+        tiles,
+        get_class_map(args.classes),
+        args.out,
+        params=params,
+        fmt=args.format,
+        label_attribute=args.label_attribute,
+        workers=args.workers or default_workers(),
+        scheduler=args.scheduler,
+        chunk_points=args.chunk_points,
+        geotiff=args.geotiff,
+        tiles_crs=tiles_crs,
+    )
     _warn(summary.warnings)
-    print(f"{args.out}: wrote {len(summary.written)} tiles from {summary.points} points, "
-          f"{len(summary.skipped)} already done")
+    print(
+        f"{args.out}: wrote {len(summary.written)} tiles from {summary.points} points, "
+        f"{len(summary.skipped)} already done"
+    )
     return 0
 
 
@@ -161,10 +194,10 @@ def _params(args: argparse.Namespace):
 
 def _run_files(args: argparse.Namespace) -> int:
     from snapseg.classes import get_class_map
+    from snapseg.kitti import read_calib, read_poses, world_T_scans
     from snapseg.tiles import Tile
 
     from .core import bin_points, result_warnings
-    from snapseg.kitti import read_calib, read_poses, world_T_scans
     from .sources import PointSource, load_sources
 
     if not args.inputs:
@@ -200,6 +233,8 @@ def _run_files(args: argparse.Namespace) -> int:
 
         write_preview(result, args.preview)
     result.save(args.out)
-    print(f"{args.out}: {result.num_in_tile} of {result.num_points} points in the tile, "
-          f"{int(result.observed.sum())} cells observed, {int((result.surface != 255).sum())} with a surface")
+    print(
+        f"{args.out}: {result.num_in_tile} of {result.num_points} points in the tile, "
+        f"{int(result.observed.sum())} cells observed, {int((result.surface != 255).sum())} with a surface"
+    )
     return 0

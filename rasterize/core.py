@@ -27,7 +27,16 @@ from pathlib import Path
 import numpy as np
 
 from snapseg.atomic import save_npz
-from snapseg.classes import CLASSES, IGNORED, NO_SURFACE, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES, ClassMap, get_class_map
+from snapseg.classes import (
+    CLASSES,
+    IGNORED,
+    NO_SURFACE,
+    NUM_SURFACE,
+    OBJECT_CLASSES,
+    SURFACE_CLASSES,
+    ClassMap,
+    get_class_map,
+)
 from snapseg.errors import InputError
 from snapseg.tiles import Tile
 
@@ -113,8 +122,15 @@ class RasterResult:
             raise InputError(path, f"surface shape {arrays['surface'].shape} does not match the tile {tile.shape}")
         mp = arrays.get("min_points", np.array([1, 2]))
         counts = arrays["counts"]
-        return cls(arrays["surface"], arrays["objects"], counts, arrays["observed"], tile,
-                   RasterParams(int(mp[0]), int(mp[1])), num_in_tile=int(counts.sum()))
+        return cls(
+            arrays["surface"],
+            arrays["objects"],
+            counts,
+            arrays["observed"],
+            tile,
+            RasterParams(int(mp[0]), int(mp[1])),
+            num_in_tile=int(counts.sum()),
+        )
 
 
 def cell_keys(xyz: np.ndarray, tile: Tile) -> tuple[np.ndarray, np.ndarray]:
@@ -227,8 +243,14 @@ def slot_keys(xyz: np.ndarray, ids: np.ndarray, tile: Tile) -> tuple[np.ndarray,
     return key, keep, nonfinite
 
 
-def finalize(hist: np.ndarray, tile: Tile, params: RasterParams = RasterParams(), num_points: int = 0,
-             num_in_tile: int | None = None, num_nonfinite: int = 0) -> RasterResult:
+def finalize(
+    hist: np.ndarray,
+    tile: Tile,
+    params: RasterParams = RasterParams(),
+    num_points: int = 0,
+    num_in_tile: int | None = None,
+    num_nonfinite: int = 0,
+) -> RasterResult:
     """Rasters of a tile from its (summed) histogram ``hist`` (rows * cols * 11,) of :func:`cell_histogram`
     (any integer dtype): counts, observed, surface argmax and object thresholds. ``num_in_tile``
     defaults to the histogram's total."""

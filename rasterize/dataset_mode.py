@@ -77,8 +77,11 @@ def _las_origin(path: Path, reader: DatasetReader) -> tuple[float, float, float]
 
         want = georef.pyproj_crs()
         if not same_crs(crs, want):
-            raise InputError(path, f"its CRS {crs.name!r} differs from the dataset's {want.name!r} "
-                                   f"({reader.root / 'dataset.json'}); reproject the file first")
+            raise InputError(
+                path,
+                f"its CRS {crs.name!r} differs from the dataset's {want.name!r} "
+                f"({reader.root / 'dataset.json'}); reproject the file first",
+            )
     return georef.origin
 
 

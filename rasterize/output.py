@@ -25,7 +25,6 @@ from snapseg.classes import OBJECT_CLASSES, SURFACE_CLASSES
 from .core import RasterResult
 from .tiles_list import footprint
 
-
 NPZ_LEVEL = 1  # zlib level of the tiles' NPZs
 
 
@@ -50,8 +49,10 @@ def save_raster_npz(result: RasterResult, path: str | Path, level: int = NPZ_LEV
     """Write the raster NPZ of ``result`` atomically, deflated at zlib ``level`` (a zip of ``<name>.npy``
     members, as np.savez writes; no pickle)."""
     arrays = raster_arrays(result)
-    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, allowZip64=True,
-                                                   compresslevel=level) as zf:
+    with (
+        atomic_path(path) as tmp,
+        zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, allowZip64=True, compresslevel=level) as zf,
+    ):
         for name, a in arrays.items():
             with zf.open(f"{name}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(a), allow_pickle=False)
@@ -65,8 +66,7 @@ def tile_transform(result: RasterResult):
     t = result.tile
     c, s = math.cos(t.yaw), math.sin(t.yaw)
     hl, hw = t.length / 2, t.width / 2
-    return Affine(c * t.cell, -s * t.cell, t.cx - c * hl + s * hw,
-                  s * t.cell, c * t.cell, t.cy - s * hl - c * hw)
+    return Affine(c * t.cell, -s * t.cell, t.cx - c * hl + s * hw, s * t.cell, c * t.cell, t.cy - s * hl - c * hw)
 
 
 def write_geotiff(result: RasterResult, path: str | Path, crs=None) -> Path:
@@ -76,9 +76,17 @@ def write_geotiff(result: RasterResult, path: str | Path, crs=None) -> Path:
 
     rows, cols = result.tile.shape
     bands = np.concatenate([result.surface[None], np.moveaxis(result.objects, -1, 0)]).astype(np.uint8)
-    profile = dict(driver="GTiff", width=cols, height=rows, count=len(bands), dtype="uint8", nodata=255,
-                   transform=tile_transform(result), compress="deflate",
-                   crs=None if crs is None else CRS.from_wkt(crs.to_wkt()))
+    profile = dict(
+        driver="GTiff",
+        width=cols,
+        height=rows,
+        count=len(bands),
+        dtype="uint8",
+        nodata=255,
+        transform=tile_transform(result),
+        compress="deflate",
+        crs=None if crs is None else CRS.from_wkt(crs.to_wkt()),
+    )
     with atomic_path(path) as tmp:
         with rasterio.open(tmp, "w", **profile) as ds:
             ds.write(bands)
@@ -99,7 +107,12 @@ def tile_index_feature(tile_id: str, result: RasterResult) -> dict:
             "id": tile_id,
             "points": int(result.counts.sum(dtype=np.int64)),
             "observed_share": round(float(result.observed.mean()), 6),
-            "cx": t.cx, "cy": t.cy, "yaw": t.yaw, "length": t.length, "width": t.width, "cell": t.cell,
+            "cx": t.cx,
+            "cy": t.cy,
+            "yaw": t.yaw,
+            "length": t.length,
+            "width": t.width,
+            "cell": t.cell,
         },
     }
 

@@ -38,8 +38,12 @@ def write_preview(result: RasterResult, path: str | Path, title: str = "") -> Pa
     rows, cols = result.surface.shape
     t = result.tile
     fig, ax = plt.subplots(figsize=(min(16.0, max(6.0, cols / 25)), min(16.0, max(3.0, rows / 25)) + 1.6))
-    ax.imshow(raster_rgb(result), origin="lower", interpolation="nearest",
-              extent=(-t.length / 2, t.length / 2, -t.width / 2, t.width / 2))
+    ax.imshow(
+        raster_rgb(result),
+        origin="lower",
+        interpolation="nearest",
+        extent=(-t.length / 2, t.length / 2, -t.width / 2, t.width / 2),
+    )
     ax.set_xlabel("tile x (m)")
     ax.set_ylabel("tile y (m)")
     ax.set_title(title or f"tile ({t.cx:.2f}, {t.cy:.2f}), yaw {np.degrees(t.yaw):.1f} deg, {t.cell} m cells")

@@ -27,8 +27,11 @@ def detect_format(path: str | Path, fmt: str = "auto") -> str:
         return fmt
     found = _SUFFIX_FORMAT.get(path.suffix.lower())
     if found is None:
-        raise InputError(path, f"unknown point file format {path.suffix or '(no suffix)'!r}; expected "
-                               f"{', '.join(sorted(_SUFFIX_FORMAT))} or --format")
+        raise InputError(
+            path,
+            f"unknown point file format {path.suffix or '(no suffix)'!r}; expected "
+            f"{', '.join(sorted(_SUFFIX_FORMAT))} or --format",
+        )
     return found
 
 

@@ -13,9 +13,9 @@ import numpy as np
 
 from snapseg.classes import ClassMap
 from snapseg.errors import InputError
+from snapseg.kitti import scan_index, transform_points
 
 from .core import count_nonfinite
-from snapseg.kitti import scan_index, transform_points
 from .readers import read_points
 
 

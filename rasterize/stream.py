@@ -28,10 +28,10 @@ import math
 import os
 import sys
 import threading
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, as_completed, wait
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -149,8 +149,9 @@ class TileGrid:
         return {t: point[a:b] for t, a, b in zip(present.tolist(), starts, ends)}
 
 
-def _covered_cells(tiles: list[Tile], boxes: np.ndarray, x0: float, y0: float, size: float, nx: int,
-                   ny: int) -> tuple[np.ndarray, np.ndarray]:
+def _covered_cells(
+    tiles: list[Tile], boxes: np.ndarray, x0: float, y0: float, size: float, nx: int, ny: int
+) -> tuple[np.ndarray, np.ndarray]:
     """(grid cell keys, tile numbers 0..len(tiles)-1) of the grid cells that overlap each tile's padded
     rectangle: the cells of its box that pass the separating-axis test on the tile's own axes."""
     gx0 = np.clip(np.floor((boxes[:, 0] - x0) / size), 0, nx - 1).astype(np.int64)
@@ -163,8 +164,10 @@ def _covered_cells(tiles: list[Tile], boxes: np.ndarray, x0: float, y0: float, s
     local = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
     gx = gx0[owner] + local % wide[owner]
     gy = gy0[owner] + local // wide[owner]
-    prm = np.array([(t.cx, t.cy, math.cos(t.yaw), math.sin(t.yaw), t.length / 2 + t.cell, t.width / 2 + t.cell)
-                    for t in tiles], np.float64)[owner]
+    prm = np.array(
+        [(t.cx, t.cy, math.cos(t.yaw), math.sin(t.yaw), t.length / 2 + t.cell, t.width / 2 + t.cell) for t in tiles],
+        np.float64,
+    )[owner]
     dx = x0 + (gx + 0.5) * size - prm[:, 0]
     dy = y0 + (gy + 0.5) * size - prm[:, 1]
     c, s = prm[:, 2], prm[:, 3]
@@ -219,8 +222,11 @@ def common_crs(files: list[PointFile]):
     first = next((f for f in files if f.crs is not None), None)
     for f in files:
         if f.crs is not None and not f.crs.equals(first.crs, ignore_axis_order=True):
-            raise InputError(f.path, f"CRS {f.crs.name!r} differs from {first.crs.name!r} of {first.path}; "
-                                     f"all point files of one call must share a CRS")
+            raise InputError(
+                f.path,
+                f"CRS {f.crs.name!r} differs from {first.crs.name!r} of {first.path}; "
+                f"all point files of one call must share a CRS",
+            )
     return None if first is None else first.crs
 
 
@@ -243,7 +249,9 @@ def plan_tasks(files: list[PointFile], boxes: np.ndarray, task_points: int) -> l
             near = np.arange(len(boxes))
         else:
             xmin, ymin, xmax, ymax = f.bbox
-            near = np.flatnonzero((boxes[:, 0] <= xmax) & (boxes[:, 2] >= xmin) & (boxes[:, 1] <= ymax) & (boxes[:, 3] >= ymin))
+            near = np.flatnonzero(
+                (boxes[:, 0] <= xmax) & (boxes[:, 2] >= xmin) & (boxes[:, 1] <= ymax) & (boxes[:, 3] >= ymin)
+            )
         if not len(near):
             continue
         near_t = tuple(near.tolist())
@@ -294,8 +302,9 @@ def _chunks(job: Job, task: Task) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     sel = laspy.DecompressionSelection
     keep = sel.XY_RETURNS_CHANNEL | sel.Z | sel.CLASSIFICATION
     try:
-        with laspy.open(f.path, laz_backend=laspy.LazBackend.Lazrs if f.fmt == "laz" else None,
-                        decompression_selection=keep) as reader:
+        with laspy.open(
+            f.path, laz_backend=laspy.LazBackend.Lazrs if f.fmt == "laz" else None, decompression_selection=keep
+        ) as reader:
             if task.start:
                 reader.seek(task.start)
             left = task.stop - task.start
@@ -332,8 +341,11 @@ def run_task(job: Job, task: Task) -> Partial:
             key = key[keep]
             if len(key):
                 if t not in planned:  # tiles are assigned to files by header bounds: this point would be lost
-                    raise InputError(f.path, "points lie outside the bounding box of the LAS header; rewrite "
-                                             "the header bounds (e.g. laspy, or lasinfo -repair_bb)")
+                    raise InputError(
+                        f.path,
+                        "points lie outside the bounding box of the LAS header; rewrite "
+                        "the header bounds (e.g. laspy, or lasinfo -repair_bb)",
+                    )
                 keys.setdefault(t, []).append(key.astype(np.int32))
         del xyz, labels, ids
     sparse = {}
@@ -403,7 +415,8 @@ class TaskRunner:
         if self._mode == "pool":
             n = min(self.workers, len(self.tasks))
             self._pool = self._stack.enter_context(
-                ProcessPoolExecutor(max_workers=n, initializer=_init_worker, initargs=(self.job,)))
+                ProcessPoolExecutor(max_workers=n, initializer=_init_worker, initargs=(self.job,))
+            )
             self._stack.callback(self._cancel)
             self._fill(self._pool.submit, _run_pooled)  # the first submit forks all n workers
         elif self._mode == "dask":
@@ -466,8 +479,10 @@ def _dask_client(scheduler: str, workers: int) -> Iterator:
     except ImportError:
         raise InputError("--scheduler", "needs dask.distributed (pip install 'dask[distributed]')") from None
     if scheduler == "local":
-        with (LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
-              Client(cluster) as client):
+        with (
+            LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+            Client(cluster) as client,
+        ):
             yield client
         return
     try:
@@ -589,8 +604,17 @@ def finalize_sparse(tile: Tile, counts: np.ndarray | Counts, params: RasterParam
     objects[cells] = part.objects[0, :m]
     out = np.zeros((rows * cols, part.counts.shape[-1]), part.counts.dtype)
     out[cells] = part.counts[0, :m]
-    return RasterResult(surface.reshape(rows, cols), objects.reshape(rows, cols, -1), out.reshape(rows, cols, -1),
-                        observed.reshape(rows, cols), tile, params, 0, part.num_in_tile, 0)
+    return RasterResult(
+        surface.reshape(rows, cols),
+        objects.reshape(rows, cols, -1),
+        out.reshape(rows, cols, -1),
+        observed.reshape(rows, cols),
+        tile,
+        params,
+        0,
+        part.num_in_tile,
+        0,
+    )
 
 
 class TileWriter:
@@ -722,8 +746,14 @@ def rasterize_tiles(
         nonfinite: dict[int, int] = {}
         with TaskRunner(job, tasks, workers, scheduler) as runner:  # worker processes first, then threads
             writer = TileWriter(out, params, geotiff, crs, min(workers, 6) + 2)  # + 2: fsync waits
-            bar = tqdm(total=sum(files[i].count or 0 for i in {t.file for t in tasks}), unit="pt",
-                       unit_scale=True, desc="rasterize", disable=None if progress else True, file=sys.stderr)
+            bar = tqdm(
+                total=sum(files[i].count or 0 for i in {t.file for t in tasks}),
+                unit="pt",
+                unit_scale=True,
+                desc="rasterize",
+                disable=None if progress else True,
+                file=sys.stderr,
+            )
             try:
                 for t in merger.untouched():
                     writer.submit(pending[t].id, job_tiles[t], merger.take(t))
@@ -745,10 +775,14 @@ def rasterize_tiles(
                 bar.close()
         index.update(writer.features)
         summary.written = [t.id for t in pending if t.id in writer.features]
-        summary.warnings += [f"{out / t.id}.npz: no point falls inside the tile: the raster is empty"
-                             for t in pending if t.id in writer.empty]
-        summary.warnings += [f"{files[i].path}: dropped {n} points with non-finite coordinates"
-                             for i, n in sorted(nonfinite.items())]
+        summary.warnings += [
+            f"{out / t.id}.npz: no point falls inside the tile: the raster is empty"
+            for t in pending
+            if t.id in writer.empty
+        ]
+        summary.warnings += [
+            f"{files[i].path}: dropped {n} points with non-finite coordinates" for i, n in sorted(nonfinite.items())
+        ]
     for t in done_before:
         index[t.id] = tile_index_feature(t.id, RasterResult.load(out / f"{t.id}.npz"))
     write_index(out / "index.geojson", [index[t.id] for t in tiles], crs)
@@ -764,9 +798,12 @@ def _check_tiles_crs(tiles_crs: str, points_crs) -> None:
     except CRSError as e:
         raise InputError("--tiles", f"unknown CRS {tiles_crs!r} in the tile list ({e})") from None
     if not crs.equals(points_crs, ignore_axis_order=True):
-        raise InputError("--tiles", f"the tile list is in {crs.name!r} but the points in {points_crs.name!r}; "
-                                    f"reproject the tile list to the points' CRS (a rotated rectangle does not "
-                                    f"stay one under reprojection, so it is not done here)")
+        raise InputError(
+            "--tiles",
+            f"the tile list is in {crs.name!r} but the points in {points_crs.name!r}; "
+            f"reproject the tile list to the points' CRS (a rotated rectangle does not "
+            f"stay one under reprojection, so it is not done here)",
+        )
 
 
 def default_workers() -> int:

@@ -77,8 +77,18 @@ def read_tiles(path: str | Path, defaults: TileDefaults = TileDefaults()) -> tup
     return [t for _, t in tiles], crs
 
 
-def _tile(path: Path, where: str, tid: Any, cx: float, cy: float, yaw: float, length: float, width: float,
-          cell: float, defaults: TileDefaults) -> NamedTile:
+def _tile(
+    path: Path,
+    where: str,
+    tid: Any,
+    cx: float,
+    cy: float,
+    yaw: float,
+    length: float,
+    width: float,
+    cell: float,
+    defaults: TileDefaults,
+) -> NamedTile:
     tid = str(tid).strip()
     if not _ID.match(tid):
         raise InputError(path, f"{where}: tile id {tid!r} is not a file name (letters, digits, '._-', no leading dot)")
@@ -94,8 +104,10 @@ def _read_csv(path: Path, text: str, defaults: TileDefaults) -> list[tuple[str, 
     header = [h.strip() for h in next(rows, [])]
     missing = [c for c in CSV_REQUIRED if c not in header]
     if missing:
-        raise InputError(path, f"line 1: header lacks columns {missing}; expected {','.join(CSV_REQUIRED)}"
-                               f"[,{','.join(CSV_OPTIONAL)}]")
+        raise InputError(
+            path,
+            f"line 1: header lacks columns {missing}; expected {','.join(CSV_REQUIRED)}[,{','.join(CSV_OPTIONAL)}]",
+        )
     unknown = [c for c in header if c not in CSV_REQUIRED + CSV_OPTIONAL]
     if unknown or len(set(header)) != len(header):
         raise InputError(path, f"line 1: unknown or repeated columns {unknown or header}")
@@ -120,8 +132,23 @@ def _read_csv(path: Path, text: str, defaults: TileDefaults) -> list[tuple[str, 
                 raise InputError(path, f"{where}: {name} {rec[name]!r} is not a number") from None
             if not math.isfinite(vals[name]):
                 raise InputError(path, f"{where}: {name} is not finite")
-        out.append((where, _tile(path, where, rec["id"], vals["cx"], vals["cy"], vals["yaw"], vals["length"],
-                                 vals["width"], vals["cell"], defaults)))
+        out.append(
+            (
+                where,
+                _tile(
+                    path,
+                    where,
+                    rec["id"],
+                    vals["cx"],
+                    vals["cy"],
+                    vals["yaw"],
+                    vals["length"],
+                    vals["width"],
+                    vals["cell"],
+                    defaults,
+                ),
+            )
+        )
     return out
 
 
@@ -165,7 +192,7 @@ def _crs_name(path: Path, doc: dict) -> str | None:
     try:
         return str(crs["properties"]["name"])
     except (KeyError, TypeError):
-        raise InputError(path, "'crs' member must be {\"type\": \"name\", \"properties\": {\"name\": ...}}") from None
+        raise InputError(path, '\'crs\' member must be {"type": "name", "properties": {"name": ...}}') from None
 
 
 def _rectangle(path: Path, where: str, coords: Any, cell: float) -> tuple[float, float, float, float, float]:
@@ -184,7 +211,12 @@ def _rectangle(path: Path, where: str, coords: Any, cell: float) -> tuple[float,
     side = np.hypot(e[:, 0], e[:, 1])
     scale = max(side.max(), 1e-12)
     right = abs(np.dot(e[0], e[1])) <= _RECT_TOL * scale**2 and abs(np.dot(e[1], e[2])) <= _RECT_TOL * scale**2
-    if not right or abs(side[0] - side[2]) > _RECT_TOL * scale or abs(side[1] - side[3]) > _RECT_TOL * scale or side.min() == 0:
+    if (
+        not right
+        or abs(side[0] - side[2]) > _RECT_TOL * scale
+        or abs(side[1] - side[3]) > _RECT_TOL * scale
+        or side.min() == 0
+    ):
         raise InputError(path, f"{where}: polygon is not a rectangle")
     long_edge = e[0] if side[0] >= side[1] else e[1]
     length, width = max(side[0], side[1]), min(side[0], side[1])
@@ -230,15 +262,28 @@ def tiles_along_lines(path: str | Path, spacing: float, defaults: TileDefaults =
                 raise InputError(path, f"feature {i}: a line needs at least 2 finite vertices")
             for k, (cx, cy, yaw) in enumerate(_stations(xy, spacing)):
                 where = f"feature {i}"
-                tiles.append(_tile(path, where, f"l{i}-{j}-{k:05d}", cx, cy, yaw, defaults.length, defaults.width,
-                                   defaults.cell, defaults))
+                tiles.append(
+                    _tile(
+                        path,
+                        where,
+                        f"l{i}-{j}-{k:05d}",
+                        cx,
+                        cy,
+                        yaw,
+                        defaults.length,
+                        defaults.width,
+                        defaults.cell,
+                        defaults,
+                    )
+                )
     if not tiles:
         raise InputError(path, "no line to place tiles on")
     return tiles
 
 
-def tiles_along_trajectory(dataset: str | Path, spacing: float,
-                           defaults: TileDefaults = TileDefaults()) -> tuple[list[NamedTile], str | None]:
+def tiles_along_trajectory(
+    dataset: str | Path, spacing: float, defaults: TileDefaults = TileDefaults()
+) -> tuple[list[NamedTile], str | None]:
     """Tiles every ``spacing`` m along the camera trajectories of a snapseg dataset -> (tiles, CRS or None).
 
     A trajectory is one ``sequence``: the camera centres (translation of ``world_T_cam``) of its views in
@@ -278,8 +323,20 @@ def tiles_along_trajectory(dataset: str | Path, spacing: float,
         xy = np.add.reduceat(xy, first, axis=0) / np.diff(np.append(first, len(xy)))[:, None]  # mean per time
         xy = xy[np.concatenate([[True], np.any(xy[1:] != xy[:-1], axis=1)])]
         for k, (cx, cy, yaw) in enumerate(_stations(xy, spacing) if len(xy) >= 2 else []):
-            tiles.append(_tile(path, f"sequence {seq!r}", f"{name}-{k:05d}", cx + origin[0], cy + origin[1], yaw,
-                               defaults.length, defaults.width, defaults.cell, defaults))
+            tiles.append(
+                _tile(
+                    path,
+                    f"sequence {seq!r}",
+                    f"{name}-{k:05d}",
+                    cx + origin[0],
+                    cy + origin[1],
+                    yaw,
+                    defaults.length,
+                    defaults.width,
+                    defaults.cell,
+                    defaults,
+                )
+            )
     if not tiles:
         raise InputError(path, "no camera trajectory to place tiles on (no sequence with two distinct positions)")
     return tiles, None if georef is None else georef.crs

@@ -33,8 +33,21 @@ _SETTINGS = {
     "LayoutOptions": "snapseg.layout",
 }
 
-__all__ = ["synth", "load_dataset", "rasterize", "pretrain", "localize", "finetune", "report", "load_settings",
-           "DatasetFolder", "PretrainRun", "LocalizeRun", "FinetuneRun", *_SETTINGS]
+__all__ = [
+    "synth",
+    "load_dataset",
+    "rasterize",
+    "pretrain",
+    "localize",
+    "finetune",
+    "report",
+    "load_settings",
+    "DatasetFolder",
+    "PretrainRun",
+    "LocalizeRun",
+    "FinetuneRun",
+    *_SETTINGS,
+]
 
 
 def __getattr__(name: str) -> Any:
@@ -55,8 +68,14 @@ def load_settings(cls: type, path: str | Path, key: str | None = None) -> Any:
     return from_dict(cls, d[key] if key and key in d else d, path)
 
 
-def synth(out: str | Path, preset: str = "tiny", segments: int | None = None, seed: int = 0, workers: int = 1,
-          progress: bool = False) -> DatasetFolder:
+def synth(
+    out: str | Path,
+    preset: str = "tiny",
+    segments: int | None = None,
+    seed: int = 0,
+    workers: int = 1,
+    progress: bool = False,
+) -> DatasetFolder:
     """Generate (or complete) the synthetic city in ``out``."""
     from .synth import generate
 
@@ -76,8 +95,14 @@ class RasterizeResult:
     warnings: list[str] = field(default_factory=list)
 
 
-def rasterize(data: str | Path | DatasetFolder, params: Any = None, kind: str = "lidar", workers: int = 1,
-              overwrite: bool = False, progress: bool = False) -> RasterizeResult:
+def rasterize(
+    data: str | Path | DatasetFolder,
+    params: Any = None,
+    kind: str = "lidar",
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = False,
+) -> RasterizeResult:
     """Ground-truth rasters of every tile of the dataset (``params``: a ``RasterParams``)."""
     from rasterize.core import RasterParams
     from rasterize.dataset_mode import rasterize_dataset
@@ -97,20 +122,40 @@ class PretrainResult:
         return self.run.root
 
 
-def pretrain(data: str | Path | DatasetFolder, out: str | Path, config: Any, devices: int = 1,
-             accelerator: str = "auto", strategy: str = "auto", max_minutes: float | None = None,
-             progress: bool = False) -> PretrainResult:
+def pretrain(
+    data: str | Path | DatasetFolder,
+    out: str | Path,
+    config: Any,
+    devices: int = 1,
+    accelerator: str = "auto",
+    strategy: str = "auto",
+    max_minutes: float | None = None,
+    progress: bool = False,
+) -> PretrainResult:
     """Contrastive pretraining (``config``: a ``PretrainConfig``); an existing run folder is resumed."""
     from pretrain.cli import train
 
-    trainer = train(_root(data), Path(out), config, devices=devices, strategy=strategy, accelerator=accelerator,
-                    progress=progress, max_minutes=max_minutes)
+    trainer = train(
+        _root(data),
+        Path(out),
+        config,
+        devices=devices,
+        strategy=strategy,
+        accelerator=accelerator,
+        progress=progress,
+        max_minutes=max_minutes,
+    )
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
     return PretrainResult(PretrainRun(Path(out)), int(trainer.global_step), metrics)
 
 
-def localize(data: str | Path | DatasetFolder, mapper: str | Path | PretrainResult | PretrainRun, out: str | Path,
-             options: Any = None, progress: bool = False):
+def localize(
+    data: str | Path | DatasetFolder,
+    mapper: str | Path | PretrainResult | PretrainRun,
+    out: str | Path,
+    options: Any = None,
+    progress: bool = False,
+):
     """Localization of the split's queries (``options``: a ``LocalizeOptions``); returns a LocalizeResult
     (``summaries``: recall and AUC per solver/modality and controls, ``records``: one per query)."""
     from pretrain.localize_run import LocalizeOptions
@@ -129,8 +174,12 @@ class FinetuneResult:
         return self.run.root
 
 
-def finetune(data: str | Path | DatasetFolder, mapper: str | Path | PretrainResult | PretrainRun, out: str | Path,
-             options: Any = None) -> FinetuneResult:
+def finetune(
+    data: str | Path | DatasetFolder,
+    mapper: str | Path | PretrainResult | PretrainRun,
+    out: str | Path,
+    options: Any = None,
+) -> FinetuneResult:
     """The semantic head on frozen neural maps (``options``: a ``FinetuneOptions``; ``mode`` "random" is the
     random-init control, "scratch" the end-to-end baseline); an existing run folder is resumed."""
     from finetune.pipeline import FinetuneOptions
@@ -141,8 +190,13 @@ def finetune(data: str | Path | DatasetFolder, mapper: str | Path | PretrainResu
     return FinetuneResult(FinetuneRun(Path(out)), report)
 
 
-def report(run: str | Path | FinetuneResult | FinetuneRun, baselines: list[Any] = (), tiles: int = 3,
-           tsne_per_class: int = 150, seed: int = 0) -> dict[str, Any]:
+def report(
+    run: str | Path | FinetuneResult | FinetuneRun,
+    baselines: list[Any] = (),
+    tiles: int = 3,
+    tsne_per_class: int = 150,
+    seed: int = 0,
+) -> dict[str, Any]:
     """Rebuild a fine-tuning run's report.md, report.json and figures from its saved outputs, beside the
     ``baselines`` (other runs, e.g. the random-init control and the scratch baseline)."""
     from finetune.report import rebuild

@@ -40,9 +40,16 @@ class Capture:
     orthophotos: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return {"format": FORMAT, "version": VERSION, "name": self.name, "source": self.source,
-                **self.georef.to_dict(), "views": [v.to_dict() for v in self.views],
-                "points": [p.to_dict() for p in self.points], "orthophotos": list(self.orthophotos)}
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "name": self.name,
+            "source": self.source,
+            **self.georef.to_dict(),
+            "views": [v.to_dict() for v in self.views],
+            "points": [p.to_dict() for p in self.points],
+            "orthophotos": list(self.orthophotos),
+        }
 
 
 def write_capture(root: str | Path, capture: Capture) -> Path:
@@ -64,13 +71,21 @@ def read_capture(root: str | Path, check_files: bool = True) -> Capture:
     if ctx.get(d, "version", "capture", int) != VERSION:
         ctx.fail("capture.version", f"this snapseg reads version {VERSION}")
     views = [_parse_view(ctx, v, f"views[{i}]") for i, v in enumerate(ctx.get(d, "views", "capture", list))]
-    points = [_parse_points(ctx, p, f"points[{i}]")
-              for i, p in enumerate(ctx.get(d, "points", "capture", list, optional=True, default=[]))]
+    points = [
+        _parse_points(ctx, p, f"points[{i}]")
+        for i, p in enumerate(ctx.get(d, "points", "capture", list, optional=True, default=[]))
+    ]
     _unique(ctx, [v.id for v in views], "views")
     _unique(ctx, [p.id for p in points], "points")
     orthos = ctx.get(d, "orthophotos", "capture", list, optional=True, default=[])
-    return Capture(ctx.get(d, "name", "capture", str), ctx.get(d, "source", "capture", str),
-                   parse_georef(d, path), views, points, orthos)
+    return Capture(
+        ctx.get(d, "name", "capture", str),
+        ctx.get(d, "source", "capture", str),
+        parse_georef(d, path),
+        views,
+        points,
+        orthos,
+    )
 
 
 def place_file(src: str | Path, root: str | Path, rel: str) -> str:

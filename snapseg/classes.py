@@ -138,12 +138,24 @@ def get_class_map(name_or_path: str | Path) -> ClassMap:
     raise InputError(None, f"unknown class map {key!r}; known: {', '.join(class_map_names())} or a .json file")
 
 
-register_class_map(ClassMap("snapseg", {i: i for i in range(len(CLASSES))}, description="snapseg ids 0-9; ids >= 10 ignored"))
+register_class_map(
+    ClassMap("snapseg", {i: i for i in range(len(CLASSES))}, description="snapseg ids 0-9; ids >= 10 ignored")
+)
 register_class_map(
     ClassMap.from_names(
         "semantickitti",
-        {40: "road", 44: "road", 60: "road", 48: "sidewalk", 50: "building", 70: "tree", 71: "tree",
-         51: "fence", 80: "pole", 81: "traffic_sign"},
+        {
+            40: "road",
+            44: "road",
+            60: "road",
+            48: "sidewalk",
+            50: "building",
+            70: "tree",
+            71: "tree",
+            51: "fence",
+            80: "pole",
+            81: "traffic_sign",
+        },
         mask=0xFFFF,
         description="SemanticKITTI raw ids (label & 0xFFFF)",
     )

@@ -49,8 +49,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"snapseg {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_, description=help_,
-                           formatter_class=HelpFormatter)
+        p = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
         if name == command:
             importlib.import_module(module).add_arguments(p)
         noise = p.add_mutually_exclusive_group()
@@ -124,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:
         if e.errno not in DISK_ERRNOS:
             raise
-        print(f"snapseg {args.command}: error: {e.filename or folder}: could not be written: {e.strerror}", file=sys.stderr)
+        print(
+            f"snapseg {args.command}: error: {e.filename or folder}: could not be written: {e.strerror}",
+            file=sys.stderr,
+        )
         return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -25,7 +25,7 @@ import re
 import tokenize
 import types
 import typing
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -64,7 +64,7 @@ def from_dict(cls: type, d: Any, where: object, prefix: str = "") -> Any:
         raise InputError(where, f"invalid {prefix.rstrip('.') or 'settings'}: {e}") from None
 
 
-@lru_cache(maxsize=None)
+@cache
 def _hints(cls: type) -> dict[str, Any]:
     hints = typing.get_type_hints(cls)
     return {f.name: hints[f.name] for f in dataclasses.fields(cls) if f.init}
@@ -119,7 +119,7 @@ def _coerce(v: Any, hint: Any, where: object, key: str) -> Any:
 
 
 # --- help from the class source ------------------------------------------------------------------------
-@lru_cache(maxsize=None)
+@cache
 def field_docs(cls: type) -> dict[str, str]:
     """Each field's comment in the class source: its trailing ``# ...`` or the comment lines just above."""
     try:
@@ -177,16 +177,24 @@ def _flag_type(hint: Any):
             try:
                 return [item(p) for p in parts]
             except ValueError:
-                raise argparse.ArgumentTypeError(f"expected comma-separated {item.__name__} values, got {text!r}") from None
+                raise argparse.ArgumentTypeError(
+                    f"expected comma-separated {item.__name__} values, got {text!r}"
+                ) from None
 
         parse.__name__ = f"comma-separated {item.__name__}"
         return parse, "A,B" if n == 2 else "A,B,...", False
     return None
 
 
-def add_settings_arguments(parser: argparse.ArgumentParser, cls: type, base: Any | None = None,
-                           names: dict[str, str] | None = None, exclude: tuple[str, ...] = (),
-                           title: str = "settings", base_name: str = "") -> None:
+def add_settings_arguments(
+    parser: argparse.ArgumentParser,
+    cls: type,
+    base: Any | None = None,
+    names: dict[str, str] | None = None,
+    exclude: tuple[str, ...] = (),
+    title: str = "settings",
+    base_name: str = "",
+) -> None:
     """Add one flag per flag-able field of ``cls`` (plus --config, --set, --print-config).
 
     ``base``: the settings the defaults in the help come from (``base_name`` says where they come from,
@@ -196,8 +204,9 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls: type, base: Any
     """
     names = names or {}
     docs = field_docs(cls)
-    g = parser.add_argument_group(title, f"(any of them also through --config or --set; defaults: {base_name})"
-                                  if base_name else None)
+    g = parser.add_argument_group(
+        title, f"(any of them also through --config or --set; defaults: {base_name})" if base_name else None
+    )
     for f in dataclasses.fields(cls):
         if f.name in exclude or not f.init:
             continue
@@ -208,26 +217,44 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls: type, base: Any
         spelled = names.get(f.name, f.name)
         flags = ["--" + n.replace("_", "-") for n in ((spelled,) if isinstance(spelled, str) else spelled)]
         flag = flags[0]
-        default = getattr(base, f.name) if base is not None else (
-            f.default if f.default is not dataclasses.MISSING else None)
+        default = (
+            getattr(base, f.name) if base is not None else (f.default if f.default is not dataclasses.MISSING else None)
+        )
         shown = ",".join(map(str, default)) if isinstance(default, (list, tuple)) else default
         help_ = (docs.get(f.name, "") + ("" if default is None else f" (default: {shown})")).strip()
         dest = f"settings.{f.name}"
         if is_bool:
-            g.add_argument(*flags, dest=dest, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
-                           help=help_)
+            g.add_argument(
+                *flags, dest=dest, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_
+            )
         else:
-            g.add_argument(*flags, dest=dest, type=typ, metavar=metavar or flag[2:].upper().replace("-", "_"),
-                           default=argparse.SUPPRESS, help=help_.replace("%", "%%"))
+            g.add_argument(
+                *flags,
+                dest=dest,
+                type=typ,
+                metavar=metavar or flag[2:].upper().replace("-", "_"),
+                default=argparse.SUPPRESS,
+                help=help_.replace("%", "%%"),
+            )
     add_config_arguments(parser)
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("config")
-    g.add_argument("--config", type=Path, default=None, metavar="FILE",
-                   help="settings file (YAML or JSON, e.g. a run's own written config)")
-    g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="dotted override, repeatable (e.g. --set mapper.feature_dim=64; null for None)")
+    g.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="settings file (YAML or JSON, e.g. a run's own written config)",
+    )
+    g.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="dotted override, repeatable (e.g. --set mapper.feature_dim=64; null for None)",
+    )
     g.add_argument("--print-config", action="store_true", help="print the resolved settings as YAML and exit")
 
 

@@ -18,7 +18,6 @@ from .dataset import Aerial, DatasetReader, Query, Segment, View
 from .errors import InputError
 from .geometry import Pose3
 
-
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -26,12 +25,12 @@ def _png_problem(data: bytes) -> str | None:
     """Why a PNG file is incomplete or corrupt (its chunks walked, CRCs checked), or None."""
     pos = len(PNG_SIGNATURE)
     while pos + 12 <= len(data):
-        n = int.from_bytes(data[pos:pos + 4], "big")
-        kind = data[pos + 4:pos + 8]
+        n = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
         end = pos + 12 + n
         if end > len(data):
             break
-        if zlib.crc32(data[pos + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
+        if zlib.crc32(data[pos + 4 : end - 4]) != int.from_bytes(data[end - 4 : end], "big"):
             return f"corrupt PNG (CRC mismatch in its {kind.decode('latin-1')!r} chunk at byte {pos})"
         if kind == b"IEND":
             return None
@@ -49,10 +48,13 @@ def _jpeg_problem(data: bytes) -> str | None:
         elif 0xD0 <= marker <= 0xD8 or marker == 0x01:  # markers without a length
             pos += 2
         elif marker == 0xDA:  # start of scan: entropy-coded data never holds FF D9 (FF is stuffed as FF 00)
-            return None if data.find(b"\xff\xd9", pos) >= 0 else \
-                f"truncated JPEG ({len(data)} bytes end before its end-of-image marker)"
+            return (
+                None
+                if data.find(b"\xff\xd9", pos) >= 0
+                else f"truncated JPEG ({len(data)} bytes end before its end-of-image marker)"
+            )
         else:
-            pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+            pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
     if pos + 4 <= len(data):
         return f"corrupt JPEG (no marker at byte {pos})"
     return f"truncated JPEG ({len(data)} bytes end before its image data)"
@@ -71,8 +73,15 @@ def read_image(path: str | Path) -> np.ndarray:
         data = path.read_bytes()
     except OSError as e:
         raise InputError(path, f"cannot read: {e.strerror or e}") from None
-    problem = "empty file (0 bytes)" if not data else _png_problem(data) if data.startswith(PNG_SIGNATURE) else \
-        _jpeg_problem(data) if data.startswith(b"\xff\xd8") else None
+    problem = (
+        "empty file (0 bytes)"
+        if not data
+        else _png_problem(data)
+        if data.startswith(PNG_SIGNATURE)
+        else _jpeg_problem(data)
+        if data.startswith(b"\xff\xd8")
+        else None
+    )
     if problem is not None:
         raise InputError(path, f"not a readable image: {problem}")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # EXIF orientation applied as imread
@@ -120,14 +129,18 @@ def load_views(reader: DatasetReader, views: list[View], where: str = "") -> Vie
     for v in views:
         rgb = read_image(reader.path(v.image))
         if rgb.shape[:2] != (v.camera.height, v.camera.width):
-            raise InputError(reader.path(v.image), f"image is {rgb.shape[1]}x{rgb.shape[0]} but its camera says "
-                             f"{v.camera.width}x{v.camera.height}")
+            raise InputError(
+                reader.path(v.image),
+                f"image is {rgb.shape[1]}x{rgb.shape[0]} but its camera says {v.camera.width}x{v.camera.height}",
+            )
         imgs.append(image_tensor(rgb))
     if len({i.shape for i in imgs}) != 1:
         raise InputError(where or reader.root, "views of one batch must share the image size")
     if len({v.camera.model for v in views}) != 1:
-        raise InputError(where or reader.root, "views of one batch must share the camera model, got "
-                         + ", ".join(sorted({v.camera.model for v in views})))
+        raise InputError(
+            where or reader.root,
+            "views of one batch must share the camera model, got " + ", ".join(sorted({v.camera.model for v in views})),
+        )
     return ViewTensors(
         torch.stack(imgs),
         Camera.stack([v.camera.to_camera() for v in views]),

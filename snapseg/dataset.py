@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,8 +27,8 @@ from .atomic import read_json, write_json, write_jsonl
 from .camera import MODELS, Camera
 from .classes import class_map_names
 from .errors import InputError
-from .georef import Georef, parse_georef
 from .geometry import Pose3, is_rotation
+from .georef import Georef, parse_georef
 from .tiles import Tile
 
 FORMAT = "snapseg.dataset"
@@ -55,12 +56,30 @@ class CameraSpec:
     max_fov_deg: float | None = None
 
     def to_camera(self, dtype: torch.dtype = torch.float32) -> Camera:
-        return Camera.create(self.model, self.width, self.height, self.fx, self.fy, self.cx, self.cy,
-                             self.dist or None, self.max_fov_deg, dtype=dtype)
+        return Camera.create(
+            self.model,
+            self.width,
+            self.height,
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            self.dist or None,
+            self.max_fov_deg,
+            dtype=dtype,
+        )
 
     def to_dict(self) -> dict:
-        d = {"model": self.model, "width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
-             "cx": self.cx, "cy": self.cy, "dist": list(self.dist)}
+        d = {
+            "model": self.model,
+            "width": self.width,
+            "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "dist": list(self.dist),
+        }
         if self.max_fov_deg is not None:
             d["max_fov_deg"] = self.max_fov_deg
         return d
@@ -85,9 +104,16 @@ class View:
         return Pose3.from_matrix(torch.as_tensor(self.world_T_cam, dtype=dtype))
 
     def to_dict(self) -> dict:
-        d = {"id": self.id, "image": self.image, "camera": self.camera.to_dict(),
-             "world_T_cam": np.asarray(self.world_T_cam, np.float64).tolist(), "time": self.time,
-             "platform": self.platform, "sequence": self.sequence, "capture": self.capture}
+        d = {
+            "id": self.id,
+            "image": self.image,
+            "camera": self.camera.to_dict(),
+            "world_T_cam": np.asarray(self.world_T_cam, np.float64).tolist(),
+            "time": self.time,
+            "platform": self.platform,
+            "sequence": self.sequence,
+            "capture": self.capture,
+        }
         if self.class_image:
             d["class_image"] = self.class_image
         if self.depth_image:
@@ -102,8 +128,7 @@ class TileRecord:
 
     def to_dict(self) -> dict:
         t = self.tile
-        d = {"id": self.id, "center": [t.cx, t.cy], "yaw": t.yaw, "length": t.length, "width": t.width,
-             "cell": t.cell}
+        d = {"id": self.id, "center": [t.cx, t.cy], "yaw": t.yaw, "length": t.length, "width": t.width, "cell": t.cell}
         if t.z_min is not None or t.z_max is not None:
             d["z_range"] = [t.z_min, t.z_max]
         return d
@@ -136,8 +161,13 @@ class PointCloud:
     label_attribute: str = "labels"
 
     def to_dict(self) -> dict:
-        return {"id": self.id, "file": self.file, "kind": self.kind, "class_map": self.class_map,
-                "label_attribute": self.label_attribute}
+        return {
+            "id": self.id,
+            "file": self.file,
+            "kind": self.kind,
+            "class_map": self.class_map,
+            "label_attribute": self.label_attribute,
+        }
 
 
 @dataclass
@@ -157,9 +187,15 @@ class Segment:
         raise KeyError(tile_id)
 
     def to_dict(self) -> dict:
-        return {"id": self.id, "split": self.split, "views": [v.to_dict() for v in self.views],
-                "tiles": [t.to_dict() for t in self.tiles], "aerial": [a.to_dict() for a in self.aerial],
-                "points": [p.to_dict() for p in self.points], "meta": self.meta}
+        return {
+            "id": self.id,
+            "split": self.split,
+            "views": [v.to_dict() for v in self.views],
+            "tiles": [t.to_dict() for t in self.tiles],
+            "aerial": [a.to_dict() for a in self.aerial],
+            "points": [p.to_dict() for p in self.points],
+            "meta": self.meta,
+        }
 
 
 @dataclass
@@ -299,8 +335,16 @@ def _parse_tile(ctx: _Ctx, d: dict, where: str) -> TileRecord:
         ctx.fail(f"{where}.z_range", f"expected [z_min, z_max] (numbers or null), got {len(z)} entries")
     z = [None if v is None else ctx.get({"z_range": v}, "z_range", where, float) for v in z]
     try:
-        tile = Tile(cx, cy, ctx.get(d, "yaw", where, float), ctx.get(d, "length", where, float),
-                    ctx.get(d, "width", where, float), ctx.get(d, "cell", where, float), z[0], z[1])
+        tile = Tile(
+            cx,
+            cy,
+            ctx.get(d, "yaw", where, float),
+            ctx.get(d, "length", where, float),
+            ctx.get(d, "width", where, float),
+            ctx.get(d, "cell", where, float),
+            z[0],
+            z[1],
+        )
     except ValueError as e:
         ctx.fail(where, str(e))
     return TileRecord(tid, tile)
@@ -312,8 +356,13 @@ def _parse_aerial(ctx: _Ctx, d: dict, where: str) -> Aerial:
     gsd = ctx.get(d, "gsd", where, float)
     if gsd <= 0:
         ctx.fail(f"{where}.gsd", f"must be positive, got {gsd}")
-    return Aerial(aid, ctx.path(d, "image", where), tuple(ctx.numbers(d, "origin", where, 2)), gsd,
-                  ctx.get(d, "time", where, float, optional=True, default=0.0))
+    return Aerial(
+        aid,
+        ctx.path(d, "image", where),
+        tuple(ctx.numbers(d, "origin", where, 2)),
+        gsd,
+        ctx.get(d, "time", where, float, optional=True, default=0.0),
+    )
 
 
 def _parse_points(ctx: _Ctx, d: dict, where: str) -> PointCloud:
@@ -325,11 +374,19 @@ def _parse_points(ctx: _Ctx, d: dict, where: str) -> PointCloud:
     cmap = ctx.get(d, "class_map", where, str, optional=True, default="snapseg")
     if cmap not in class_map_names():
         if not cmap.endswith(".json"):
-            ctx.fail(f"{where}.class_map", f"unknown class map {cmap!r}; expected one of "
-                     f"{', '.join(class_map_names())} or a .json file in the dataset folder")
+            ctx.fail(
+                f"{where}.class_map",
+                f"unknown class map {cmap!r}; expected one of "
+                f"{', '.join(class_map_names())} or a .json file in the dataset folder",
+            )
         ctx.path(d, "class_map", where)
-    return PointCloud(pid, ctx.path(d, "file", where), kind, cmap,
-                      ctx.get(d, "label_attribute", where, str, optional=True, default="labels"))
+    return PointCloud(
+        pid,
+        ctx.path(d, "file", where),
+        kind,
+        cmap,
+        ctx.get(d, "label_attribute", where, str, optional=True, default="labels"),
+    )
 
 
 def _check_name(ctx: _Ctx, name: str, where: str) -> None:
@@ -416,10 +473,14 @@ class DatasetReader:
             ctx.fail("segment.id", f"does not match its folder name {sid!r}")
         views = [_parse_view(ctx, v, f"views[{i}]") for i, v in enumerate(ctx.get(d, "views", "segment", list))]
         tiles = [_parse_tile(ctx, t, f"tiles[{i}]") for i, t in enumerate(ctx.get(d, "tiles", "segment", list))]
-        aerial = [_parse_aerial(ctx, a, f"aerial[{i}]")
-                  for i, a in enumerate(ctx.get(d, "aerial", "segment", list, optional=True, default=[]))]
-        points = [_parse_points(ctx, p, f"points[{i}]")
-                  for i, p in enumerate(ctx.get(d, "points", "segment", list, optional=True, default=[]))]
+        aerial = [
+            _parse_aerial(ctx, a, f"aerial[{i}]")
+            for i, a in enumerate(ctx.get(d, "aerial", "segment", list, optional=True, default=[]))
+        ]
+        points = [
+            _parse_points(ctx, p, f"points[{i}]")
+            for i, p in enumerate(ctx.get(d, "points", "segment", list, optional=True, default=[]))
+        ]
         for what, items in (("views", views), ("tiles", tiles), ("aerial", aerial), ("points", points)):
             _unique(ctx, [x.id for x in items], what)
         if not tiles:
@@ -427,7 +488,9 @@ class DatasetReader:
         split = ctx.get(d, "split", "segment", str, optional=True, default=self.split_of(sid))
         if split != self.split_of(sid):
             ctx.fail("segment.split", f"{split!r} differs from dataset.json, which lists it in {self.split_of(sid)!r}")
-        return Segment(sid, split, views, tiles, aerial, points, ctx.get(d, "meta", "segment", dict, optional=True, default={}))
+        return Segment(
+            sid, split, views, tiles, aerial, points, ctx.get(d, "meta", "segment", dict, optional=True, default={})
+        )
 
     def queries(self) -> list[Query]:
         if self._queries is None:
@@ -452,8 +515,12 @@ class DatasetReader:
             except json.JSONDecodeError as e:
                 raise InputError(path, f"line {n}: not valid JSON: {e.msg}") from None
             where = f"line {n}"
-            q = Query(ctx.get(d, "id", where, str), ctx.get(d, "segment", where, str),
-                      ctx.get(d, "tile", where, str), _parse_view(ctx, ctx.get(d, "view", where, dict), f"{where}.view"))
+            q = Query(
+                ctx.get(d, "id", where, str),
+                ctx.get(d, "segment", where, str),
+                ctx.get(d, "tile", where, str),
+                _parse_view(ctx, ctx.get(d, "view", where, dict), f"{where}.view"),
+            )
             if q.segment not in self.segment_ids:
                 ctx.fail(f"{where}.segment", f"unknown segment {q.segment!r}")
             out.append(q)
@@ -496,8 +563,9 @@ class DatasetWriter:
     def write_queries(self, queries: list[Query]) -> None:
         write_jsonl(self.root / "queries.jsonl", [q.to_dict() for q in queries])
 
-    def write_index(self, splits: dict[str, list[str]], extra: dict | None = None,
-                    georef: Georef | None = None) -> None:
+    def write_index(
+        self, splits: dict[str, list[str]], extra: dict | None = None, georef: Georef | None = None
+    ) -> None:
         meta = {"format": FORMAT, "version": VERSION, "name": self.name, "splits": splits}
         if georef is not None and (georef.crs is not None or any(georef.origin)):
             meta.update(georef.to_dict())

@@ -19,9 +19,9 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from .atomic import write_json
 from .outputs import DatasetFolder, FinetuneRun, LocalizeRun, PretrainRun
@@ -42,45 +42,133 @@ def _steps_of(run: Path) -> str:
     return str(FinetuneRun(run).steps)
 
 
-def _finetune(name: str, *extra: str, same_steps_as: str | None = None
-              ) -> Callable[[argparse.Namespace, Path, float], list[str]]:
+def _finetune(
+    name: str, *extra: str, same_steps_as: str | None = None
+) -> Callable[[argparse.Namespace, Path, float], list[str]]:
     """argv of a fine-tuning stage: time-budgeted, or exactly as many head steps as ``same_steps_as``."""
+
     def argv(a: argparse.Namespace, o: Path, m: float) -> list[str]:
         if same_steps_as:
             budget = ["--max-steps", _steps_of(o / same_steps_as)]
         else:
-            budget = ["--max-minutes", f"{m:.2f}", *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else [])]
-        return ["finetune", "--data", str(o / "data"), "--mapper", str(o / "pretrain"), "--out", str(o / name),
-                "--train-fraction", str(a.train_fraction), *extra, *budget]
+            budget = [
+                "--max-minutes",
+                f"{m:.2f}",
+                *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else []),
+            ]
+        return [
+            "finetune",
+            "--data",
+            str(o / "data"),
+            "--mapper",
+            str(o / "pretrain"),
+            "--out",
+            str(o / name),
+            "--train-fraction",
+            str(a.train_fraction),
+            *extra,
+            *budget,
+        ]
+
     return argv
 
 
 def _stages() -> list[Stage]:
     return [
-        Stage("synth", lambda o: DatasetFolder(o / "data").complete,
-              lambda a, o, m: ["synth", "--out", str(o / "data"), "--preset", a.preset, "--seed", str(a.seed),
-                               *(["--segments", str(a.segments)] if a.segments else []),
-                               "--workers", str(a.workers)], 0.0, 30.0),
-        Stage("rasterize", lambda o: False,  # cheap, and skips the tiles already done
-              lambda a, o, m: ["rasterize", "--data", str(o / "data"), "--workers", str(a.workers)], 0.0, 2.0),
-        Stage("pretrain", lambda o: PretrainRun(o / "pretrain").complete,
-              lambda a, o, m: ["pretrain", "--data", str(o / "data"), "--out", str(o / "pretrain"),
-                               "--preset", a.pretrain_preset, "--max-minutes", f"{m:.2f}",
-                               *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else [])], 0.58, 40.0),
-        Stage("localize", lambda o: LocalizeRun(o / "localize").complete,
-              lambda a, o, m: ["localize", "--data", str(o / "data"), "--mapper", str(o / "pretrain"),
-                               "--out", str(o / "localize"), "--overwrite", "--solvers", a.solvers,
-                               "--modalities", "multi,streetview,aerial", "--random-control",
-                               # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
-                               # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
-                               "--num-poses", "5000", "--coarse-to-fine", "--num-rotations", "36",
-                               *(["--max-queries", str(a.max_queries)] if a.max_queries else [])], 0.0, 70.0),
-        Stage("finetune-pretrained", lambda o: FinetuneRun(o / "finetune-pretrained").complete,
-              _finetune("finetune-pretrained"), 0.14, 50.0),
-        Stage("finetune-random", lambda o: FinetuneRun(o / "finetune-random").complete,
-              _finetune("finetune-random", "--random-init", same_steps_as="finetune-pretrained"), 0.14, 50.0),
-        Stage("finetune-scratch", lambda o: FinetuneRun(o / "finetune-scratch").complete,
-              _finetune("finetune-scratch", "--from-scratch"), 0.14, 25.0, at_least_as_long_as="finetune-pretrained"),
+        Stage(
+            "synth",
+            lambda o: DatasetFolder(o / "data").complete,
+            lambda a, o, m: [
+                "synth",
+                "--out",
+                str(o / "data"),
+                "--preset",
+                a.preset,
+                "--seed",
+                str(a.seed),
+                *(["--segments", str(a.segments)] if a.segments else []),
+                "--workers",
+                str(a.workers),
+            ],
+            0.0,
+            30.0,
+        ),
+        Stage(
+            "rasterize",
+            lambda o: False,  # cheap, and skips the tiles already done
+            lambda a, o, m: ["rasterize", "--data", str(o / "data"), "--workers", str(a.workers)],
+            0.0,
+            2.0,
+        ),
+        Stage(
+            "pretrain",
+            lambda o: PretrainRun(o / "pretrain").complete,
+            lambda a, o, m: [
+                "pretrain",
+                "--data",
+                str(o / "data"),
+                "--out",
+                str(o / "pretrain"),
+                "--preset",
+                a.pretrain_preset,
+                "--max-minutes",
+                f"{m:.2f}",
+                *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else []),
+            ],
+            0.58,
+            40.0,
+        ),
+        Stage(
+            "localize",
+            lambda o: LocalizeRun(o / "localize").complete,
+            lambda a, o, m: [
+                "localize",
+                "--data",
+                str(o / "data"),
+                "--mapper",
+                str(o / "pretrain"),
+                "--out",
+                str(o / "localize"),
+                "--overwrite",
+                "--solvers",
+                a.solvers,
+                "--modalities",
+                "multi,streetview,aerial",
+                "--random-control",
+                # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
+                # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
+                "--num-poses",
+                "5000",
+                "--coarse-to-fine",
+                "--num-rotations",
+                "36",
+                *(["--max-queries", str(a.max_queries)] if a.max_queries else []),
+            ],
+            0.0,
+            70.0,
+        ),
+        Stage(
+            "finetune-pretrained",
+            lambda o: FinetuneRun(o / "finetune-pretrained").complete,
+            _finetune("finetune-pretrained"),
+            0.14,
+            50.0,
+        ),
+        Stage(
+            "finetune-random",
+            lambda o: FinetuneRun(o / "finetune-random").complete,
+            _finetune("finetune-random", "--random-init", same_steps_as="finetune-pretrained"),
+            0.14,
+            50.0,
+        ),
+        Stage(
+            "finetune-scratch",
+            lambda o: FinetuneRun(o / "finetune-scratch").complete,
+            _finetune("finetune-scratch", "--from-scratch"),
+            0.14,
+            25.0,
+            at_least_as_long_as="finetune-pretrained",
+        ),
     ]
 
 
@@ -101,8 +189,12 @@ def stage_minutes(stages: list[Stage], i: int, left_s: float, times: dict[str, f
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="demo-out", help="output folder (rerunning resumes where it stopped)")
-    p.add_argument("--budget-minutes", type=float, default=14.0,
-                   help="wall-time budget shared by the stages (a fresh `make demo` adds ~1.5 min of set-up)")
+    p.add_argument(
+        "--budget-minutes",
+        type=float,
+        default=14.0,
+        help="wall-time budget shared by the stages (a fresh `make demo` adds ~1.5 min of set-up)",
+    )
     p.add_argument("--preset", default="default", choices=["tiny", "default", "paper"], help="synthetic city preset")
     p.add_argument("--segments", type=int, default=None, help="number of city segments (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the city")
@@ -112,8 +204,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finetune-steps", type=int, default=None, help="cap on fine-tuning steps")
     p.add_argument("--train-fraction", type=float, default=0.5, help="share of labelled train tiles for fine-tuning")
     p.add_argument("--max-queries", type=int, default=48, help="cap on localization queries (evenly spread)")
-    p.add_argument("--solvers", default="ransac",
-                   help="localization solvers (comma-separated; 'ransac,voting' adds the FFT voting baseline, ~1.3 s/query)")
+    p.add_argument(
+        "--solvers",
+        default="ransac",
+        help="localization solvers (comma-separated; 'ransac,voting' adds the FFT voting baseline, ~1.3 s/query)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -164,8 +259,9 @@ def _pretrain_curve(run: Path) -> list[dict]:
     rows: dict[int, dict] = {}
     for r in PretrainRun(run).metrics():
         if r.get("val/loss") and None not in r.values():
-            rows[int(r["step"])] = {k.split("/", 1)[1]: round(float(r[k]), 4) for k in r
-                                    if k.startswith("val/") and r[k]} | {"step": int(r["step"])}
+            rows[int(r["step"])] = {
+                k.split("/", 1)[1]: round(float(r[k]), 4) for k in r if k.startswith("val/") and r[k]
+            } | {"step": int(r["step"])}
     return [rows[k] for k in sorted(rows)]
 
 
@@ -174,8 +270,10 @@ def _summary(out: Path, times: dict[str, float]) -> dict:
         "stage_seconds": times,
         "pretrain": {"validation": _pretrain_curve(out / "pretrain")},
         "localization": LocalizeRun(out / "localize").summary() if LocalizeRun(out / "localize").complete else None,
-        "finetune": {mode: FinetuneRun(out / run).report() if FinetuneRun(out / run).complete else None
-                     for mode, run in FINETUNE_RUNS.items()},
+        "finetune": {
+            mode: FinetuneRun(out / run).report() if FinetuneRun(out / run).complete else None
+            for mode, run in FINETUNE_RUNS.items()
+        },
     }
 
 
@@ -187,8 +285,9 @@ def _print_summary(summary: dict) -> None:
     print("\nper-class recall     " + "".join(f"{m:>12}" for m in runs) + "   support")
     for c in CLASSES:
         vals = [(r or {}).get("classes", {}).get(c, {}) for r in runs.values()]
-        print(f"  {c:<18} " + "".join(f"      {fmt(v.get('recall'))}" for v in vals)
-              + f"   {vals[0].get('support', '-')}")
+        print(
+            f"  {c:<18} " + "".join(f"      {fmt(v.get('recall'))}" for v in vals) + f"   {vals[0].get('support', '-')}"
+        )
     print(f"  {'mean':<18} " + "".join(f"      {fmt((r or {}).get('mean_recall'))}" for r in runs.values()))
     curve = summary.get("pretrain", {}).get("validation") or []
     if curve:
@@ -197,5 +296,7 @@ def _print_summary(summary: dict) -> None:
     print("\nlocalization recall in % (1m/2deg, 2.5m/5deg, 5m/10deg) and AUC 2.5m/5deg:")
     for name, s in sorted((summary.get("localization") or {}).items()):
         r = s["recall"]
-        print(f"  {name:<27} {fmt(r['1m_2deg'])} {fmt(r['2.5m_5deg'])} {fmt(r['5m_10deg'])}   {fmt(s['auc']['2.5m_5deg'])}")
+        print(
+            f"  {name:<27} {fmt(r['1m_2deg'])} {fmt(r['2.5m_5deg'])} {fmt(r['5m_10deg'])}   {fmt(s['auc']['2.5m_5deg'])}"
+        )
     sys.stdout.flush()

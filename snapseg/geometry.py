@@ -29,9 +29,7 @@ def rotation_z(yaw: Tensor) -> Tensor:
     """(...) yaw in radians -> (..., 3, 3) rotation about +z."""
     c, s = torch.cos(yaw), torch.sin(yaw)
     o, z = torch.ones_like(c), torch.zeros_like(c)
-    return torch.stack(
-        [torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], -2
-    )
+    return torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], -2)
 
 
 @dataclass

@@ -55,8 +55,11 @@ def parse_crs(text: Any, where: str | object):
     except (CRSError, TypeError) as e:
         raise InputError(where, f"not a CRS pyproj understands: {str(e).splitlines()[0]}") from None
     if not crs.is_projected:
-        raise InputError(where, f"CRS {crs.name!r} is not projected (its units are not metres); "
-                                f"reproject to a projected CRS such as UTM first")
+        raise InputError(
+            where,
+            f"CRS {crs.name!r} is not projected (its units are not metres); "
+            f"reproject to a projected CRS such as UTM first",
+        )
     unit = crs.axis_info[0].unit_name if crs.axis_info else "metre"
     if unit not in ("metre", "meter", "m"):
         raise InputError(where, f"CRS {crs.name!r} has {unit} units; snapseg needs a metric CRS")
@@ -79,12 +82,15 @@ def parse_georef(meta: dict, where: object) -> Georef:
     origin = meta.get("origin")
     if crs is not None:
         if not isinstance(crs, str):
-            raise InputError(where, "dataset.crs: expected a string (\"EPSG:<code>\" or WKT)")
+            raise InputError(where, 'dataset.crs: expected a string ("EPSG:<code>" or WKT)')
         parse_crs(crs, where)
     if origin is None:
         return Georef(crs)
-    if (not isinstance(origin, list) or len(origin) not in (2, 3)
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in origin)):
+    if (
+        not isinstance(origin, list)
+        or len(origin) not in (2, 3)
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in origin)
+    ):
         raise InputError(where, "dataset.origin: expected [e0, n0] or [e0, n0, u0], finite numbers")
     o = [float(v) for v in origin] + [0.0] * (3 - len(origin))
     return Georef(crs, (o[0], o[1], o[2]))

@@ -60,8 +60,10 @@ def render(title: str, sections: list[Section]) -> str:
                 parts.append("<tr>" + "".join(f"<td>{_cell(v)}</td>" for v in r) + "</tr>")
             parts.append("</table>")
         for src, cap in s.figures:
-            parts.append(f'<figure><img src="{html.escape(src)}" alt="{html.escape(cap)}">'
-                         f"<figcaption>{html.escape(cap)}</figcaption></figure>")
+            parts.append(
+                f'<figure><img src="{html.escape(src)}" alt="{html.escape(cap)}">'
+                f"<figcaption>{html.escape(cap)}</figcaption></figure>"
+            )
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"
 

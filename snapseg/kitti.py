@@ -123,8 +123,11 @@ def rectified_camera(P: np.ndarray, path: str | Path, k: int) -> tuple[np.ndarra
     """
     K = np.asarray(P, np.float64)[:, :3]
     if abs(K[0, 1]) > 1e-9 or abs(K[1, 0]) > 1e-9 or not np.allclose(K[2], [0, 0, 1]) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise InputError(path, f"P{k}: not a rectified projection matrix K [I | t] (its left 3x3 must be an "
-                               f"upper-triangular K with no skew, last row [0, 0, 1])")
+        raise InputError(
+            path,
+            f"P{k}: not a rectified projection matrix K [I | t] (its left 3x3 must be an "
+            f"upper-triangular K with no skew, last row [0, 0, 1])",
+        )
     t = np.linalg.solve(K, np.asarray(P, np.float64)[:, 3])
     cam0_T_camk = np.eye(4)
     cam0_T_camk[:3, 3] = -t

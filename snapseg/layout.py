@@ -32,8 +32,8 @@ import numpy as np
 from .capture import Capture
 from .dataset import SPLITS, DatasetReader, DatasetWriter, Query, Segment, TileRecord, View
 from .errors import InputError
-from .tiles import Tile
 from .progress import log
+from .tiles import Tile
 
 
 @dataclass(frozen=True)
@@ -70,10 +70,15 @@ class LayoutOptions:
 def add_layout_arguments(p: argparse.ArgumentParser) -> None:
     from .config import add_settings_arguments
 
-    add_settings_arguments(p, LayoutOptions, LayoutOptions(), {"length": "tile_length", "width": "tile_width"},
-                           title="layout")
-    p.add_argument("--overlap", type=float, default=None,
-                   help="overlap of consecutive tiles, m (sets spacing = tile length - overlap)")
+    add_settings_arguments(
+        p, LayoutOptions, LayoutOptions(), {"length": "tile_length", "width": "tile_width"}, title="layout"
+    )
+    p.add_argument(
+        "--overlap",
+        type=float,
+        default=None,
+        help="overlap of consecutive tiles, m (sets spacing = tile length - overlap)",
+    )
 
 
 def layout_settings(args: argparse.Namespace) -> LayoutOptions:
@@ -173,7 +178,7 @@ def plan_blocks(views: list[View], opt: LayoutOptions) -> tuple[list[_Block], li
     trajs = sorted(trajectories(views, opt.min_step), key=lambda t: -len(t[2]))  # longest first
     placed: list[tuple[float, float, float]] = []
     blocks: list[_Block] = []
-    for n, (key, idx, xy) in enumerate(trajs):
+    for n, (_key, idx, xy) in enumerate(trajs):
         st = stations_along(xy, opt.spacing) if len(xy) > 1 else np.zeros((0, 3))
         if not len(st):  # one position: one tile along the camera's heading
             st = np.array([[xy[0, 0], xy[0, 1], _heading(views[idx[0]])]])
@@ -209,8 +214,9 @@ def _assign_splits(blocks: list[_Block], opt: LayoutOptions, notes: list[str]) -
         b.split = s
     missing = [s for s, c, f in zip(SPLITS, counts, share) if c == 0 and f > 0]
     if missing:
-        notes.append(f"only {n} area block(s) of {opt.block:g} m: no {' or '.join(missing)} split "
-                     f"(lower --block for more)")
+        notes.append(
+            f"only {n} area block(s) of {opt.block:g} m: no {' or '.join(missing)} split (lower --block for more)"
+        )
 
 
 def _drop_overlaps(blocks: list[_Block], notes: list[str]) -> None:
@@ -237,7 +243,7 @@ def build_segments(capture: Capture, blocks: list[_Block], opt: LayoutOptions) -
         near.append(np.flatnonzero(dist.min(0) <= opt.view_margin))
         inside.append(dist)
     query_of: dict[int, int] = {}  # view index -> block index
-    for bi, b in enumerate(blocks):
+    for bi in range(len(blocks)):
         ids = near[bi]
         caps = {views[i].capture for i in ids}
         if len(caps) > 1:
@@ -254,8 +260,7 @@ def build_segments(capture: Capture, blocks: list[_Block], opt: LayoutOptions) -
         sid = b.key
         tiles = [TileRecord(f"t{k:04d}", t) for k, t in enumerate(b.tiles)]
         seg_views = [views[i] for i in near[bi] if i not in query_of]
-        segments.append(Segment(sid, b.split, seg_views, tiles, [], list(capture.points),
-                                {"layout": {"block": b.key}}))
+        segments.append(Segment(sid, b.split, seg_views, tiles, [], list(capture.points), {"layout": {"block": b.key}}))
         for i in (i for i, qb in query_of.items() if qb == bi):
             ins = [k for k in range(len(b.tiles)) if inside[bi][k, i] == 0]
             k = min(ins, key=lambda k: math.hypot(b.tiles[k].cx - centres[i, 0], b.tiles[k].cy - centres[i, 1]))
@@ -286,8 +291,11 @@ def lay_out(root: str | Path, capture: Capture, opt: LayoutOptions) -> DatasetRe
         notes.append("old rasters removed (they belonged to the previous tiles)")
     writer.write_queries(queries)
     splits = {s: [g.id for g in segments if g.split == s] for s in SPLITS}
-    writer.write_index({s: ids for s, ids in splits.items() if ids},
-                       {"source": capture.source, "layout": asdict(opt)}, georef=capture.georef)
+    writer.write_index(
+        {s: ids for s, ids in splits.items() if ids},
+        {"source": capture.source, "layout": asdict(opt)},
+        georef=capture.georef,
+    )
     for n in notes:
         log.info(f"note: {n}")
     reader = DatasetReader(root)
@@ -301,14 +309,19 @@ def summary(reader: DatasetReader, capture: Capture) -> str:
     tiles = [t.tile for s in segs for t in s.tiles]
     corners = np.concatenate([_corners(t) for t in tiles])
     lo, hi = corners.min(0), corners.max(0)
-    per = ", ".join(f"{s} {sum(len(g.tiles) for g in segs if g.split == s)} tiles / "
-                    f"{sum(1 for q in reader.queries() if reader.split_of(q.segment) == s)} queries"
-                    for s in SPLITS if reader.splits.get(s))
+    per = ", ".join(
+        f"{s} {sum(len(g.tiles) for g in segs if g.split == s)} tiles / "
+        f"{sum(1 for q in reader.queries() if reader.split_of(q.segment) == s)} queries"
+        for s in SPLITS
+        if reader.splits.get(s)
+    )
     g = capture.georef
     crs = "none (local frame)" if g.crs is None else (g.crs if len(g.crs) < 40 else g.pyproj_crs().name)
-    lines = [f"{reader.root}: ok: {len(capture.views)} views, {len(capture.points)} point file(s), "
-             f"{len(segs)} segments ({per})",
-             f"  CRS {crs}, origin ({g.origin[0]:.3f}, {g.origin[1]:.3f}, {g.origin[2]:.3f})",
-             f"  extent local x [{lo[0]:.1f}, {hi[0]:.1f}] y [{lo[1]:.1f}, {hi[1]:.1f}] m "
-             f"({hi[0] - lo[0]:.0f} x {hi[1] - lo[1]:.0f} m)"]
+    lines = [
+        f"{reader.root}: ok: {len(capture.views)} views, {len(capture.points)} point file(s), "
+        f"{len(segs)} segments ({per})",
+        f"  CRS {crs}, origin ({g.origin[0]:.3f}, {g.origin[1]:.3f}, {g.origin[2]:.3f})",
+        f"  extent local x [{lo[0]:.1f}, {hi[0]:.1f}] y [{lo[1]:.1f}, {hi[1]:.1f}] m "
+        f"({hi[0] - lo[0]:.0f} x {hi[1] - lo[1]:.0f} m)",
+    ]
     return "\n".join(lines)

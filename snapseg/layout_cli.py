@@ -9,7 +9,9 @@ from pathlib import Path
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from .layout import add_layout_arguments
 
-    p.add_argument("--data", type=Path, required=True, help="dataset folder written by `snapseg import` (holds capture.json)")
+    p.add_argument(
+        "--data", type=Path, required=True, help="dataset folder written by `snapseg import` (holds capture.json)"
+    )
     add_layout_arguments(p)
 
 

@@ -64,7 +64,9 @@ class PretrainRun:
 
     def metrics(self) -> list[dict[str, str]]:
         """Rows of every attempt's metrics.csv, attempt after attempt."""
-        logs = sorted((self.root / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1]))
+        logs = sorted(
+            (self.root / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1])
+        )
         rows: list[dict[str, str]] = []
         for path in logs:
             with path.open(newline="") as f:

@@ -11,7 +11,8 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 LINE_SECONDS = 10.0
 log = logging.getLogger("snapseg")
@@ -118,8 +119,11 @@ def trainer_progress(enabled: bool) -> tuple[bool, list]:
             self.last = now
             vals = {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
             shown = ", ".join(f"{k} {v:.4g}" for k, v in sorted(vals.items()))
-            print(f"step {trainer.global_step}/{trainer.max_steps}" + (f": {shown}" if shown else ""),
-                  file=sys.stderr, flush=True)
+            print(
+                f"step {trainer.global_step}/{trainer.max_steps}" + (f": {shown}" if shown else ""),
+                file=sys.stderr,
+                flush=True,
+            )
 
     return False, [StepLines()]
 

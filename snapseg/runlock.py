@@ -15,8 +15,8 @@ import os
 import socket
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from .errors import OutputError
 
@@ -60,7 +60,9 @@ def locked(out: str | os.PathLike, command: str = "") -> Iterator[Path | None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise OutputError(out, f"is in use by {_holder(path)}; wait for it to finish or choose another --out") from None
+            raise OutputError(
+                out, f"is in use by {_holder(path)}; wait for it to finish or choose another --out"
+            ) from None
         try:  # the file may have been unlinked by its previous owner between our open and our lock
             if os.fstat(fd).st_ino == os.stat(path).st_ino:
                 break
@@ -68,8 +70,12 @@ def locked(out: str | os.PathLike, command: str = "") -> Iterator[Path | None]:
             pass
         os.close(fd)
     try:
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time(),
-                "command": command or " ".join(["snapseg", *sys.argv[1:]])}
+        info = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "since": time.time(),
+            "command": command or " ".join(["snapseg", *sys.argv[1:]]),
+        }
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(info).encode(), 0)
         yield path

@@ -89,9 +89,7 @@ class Tile:
     def tile_to_grid(self, xy_t):
         """Tile-frame xy (..., 2) -> continuous grid coordinates (u=col, v=row) (..., 2)."""
         xp = _xp(xy_t)
-        return xp.stack(
-            [(xy_t[..., 0] + self.length / 2) / self.cell, (xy_t[..., 1] + self.width / 2) / self.cell], -1
-        )
+        return xp.stack([(xy_t[..., 0] + self.length / 2) / self.cell, (xy_t[..., 1] + self.width / 2) / self.cell], -1)
 
     def grid_to_tile(self, uv):
         """Continuous grid coordinates (u=col, v=row) (..., 2) -> tile-frame xy (..., 2)."""

@@ -17,7 +17,6 @@ def run(args: argparse.Namespace) -> int:
     reader.validate()
     if args.images:
         from .data import read_image
-
         from .errors import InputError
 
         views = [v for s in reader.segments() for v in s.views] + [q.view for q in reader.queries()]
@@ -26,6 +25,9 @@ def run(args: argparse.Namespace) -> int:
             if img.shape[:2] != (v.camera.height, v.camera.width):
                 raise InputError(reader.path(v.image), f"size {img.shape[1]}x{img.shape[0]} differs from its camera")
     n_seg = len(reader.segment_ids)
-    print(f"{reader.root}: ok ({n_seg} segments, {len(reader.queries())} queries, splits "
-          + ", ".join(f"{k}={len(v)}" for k, v in reader.splits.items()) + ")")
+    print(
+        f"{reader.root}: ok ({n_seg} segments, {len(reader.queries())} queries, splits "
+        + ", ".join(f"{k}={len(v)}" for k, v in reader.splits.items())
+        + ")"
+    )
     return 0

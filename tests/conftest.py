@@ -40,7 +40,14 @@ def write_tiny_dataset(root: Path) -> Path:
     point file; 2 queries. Images are seeded random RGB PNGs. Returns ``root``."""
     from snapseg.data import write_image
     from snapseg.dataset import (
-        Aerial, CameraSpec, DatasetWriter, PointCloud, Query, Segment, TileRecord, View,
+        Aerial,
+        CameraSpec,
+        DatasetWriter,
+        PointCloud,
+        Query,
+        Segment,
+        TileRecord,
+        View,
     )
     from snapseg.pointio import write_points_npz
     from snapseg.tiles import Tile
@@ -56,8 +63,10 @@ def write_tiny_dataset(root: Path) -> Path:
 
     pinhole = CameraSpec("pinhole", w, h, 20.0, 20.0, 16.0, 12.0, [0.0] * 5)
     distorted = CameraSpec("pinhole", w, h, 22.0, 21.0, 16.5, 11.5, [-0.1, 0.01, 0.001, -0.001, 0.0], 120.0)
-    yawed = _pose(np.array([[math.cos(0.5), -math.sin(0.5), 0], [math.sin(0.5), math.cos(0.5), 0], [0, 0, 1]])
-                  @ LOOK_ALONG_X, [1.0, 0.5, 1.2])
+    yawed = _pose(
+        np.array([[math.cos(0.5), -math.sin(0.5), 0], [math.sin(0.5), math.cos(0.5), 0], [0, 0, 1]]) @ LOOK_ALONG_X,
+        [1.0, 0.5, 1.2],
+    )
 
     def view(vid: str, cam: CameraSpec, T: np.ndarray, platform: str, seq: str, time: float) -> View:
         return View(vid, f"images/{vid}.png", cam, T, time, platform, seq, capture=seq)
@@ -65,8 +74,10 @@ def write_tiny_dataset(root: Path) -> Path:
     seg = Segment(
         "seg0",
         "train",
-        [view("v0", pinhole, _pose(LOOK_ALONG_X, [-2.0, 0.0, 1.5]), "car", "cap0", 1.6e9),
-         view("v1", distorted, yawed, "backpack", "cap1", 1.6e9 + 1.5)],
+        [
+            view("v0", pinhole, _pose(LOOK_ALONG_X, [-2.0, 0.0, 1.5]), "car", "cap0", 1.6e9),
+            view("v1", distorted, yawed, "backpack", "cap1", 1.6e9 + 1.5),
+        ],
         [TileRecord("t0", Tile(0.5, -0.2, 0.3, 6.4, 1.6, 0.2, -1.0, 3.0))],
         [Aerial("a0", "aerial/a0.png", (-4.0, 3.0), 0.2, 1.5e9)],
         [PointCloud("lidar", "points/lidar.npz", "lidar", "snapseg", "labels")],

@@ -14,8 +14,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,12 +48,20 @@ def _env() -> dict:
 
 def start(argv: list[str], slow: list[tuple[str, str, float]] = (), **popen) -> subprocess.Popen:
     """Start ``snapseg ARGV`` in a child; ``slow``: (module, qualified name, seconds) to sleep after each call."""
-    return subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(argv), json.dumps([list(s) for s in slow])],
-                            cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
+    return subprocess.Popen(
+        [sys.executable, "-c", CHILD, json.dumps(argv), json.dumps([list(s) for s in slow])],
+        cwd=ROOT,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **popen,
+    )
 
 
-def kill_when(argv: list[str], ready: Callable[[], bool], slow: list[tuple[str, str, float]] = (),
-              timeout: float = 240.0) -> None:
+def kill_when(
+    argv: list[str], ready: Callable[[], bool], slow: list[tuple[str, str, float]] = (), timeout: float = 240.0
+) -> None:
     """Run ``snapseg ARGV`` and SIGKILL it as soon as ``ready()`` holds; AssertionError if it ended first."""
     proc = start(argv, slow)
     t0 = time.monotonic()
@@ -78,5 +86,12 @@ def run_with_file_size_limit(argv: list[str], max_bytes: int, timeout: float = 2
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
 
-    return subprocess.run([sys.executable, "-c", CHILD, json.dumps(argv), "[]"], cwd=ROOT, env=_env(),
-                          capture_output=True, text=True, preexec_fn=limit, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-c", CHILD, json.dumps(argv), "[]"],
+        cwd=ROOT,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        preexec_fn=limit,
+        timeout=timeout,
+    )

@@ -34,8 +34,10 @@ def read_png(path: str | Path) -> np.ndarray:
 def _box(fig, bbox, shape) -> tuple[slice, slice]:
     """A figure-fraction Bbox -> (rows, cols) slices of an image of ``shape``."""
     h, w = shape[:2]
-    return (slice(int(np.ceil((1 - bbox.y1) * h)), int((1 - bbox.y0) * h)),
-            slice(int(np.ceil(bbox.x0 * w)), int(bbox.x1 * w)))
+    return (
+        slice(int(np.ceil((1 - bbox.y1) * h)), int((1 - bbox.y0) * h)),
+        slice(int(np.ceil(bbox.x0 * w)), int(bbox.x1 * w)),
+    )
 
 
 def panel_pixels(path: str | Path, fig, dpi: float, inset: float = 0.0) -> list[np.ndarray]:
@@ -48,8 +50,9 @@ def panel_pixels(path: str | Path, fig, dpi: float, inset: float = 0.0) -> list[
     out = []
     for ax in fig.axes:
         b = ax.get_position()  # after the layout engine and apply_aspect ran while saving
-        b = type(b).from_extents(b.x0 + inset * b.width, b.y0 + inset * b.height,
-                                 b.x1 - inset * b.width, b.y1 - inset * b.height)
+        b = type(b).from_extents(
+            b.x0 + inset * b.width, b.y0 + inset * b.height, b.x1 - inset * b.width, b.y1 - inset * b.height
+        )
         rows, cols = _box(fig, b, img.shape)
         keep = np.zeros(img.shape[:2], bool)
         keep[rows, cols] = True
@@ -57,7 +60,7 @@ def panel_pixels(path: str | Path, fig, dpi: float, inset: float = 0.0) -> list[
         if leg is not None:
             lb = leg.get_window_extent().transformed(fig.transFigure.inverted())
             lr, lc = _box(fig, lb, img.shape)
-            keep[max(0, lr.start - 2):lr.stop + 2, max(0, lc.start - 2):lc.stop + 2] = False
+            keep[max(0, lr.start - 2) : lr.stop + 2, max(0, lc.start - 2) : lc.stop + 2] = False
         out.append(img[keep])
     return out
 

@@ -7,8 +7,8 @@ import math
 from pathlib import Path
 
 import numpy as np
-
 from model_scene import look_pose
+
 from snapseg.data import write_image
 from snapseg.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
 from snapseg.tiles import Tile

@@ -14,8 +14,9 @@ from snapseg.geometry import Pose2
 from snapseg.model import NeuralMap, QueryBEV
 
 
-def reference_similarity(query: QueryBEV, nmap: NeuralMap, clip_negative: bool = True,
-                         mask_invalid_cells: bool = True) -> torch.Tensor:
+def reference_similarity(
+    query: QueryBEV, nmap: NeuralMap, clip_negative: bool = True, mask_invalid_cells: bool = True
+) -> torch.Tensor:
     """(N, rows, cols): q_n . M[:, i, j] (ReLU-clipped if ``clip_negative``). With ``mask_invalid_cells``
     an unobserved cell reads, for each point, its mean similarity over the observed cells."""
     m = nmap.matching.float() * nmap.valid
@@ -29,8 +30,9 @@ def reference_similarity(query: QueryBEV, nmap: NeuralMap, clip_negative: bool =
     return sim
 
 
-def reference_score(query: QueryBEV, nmap: NeuralMap, pose: Pose2, clip_negative: bool = True,
-                    mask_invalid_cells: bool = True) -> float:
+def reference_score(
+    query: QueryBEV, nmap: NeuralMap, pose: Pose2, clip_negative: bool = True, mask_invalid_cells: bool = True
+) -> float:
     """E(pose) for one pose (tile_T_q, batch ()), bilinear with border clamp, align_corners=False."""
     sim = reference_similarity(query, nmap, clip_negative, mask_invalid_cells)
     pts = query.points[query.valid].double()
@@ -39,6 +41,7 @@ def reference_score(query: QueryBEV, nmap: NeuralMap, pose: Pose2, clip_negative
     rows, cols = nmap.valid.shape
     grid = torch.stack([uv[:, 0] / cols * 2 - 1, uv[:, 1] / rows * 2 - 1], -1)  # (V, 2)
     # one sample per point from its own map: the point index is the batch index
-    vals = F.grid_sample(sim[:, None], grid[:, None, None, :], mode="bilinear", padding_mode="border",
-                         align_corners=False)
+    vals = F.grid_sample(
+        sim[:, None], grid[:, None, None, :], mode="bilinear", padding_mode="border", align_corners=False
+    )
     return float(vals.reshape(-1).mean())

@@ -15,15 +15,24 @@ def recompute(pred_dir):
         assert not (v & (z["gt_surface"] == NO_SURFACE)).any() and not (v & ~vo).any()
         for k, name in enumerate(SURFACE_CLASSES):
             g, q = z["gt_surface"][v] == k, z["surface"][v] == k
-            tp[name] += int((g & q).sum()); fp[name] += int((~g & q).sum()); fn[name] += int((g & ~q).sum())
+            tp[name] += int((g & q).sum())
+            fp[name] += int((~g & q).sum())
+            fn[name] += int((g & ~q).sum())
         for k, name in enumerate(OBJECT_CLASSES):
             g, q = z["gt_objects"][..., k][vo], z["objects"][..., k][vo]
-            tp[name] += int((g & q).sum()); fp[name] += int((~g & q).sum()); fn[name] += int((g & ~q).sum())
+            tp[name] += int((g & q).sum())
+            fp[name] += int((~g & q).sum())
+            fn[name] += int((g & ~q).sum())
     out = {}
     for name in CLASSES:
         s = tp[name] + fn[name]
-        out[name] = {"tp": tp[name], "fp": fp[name], "fn": fn[name], "support": s,
-                     "recall": tp[name] / s if s else None,
-                     "precision": tp[name] / (tp[name] + fp[name]) if tp[name] + fp[name] else None,
-                     "iou": tp[name] / (tp[name] + fp[name] + fn[name]) if s else None}
+        out[name] = {
+            "tp": tp[name],
+            "fp": fp[name],
+            "fn": fn[name],
+            "support": s,
+            "recall": tp[name] / s if s else None,
+            "precision": tp[name] / (tp[name] + fp[name]) if tp[name] + fp[name] else None,
+            "iou": tp[name] / (tp[name] + fp[name] + fn[name]) if s else None,
+        }
     return out

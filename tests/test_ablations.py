@@ -159,7 +159,9 @@ def _lift(mapper: NeuralMapper, z: torch.Tensor, scores_seed: int | None = None)
         feats, scores, cams = mapper.encode_views(views)
         if scores_seed is not None:
             scores = torch.randn(scores.shape, generator=torch.Generator().manual_seed(scores_seed))
-        F_T_cam = (tile.world_T_tile(torch.float64).to_pose3().inverse() @ views.world_T_cam.to(torch.float64)).to(torch.float32)
+        F_T_cam = (tile.world_T_tile(torch.float64).to_pose3().inverse() @ views.world_T_cam.to(torch.float64)).to(
+            torch.float32
+        )
         xy = torch.as_tensor(tile.cell_centers("tile", dtype="float32")).reshape(-1, 2)
         return mapper.lifter(xy, z, feats, scores, cams, F_T_cam)
 
@@ -198,14 +200,24 @@ def test_ray_mlp_with_a_zero_output_layer_is_the_uniform_fusion():
 
 
 def test_no_variance_drops_the_variance_inputs():
-    for over, n_in in (({"fusion_variance": False}, 16 + 1), (ABLATIONS["no_variance"], 16),
-                       (ABLATIONS["no_occupancy"], 32), ({}, 33)):
+    for over, n_in in (
+        ({"fusion_variance": False}, 16 + 1),
+        (ABLATIONS["no_variance"], 16),
+        (ABLATIONS["no_occupancy"], 32),
+        ({}, 33),
+    ):
         assert NeuralMapper(_cfg(**over)).lifter.mlp[0].in_features == n_in
 
 
-@pytest.mark.parametrize("bad", [dict(column_pooling="median"), dict(monocular_prior="lidar"),
-                                 dict(column_pooling="depth", monocular_prior="none"),
-                                 dict(fixed_plane_below=float("nan"))])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(column_pooling="median"),
+        dict(monocular_prior="lidar"),
+        dict(column_pooling="depth", monocular_prior="none"),
+        dict(fixed_plane_below=float("nan")),
+    ],
+)
 def test_bad_ablation_options_are_refused(bad):
     with pytest.raises(ValueError):
         _cfg(**bad)
@@ -231,8 +243,12 @@ def test_training_on_a_map_without_observed_cells_is_a_zero_loss():
     tile, _, _ = _scene_and_query()
     m = torch.randn(8, *tile.shape, requires_grad=True)
     nm = NeuralMap(m, torch.zeros(tile.shape, dtype=torch.bool), m, tile)
-    qb = QueryBEV(torch.randn(5, 2), torch.randn(5, 16), torch.ones(5, dtype=torch.bool),
-                  torch.nn.functional.normalize(torch.randn(5, 8), dim=-1))
+    qb = QueryBEV(
+        torch.randn(5, 2),
+        torch.randn(5, 16),
+        torch.ones(5, dtype=torch.bool),
+        torch.nn.functional.normalize(torch.randn(5, 8), dim=-1),
+    )
     loss, metrics = PoseObjective(cfg).align(nm, qb, Pose2.from_xy_angle(0.0, 0.0, 0.0), train=True)
     assert float(loss.detach()) == 0.0 and float(metrics["valid_map"]) == 0.0
     loss.backward()

@@ -26,9 +26,20 @@ def test_notebook_walkthrough(tmp_path):
     # the run's own settings file reads back to the same settings
     assert api.load_settings(api.PretrainConfig, run.run.settings) == cfg
 
-    loc = api.localize(data, run, tmp_path / "loc",
-                       api.LocalizeOptions(split="test", num_poses=100, max_queries=2, figures=0, chance_draws=10,
-                                           modalities=["multi"], accelerator="cpu"))
+    loc = api.localize(
+        data,
+        run,
+        tmp_path / "loc",
+        api.LocalizeOptions(
+            split="test",
+            num_poses=100,
+            max_queries=2,
+            figures=0,
+            chance_draws=10,
+            modalities=["multi"],
+            accelerator="cpu",
+        ),
+    )
     assert set(loc.summaries) == {"ransac-multi", "chance"}
     assert json.loads((tmp_path / "loc" / "summary.json").read_text()) == loc.summaries
     assert api.LocalizeRun(tmp_path / "loc").complete

@@ -22,10 +22,20 @@ def pinhole_cameras(draw) -> Camera:
     """640x480, 65-49 deg horizontal FoV, distortion of ordinary lenses."""
     fx = draw(st.floats(700, 1000))
     return Camera.create(
-        "pinhole", 640, 480, fx, fx * draw(st.floats(0.97, 1.03)),
-        320 + draw(st.floats(-20, 20)), 240 + draw(st.floats(-20, 20)),
-        [draw(st.floats(-0.25, 0.25)), draw(st.floats(-0.05, 0.05)), draw(st.floats(-1e-3, 1e-3)),
-         draw(st.floats(-1e-3, 1e-3)), draw(st.floats(-0.01, 0.01))],
+        "pinhole",
+        640,
+        480,
+        fx,
+        fx * draw(st.floats(0.97, 1.03)),
+        320 + draw(st.floats(-20, 20)),
+        240 + draw(st.floats(-20, 20)),
+        [
+            draw(st.floats(-0.25, 0.25)),
+            draw(st.floats(-0.05, 0.05)),
+            draw(st.floats(-1e-3, 1e-3)),
+            draw(st.floats(-1e-3, 1e-3)),
+            draw(st.floats(-0.01, 0.01)),
+        ],
         dtype=F64,
     )
 
@@ -35,10 +45,19 @@ def fisheye_cameras(draw) -> Camera:
     """800x800 equidistant fisheye, focal 200-300 px, mild Kannala-Brandt coefficients."""
     f = draw(st.floats(200, 300))
     return Camera.create(
-        "fisheye", 800, 800, f, f * draw(st.floats(0.98, 1.02)),
-        400 + draw(st.floats(-10, 10)), 400 + draw(st.floats(-10, 10)),
-        [draw(st.floats(-0.05, 0.05)), draw(st.floats(-0.01, 0.01)), draw(st.floats(-2e-3, 2e-3)),
-         draw(st.floats(-2e-3, 2e-3))],
+        "fisheye",
+        800,
+        800,
+        f,
+        f * draw(st.floats(0.98, 1.02)),
+        400 + draw(st.floats(-10, 10)),
+        400 + draw(st.floats(-10, 10)),
+        [
+            draw(st.floats(-0.05, 0.05)),
+            draw(st.floats(-0.01, 0.01)),
+            draw(st.floats(-2e-3, 2e-3)),
+            draw(st.floats(-2e-3, 2e-3)),
+        ],
         dtype=F64,
     )
 
@@ -94,8 +113,9 @@ def test_corner_pixel_convention():
     assert centers.shape == (8, 2)
     assert centers[:5].tolist() == [[0.5, 0.5], [1.5, 0.5], [2.5, 0.5], [3.5, 0.5], [0.5, 1.5]]
     # the principal point (2, 1) is the corner shared by four pixels; its ray is the optical axis
-    torch.testing.assert_close(cam.unproject(torch.tensor([[2.0, 1.0]], dtype=F64)),
-                               torch.tensor([[0.0, 0.0, 1.0]], dtype=F64))
+    torch.testing.assert_close(
+        cam.unproject(torch.tensor([[2.0, 1.0]], dtype=F64)), torch.tensor([[0.0, 0.0, 1.0]], dtype=F64)
+    )
 
 
 # --- against OpenCV ---------------------------------------------------------------------------------
@@ -150,14 +170,17 @@ def test_fisheye_project_unproject_round_trip(cam, seed):
 # --- validity ---------------------------------------------------------------------------------------
 def test_validity_front_inside_and_fov():
     cam = Camera.create("pinhole", 640, 480, 500, 500, 320, 240, dtype=F64)
-    p = torch.tensor([
-        [0.0, 0.0, 5.0],      # centre: valid
-        [0.0, 0.0, -5.0],     # behind
-        [0.0, 0.0, 0.0],      # at the camera centre
-        [-0.64, -0.48, 1.0],  # uv = (0, 0): top-left corner, inside
-        [0.64, 0.0, 1.0],     # u = 640: just outside
-        [0.0, 0.5, 1.0],      # v = 490: outside
-    ], dtype=F64)
+    p = torch.tensor(
+        [
+            [0.0, 0.0, 5.0],  # centre: valid
+            [0.0, 0.0, -5.0],  # behind
+            [0.0, 0.0, 0.0],  # at the camera centre
+            [-0.64, -0.48, 1.0],  # uv = (0, 0): top-left corner, inside
+            [0.64, 0.0, 1.0],  # u = 640: just outside
+            [0.0, 0.5, 1.0],  # v = 490: outside
+        ],
+        dtype=F64,
+    )
     _, valid = cam.project(p)
     assert valid.tolist() == [True, False, False, True, False, False]
     narrow = Camera.create("pinhole", 4000, 4000, 500, 500, 2000, 2000, max_fov_deg=60, dtype=F64)

@@ -8,8 +8,20 @@ import numpy as np
 import pytest
 
 from snapseg.classes import (
-    CLASS_COLORS, CLASS_IDS, CLASSES, IGNORED, NO_SURFACE, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES,
-    SURFACE_CLASSES, SYNTH_EXTRA_IDS, ClassMap, class_map_names, get_class_map, load_class_map_json,
+    CLASS_COLORS,
+    CLASS_IDS,
+    CLASSES,
+    IGNORED,
+    NO_SURFACE,
+    NUM_OBJECT,
+    NUM_SURFACE,
+    OBJECT_CLASSES,
+    SURFACE_CLASSES,
+    SYNTH_EXTRA_IDS,
+    ClassMap,
+    class_map_names,
+    get_class_map,
+    load_class_map_json,
 )
 from snapseg.errors import InputError
 
@@ -18,8 +30,18 @@ def test_class_order_and_ids():
     assert SURFACE_CLASSES == ("road", "sidewalk", "crosswalk", "building", "tree")
     assert OBJECT_CLASSES == ("fence", "pole", "street_light", "traffic_sign", "traffic_light")
     assert CLASSES == SURFACE_CLASSES + OBJECT_CLASSES
-    assert CLASS_IDS == {"road": 0, "sidewalk": 1, "crosswalk": 2, "building": 3, "tree": 4, "fence": 5, "pole": 6,
-                         "street_light": 7, "traffic_sign": 8, "traffic_light": 9}
+    assert CLASS_IDS == {
+        "road": 0,
+        "sidewalk": 1,
+        "crosswalk": 2,
+        "building": 3,
+        "tree": 4,
+        "fence": 5,
+        "pole": 6,
+        "street_light": 7,
+        "traffic_sign": 8,
+        "traffic_light": 9,
+    }
     assert (NUM_SURFACE, NUM_OBJECT, NO_SURFACE, IGNORED) == (5, 5, 255, -1)
     assert set(CLASS_COLORS) == set(CLASSES)
     assert all(len(c) == 3 and all(0 <= v <= 255 for v in c) for c in CLASS_COLORS.values())
@@ -77,16 +99,19 @@ def test_user_json_class_map(tmp_path):
     assert load_class_map_json(nameless).name == "nameless"
 
 
-@pytest.mark.parametrize("content, problem", [
-    ('{"map": {"1": "lamp"}}', "unknown class name 'lamp'"),
-    ('{"map": {"1": ["road"]}}', "unknown class name"),
-    ('{"map": {"one": "road"}}', "source id 'one' is not an integer"),
-    ('{"map": {"-2": "road"}}', "source id -2 is negative"),
-    ('{"map": ["road"]}', '"map" object'),
-    ('["road"]', '"map" object'),
-    ('{"map": {"1": "road",}}', "not valid JSON"),
-    ("", "not valid JSON"),
-])
+@pytest.mark.parametrize(
+    "content, problem",
+    [
+        ('{"map": {"1": "lamp"}}', "unknown class name 'lamp'"),
+        ('{"map": {"1": ["road"]}}', "unknown class name"),
+        ('{"map": {"one": "road"}}', "source id 'one' is not an integer"),
+        ('{"map": {"-2": "road"}}', "source id -2 is negative"),
+        ('{"map": ["road"]}', '"map" object'),
+        ('["road"]', '"map" object'),
+        ('{"map": {"1": "road",}}', "not valid JSON"),
+        ("", "not valid JSON"),
+    ],
+)
 def test_bad_json_class_maps_name_the_file(tmp_path, content, problem):
     path = tmp_path / "bad.json"
     path.write_text(content)

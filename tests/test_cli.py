@@ -75,11 +75,14 @@ def _truncate_index(root):
     return root / "dataset.json"
 
 
-@pytest.mark.parametrize("make_bad, expect", [
-    (_break_fx, "segment.json: views[1][v1].camera.fx: must be finite"),
-    (_drop_query_image, "queries.jsonl: line 1.view[q0].image: file 'images/q0.png' does not exist"),
-    (_truncate_index, "dataset.json: not valid JSON"),
-])
+@pytest.mark.parametrize(
+    "make_bad, expect",
+    [
+        (_break_fx, "segment.json: views[1][v1].camera.fx: must be finite"),
+        (_drop_query_image, "queries.jsonl: line 1.view[q0].image: file 'images/q0.png' does not exist"),
+        (_truncate_index, "dataset.json: not valid JSON"),
+    ],
+)
 def test_validate_bad_dataset_exits_2_with_one_line(tiny_dataset, capsys, make_bad, expect):
     bad_file = make_bad(tiny_dataset)
     assert main(["validate", "--data", str(tiny_dataset)]) == 2
@@ -109,8 +112,10 @@ def test_an_existing_out_is_never_silently_replaced(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
     (out / "mine.txt").write_text("keep")
-    cases = [["localize", "--data", str(tmp_path / "d"), "--mapper", str(tmp_path / "m"), "--out", str(out)],
-             ["import", "opensfm", str(tmp_path / "r.json"), "--out", str(out)]]
+    cases = [
+        ["localize", "--data", str(tmp_path / "d"), "--mapper", str(tmp_path / "m"), "--out", str(out)],
+        ["import", "opensfm", str(tmp_path / "r.json"), "--out", str(out)],
+    ]
     for argv in cases:
         assert main(argv) == 2, argv
         err = capsys.readouterr().err

@@ -51,8 +51,25 @@ def test_flags_from_fields_with_comments_as_help():
 def test_precedence_base_file_flags_set(tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("lr: 0.5\nsteps: 9\ninner:\n  width: 4\n")
-    got = settings_io.resolve(Outer, _args(["--config", str(f), "--max-steps", "11", "--pair", "1,2",
-                                             "--no-flag", "--set", "inner.names=[x]", "--set", "lr=0.25"]), Outer())
+    got = settings_io.resolve(
+        Outer,
+        _args(
+            [
+                "--config",
+                str(f),
+                "--max-steps",
+                "11",
+                "--pair",
+                "1,2",
+                "--no-flag",
+                "--set",
+                "inner.names=[x]",
+                "--set",
+                "lr=0.25",
+            ]
+        ),
+        Outer(),
+    )
     assert got == Outer(Inner(4, ["x"]), 0.25, (1.0, 2.0), False, 11)
 
 
@@ -73,8 +90,23 @@ def test_unknown_keys_and_wrong_types_are_named(tmp_path):
 def test_pretrain_print_config_round_trip_and_run_json_accepted_back(tmp_path, capsys):
     from pretrain.config import PretrainConfig
 
-    assert main(["pretrain", "--print-config", "--preset", "tiny", "--set", "mapper.feature_dim=12",
-                 "--val-every", "3", "--exclude-near-gt", "0.5,1"]) == 0
+    assert (
+        main(
+            [
+                "pretrain",
+                "--print-config",
+                "--preset",
+                "tiny",
+                "--set",
+                "mapper.feature_dim=12",
+                "--val-every",
+                "3",
+                "--exclude-near-gt",
+                "0.5,1",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     (tmp_path / "p.yaml").write_text(printed)
     assert main(["pretrain", "--print-config", "--config", str(tmp_path / "p.yaml")]) == 0

@@ -40,22 +40,41 @@ def test_writer_reader_round_trip(tiny_dataset):
     seg = reader.segment("seg0")
     assert (seg.id, seg.split, seg.meta) == ("seg0", "train", {"source": "tests/conftest.py"})
     v0, v1 = seg.views
-    assert (v0.id, v0.image, v0.platform, v0.sequence, v0.capture, v0.time) == \
-        ("v0", "images/v0.png", "car", "cap0", "cap0", 1.6e9)
+    assert (v0.id, v0.image, v0.platform, v0.sequence, v0.capture, v0.time) == (
+        "v0",
+        "images/v0.png",
+        "car",
+        "cap0",
+        "cap0",
+        1.6e9,
+    )
     assert (v1.platform, v1.time) == ("backpack", 1.6e9 + 1.5)
     assert v0.world_T_cam.dtype == np.float64
     np.testing.assert_array_equal(v0.world_T_cam[:3, 3], [-2.0, 0.0, 1.5])
     np.testing.assert_array_equal(v0.world_T_cam[:3, 2], [1.0, 0.0, 0.0])  # optical axis along world +x
     c = v1.camera
-    assert (c.model, c.width, c.height, c.fx, c.fy, c.cx, c.cy, c.max_fov_deg) == \
-        ("pinhole", 32, 24, 22.0, 21.0, 16.5, 11.5, 120.0)
+    assert (c.model, c.width, c.height, c.fx, c.fy, c.cx, c.cy, c.max_fov_deg) == (
+        "pinhole",
+        32,
+        24,
+        22.0,
+        21.0,
+        16.5,
+        11.5,
+        120.0,
+    )
     assert c.dist == [-0.1, 0.01, 0.001, -0.001, 0.0]
     assert seg.tile("t0").tile == Tile(0.5, -0.2, 0.3, 6.4, 1.6, 0.2, -1.0, 3.0)
     (a,) = seg.aerial
     assert (a.id, a.image, tuple(a.origin), a.gsd, a.time) == ("a0", "aerial/a0.png", (-4.0, 3.0), 0.2, 1.5e9)
     (p,) = seg.points
-    assert (p.id, p.file, p.kind, p.class_map, p.label_attribute) == \
-        ("lidar", "points/lidar.npz", "lidar", "snapseg", "labels")
+    assert (p.id, p.file, p.kind, p.class_map, p.label_attribute) == (
+        "lidar",
+        "points/lidar.npz",
+        "lidar",
+        "snapseg",
+        "labels",
+    )
     xyz, labels = read_labelled_points(reader.path(p.file))
     assert xyz.shape == (50, 3) and labels.tolist() == (np.arange(50) % 15).tolist()
     q0, q1 = reader.queries()
@@ -67,9 +86,11 @@ def test_writer_reader_round_trip(tiny_dataset):
 
 
 def test_round_trip_of_tiles_with_partial_height_ranges(tmp_path):
-    tiles = [TileRecord("low", Tile(0.0, 0.0, 0.0, 2.0, 1.0, 0.5, z_min=-2.0)),
-             TileRecord("high", Tile(0.0, 0.0, 0.0, 2.0, 1.0, 0.5, z_max=4.0)),
-             TileRecord("all", Tile(0.0, 0.0, 0.0, 2.0, 1.0, 0.5))]
+    tiles = [
+        TileRecord("low", Tile(0.0, 0.0, 0.0, 2.0, 1.0, 0.5, z_min=-2.0)),
+        TileRecord("high", Tile(0.0, 0.0, 0.0, 2.0, 1.0, 0.5, z_max=4.0)),
+        TileRecord("all", Tile(0.0, 0.0, 0.0, 2.0, 1.0, 0.5)),
+    ]
     writer = DatasetWriter(tmp_path)
     writer.write_segment(Segment("s", "val", [], tiles))
     writer.write_index({"val": ["s"]})
@@ -119,10 +140,12 @@ def test_views_of_mixed_camera_models_are_refused(tiny_dataset):
 # --- every bad input names its file and field --------------------------------------------------------
 def _seg(edit):
     """A case that edits segment.json: ``edit(doc, root)``."""
+
     def apply(root: Path):
         doc = load(root, SEG)
         edit(doc, root)
         save(root, SEG, doc)
+
     return apply
 
 
@@ -131,6 +154,7 @@ def _index(edit):
         doc = load(root, "dataset.json")
         edit(doc)
         save(root, "dataset.json", doc)
+
     return apply
 
 
@@ -141,6 +165,7 @@ def _query_line(n: int, edit):
         edit(d)
         lines[n - 1] = json.dumps(d)
         (root / "queries.jsonl").write_text("\n".join(lines) + "\n")
+
     return apply
 
 
@@ -157,10 +182,12 @@ def _symlink_out(doc, root):
 
 def _set(path: list, value):
     """Edit setting doc[path[0]][path[1]]... = value."""
+
     def edit(doc, *_):
         for k in path[:-1]:
             doc = doc[k]
         doc[path[-1]] = value
+
     return edit
 
 
@@ -169,6 +196,7 @@ def _delete(path: list):
         for k in path[:-1]:
             doc = doc[k]
         del doc[path[-1]]
+
     return edit
 
 
@@ -177,75 +205,166 @@ CAM0 = ["views", 0, "camera"]
 BAD_INPUTS = {
     # id: (make it bad, file, field, problem)
     "missing image": (lambda root: (root / "images" / "v0.png").unlink(), SEG, "views[0][v0].image", "does not exist"),
-    "non-orthonormal rotation": (_seg(lambda d, _: d["views"][0]["world_T_cam"][0].__setitem__(2, 1.1)), SEG,
-                                 "views[0][v0].world_T_cam", "not orthonormal"),
-    "reflection": (_seg(lambda d, _: [r.__setitem__(0, -r[0]) for r in d["views"][0]["world_T_cam"]]), SEG,
-                   "views[0][v0].world_T_cam", "determinant +1"),
-    "bad last pose row": (_seg(_set(V0 + ["world_T_cam", 3], [0, 0, 1, 1])), SEG, "views[0][v0].world_T_cam",
-                          "last row"),
+    "non-orthonormal rotation": (
+        _seg(lambda d, _: d["views"][0]["world_T_cam"][0].__setitem__(2, 1.1)),
+        SEG,
+        "views[0][v0].world_T_cam",
+        "not orthonormal",
+    ),
+    "reflection": (
+        _seg(lambda d, _: [r.__setitem__(0, -r[0]) for r in d["views"][0]["world_T_cam"]]),
+        SEG,
+        "views[0][v0].world_T_cam",
+        "determinant +1",
+    ),
+    "bad last pose row": (
+        _seg(_set(V0 + ["world_T_cam", 3], [0, 0, 1, 1])),
+        SEG,
+        "views[0][v0].world_T_cam",
+        "last row",
+    ),
     "NaN intrinsics": (_seg(_set(CAM0 + ["fx"], math.nan)), SEG, "views[0][v0].camera.fx", "must be finite"),
-    "infinite distortion": (_seg(_set(CAM0 + ["dist", 0], math.inf)), SEG, "views[0][v0].camera.dist",
-                            "must be finite"),
-    "NaN pose": (_seg(_set(V0 + ["world_T_cam", 1, 3], math.nan)), SEG, "views[0][v0].world_T_cam[1]",
-                 "must be finite"),
-    "wrong type (str for int)": (_seg(_set(CAM0 + ["width"], "32")), SEG, "views[0][v0].camera.width",
-                                 "expected int, got str"),
-    "wrong type (bool for float)": (_seg(_set(["views", 1, "time"], True)), SEG, "views[1][v1].time",
-                                    "expected float, got bool"),
-    "wrong type (float for int)": (_seg(_set(CAM0 + ["height"], 24.5)), SEG, "views[0][v0].camera.height",
-                                   "expected int, got float"),
+    "infinite distortion": (
+        _seg(_set(CAM0 + ["dist", 0], math.inf)),
+        SEG,
+        "views[0][v0].camera.dist",
+        "must be finite",
+    ),
+    "NaN pose": (
+        _seg(_set(V0 + ["world_T_cam", 1, 3], math.nan)),
+        SEG,
+        "views[0][v0].world_T_cam[1]",
+        "must be finite",
+    ),
+    "wrong type (str for int)": (
+        _seg(_set(CAM0 + ["width"], "32")),
+        SEG,
+        "views[0][v0].camera.width",
+        "expected int, got str",
+    ),
+    "wrong type (bool for float)": (
+        _seg(_set(["views", 1, "time"], True)),
+        SEG,
+        "views[1][v1].time",
+        "expected float, got bool",
+    ),
+    "wrong type (float for int)": (
+        _seg(_set(CAM0 + ["height"], 24.5)),
+        SEG,
+        "views[0][v0].camera.height",
+        "expected int, got float",
+    ),
     "view not an object": (_seg(_set(["views", 1], "v1")), SEG, "views[1]", "expected an object"),
     "missing field": (_seg(_delete(V0 + ["time"])), SEG, "views[0][v0].time", "missing field"),
-    "unknown camera model": (_seg(_set(CAM0 + ["model"], "orthographic")), SEG, "views[0][v0].camera.model",
-                             "unknown camera model"),
-    "wrong distortion count": (_seg(_set(CAM0 + ["dist"], [0.1, 0.0])), SEG, "views[0][v0].camera.dist",
-                               "needs 5 coefficients"),
+    "unknown camera model": (
+        _seg(_set(CAM0 + ["model"], "orthographic")),
+        SEG,
+        "views[0][v0].camera.model",
+        "unknown camera model",
+    ),
+    "wrong distortion count": (
+        _seg(_set(CAM0 + ["dist"], [0.1, 0.0])),
+        SEG,
+        "views[0][v0].camera.dist",
+        "needs 5 coefficients",
+    ),
     "negative focal length": (_seg(_set(CAM0 + ["fy"], -20.0)), SEG, "views[0][v0].camera", "must be positive"),
     "unknown platform": (_seg(_set(V0 + ["platform"], "bicycle")), SEG, "views[0][v0].platform", "'bicycle'"),
-    "path escaping with ..": (_seg(lambda d, root: (_outside_file(root), d["views"][0].__setitem__(
-        "image", "../outside.png"))), SEG, "views[0][v0].image", "escapes the dataset folder"),
-    "absolute path": (_seg(lambda d, root: d["views"][0].__setitem__("image", str(_outside_file(root)))), SEG,
-                      "views[0][v0].image", "escapes the dataset folder"),
+    "path escaping with ..": (
+        _seg(lambda d, root: (_outside_file(root), d["views"][0].__setitem__("image", "../outside.png"))),
+        SEG,
+        "views[0][v0].image",
+        "escapes the dataset folder",
+    ),
+    "absolute path": (
+        _seg(lambda d, root: d["views"][0].__setitem__("image", str(_outside_file(root)))),
+        SEG,
+        "views[0][v0].image",
+        "escapes the dataset folder",
+    ),
     "symlink escaping": (_seg(_symlink_out), SEG, "views[0][v0].image", "escapes the dataset folder"),
     "duplicate view id": (_seg(_set(["views", 1, "id"], "v0")), SEG, "views", "duplicate id 'v0'"),
     "tile not whole cells": (_seg(_set(["tiles", 0, "length"], 6.3)), SEG, "tiles[0][t0]", "whole number"),
     "tile id escaping": (_seg(_set(["tiles", 0, "id"], "../t0")), SEG, "tiles[0][../t0].id", "plain file name"),
     "no tiles": (_seg(_set(["tiles"], [])), SEG, "tiles", "at least one tile"),
     "negative gsd": (_seg(_set(["aerial", 0, "gsd"], -0.2)), SEG, "aerial[0][a0].gsd", "must be positive"),
-    "missing aerial image": (lambda root: (root / "aerial" / "a0.png").unlink(), SEG, "aerial[0][a0].image",
-                             "does not exist"),
+    "missing aerial image": (
+        lambda root: (root / "aerial" / "a0.png").unlink(),
+        SEG,
+        "aerial[0][a0].image",
+        "does not exist",
+    ),
     "unknown point kind": (_seg(_set(["points", 0, "kind"], "radar")), SEG, "points[0][lidar].kind", "'radar'"),
-    "unknown class map": (_seg(_set(["points", 0, "class_map"], "cityscapes")), SEG, "points[0][lidar].class_map",
-                          "unknown class map 'cityscapes'"),
-    "missing class map file": (_seg(_set(["points", 0, "class_map"], "maps/mine.json")), SEG,
-                               "points[0][lidar].class_map", "does not exist"),
+    "unknown class map": (
+        _seg(_set(["points", 0, "class_map"], "cityscapes")),
+        SEG,
+        "points[0][lidar].class_map",
+        "unknown class map 'cityscapes'",
+    ),
+    "missing class map file": (
+        _seg(_set(["points", 0, "class_map"], "maps/mine.json")),
+        SEG,
+        "points[0][lidar].class_map",
+        "does not exist",
+    ),
     "segment id mismatch": (_seg(_set(["id"], "seg1")), SEG, "segment.id", "folder name"),
     "split mismatch": (_seg(_set(["split"], "val")), SEG, "segment.split", "differs from dataset.json"),
-    "malformed segment JSON": (lambda root: (root / SEG).write_text('{"id": "seg0", "views": ['), SEG, "",
-                               "not valid JSON"),
+    "malformed segment JSON": (
+        lambda root: (root / SEG).write_text('{"id": "seg0", "views": ['),
+        SEG,
+        "",
+        "not valid JSON",
+    ),
     "unknown version": (_index(_set(["version"], 2)), "dataset.json", "dataset.version", "unknown version 2"),
     "unknown format": (_index(_set(["format"], "kitti")), "dataset.json", "dataset.format", "'kitti'"),
     "unknown split": (_index(_set(["splits", "holdout"], [])), "dataset.json", "dataset.splits", "'holdout'"),
-    "segment id escaping": (_index(_set(["splits", "train"], ["../seg0"])), "dataset.json",
-                            "dataset.splits.train", "plain file name"),
-    "missing segment": (_index(_set(["splits", "val"], ["seg1"])), "segments/seg1/segment.json", "",
-                        "does not exist"),
-    "malformed dataset JSON": (lambda root: (root / "dataset.json").write_text("{'format': 1}"), "dataset.json",
-                               "", "not valid JSON"),
+    "segment id escaping": (
+        _index(_set(["splits", "train"], ["../seg0"])),
+        "dataset.json",
+        "dataset.splits.train",
+        "plain file name",
+    ),
+    "missing segment": (_index(_set(["splits", "val"], ["seg1"])), "segments/seg1/segment.json", "", "does not exist"),
+    "malformed dataset JSON": (
+        lambda root: (root / "dataset.json").write_text("{'format': 1}"),
+        "dataset.json",
+        "",
+        "not valid JSON",
+    ),
     "missing dataset.json": (lambda root: (root / "dataset.json").unlink(), "dataset.json", "", "does not exist"),
-    "malformed query line": (lambda root: (root / "queries.jsonl").write_text(
-        (root / "queries.jsonl").read_text().splitlines()[0] + "\n{oops\n"), "queries.jsonl", "line 2",
-        "not valid JSON"),
-    "undecodable queries": (lambda root: (root / "queries.jsonl").write_bytes(b"\xff\xfe\x00"), "queries.jsonl",
-                            "", "cannot read"),
-    "missing query image": (lambda root: (root / "images" / "q1.png").unlink(), "queries.jsonl",
-                            "line 2.view[q1].image", "does not exist"),
-    "query with unknown segment": (_query_line(1, _set(["segment"], "seg9")), "queries.jsonl", "line 1.segment",
-                                   "unknown segment 'seg9'"),
-    "query with unknown tile": (_query_line(2, _set(["tile"], "t9")), "queries.jsonl", "query q1",
-                                "unknown tile 't9'"),
-    "query NaN intrinsics": (_query_line(1, _set(["view", "camera", "cx"], math.nan)), "queries.jsonl",
-                             "line 1.view[q0].camera.cx", "must be finite"),
+    "malformed query line": (
+        lambda root: (root / "queries.jsonl").write_text(
+            (root / "queries.jsonl").read_text().splitlines()[0] + "\n{oops\n"
+        ),
+        "queries.jsonl",
+        "line 2",
+        "not valid JSON",
+    ),
+    "undecodable queries": (
+        lambda root: (root / "queries.jsonl").write_bytes(b"\xff\xfe\x00"),
+        "queries.jsonl",
+        "",
+        "cannot read",
+    ),
+    "missing query image": (
+        lambda root: (root / "images" / "q1.png").unlink(),
+        "queries.jsonl",
+        "line 2.view[q1].image",
+        "does not exist",
+    ),
+    "query with unknown segment": (
+        _query_line(1, _set(["segment"], "seg9")),
+        "queries.jsonl",
+        "line 1.segment",
+        "unknown segment 'seg9'",
+    ),
+    "query with unknown tile": (_query_line(2, _set(["tile"], "t9")), "queries.jsonl", "query q1", "unknown tile 't9'"),
+    "query NaN intrinsics": (
+        _query_line(1, _set(["view", "camera", "cx"], math.nan)),
+        "queries.jsonl",
+        "line 1.view[q0].camera.cx",
+        "must be finite",
+    ),
 }
 
 
@@ -356,8 +475,12 @@ def test_remove_temporaries_takes_only_what_killed_writers_leave(tmp_path):
 
     out = tmp_path / "out"
     (out / "sub").mkdir(parents=True)
-    left = [out / ".raster.0a1b2c3d.tmp.npz", out / "sub" / ".seg.deadbeef.tmp", tmp_path / ".out.12345678.tmp",
-            tmp_path / ".out.12345678.old.tmp"]
+    left = [
+        out / ".raster.0a1b2c3d.tmp.npz",
+        out / "sub" / ".seg.deadbeef.tmp",
+        tmp_path / ".out.12345678.tmp",
+        tmp_path / ".out.12345678.old.tmp",
+    ]
     kept = [out / "raster.npz", out / ".hidden", out / "sub" / "notes.tmp", tmp_path / ".other.12345678.tmp"]
     for p in left[:1] + kept:
         p.write_text("x")

@@ -6,19 +6,35 @@ import json
 import os
 import shutil
 from html.parser import HTMLParser
-from pathlib import Path
 
 import pytest
-
 from semantic_check import recompute
+
 from snapseg.classes import CLASSES
 from snapseg.cli import main
 
 pytestmark = pytest.mark.slow
 
-ARGS = ["--preset", "tiny", "--segments", "3", "--pretrain-preset", "tiny", "--budget-minutes", "4",
-        "--pretrain-steps", "10", "--finetune-steps", "6", "--max-queries", "2", "--workers", "1",
-        "--solvers", "ransac,voting"]
+ARGS = [
+    "--preset",
+    "tiny",
+    "--segments",
+    "3",
+    "--pretrain-preset",
+    "tiny",
+    "--budget-minutes",
+    "4",
+    "--pretrain-steps",
+    "10",
+    "--finetune-steps",
+    "6",
+    "--max-queries",
+    "2",
+    "--workers",
+    "1",
+    "--solvers",
+    "ransac,voting",
+]
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +45,20 @@ def demo(tmp_path_factory):
 
 
 def test_every_output_exists(demo):
-    for rel in ("data/dataset.json", "data/queries.jsonl", "pretrain/mapper.json", "pretrain/mapper.safetensors",
-                "pretrain/objective.json", "localize/summary.json", "localize/errors.csv",
-                "finetune-pretrained/report.json", "finetune-random/report.json", "finetune-scratch/report.json",
-                "report/index.html", "summary.json"):
+    for rel in (
+        "data/dataset.json",
+        "data/queries.jsonl",
+        "pretrain/mapper.json",
+        "pretrain/mapper.safetensors",
+        "pretrain/objective.json",
+        "localize/summary.json",
+        "localize/errors.csv",
+        "finetune-pretrained/report.json",
+        "finetune-random/report.json",
+        "finetune-scratch/report.json",
+        "report/index.html",
+        "summary.json",
+    ):
         assert (demo / rel).is_file(), rel
     assert len(list((demo / "data" / "rasters").rglob("*.npz"))) == 6  # 3 segments x 2 tiles
     for run in ("finetune-pretrained", "finetune-random", "finetune-scratch"):
@@ -41,12 +67,21 @@ def test_every_output_exists(demo):
 
 def test_summary_matches_stage_outputs(demo):
     summary = json.loads((demo / "summary.json").read_text())
-    assert set(summary["stage_seconds"]) >= {"synth", "rasterize", "pretrain", "localize", "finetune-pretrained",
-                                             "finetune-random", "finetune-scratch", "report"}
+    assert set(summary["stage_seconds"]) >= {
+        "synth",
+        "rasterize",
+        "pretrain",
+        "localize",
+        "finetune-pretrained",
+        "finetune-random",
+        "finetune-scratch",
+        "report",
+    }
     assert summary["localization"] == json.loads((demo / "localize" / "summary.json").read_text())
     variants = ("multi", "streetview", "aerial")
-    assert set(summary["localization"]) == ({f"{s}-{m}" for s in ("ransac", "voting") for m in variants}
-                                            | {"random-ransac-multi", "chance"})
+    assert set(summary["localization"]) == (
+        {f"{s}-{m}" for s in ("ransac", "voting") for m in variants} | {"random-ransac-multi", "chance"}
+    )
     curve = summary["pretrain"]["validation"]
     assert curve and all({"step", "loss", "loss_chance", "point_rank"} <= set(r) for r in curve)
     for mode in ("pretrained", "random", "scratch"):
@@ -124,8 +159,10 @@ def _chromium() -> tuple[str, str] | None:
     return (browser, driver) if browser and driver else None
 
 
-@pytest.mark.skipif(_chromium() is None and not os.environ.get("CI"),
-                    reason="needs Debian's chromium + chromium-driver (.ci/run installs them; required in CI)")
+@pytest.mark.skipif(
+    _chromium() is None and not os.environ.get("CI"),
+    reason="needs Debian's chromium + chromium-driver (.ci/run installs them; required in CI)",
+)
 def test_report_page_loads_in_headless_chromium(demo):
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
@@ -133,9 +170,17 @@ def test_report_page_loads_in_headless_chromium(demo):
     browser, driver_path = _chromium()
     opts = webdriver.ChromeOptions()
     opts.binary_location = browser
-    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 f"--user-data-dir={demo / 'chromium-profile'}"):
+    for flag in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={demo / 'chromium-profile'}",
+    ):
         opts.add_argument(flag)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     drv = webdriver.Chrome(service=Service(driver_path), options=opts)
@@ -143,7 +188,8 @@ def test_report_page_loads_in_headless_chromium(demo):
         page = demo / "report" / "index.html"
         drv.get(page.as_uri())
         images = drv.execute_script(
-            "return Array.from(document.images).map(i => [i.getAttribute('src'), i.complete && i.naturalWidth > 0]);")
+            "return Array.from(document.images).map(i => [i.getAttribute('src'), i.complete && i.naturalWidth > 0]);"
+        )
         errors = [e for e in drv.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
         title = drv.title
     finally:
@@ -165,8 +211,11 @@ def test_kill_9_during_the_demo_then_rerun_completes_with_the_same_data(demo, tm
 
     out = tmp_path / "out"
     metrics = out / "pretrain" / "logs" / "version_0" / "metrics.csv"
-    kill_when(["demo", "--out", str(out), *ARGS], lambda: metrics.is_file() and len(metrics.read_text().splitlines()) > 2,
-              [("pretrain.module", "PretrainModule.training_step", 0.5)])
+    kill_when(
+        ["demo", "--out", str(out), *ARGS],
+        lambda: metrics.is_file() and len(metrics.read_text().splitlines()) > 2,
+        [("pretrain.module", "PretrainModule.training_step", 0.5)],
+    )
     assert not (out / "summary.json").exists() and not (out / "pretrain" / "checkpoints" / "last.ckpt").exists()
     synth_mtime = (out / "data" / "dataset.json").stat().st_mtime_ns
     capsys.readouterr()

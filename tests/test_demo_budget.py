@@ -45,11 +45,15 @@ def test_pretrain_curve_joins_attempts_later_wins_and_skips_cut_rows(tmp_path):
     resumed at step 2 and logged steps 4 and 6 again: one row per step, attempt 1's where both logged."""
     from snapseg.demo import _pretrain_curve
 
-    for version, text in ((0, "step,train/loss,val/loss,val/point_rank\n2,,5.0,0.4\n4,,4.0,0.3\n8,,3."),
-                          (1, "step,train/loss,val/loss,val/point_rank\n3,1.0,,\n4,,4.5,0.35\n6,,3.5,0.2\n")):
+    for version, text in (
+        (0, "step,train/loss,val/loss,val/point_rank\n2,,5.0,0.4\n4,,4.0,0.3\n8,,3."),
+        (1, "step,train/loss,val/loss,val/point_rank\n3,1.0,,\n4,,4.5,0.35\n6,,3.5,0.2\n"),
+    ):
         d = tmp_path / "logs" / f"version_{version}"
         d.mkdir(parents=True)
         (d / "metrics.csv").write_text(text)
-    assert _pretrain_curve(tmp_path) == [{"step": 2, "loss": 5.0, "point_rank": 0.4},
-                                         {"step": 4, "loss": 4.5, "point_rank": 0.35},
-                                         {"step": 6, "loss": 3.5, "point_rank": 0.2}]
+    assert _pretrain_curve(tmp_path) == [
+        {"step": 2, "loss": 5.0, "point_rank": 0.4},
+        {"step": 4, "loss": 4.5, "point_rank": 0.35},
+        {"step": 6, "loss": 3.5, "point_rank": 0.2},
+    ]

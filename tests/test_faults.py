@@ -15,9 +15,9 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
-
 from fault_run import kill_when, run_with_file_size_limit, start
 from pretrain_scene import write_dataset
+
 from snapseg.cli import main
 
 pytestmark = pytest.mark.slow
@@ -49,8 +49,19 @@ def one_map(tmp_path_factory):
 
 
 def _pretrain_args(data: Path, out: Path, steps: int = 6) -> list[str]:
-    return ["pretrain", "--data", str(data), "--out", str(out), "--preset", "tiny", "--max-steps", str(steps),
-            "--val-every", "2"]
+    return [
+        "pretrain",
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--preset",
+        "tiny",
+        "--max-steps",
+        str(steps),
+        "--val-every",
+        "2",
+    ]
 
 
 def _step(ckpt: Path) -> int:
@@ -173,9 +184,11 @@ def test_kill_9_during_synth_then_rerun_gives_the_uninterrupted_files(city, tmp_
     ref, _ = city
     out = tmp_path / "city"
     segs = out / "segments"
-    kill_when(["synth", "--out", str(out), *SYNTH],
-              lambda: (segs / "s0000" / "segment.json").is_file() and any(segs.glob(".s0001*")),
-              [("snapseg.synth.segment", "SegmentBuilder.build", 1.0)])
+    kill_when(
+        ["synth", "--out", str(out), *SYNTH],
+        lambda: (segs / "s0000" / "segment.json").is_file() and any(segs.glob(".s0001*")),
+        [("snapseg.synth.segment", "SegmentBuilder.build", 1.0)],
+    )
     assert not (out / "dataset.json").exists() and not (segs / "s0001").exists()
     assert main(["synth", "--out", str(out), *SYNTH]) == 0
     assert_same_outputs(ref, out, skip=("rasters",))
@@ -186,8 +199,11 @@ def test_kill_9_during_rasterize_then_rerun_gives_the_uninterrupted_rasters(city
     data = tmp_path / "city"
     shutil.copytree(ref, data, ignore=shutil.ignore_patterns("rasters"))
     rasters = data / "rasters"
-    kill_when(["rasterize", "--data", str(data)], lambda: any(rasters.glob("*/[!.]*.npz")),
-              [("rasterize.dataset_mode", "bin_points", 1.0)])
+    kill_when(
+        ["rasterize", "--data", str(data)],
+        lambda: any(rasters.glob("*/[!.]*.npz")),
+        [("rasterize.dataset_mode", "bin_points", 1.0)],
+    )
     done = sorted(rasters.rglob("*.npz"))
     assert 1 <= len(done) < len(list((ref / "rasters").rglob("*.npz")))
     assert main(["rasterize", "--data", str(data)]) == 0
@@ -262,9 +278,25 @@ def test_a_bad_image_met_by_one_ddp_rank_ends_the_run_with_its_one_line(tmp_path
     bad = data / "segments" / segment / "q0.png"
     bad.write_bytes(bad.read_bytes()[:200])
     out = tmp_path / "run"
-    res = subprocess.run([sys.executable, "-m", "snapseg", *_pretrain_args(data, out, steps=2), "--devices", "2",
-                          "--strategy", "ddp", "--accelerator", "cpu"], cwd=ROOT, env=_env(), capture_output=True,
-                         text=True, timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "snapseg",
+            *_pretrain_args(data, out, steps=2),
+            "--devices",
+            "2",
+            "--strategy",
+            "ddp",
+            "--accelerator",
+            "cpu",
+        ],
+        cwd=ROOT,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     lines = res.stderr.strip().splitlines()
     errors = [ln for ln in lines if "error" in ln.lower()]
     assert res.returncode == 2, res.stderr[-3000:]

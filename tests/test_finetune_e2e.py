@@ -7,17 +7,15 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from figure_check import FigureSpy, check_report_figures
+from semantic_check import recompute
 
 from snapseg.classes import CLASSES, NO_SURFACE, NUM_SURFACE
 from snapseg.cli import main
 
-from figure_check import FigureSpy, check_report_figures
-from semantic_check import recompute
-
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
 
 FAST = ["--max-steps", "4", "--val-every", "2", "--batch-size", "2", "--hidden", "8", "--quiet"]
-
 
 
 @pytest.fixture(scope="module")
@@ -60,8 +58,24 @@ def test_random_init_control_has_the_run_config_fresh_weights_and_stays_frozen(c
     data, mapper_dir = city
     seen = loaded_mapper
     out = tmp_path / "random"
-    assert main(["finetune", "--data", str(data), "--mapper", str(mapper_dir), "--out", str(out), "--random-init",
-                 "--init-seed", "5", *FAST]) == 0
+    assert (
+        main(
+            [
+                "finetune",
+                "--data",
+                str(data),
+                "--mapper",
+                str(mapper_dir),
+                "--out",
+                str(out),
+                "--random-init",
+                "--init-seed",
+                "5",
+                *FAST,
+            ]
+        )
+        == 0
+    )
     trained = NeuralMapper.load(mapper_dir)
     m = seen["mapper"]
     assert m.config == trained.config
@@ -70,8 +84,11 @@ def test_random_init_control_has_the_run_config_fresh_weights_and_stays_frozen(c
     assert module_digest(m) == seen["digest"]  # frozen: unchanged by training
     assert all(p.grad is None and not p.requires_grad for p in m.parameters())
     report = json.loads((out / "report.json").read_text())
-    assert (report["mode"], report["mapper_weights"], report["mapper_digest"]) == ("random", "fresh (seed 5)",
-                                                                                   seen["digest"])
+    assert (report["mode"], report["mapper_weights"], report["mapper_digest"]) == (
+        "random",
+        "fresh (seed 5)",
+        seen["digest"],
+    )
     z = np.load(out / "features" / "test" / "s0002__left.npz", allow_pickle=False)
     assert str(z["mapper_digest"]).startswith(seen["digest"])
     head = json.loads((out / "head.json").read_text())
@@ -152,8 +169,25 @@ def test_scratch_run_trains_a_fresh_mapper(city, tmp_path):
 
     data, mapper_dir = city
     out = tmp_path / "scratch"
-    args = ["finetune", "--data", str(data), "--mapper", str(mapper_dir), "--out", str(out), "--from-scratch",
-            "--max-steps", "1", "--val-every", "1", "--batch-size", "1", "--hidden", "8", "--quiet"]
+    args = [
+        "finetune",
+        "--data",
+        str(data),
+        "--mapper",
+        str(mapper_dir),
+        "--out",
+        str(out),
+        "--from-scratch",
+        "--max-steps",
+        "1",
+        "--val-every",
+        "1",
+        "--batch-size",
+        "1",
+        "--hidden",
+        "8",
+        "--quiet",
+    ]
     assert main(args) == 0
     trained = NeuralMapper.load(out / "mapper")
     torch.manual_seed(0)
@@ -183,7 +217,12 @@ def test_sweep_and_label_efficiency(city, tmp_path):
         run = tmp_path / "sw" / r["run"]
         rep = json.loads((run / "report.json").read_text())
         assert (r["mode"], r["fraction"], r["num_train_tiles"], r["mean_recall"], r["mean_iou"]) == (
-            rep["mode"], rep["train_fraction"], rep["num_train_tiles"], rep["mean_recall"], rep["mean_iou"])
+            rep["mode"],
+            rep["train_fraction"],
+            rep["num_train_tiles"],
+            rep["mean_recall"],
+            rep["mean_iou"],
+        )
         again = recompute(run / "predictions")
         assert r["recall"] == {c: again[c]["recall"] for c in CLASSES}
         subsets.append(set(json.loads((run / "head.json").read_text())["train_tiles"]))

@@ -4,8 +4,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from finetune.head import (ClassWeights, HeadConfig, SemanticHead, flip_maps, label_frequencies, random_flips,
-                           semantic_losses)
+from finetune.head import (
+    ClassWeights,
+    HeadConfig,
+    SemanticHead,
+    flip_maps,
+    label_frequencies,
+    random_flips,
+    semantic_losses,
+)
 
 N = 255
 
@@ -62,7 +69,9 @@ def test_losses_by_hand_and_ignored_cells():
 def test_empty_masks_give_zero_loss_with_grad():
     s = torch.randn(1, 5, 2, 2, requires_grad=True)
     o = torch.randn(1, 5, 2, 2, requires_grad=True)
-    out = semantic_losses(s, o, torch.full((1, 2, 2), N), torch.zeros(1, 5, 2, 2), torch.zeros(1, 2, 2, dtype=torch.bool))
+    out = semantic_losses(
+        s, o, torch.full((1, 2, 2), N), torch.zeros(1, 5, 2, 2), torch.zeros(1, 2, 2, dtype=torch.bool)
+    )
     assert out["total"].item() == 0.0
     out["total"].backward()
     assert s.grad is not None and (s.grad == 0).all()
@@ -109,4 +118,3 @@ def test_flips_keep_labels_aligned():
     back = flip_maps(out, fx, fy)
     for k in ("features", "valid", "surface", "objects"):
         assert torch.equal(back[k], {"features": features, "valid": valid, "surface": surface, "objects": objects}[k])
-

@@ -50,8 +50,16 @@ def test_counts_by_hand():
     # crosswalk (2): gt (1,0); pred 2 at (1,0),(1,1) -> tp 1, fp 1
     assert c["crosswalk"]["recall"] == 1.0 and c["crosswalk"]["precision"] == 0.5
     # building (3): predicted only at the ignored 255 cell -> nothing at all; tree (4): 1 FP, no support
-    assert c["building"] == {"kind": "surface", "tp": 0, "fp": 0, "fn": 0, "support": 0,
-                             "recall": None, "precision": None, "iou": None}
+    assert c["building"] == {
+        "kind": "surface",
+        "tp": 0,
+        "fp": 0,
+        "fn": 0,
+        "support": 0,
+        "recall": None,
+        "precision": None,
+        "iou": None,
+    }
     assert c["tree"]["support"] == 0 and c["tree"]["recall"] is None and c["tree"]["iou"] is None
     assert c["tree"]["precision"] == 0.0
     # objects
@@ -74,7 +82,9 @@ def test_micro_aggregation_over_tiles():
     m = SemanticMetrics()
     z = np.zeros((1, 3, NUM_OBJECT), bool)
     ones = np.ones((1, 3), bool)
-    m.update(np.array([[0, 1, 1]], np.uint8), np.array([[0, N, N]], np.uint8), np.array([[True, False, False]]), z, z, ones)
+    m.update(
+        np.array([[0, 1, 1]], np.uint8), np.array([[0, N, N]], np.uint8), np.array([[True, False, False]]), z, z, ones
+    )
     m.update(np.array([[1, 1, 1]], np.uint8), np.array([[0, 0, 0]], np.uint8), ones, z, z, ones)
     assert m.compute()["classes"]["road"]["recall"] == pytest.approx(0.25)
 

@@ -6,18 +6,17 @@ import json
 import numpy as np
 import pytest
 import torch
+from figure_check import FigureSpy, check_report_figures
 
-from finetune.features import CachedTile
-from finetune.head import ClassWeights, HeadConfig, SemanticHead
 from finetune.callbacks import KeepBest
 from finetune.data import CachedTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
+from finetune.features import CachedTile
+from finetune.head import ClassWeights, HeadConfig, SemanticHead
 from finetune.module import SemanticModule
 from finetune.pipeline import FinetuneOptions, _trainer, build_report, metrics_from_predictions, write_predictions
 from finetune.report import write_report
 from snapseg.classes import CLASSES
 from snapseg.tiles import Tile
-
-from figure_check import FigureSpy, check_report_figures
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -35,7 +34,6 @@ def synthetic_tile(i: int, rng: np.random.Generator) -> CachedTile:
     f[:, ~valid] = 0
     tile = Tile(100.0 * i, 0.0, 0.0, W * 0.2, R * 0.2, 0.2)
     return CachedTile(f"seg{i}__t0", f"seg{i}", "t0", tile, f.astype(np.float16), valid, surface, objects, observed)
-
 
 
 @pytest.fixture(scope="module")
@@ -75,13 +73,17 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     opts = FinetuneOptions(max_steps=200, val_every=50, progress=False)
     keep = KeepBest()
     trainer = _trainer(opts, keep, True, tmp_path / "checkpoints")
-    trainer.fit(module, datamodule=SemanticDataModule(train, val, batch_size=2, steps=opts.max_steps,
-                                                      epoch_steps=opts.val_every))
+    trainer.fit(
+        module,
+        datamodule=SemanticDataModule(train, val, batch_size=2, steps=opts.max_steps, epoch_steps=opts.val_every),
+    )
     assert trainer.global_step == 200
     assert [h["step"] for h in keep.history] == [50, 100, 150, 200]
     import csv
 
-    rows = list(csv.DictReader((tmp_path / "logs" / "version_0" / "metrics.csv").open()))  # the training and validation curves
+    rows = list(
+        csv.DictReader((tmp_path / "logs" / "version_0" / "metrics.csv").open())
+    )  # the training and validation curves
     assert [int(r["step"]) for r in rows if r.get("val/loss")] == [49, 99, 149, 199]
     assert sum(1 for r in rows if r.get("train/total")) == 4 * (50 // 50)  # every min(50, val_every) steps
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
@@ -98,9 +100,20 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     assert sum(losses) / len(losses) == pytest.approx(keep.best, rel=1e-4)
 
     metrics = write_predictions(head, test, tmp_path / "predictions")
-    report = build_report(metrics, mode="pretrained", data="synthetic", mapper="none", split="test",
-                          num_test_tiles=len(test), num_train_tiles=8, num_labelled_train_tiles=8,
-                          train_fraction=1.0, steps=200, best_step=keep.best_step, features="features/test")
+    report = build_report(
+        metrics,
+        mode="pretrained",
+        data="synthetic",
+        mapper="none",
+        split="test",
+        num_test_tiles=len(test),
+        num_train_tiles=8,
+        num_labelled_train_tiles=8,
+        train_fraction=1.0,
+        steps=200,
+        best_step=keep.best_step,
+        features="features/test",
+    )
     assert report["surface"]["mean_recall"] > 0.8
     assert report["object"]["mean_recall"] > 0.6
 
@@ -115,9 +128,18 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     for t in test.tiles:
         from snapseg.atomic import save_npz
 
-        save_npz(tmp_path / "features" / "test" / f"{t.key}.npz", features=t.features, valid=t.valid,
-                 surface=t.surface, objects=t.objects, observed=t.observed, tile=t.tile.to_array(),
-                 key=np.array(t.key), segment=np.array(t.segment), tile_id=np.array(t.tile_id))
+        save_npz(
+            tmp_path / "features" / "test" / f"{t.key}.npz",
+            features=t.features,
+            valid=t.valid,
+            surface=t.surface,
+            objects=t.objects,
+            observed=t.observed,
+            tile=t.tile.to_array(),
+            key=np.array(t.key),
+            segment=np.array(t.segment),
+            tile_id=np.array(t.tile_id),
+        )
     import finetune.report as report_mod
 
     spy = FigureSpy(report_mod.save_figure)
@@ -186,8 +208,14 @@ def test_two_ddp_ranks_train_the_head_of_one_process(tmp_path):
     script.write_text(DDP_SCRIPT.format(tests=str(Path(__file__).parent), out=str(tmp_path)))
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PL_DISABLE_FORK": "1"}
     for devices in (1, 2):
-        res = subprocess.run([sys.executable, str(script), str(devices)], cwd=tmp_path, env=env, capture_output=True,
-                             text=True, timeout=300)
+        res = subprocess.run(
+            [sys.executable, str(script), str(devices)],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert res.returncode == 0, res.stderr[-2000:]
     one, r0, r1 = (json.loads((tmp_path / f).read_text()) for f in ("d1-rank0.json", "d2-rank0.json", "d2-rank1.json"))
     assert one["step"] == r0["step"] == r1["step"] == 6

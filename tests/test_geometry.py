@@ -28,7 +28,14 @@ def axis_angle(axis, angle: float) -> np.ndarray:
 
 def euler_zyx(yaw: float, pitch: float, roll: float) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    cy, sy, cp, sp, cr, sr = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+    cy, sy, cp, sp, cr, sr = (
+        math.cos(yaw),
+        math.sin(yaw),
+        math.cos(pitch),
+        math.sin(pitch),
+        math.cos(roll),
+        math.sin(roll),
+    )
     Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
     Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
     Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
@@ -67,8 +74,7 @@ def test_pose3_inverse_is_identity(T):
 def test_pose3_compose_is_associative_and_matches_matrices(A, B, C):
     assert_pose3_close((A @ B) @ C, A @ (B @ C), atol=1e-8)
     torch.testing.assert_close((A @ B).matrix(), A.matrix() @ B.matrix(), atol=1e-9, rtol=0)
-    torch.testing.assert_close((A @ B).inverse().matrix(), torch.linalg.inv(A.matrix() @ B.matrix()),
-                               atol=1e-8, rtol=0)
+    torch.testing.assert_close((A @ B).inverse().matrix(), torch.linalg.inv(A.matrix() @ B.matrix()), atol=1e-8, rtol=0)
 
 
 @given(pose3(), pose3(), st.lists(vec3, min_size=1, max_size=5))
@@ -102,7 +108,9 @@ def test_yaw_with_roll_and_pitch_is_heading_of_rotated_x_axis(yaw, pitch, roll, 
 def test_rotation_z_hand_values():
     R = rotation_z(torch.tensor(math.pi / 2, dtype=F64))
     torch.testing.assert_close(R @ torch.tensor([1.0, 0, 0], dtype=F64), torch.tensor([0.0, 1, 0], dtype=F64))
-    torch.testing.assert_close(rotation_2d(torch.tensor(0.7, dtype=F64)), rotation_z(torch.tensor(0.7, dtype=F64))[:2, :2])
+    torch.testing.assert_close(
+        rotation_2d(torch.tensor(0.7, dtype=F64)), rotation_z(torch.tensor(0.7, dtype=F64))[:2, :2]
+    )
 
 
 def test_pose3_error_hand_values():

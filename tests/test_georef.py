@@ -90,11 +90,23 @@ def test_dataset_las_in_another_crs_is_refused(tmp_path, capsys):
 def test_localization_poses_written_in_crs(tmp_path):
     from pretrain.localize_run import poses_crs_csv
 
-    tile = _dataset(tmp_path, [])
+    _dataset(tmp_path, [])
     reader = DatasetReader(tmp_path)
     # predicted at tile-frame (1, 0) heading along the tile's +x (30 deg CCW from east = 60 deg from north)
-    rec = SimpleNamespace(query="q", solver="ransac", modality="multi", mapper="trained", segment="s", tile="t",
-                          pred_x=1.0, pred_y=0.0, pred_yaw_deg=0.0, gt_x=0.0, gt_y=2.0, gt_yaw_deg=90.0)
+    rec = SimpleNamespace(
+        query="q",
+        solver="ransac",
+        modality="multi",
+        mapper="trained",
+        segment="s",
+        tile="t",
+        pred_x=1.0,
+        pred_y=0.0,
+        pred_yaw_deg=0.0,
+        gt_x=0.0,
+        gt_y=2.0,
+        gt_yaw_deg=90.0,
+    )
     rows = poses_crs_csv([rec], reader).splitlines()
     head, row = rows[0].split(","), rows[1].split(",")
     vals = dict(zip(head, row))

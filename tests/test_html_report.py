@@ -39,7 +39,7 @@ def _parse(page: str) -> _Page:
     return p
 
 
-EVIL = '<script>alert("x")</script> & \'q\''
+EVIL = "<script>alert(\"x\")</script> & 'q'"
 
 
 def _sections(figure: str = "figs/a.png") -> list[Section]:

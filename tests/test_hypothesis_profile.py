@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 def _draws() -> list:
     seen = []
 
-    @given(st.floats(-1e3, 1e3), st.integers(-10**6, 10**6))
+    @given(st.floats(-1e3, 1e3), st.integers(-(10**6), 10**6))
     def draw(x, n):
         seen.append((x, n))
 

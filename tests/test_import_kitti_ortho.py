@@ -250,9 +250,17 @@ def test_voxel_first_keeps_the_first_point():
     np.testing.assert_array_equal(voxel_first(xyz, 0.0), np.arange(5))
 
 
-@pytest.mark.parametrize("missing", ["sequences/00/calib.txt", "sequences/00/times.txt", "poses/00.txt",
-                                     "sequences/00/image_2/000001.png", "sequences/00/velodyne/000002.bin",
-                                     "sequences/00/labels/000000.label"])
+@pytest.mark.parametrize(
+    "missing",
+    [
+        "sequences/00/calib.txt",
+        "sequences/00/times.txt",
+        "poses/00.txt",
+        "sequences/00/image_2/000001.png",
+        "sequences/00/velodyne/000002.bin",
+        "sequences/00/labels/000000.label",
+    ],
+)
 def test_kitti_missing_files_are_input_errors(tmp_path, missing):
     from snapseg.importers import kitti
 
@@ -302,8 +310,17 @@ def make_dataset(root: Path, georef: Georef, tiles: list[Tile], segments: int = 
 def write_geotiff(path: Path, crs: str, transform, rgb: np.ndarray) -> None:
     import rasterio
 
-    with rasterio.open(path, "w", driver="GTiff", width=rgb.shape[2], height=rgb.shape[1], count=3,
-                       dtype="uint8", crs=crs, transform=transform) as ds:
+    with rasterio.open(
+        path,
+        "w",
+        driver="GTiff",
+        width=rgb.shape[2],
+        height=rgb.shape[1],
+        count=3,
+        dtype="uint8",
+        crs=crs,
+        transform=transform,
+    ) as ds:
         ds.write(rgb)
 
 
@@ -362,6 +379,7 @@ def test_geotiff_same_crs_is_cut_on_its_grid(tmp_path, capsys):
 
 def test_geotiff_other_crs_is_reprojected(tmp_path):
     from pyproj import Transformer
+
     from snapseg.importers import orthophoto
 
     data = make_dataset(tmp_path / "d", Georef("EPSG:32633", ORIGIN), [TILE])
@@ -373,7 +391,9 @@ def test_geotiff_other_crs_is_reprojected(tmp_path):
     _bright_tiff(tif, "EPSG:32634", x0, y0, 0.4, 300, 150, 150)
     orthophoto.run(ortho_args(tif, data))
     # expected: the bright pixel's centre, taken back to zone 33, minus the dataset origin
-    bx, by = Transformer.from_crs("EPSG:32634", "EPSG:32633", always_xy=True).transform(x0 + 150.5 * 0.4, y0 - 150.5 * 0.4)
+    bx, by = Transformer.from_crs("EPSG:32634", "EPSG:32633", always_xy=True).transform(
+        x0 + 150.5 * 0.4, y0 - 150.5 * 0.4
+    )
     xy, gsd = bright_spot(DatasetReader(data), "s0")
     assert gsd == pytest.approx(0.4, rel=5e-3)  # the zones' scale factors differ by ~0.3% here
     assert np.hypot(*(xy - [bx - ORIGIN[0], by - ORIGIN[1]])) < gsd
@@ -382,6 +402,7 @@ def test_geotiff_other_crs_is_reprojected(tmp_path):
 def test_geotiff_geographic_is_reprojected(tmp_path):
     from affine import Affine
     from pyproj import Transformer
+
     from snapseg.importers import orthophoto
 
     data = make_dataset(tmp_path / "d", Georef("EPSG:32633", ORIGIN), [TILE])
@@ -443,8 +464,9 @@ def test_orthophoto_recorded_in_capture_and_reattached(tmp_path):
     _bright_tiff(tif, "EPSG:32633", 499960.0, 5000040.0, 0.5, 240, 170, 100)
     orthophoto.run(ortho_args(tif, data, "--margin", "3"))
     spec = json.loads((data / "capture.json").read_text())["orthophotos"]
-    assert spec == [{"file": str(tif.resolve()), "kind": "geotiff", "crs": None, "time": None, "id": "o",
-                     "margin": 3.0}]
+    assert spec == [
+        {"file": str(tif.resolve()), "kind": "geotiff", "crs": None, "time": None, "id": "o", "margin": 3.0}
+    ]
     # what a later `snapseg layout` does: attach() onto fresh segments
     seg = Segment("new", "train", [], [TileRecord("t", Tile(45.0, -10.0, 0.0, 8.0, 4.0, 0.2))])
     assert orthophoto.attach(data, georef, [seg], spec[0]) == []
@@ -467,6 +489,7 @@ def _rotated_value(xy_file: np.ndarray) -> np.ndarray:
 @real
 def test_rotated_geotiff_is_resampled_north_up(tmp_path):
     import rasterio
+
     from snapseg.data import read_image
     from snapseg.importers import orthophoto
 
@@ -481,7 +504,7 @@ def test_rotated_geotiff_is_resampled_north_up(tmp_path):
     a = reader.segment("s0").aerial[0]
     assert a.gsd == pytest.approx(math.sqrt(20 * 10), rel=1e-6)  # 20 x 10 m pixels -> square, same area
     img = read_image(reader.path(a.image))[..., 0].astype(float)
-    rows, cols = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    rows, cols = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
     xy = np.stack([a.origin[0] + (cols.ravel() + 0.5) * a.gsd, a.origin[1] - (rows.ravel() + 0.5) * a.gsd], -1)
     ref = _rotated_value(xy + origin[:2])
     inner = (ref[:, 0] > 1.5) & (ref[:, 0] < 8.5) & (ref[:, 1] > 1.5) & (ref[:, 1] < 13.5)
@@ -517,6 +540,7 @@ def test_corrupt_geotiff_cli_exit_2(tmp_path, capsys):
 def test_real_geotiff_rgb_byte(tmp_path):
     """RGB.byte.tif (EPSG:32618, 300 m pixels): same CRS, cut on its grid; pixels equal the file's."""
     import rasterio
+
     from snapseg.data import read_image
     from snapseg.importers import orthophoto
 
@@ -530,7 +554,7 @@ def test_real_geotiff_rgb_byte(tmp_path):
     img = read_image(data / a.image)
     c0, r0 = round((a.origin[0] + origin[0] - t.c) / t.a), round((t.f - a.origin[1] - origin[1]) / -t.e)
     assert a.gsd == t.a and img.shape[:2] == (4, 10)  # 3000 x 1200 m on the 300.04 m grid
-    np.testing.assert_array_equal(img.transpose(2, 0, 1), full[:, r0:r0 + img.shape[0], c0:c0 + img.shape[1]])
+    np.testing.assert_array_equal(img.transpose(2, 0, 1), full[:, r0 : r0 + img.shape[0], c0 : c0 + img.shape[1]])
 
 
 @real
@@ -538,6 +562,7 @@ def test_world_file_orthophoto_in_feet(tmp_path):
     """autzen.jpg + autzen.wld (US-feet Lambert, autzen-srs.wkt) onto a dataset in the metric EPSG:2993
     (the same projection and datum in metres): metres = feet x 0.3048, pixel centres from the world file."""
     import cv2
+
     from snapseg.data import read_image
     from snapseg.importers import orthophoto
 
@@ -546,7 +571,9 @@ def test_world_file_orthophoto_in_feet(tmp_path):
     col, row = 1600, 2200  # a tile around this pixel's centre
     xm, ym = (A * col + B * row + C) * 0.3048, (D * col + E * row + F) * 0.3048
     origin = (round(xm), round(ym), 0.0)
-    data = make_dataset(tmp_path / "d", Georef("EPSG:2993", origin), [Tile(xm - origin[0], ym - origin[1], 0.4, 32.0, 16.0, 0.2)])
+    data = make_dataset(
+        tmp_path / "d", Georef("EPSG:2993", origin), [Tile(xm - origin[0], ym - origin[1], 0.4, 32.0, 16.0, 0.2)]
+    )
     wkt = (REAL / "las" / "autzen-srs.wkt").read_text()
     orthophoto.run(ortho_args(REAL / "aerial" / "autzen.jpg", data, "--crs", wkt))
     a = DatasetReader(data).segment("s0").aerial[0]
@@ -573,6 +600,7 @@ def test_kitti_orthophoto_and_relayout_end_to_end(tmp_path, capsys):
     """import kitti -> import orthophoto (no CRS on either side: the file is in KITTI's world frame) ->
     snapseg layout with other tiles: the orthophoto is re-attached to the new segments."""
     from affine import Affine
+
     from snapseg.cli import main
 
     out = tmp_path / "out"
@@ -581,7 +609,9 @@ def test_kitti_orthophoto_and_relayout_end_to_end(tmp_path, capsys):
     write_geotiff(tmp_path / "sat.tif", None, Affine(0.5, 0, -50.0, 0, -0.5, 60.0), rgb)
     assert main(["import", "orthophoto", str(tmp_path / "sat.tif"), "--data", str(out)]) == 0
     assert json.loads((out / "capture.json").read_text())["orthophotos"][0]["id"] == "sat"
-    assert main(["layout", "--data", str(out), "--tile-length", "32", "--tile-width", "16"]) == 0, capsys.readouterr().err
+    assert main(["layout", "--data", str(out), "--tile-length", "32", "--tile-width", "16"]) == 0, (
+        capsys.readouterr().err
+    )
     reader = DatasetReader(out)
     reader.validate()
     for seg in reader.segments():

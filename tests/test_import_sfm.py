@@ -57,12 +57,22 @@ CAMS = [  # (id, model, w, h, params)
     (2, "OPENCV_FISHEYE", 320, 240, [150.0, 152.0, 160.5, 119.2, 0.05, -0.01, 0.002, -0.0005]),
 ]
 # (image id, name, camera id, yaw, centre) in a z-up world
-IMAGES = [(1, "seqA/000.png", 1, 0.0, (0.0, 0.0, 1.5)), (2, "seqA/001.png", 1, 0.1, (2.0, 0.1, 1.5)),
-          (3, "seqA/002.png", 2, 0.2, (4.0, 0.3, 1.6)), (4, "seqB/000.png", 2, 1.6, (3.0, -2.0, 1.5))]
+IMAGES = [
+    (1, "seqA/000.png", 1, 0.0, (0.0, 0.0, 1.5)),
+    (2, "seqA/001.png", 1, 0.1, (2.0, 0.1, 1.5)),
+    (3, "seqA/002.png", 2, 0.2, (4.0, 0.3, 1.6)),
+    (4, "seqB/000.png", 2, 1.6, (3.0, -2.0, 1.5)),
+]
 
 
-def build_model(world_R: np.ndarray = np.eye(3), offset=(0.0, 0.0, 0.0), cams=CAMS, images=IMAGES,
-                pitch: float = 0.0, seed: int = 0):
+def build_model(
+    world_R: np.ndarray | None = None,
+    offset=(0.0, 0.0, 0.0),
+    cams=CAMS,
+    images=IMAGES,
+    pitch: float = 0.0,
+    seed: int = 0,
+):
     """A pycolmap Reconstruction: the cameras, posed images (world = world_R @ z-up world + offset) and 3D
     points with tracks at their exact COLMAP projections. Returns (reconstruction, points (N, 3))."""
     rng = np.random.default_rng(seed)
@@ -70,6 +80,7 @@ def build_model(world_R: np.ndarray = np.eye(3), offset=(0.0, 0.0, 0.0), cams=CA
     for cid, model, w, h, params in cams:
         rec.add_camera_with_trivial_rig(pycolmap.Camera(model=model, width=w, height=h, params=params, camera_id=cid))
     off = np.asarray(offset, np.float64)
+    world_R = np.eye(3) if world_R is None else world_R
     pts = np.column_stack([rng.uniform(3, 12, 40), rng.uniform(-4, 4, 40), rng.uniform(0, 4, 40)]) @ world_R.T + off
     obs: dict[int, list[tuple[int, np.ndarray]]] = {}
     for iid, name, cid, yaw, c in images:
@@ -86,8 +97,12 @@ def build_model(world_R: np.ndarray = np.eye(3), offset=(0.0, 0.0, 0.0), cams=CA
             if uv is not None and 0 <= uv[0] < cam.width and 0 <= uv[1] < cam.height:
                 kps.append((j, np.asarray(uv, np.float64)))
         obs[iid] = kps
-        im = pycolmap.Image(name=name, points2D=pycolmap.Point2DList([pycolmap.Point2D(uv) for _, uv in kps]),
-                            camera_id=cid, image_id=iid)
+        im = pycolmap.Image(
+            name=name,
+            points2D=pycolmap.Point2DList([pycolmap.Point2D(uv) for _, uv in kps]),
+            camera_id=cid,
+            image_id=iid,
+        )
         rec.add_image_with_trivial_frame(im, cfw)
     for j, X in enumerate(pts):
         track = pycolmap.Track()
@@ -96,8 +111,9 @@ def build_model(world_R: np.ndarray = np.eye(3), offset=(0.0, 0.0, 0.0), cams=CA
                 if jj == j:
                     track.add_element(iid, k)
         if track.length():
-            rec.add_point3D_with_id(j + 1, pycolmap.Point3D(xyz=X, track=track, color=np.array([j, 2 * j, 3], np.uint8),
-                                                            error=0.25))
+            rec.add_point3D_with_id(
+                j + 1, pycolmap.Point3D(xyz=X, track=track, color=np.array([j, 2 * j, 3], np.uint8), error=0.25)
+            )
     return rec, pts
 
 
@@ -130,21 +146,26 @@ def cli_error(capsys, argv: list[str]) -> str:
 # --------------------------------------------------------------------------------------------------
 # COLMAP
 # --------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("model,params", [
-    ("SIMPLE_PINHOLE", [300.0, 160.2, 119.7]),
-    ("PINHOLE", [300.0, 310.0, 158.0, 121.0]),
-    ("SIMPLE_RADIAL", [300.0, 160.2, 119.7, -0.08]),
-    ("RADIAL", [300.0, 160.2, 119.7, -0.08, 0.01]),
-    ("OPENCV", [300.0, 310.0, 158.0, 121.0, -0.08, 0.01, 0.002, -0.001]),
-    ("OPENCV_FISHEYE", [200.0, 205.0, 158.0, 121.0, 0.04, -0.01, 0.003, -0.001]),
-    ("SIMPLE_FISHEYE", [200.0, 158.0, 121.0]),
-    ("FISHEYE", [200.0, 205.0, 158.0, 121.0]),
-])
+@pytest.mark.parametrize(
+    "model,params",
+    [
+        ("SIMPLE_PINHOLE", [300.0, 160.2, 119.7]),
+        ("PINHOLE", [300.0, 310.0, 158.0, 121.0]),
+        ("SIMPLE_RADIAL", [300.0, 160.2, 119.7, -0.08]),
+        ("RADIAL", [300.0, 160.2, 119.7, -0.08, 0.01]),
+        ("OPENCV", [300.0, 310.0, 158.0, 121.0, -0.08, 0.01, 0.002, -0.001]),
+        ("OPENCV_FISHEYE", [200.0, 205.0, 158.0, 121.0, 0.04, -0.01, 0.003, -0.001]),
+        ("SIMPLE_FISHEYE", [200.0, 158.0, 121.0]),
+        ("FISHEYE", [200.0, 205.0, 158.0, 121.0]),
+    ],
+)
 def test_colmap_camera_projects_like_colmap(model, params):
     cam = pycolmap.Camera(model=model, width=320, height=240, params=params, camera_id=7)
     spec = colmap_imp.camera_spec(model, 320, 240, list(cam.params), Path("m"), 7)
     rng = np.random.default_rng(1)
-    p = np.column_stack([rng.uniform(-0.6, 0.6, 200), rng.uniform(-0.45, 0.45, 200), np.ones(200)]) * rng.uniform(1, 20, (200, 1))
+    p = np.column_stack([rng.uniform(-0.6, 0.6, 200), rng.uniform(-0.45, 0.45, 200), np.ones(200)]) * rng.uniform(
+        1, 20, (200, 1)
+    )
     ours, valid = project(spec, p)
     theirs = cam.img_from_cam(p)
     inside = (theirs >= 0).all(1) & (theirs < [320, 240]).all(1)
@@ -195,8 +216,10 @@ def test_colmap_text_and_binary_import_alike(tmp_path):
     for binary in (False, True):
         sparse, images = write_model(tmp_path, rec, binary)
         root = tmp_path / f"out{binary}"
-        out[binary] = (colmap_imp.read(args_for(colmap_imp, [str(sparse), "--images", str(images)]), root),
-                       dict(np.load(root / "points" / "sfm.npz")))
+        out[binary] = (
+            colmap_imp.read(args_for(colmap_imp, [str(sparse), "--images", str(images)]), root),
+            dict(np.load(root / "points" / "sfm.npz")),
+        )
     (a, pa), (b, pb) = out[False], out[True]
     assert [v.to_dict() for v in a.views] == [v.to_dict() for v in b.views]
     for k in pa:
@@ -219,7 +242,11 @@ def test_colmap_up_axis(tmp_path):
         np.testing.assert_allclose(T[:3, :3], level_camera(yaw, math.radians(8)), atol=1e-9)
         np.testing.assert_allclose(T[:3, 3], c, atol=1e-9)
     # a straight drive (all x axes parallel, no pitch): up from the mean down, orthogonal to the x axes
-    straight = [(1, "a.png", 1, 0.3, (0, 0, 1.5)), (2, "b.png", 1, 0.3, (1, 0.3, 1.5)), (3, "c.png", 1, 0.3, (2, 0.6, 1.5))]
+    straight = [
+        (1, "a.png", 1, 0.3, (0, 0, 1.5)),
+        (2, "b.png", 1, 0.3, (1, 0.3, 1.5)),
+        (3, "c.png", 1, 0.3, (2, 0.6, 1.5)),
+    ]
     rec, _ = build_model(world_R=Rx, images=straight)
     sparse, images = write_model(tmp_path / "s", rec, True, images=straight)
     cap = colmap_imp.read(args_for(colmap_imp, [str(sparse), "--images", str(images)]), tmp_path / "s_out")
@@ -231,8 +258,9 @@ def test_colmap_recentres_a_far_world(tmp_path):
     off = (512345.6, 5401234.4, 80.2)
     rec, pts = build_model(offset=off)
     sparse, images = write_model(tmp_path, rec, True)
-    cap = colmap_imp.read(args_for(colmap_imp, [str(sparse), "--images", str(images), "--crs", "EPSG:32632"]),
-                          tmp_path / "out")
+    cap = colmap_imp.read(
+        args_for(colmap_imp, [str(sparse), "--images", str(images), "--crs", "EPSG:32632"]), tmp_path / "out"
+    )
     centres = np.array([c for *_, c in sorted(IMAGES, key=lambda i: i[1])]) + off
     origin = np.asarray(cap.georef.origin)
     assert cap.georef.crs == "EPSG:32632"
@@ -262,7 +290,9 @@ def test_colmap_missing_image_refused(tmp_path, capsys):
 
 
 def test_colmap_bad_inputs_refused(tmp_path, capsys):
-    err = cli_error(capsys, ["import", "colmap", str(tmp_path), "--images", str(tmp_path), "--out", str(tmp_path / "o")])
+    err = cli_error(
+        capsys, ["import", "colmap", str(tmp_path), "--images", str(tmp_path), "--out", str(tmp_path / "o")]
+    )
     assert "not a COLMAP sparse model" in err
     rec, _ = build_model()
     sparse, images = write_model(tmp_path, rec, False)
@@ -281,19 +311,30 @@ def test_vote_labels_hand_made():
     m1 = np.full((4, 6), sidewalk)
     m1[0, 0] = 12  # an id the snapseg map ignores
     obs = [  # (point, image, u, v)
-        (0, 0, 0.5, 0.5), (0, 0, 1.5, 2.5), (0, 0, 2.99, 3.99), (0, 0, 3.0, 0.0),  # 3 road (floor 2.99 -> col 2), 1 tree
-        (1, 0, 0.5, 0.5), (1, 0, 4.5, 0.5),                                        # 1 road, 1 tree: tie
-        (2, 1, 2.5, 2.5),                                                          # one vote: too few
-        (3, 1, 0.5, 0.5), (3, 1, 0.2, 0.9), (3, 1, 5.5, 3.5), (3, 1, 1.5, 1.5),     # 2 ignored, 2 sidewalk
-        (4, 0, 6.0, 1.0), (4, 0, -0.1, 1.0), (4, 2, 1.0, 1.0), (4, 0, 0.5, 0.5),    # outside, outside, no mask, 1 road
+        (0, 0, 0.5, 0.5),
+        (0, 0, 1.5, 2.5),
+        (0, 0, 2.99, 3.99),
+        (0, 0, 3.0, 0.0),  # 3 road (floor 2.99 -> col 2), 1 tree
+        (1, 0, 0.5, 0.5),
+        (1, 0, 4.5, 0.5),  # 1 road, 1 tree: tie
+        (2, 1, 2.5, 2.5),  # one vote: too few
+        (3, 1, 0.5, 0.5),
+        (3, 1, 0.2, 0.9),
+        (3, 1, 5.5, 3.5),
+        (3, 1, 1.5, 1.5),  # 2 ignored, 2 sidewalk
+        (4, 0, 6.0, 1.0),
+        (4, 0, -0.1, 1.0),
+        (4, 2, 1.0, 1.0),
+        (4, 0, 0.5, 0.5),  # outside, outside, no mask, 1 road
     ]
     a = np.array(obs, np.float64)
     o = Observations(a[:, 0].astype(np.int64), a[:, 1].astype(np.int64), a[:, 2:])
     labels = vote_labels(6, o, [m0, m1, None], get_class_map("snapseg"), min_votes=2)
     assert labels.dtype == np.int32
     np.testing.assert_array_equal(labels, [road, 255, 255, sidewalk, 255, 255])
-    np.testing.assert_array_equal(vote_labels(6, o, [m0, m1, None], get_class_map("snapseg"), 1),
-                                  [road, 255, sidewalk, sidewalk, road, 255])
+    np.testing.assert_array_equal(
+        vote_labels(6, o, [m0, m1, None], get_class_map("snapseg"), 1), [road, 255, sidewalk, sidewalk, road, 255]
+    )
 
 
 def test_colmap_labels_from_masks(tmp_path):
@@ -306,15 +347,31 @@ def test_colmap_labels_from_masks(tmp_path):
     for k, (_, name, cid, _, _) in enumerate(IMAGES):
         w, h = size[cid]
         m = np.full((h, w), 7, np.uint8)
-        m[:, w // 2:] = 9
+        m[:, w // 2 :] = 9
         target = labels_dir / (f"{name}.png" if k % 2 else str(Path(name).with_suffix(".png")))
         target.parent.mkdir(parents=True, exist_ok=True)
         from PIL import Image
+
         Image.fromarray(m, "L").save(target)
     cmap = tmp_path / "map.json"
     cmap.write_text(json.dumps({"map": {"7": "road", "9": "building"}}))
-    cap = colmap_imp.read(args_for(colmap_imp, [str(sparse), "--images", str(images), "--labels", str(labels_dir),
-                                                "--class-map", str(cmap), "--min-votes", "2"]), tmp_path / "out")
+    cap = colmap_imp.read(
+        args_for(
+            colmap_imp,
+            [
+                str(sparse),
+                "--images",
+                str(images),
+                "--labels",
+                str(labels_dir),
+                "--class-map",
+                str(cmap),
+                "--min-votes",
+                "2",
+            ],
+        ),
+        tmp_path / "out",
+    )
     labels = np.load(tmp_path / "out" / "points" / "sfm.npz")["labels"]
     back = pycolmap.Reconstruction(str(sparse))
     expect = []
@@ -343,41 +400,60 @@ def opensfm_pixel(cam: dict, p_cam: np.ndarray) -> np.ndarray:
     if pt == "fisheye":
         r = np.hypot(x, y)
         th = np.arctan2(r, z)
-        d = 1 + cam["k1"] * th ** 2 + cam["k2"] * th ** 4
+        d = 1 + cam["k1"] * th**2 + cam["k2"] * th**4
         un, vn = cam["focal"] * d * th * x / r, cam["focal"] * d * th * y / r
     else:
         xn, yn = x / z, y / z
-        r2 = xn ** 2 + yn ** 2
+        r2 = xn**2 + yn**2
         if pt == "perspective":
-            d = 1 + cam["k1"] * r2 + cam["k2"] * r2 ** 2
+            d = 1 + cam["k1"] * r2 + cam["k2"] * r2**2
             un, vn = cam["focal"] * d * xn, cam["focal"] * d * yn
         else:  # brown
-            dr = 1 + cam["k1"] * r2 + cam["k2"] * r2 ** 2 + cam["k3"] * r2 ** 3
-            dtx = 2 * cam["p1"] * xn * yn + cam["p2"] * (r2 + 2 * xn ** 2)
-            dty = 2 * cam["p2"] * xn * yn + cam["p1"] * (r2 + 2 * yn ** 2)
+            dr = 1 + cam["k1"] * r2 + cam["k2"] * r2**2 + cam["k3"] * r2**3
+            dtx = 2 * cam["p1"] * xn * yn + cam["p2"] * (r2 + 2 * xn**2)
+            dty = 2 * cam["p2"] * xn * yn + cam["p1"] * (r2 + 2 * yn**2)
             un = cam["focal_x"] * (dr * xn + dtx) + cam["c_x"]
             vn = cam["focal_y"] * (dr * yn + dty) + cam["c_y"]
     s = max(w, h)
     return np.column_stack([s * un + (w - 1) / 2, s * vn + (h - 1) / 2]) + 0.5
 
 
-@pytest.mark.parametrize("cam", [
-    {"projection_type": "brown", "width": 640, "height": 480, "focal_x": 0.8, "focal_y": 0.82, "c_x": 0.012,
-     "c_y": -0.007, "k1": -0.12, "k2": 0.03, "k3": 0.004, "p1": 0.002, "p2": -0.003},
-    {"projection_type": "fisheye", "width": 480, "height": 640, "focal": 0.45, "k1": 0.03, "k2": -0.006},
-    {"projection_type": "perspective", "width": 3264, "height": 2448, "focal": 0.87, "k1": 0.088, "k2": -0.23},
-])
+@pytest.mark.parametrize(
+    "cam",
+    [
+        {
+            "projection_type": "brown",
+            "width": 640,
+            "height": 480,
+            "focal_x": 0.8,
+            "focal_y": 0.82,
+            "c_x": 0.012,
+            "c_y": -0.007,
+            "k1": -0.12,
+            "k2": 0.03,
+            "k3": 0.004,
+            "p1": 0.002,
+            "p2": -0.003,
+        },
+        {"projection_type": "fisheye", "width": 480, "height": 640, "focal": 0.45, "k1": 0.03, "k2": -0.006},
+        {"projection_type": "perspective", "width": 3264, "height": 2448, "focal": 0.87, "k1": 0.088, "k2": -0.23},
+    ],
+)
 def test_opensfm_camera_projects_like_opensfm(cam):
     spec = opensfm_imp.camera_spec("c", cam, Path("r.json"))
     rng = np.random.default_rng(2)
-    p = np.column_stack([rng.uniform(-0.5, 0.5, 300), rng.uniform(-0.5, 0.5, 300), np.ones(300)]) * rng.uniform(1, 30, (300, 1))
+    p = np.column_stack([rng.uniform(-0.5, 0.5, 300), rng.uniform(-0.5, 0.5, 300), np.ones(300)]) * rng.uniform(
+        1, 30, (300, 1)
+    )
     ours, _ = project(spec, p)
     np.testing.assert_allclose(ours, opensfm_pixel(cam, p), atol=1e-6)
 
 
 def test_opensfm_spherical_and_others_refused(tmp_path, capsys):
     shot = {"rotation": [0, 0, 0], "translation": [0, 0, 0], "camera": "pano"}
-    doc = [{"cameras": {"pano": {"projection_type": "spherical", "width": 2000, "height": 1000}}, "shots": {"a.jpg": shot}}]
+    doc = [
+        {"cameras": {"pano": {"projection_type": "spherical", "width": 2000, "height": 1000}}, "shots": {"a.jpg": shot}}
+    ]
     (tmp_path / "r.json").write_text(json.dumps(doc))
     err = cli_error(capsys, ["import", "opensfm", str(tmp_path / "r.json"), "--out", str(tmp_path / "out")])
     assert "camera 'pano': projection 'spherical' is not supported" in err and "perspective, " in err
@@ -478,8 +554,18 @@ def test_opensfm_tracks_and_labels(tmp_path):
     m[:, 1000:] = 4
     for shot in ("01.jpg", "02.jpg", "03.jpg"):
         Image.fromarray(m, "L").save(masks / f"{shot}.png")
-    args = args_for(opensfm_imp, [str(BERLIN / "reconstruction_example.json"), "--images", str(BERLIN / "images"),
-                                  "--tracks", str(tmp_path / "tracks.csv"), "--labels", str(masks)])
+    args = args_for(
+        opensfm_imp,
+        [
+            str(BERLIN / "reconstruction_example.json"),
+            "--images",
+            str(BERLIN / "images"),
+            "--tracks",
+            str(tmp_path / "tracks.csv"),
+            "--labels",
+            str(masks),
+        ],
+    )
     opensfm_imp.read(args, tmp_path / "out")
     d = np.load(tmp_path / "out" / "points" / "sfm.npz")
     index = {p: i for i, p in enumerate(sorted(recon["points"]))}
@@ -502,7 +588,9 @@ def test_opensfm_labels_by_reprojection(tmp_path):
     masks.mkdir()
     cls = {"01.jpg": 0, "02.jpg": 4, "03.jpg": 0}
     for shot, c in cls.items():
-        Image.fromarray(np.full((h, w), c, np.uint8), "L").save(masks / (f"{shot}.png" if shot != "03.jpg" else "03.png"))
+        Image.fromarray(np.full((h, w), c, np.uint8), "L").save(
+            masks / (f"{shot}.png" if shot != "03.jpg" else "03.png")
+        )
     rec_json = tmp_path / "reconstruction.json"  # a copy, so that no tracks.csv lies beside it
     shutil.copy(BERLIN / "reconstruction_example.json", rec_json)
     args = args_for(opensfm_imp, [str(rec_json), "--images", str(BERLIN / "images"), "--labels", str(masks)])
@@ -525,13 +613,23 @@ def test_opensfm_several_reconstructions(tmp_path, capsys):
     recon = json.loads((BERLIN / "reconstruction_example.json").read_text())[0]
     two = [recon, {**recon, "shots": {"01.jpg": recon["shots"]["01.jpg"]}}]
     (tmp_path / "r.json").write_text(json.dumps(two))
-    argv = ["import", "opensfm", str(tmp_path / "r.json"), "--images", str(BERLIN / "images"), "--out", str(tmp_path / "out")]
+    argv = [
+        "import",
+        "opensfm",
+        str(tmp_path / "r.json"),
+        "--images",
+        str(BERLIN / "images"),
+        "--out",
+        str(tmp_path / "out"),
+    ]
     err = cli_error(capsys, argv)
     assert "holds 2 reconstructions (shots: 3, 1); pick one with --reconstruction K (0 to 1)" in err
     err = cli_error(capsys, argv + ["--reconstruction", "2"])
     assert "--reconstruction 2" in err
-    cap = opensfm_imp.read(args_for(opensfm_imp, argv[2:3] + ["--images", str(BERLIN / "images"), "--reconstruction", "1"]),
-                           tmp_path / "one")
+    cap = opensfm_imp.read(
+        args_for(opensfm_imp, argv[2:3] + ["--images", str(BERLIN / "images"), "--reconstruction", "1"]),
+        tmp_path / "one",
+    )
     assert [v.id for v in cap.views] == ["01.jpg"]
 
 
@@ -542,8 +640,17 @@ def test_opensfm_import_end_to_end(tmp_path, capsys):
     from snapseg.dataset import DatasetReader
 
     out = tmp_path / "berlin"
-    code = main(["import", "opensfm", str(BERLIN / "reconstruction_example.json"), "--images", str(BERLIN / "images"),
-                 "--out", str(out)])
+    code = main(
+        [
+            "import",
+            "opensfm",
+            str(BERLIN / "reconstruction_example.json"),
+            "--images",
+            str(BERLIN / "images"),
+            "--out",
+            str(out),
+        ]
+    )
     captured = capsys.readouterr()
     assert code == 0, captured.err
     reader = DatasetReader(out)

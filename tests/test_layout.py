@@ -12,8 +12,7 @@ from snapseg.capture import Capture, read_capture, write_capture
 from snapseg.cli import main
 from snapseg.dataset import CameraSpec, DatasetReader, View
 from snapseg.georef import Georef
-from snapseg.layout import (LayoutOptions, distance_to_tile, lay_out, plan_blocks, rectangles_intersect,
-                            stations_along)
+from snapseg.layout import LayoutOptions, distance_to_tile, lay_out, plan_blocks, rectangles_intersect, stations_along
 from snapseg.tiles import Tile
 
 

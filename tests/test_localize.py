@@ -14,17 +14,16 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from figure_check import colours, has_colour, legend_pixels, panel_pixels, tab_colour
+from score_ref import reference_score
 from torch import nn
 
-from pretrain.localize import (EvalPlan, SolverConfig, align, closest_view, evaluate, map_as_query, map_to_map_gt)
+from pretrain.localize import EvalPlan, SolverConfig, align, closest_view, evaluate, map_as_query, map_to_map_gt
 from snapseg.data import write_image
 from snapseg.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
 from snapseg.geometry import Pose3, gravity_frame
 from snapseg.model import NeuralMap, QueryBEV, query_grid
 from snapseg.tiles import Tile
-
-from figure_check import colours, has_colour, legend_pixels, panel_pixels, tab_colour
-from score_ref import reference_score
 
 
 class TextureMapper(nn.Module):
@@ -78,9 +77,22 @@ def dataset(tmp_path_factory):
     write_image(root / "img.png", img)
     write_image(root / "aerial.png", np.zeros((40, 40, 3), np.uint8))
     day = 86400.0
-    views = [View(f"v{i}", "img.png", cam, _cam(*TILE.tile_to_world(np.array([-6.0 + 3 * i, -3.5])), TILE.yaw + 1.2),
-                  100 * day + i, "car", "s0", "c0") for i in range(5)]
-    seg = Segment("seg0", "test", views, [TileRecord("t0", TILE)], [Aerial("a0", "aerial.png", (-10.0, 30.0), 1.0, 90 * day)])
+    views = [
+        View(
+            f"v{i}",
+            "img.png",
+            cam,
+            _cam(*TILE.tile_to_world(np.array([-6.0 + 3 * i, -3.5])), TILE.yaw + 1.2),
+            100 * day + i,
+            "car",
+            "s0",
+            "c0",
+        )
+        for i in range(5)
+    ]
+    seg = Segment(
+        "seg0", "test", views, [TileRecord("t0", TILE)], [Aerial("a0", "aerial.png", (-10.0, 30.0), 1.0, 90 * day)]
+    )
     w.write_segment(seg)
     rng = np.random.default_rng(0)
     queries = []
@@ -99,9 +111,16 @@ def test_evaluate_localizes_every_query_with_both_solvers_and_variants(dataset):
     from snapseg.dataset import DatasetReader
 
     mapper = TextureMapper()
-    plan = EvalPlan([SolverConfig("ransac", num_poses=500, log_temperature=3.0, xy_range=0.6, deg_range=5.0),
-                     SolverConfig("voting", num_rotations=36, xy_range=0.6, deg_range=5.0)],
-                    ["multi", "streetview", "aerial"], "test", map_views=20, view_margin=16.0)
+    plan = EvalPlan(
+        [
+            SolverConfig("ransac", num_poses=500, log_temperature=3.0, xy_range=0.6, deg_range=5.0),
+            SolverConfig("voting", num_rotations=36, xy_range=0.6, deg_range=5.0),
+        ],
+        ["multi", "streetview", "aerial"],
+        "test",
+        map_views=20,
+        view_margin=16.0,
+    )
     recs = list(evaluate(DatasetReader(dataset), mapper, plan))
     assert len(recs) == 3 * 2 * 3
     assert sorted(set(mapper.calls)) == [(False, True), (True, False), (True, True)]
@@ -122,31 +141,47 @@ def test_closest_view_distance_and_axis_angle():
 def test_map_to_map_alignment_recovers_relative_tile_pose():
     mapper = TextureMapper(seed=3)
     tile2 = Tile(11.3, 4.2, 0.3 + math.radians(7), length=9.6, width=6.4, cell=0.2)
-    query = map_as_query(mapper.build_map(tile2, None, None), stride=2, max_points=300,
-                         generator=torch.Generator().manual_seed(0))
+    query = map_as_query(
+        mapper.build_map(tile2, None, None), stride=2, max_points=300, generator=torch.Generator().manual_seed(0)
+    )
     assert query.points.shape == (300, 2)  # 16 x 24 cells at stride 2, capped at 300
     nmap = mapper.build_map(TILE, None, None)
-    res = align(query, nmap, SolverConfig(num_poses=1000, log_temperature=3.0, xy_range=1.0, deg_range=2.0),
-                torch.Generator().manual_seed(0))
+    res = align(
+        query,
+        nmap,
+        SolverConfig(num_poses=1000, log_temperature=3.0, xy_range=1.0, deg_range=2.0),
+        torch.Generator().manual_seed(0),
+    )
     dt, dr = res.pose.error(map_to_map_gt(TILE, tile2))
     assert dt < 0.15 and dr < 0.3
 
 
-@pytest.mark.parametrize("cfg", [
-    SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0),
-    SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0, coarse_to_fine=True, xy_step=0.1, deg_step=0.125),
-    SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0, clip_negative_scores=False),
-    SolverConfig(num_poses=300, refine=False),
-    SolverConfig("voting", num_rotations=36, xy_range=0.6, deg_range=1.0, mask_invalid_cells=False),
-], ids=["grid", "coarse-to-fine", "no-clip", "no-refine", "voting-unmasked"])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0),
+        SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0, coarse_to_fine=True, xy_step=0.1, deg_step=0.125),
+        SolverConfig(num_poses=300, xy_range=0.6, deg_range=1.0, clip_negative_scores=False),
+        SolverConfig(num_poses=300, refine=False),
+        SolverConfig("voting", num_rotations=36, xy_range=0.6, deg_range=1.0, mask_invalid_cells=False),
+    ],
+    ids=["grid", "coarse-to-fine", "no-clip", "no-refine", "voting-unmasked"],
+)
 def test_align_returns_the_score_of_its_pose_and_refinement_does_not_lower_it(cfg):
     """res.score is E(res.pose), recomputed from its definition (tests/score_ref.py) with the config's clip
     and masking settings; refinement never lowers E of the coarse pose; without refinement pose = coarse."""
     from pretrain.localize import synthetic_pair
     from snapseg.geometry import Pose2
 
-    pair = synthetic_pair(TILE, Pose2.from_xy_angle(1.0, 0.5, 0.7), dim=8, noise=0.3, map_invalid=0.2,
-                          query_points=query_grid(8.0, 72.0, 0.2), generator=torch.Generator().manual_seed(0))
+    pair = synthetic_pair(
+        TILE,
+        Pose2.from_xy_angle(1.0, 0.5, 0.7),
+        dim=8,
+        noise=0.3,
+        map_invalid=0.2,
+        query_points=query_grid(8.0, 72.0, 0.2),
+        generator=torch.Generator().manual_seed(0),
+    )
     res = align(pair.query, pair.nmap, cfg, torch.Generator().manual_seed(1))
     kw = dict(clip_negative=cfg.clip_negative_scores, mask_invalid_cells=cfg.mask_invalid_cells)
     assert res.score == pytest.approx(reference_score(pair.query, pair.nmap, res.pose, **kw), abs=2e-6)
@@ -180,9 +215,31 @@ def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch)
     monkeypatch.setattr(cli, "recall_figure", recall_spy)
     monkeypatch.setattr(cli, "map_figure", map_spy)
     out = tmp_path / "loc"
-    rc = main(["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(out),
-               "--solver", "ransac,voting", "--modalities", "multi,aerial", "--num-poses", "500",
-               "--num-rotations", "72", "--refine-range", "0.6,5", "--log-temperature", "3", "--figures", "1"])
+    rc = main(
+        [
+            "localize",
+            "--data",
+            str(dataset),
+            "--mapper",
+            str(tmp_path),
+            "--out",
+            str(out),
+            "--solver",
+            "ransac,voting",
+            "--modalities",
+            "multi,aerial",
+            "--num-poses",
+            "500",
+            "--num-rotations",
+            "72",
+            "--refine-range",
+            "0.6,5",
+            "--log-temperature",
+            "3",
+            "--figures",
+            "1",
+        ]
+    )
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"ransac-multi", "voting-multi", "ransac-aerial", "voting-aerial", "chance"}
@@ -204,8 +261,12 @@ def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch)
     for (m, d), fig in zip(AUC_THRESHOLDS, recall_spy.figures):
         assert len(fig.axes) == 1
         ax = fig.axes[0]
-        assert [t.get_text() for t in ax.get_legend().get_texts()] == ["ransac-multi", "voting-multi",
-                                                                       "ransac-aerial", "voting-aerial"]
+        assert [t.get_text() for t in ax.get_legend().get_texts()] == [
+            "ransac-multi",
+            "voting-multi",
+            "ransac-aerial",
+            "voting-aerial",
+        ]
         (plot,) = panel_pixels(out / "figures" / f"recall_{threshold_key(m, d)}.png", fig, dpi=120, inset=0.02)
         # every localization here is right, so the 4 curves coincide at 100 %: the last one drawn (C3) covers
         # the others; it must be drawn outside the legend, and every curve's colour shows in the legend
@@ -234,7 +295,9 @@ def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_pat
     (run / "pretrain.json").write_text(cfg.to_json())
     (run / "objective.json").write_text(json.dumps({"log_temperature": 3.5, "clip_negative_scores": False}))
     monkeypatch.setattr(snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: TextureMapper()))
-    monkeypatch.setattr(snapseg.model.NeuralMapper, "fresh", classmethod(lambda cls, config, seed: TextureMapper(seed=9)))
+    monkeypatch.setattr(
+        snapseg.model.NeuralMapper, "fresh", classmethod(lambda cls, config, seed: TextureMapper(seed=9))
+    )
     seen: list[tuple[str, float, bool]] = []
     real_align = loc.align
 
@@ -247,8 +310,25 @@ def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_pat
         return res
 
     monkeypatch.setattr(loc, "align", spy)
-    base = ["localize", "--data", str(dataset), "--mapper", str(run), "--solver", "ransac", "--modalities", "multi",
-            "--num-poses", "200", "--refine-range", "0.4,2", "--figures", "0", "--chance-draws", "0"]
+    base = [
+        "localize",
+        "--data",
+        str(dataset),
+        "--mapper",
+        str(run),
+        "--solver",
+        "ransac",
+        "--modalities",
+        "multi",
+        "--num-poses",
+        "200",
+        "--refine-range",
+        "0.4,2",
+        "--figures",
+        "0",
+        "--chance-draws",
+        "0",
+    ]
     assert main([*base, "--out", str(tmp_path / "a"), "--random-control"]) == 0
     assert "sampling log temperature 3.500" in capsys.readouterr().err
     # 3 queries with the trained mapper, then 3 with the random-init control
@@ -269,9 +349,28 @@ def test_chance_row_is_the_expected_recall_of_uniform_poses():
     from pretrain.localize import QueryRecord, chance_errors
     from pretrain.metrics import recall
 
-    rec = QueryRecord(query="q", segment="s", tile="t", solver="ransac", modality="multi", err_m=0.0, err_deg=0.0,
-                      closest_view_m=3.0, closest_view_deg=10.0, platform="car", gap_days=0.0, score=0.0, seconds=0.1,
-                      map_seconds=0.1, pred_x=0.0, pred_y=0.0, pred_yaw_deg=0.0, gt_x=0.0, gt_y=0.0, gt_yaw_deg=20.0)
+    rec = QueryRecord(
+        query="q",
+        segment="s",
+        tile="t",
+        solver="ransac",
+        modality="multi",
+        err_m=0.0,
+        err_deg=0.0,
+        closest_view_m=3.0,
+        closest_view_deg=10.0,
+        platform="car",
+        gap_days=0.0,
+        score=0.0,
+        seconds=0.1,
+        map_seconds=0.1,
+        pred_x=0.0,
+        pred_y=0.0,
+        pred_yaw_deg=0.0,
+        gt_x=0.0,
+        gt_y=0.0,
+        gt_yaw_deg=20.0,
+    )
     tiles = {("s", "t"): Tile(0.0, 0.0, 0.4, length=10.0, width=10.0, cell=0.5)}
     c = chance_errors([rec, rec], tiles, draws=400_000, seed=1)  # one distinct query
     assert len(c["err_m"]) == 400_000 and bool((c["closest_view_m"] == 3.0).all())
@@ -282,8 +381,19 @@ def test_chance_row_is_the_expected_recall_of_uniform_poses():
 def test_cli_rejects_unknown_solver(dataset, tmp_path, capsys):
     from snapseg.cli import main
 
-    rc = main(["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(tmp_path / "o"),
-               "--solver", "magic"])
+    rc = main(
+        [
+            "localize",
+            "--data",
+            str(dataset),
+            "--mapper",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "o"),
+            "--solver",
+            "magic",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "solvers: unknown value(s) ['magic']" in err
     assert not (tmp_path / "o").exists()
@@ -305,14 +415,37 @@ def test_real_mapper_on_tiny_synthetic_city(tmp_path_factory):
 
     reader = DatasetReader(data)
     split = next(s for s, ids in reader.splits.items() if any(q.segment in ids for q in reader.queries()))
-    rc = main(["localize", "--data", str(data), "--mapper", str(run), "--out", str(out), "--split", split,
-               "--solver", "ransac,voting", "--num-poses", "200", "--num-rotations", "36", "--coarse-to-fine",
-               "--max-queries", "2", "--figures", "1", "--random-control"])
+    rc = main(
+        [
+            "localize",
+            "--data",
+            str(data),
+            "--mapper",
+            str(run),
+            "--out",
+            str(out),
+            "--split",
+            split,
+            "--solver",
+            "ransac,voting",
+            "--num-poses",
+            "200",
+            "--num-rotations",
+            "36",
+            "--coarse-to-fine",
+            "--max-queries",
+            "2",
+            "--figures",
+            "1",
+            "--random-control",
+        ]
+    )
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     variants = ("multi", "streetview", "aerial")
-    assert set(summary) == ({f"{s}-{v}" for s in ("ransac", "voting") for v in variants}
-                            | {"random-ransac-multi", "chance"})
+    assert set(summary) == (
+        {f"{s}-{v}" for s in ("ransac", "voting") for v in variants} | {"random-ransac-multi", "chance"}
+    )
     for k, s in summary.items():
         assert s["queries"] == 2 and (k == "chance" or s["seconds_per_query"] > 0)
     rows = list(csv.DictReader((out / "errors.csv").open()))

@@ -54,7 +54,15 @@ def test_slices_match_hand_computed_recall_and_auc():
 
 def test_gap_boundaries_and_difficulty_reuses_the_splits():
     assert list(gap_slice([0.0, 0.999, 1.0, 29.999, 30.0, 1e4, -0.5, np.nan])) == [
-        "same_day", "same_day", "days", "days", "months", "months", "same_day", ""]
+        "same_day",
+        "same_day",
+        "days",
+        "days",
+        "months",
+        "months",
+        "same_day",
+        "",
+    ]
     s = summarize(np.array(ERR_M), np.array(ERR_DEG), CLOSEST_M, CLOSEST_DEG, np.ones(6))
     assert slices(ERR_M, ERR_DEG, PLATFORM, GAP, CLOSEST_M, CLOSEST_DEG)["difficulty"] == s["splits"]
 
@@ -70,11 +78,31 @@ def test_empty_slices_are_kept_with_zero_queries_and_null_metrics():
 
 
 def test_every_variant_summary_carries_the_slices():
-    recs = [QueryRecord(query=f"q{i}", segment="s", tile="t", solver="ransac", modality="multi", err_m=ERR_M[i],
-                        err_deg=ERR_DEG[i], closest_view_m=CLOSEST_M[i], closest_view_deg=CLOSEST_DEG[i],
-                        platform=PLATFORM[i], gap_days=GAP[i], score=0.0, seconds=0.5, map_seconds=1.0,
-                        pred_x=0.0, pred_y=0.0, pred_yaw_deg=0.0, gt_x=0.0, gt_y=0.0, gt_yaw_deg=0.0)
-            for i in range(6)]
+    recs = [
+        QueryRecord(
+            query=f"q{i}",
+            segment="s",
+            tile="t",
+            solver="ransac",
+            modality="multi",
+            err_m=ERR_M[i],
+            err_deg=ERR_DEG[i],
+            closest_view_m=CLOSEST_M[i],
+            closest_view_deg=CLOSEST_DEG[i],
+            platform=PLATFORM[i],
+            gap_days=GAP[i],
+            score=0.0,
+            seconds=0.5,
+            map_seconds=1.0,
+            pred_x=0.0,
+            pred_y=0.0,
+            pred_yaw_deg=0.0,
+            gt_x=0.0,
+            gt_y=0.0,
+            gt_yaw_deg=0.0,
+        )
+        for i in range(6)
+    ]
     summary = variant_summary(recs)
     _check(summary["slices"], EXPECTED)
     assert summary["queries"] == 6 and summary["slices"]["difficulty"] == summary["splits"]

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
 from model_scene import aerial_for, look_pose, make_views, scene
+
 from snapseg.errors import InputError
 from snapseg.geometry import Pose3, rotation_z
 from snapseg.model import MapperConfig, NeuralMapper, load_mapper, query_grid
@@ -109,16 +109,22 @@ def _bilinear_ref(img: np.ndarray, u: float, v: float) -> np.ndarray:
     x0, y0 = int(math.floor(x)), int(math.floor(y))
     x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
     ax, ay = x - x0, y - y0
-    return ((1 - ay) * ((1 - ax) * img[:, y0, x0] + ax * img[:, y0, x1])
-            + ay * ((1 - ax) * img[:, y1, x0] + ax * img[:, y1, x1]))
+    return (1 - ay) * ((1 - ax) * img[:, y0, x0] + ax * img[:, y0, x1]) + ay * (
+        (1 - ax) * img[:, y1, x0] + ax * img[:, y1, x1]
+    )
 
 
 def test_sample_north_up_matches_brute_force():
     g = torch.Generator().manual_seed(1)
     img = torch.rand(2, 9, 13, generator=g, dtype=torch.float64)
     origin, gsd = (100.0, 50.0), 0.3
-    xy = torch.stack([100 + torch.rand(40, generator=g, dtype=torch.float64) * 4.5,
-                      50 - torch.rand(40, generator=g, dtype=torch.float64) * 3.2], -1)
+    xy = torch.stack(
+        [
+            100 + torch.rand(40, generator=g, dtype=torch.float64) * 4.5,
+            50 - torch.rand(40, generator=g, dtype=torch.float64) * 3.2,
+        ],
+        -1,
+    )
     out, valid = sample_north_up(img, origin, gsd, xy)
     for n, (x, y) in enumerate(xy.tolist()):
         u, v = (x - origin[0]) / gsd, (origin[1] - y) / gsd
@@ -239,7 +245,7 @@ def test_modality_dropout_rates_pass_a_chi2_test(p):
 
     n = 4000
     counts = _combination_counts(p, n)
-    expected = {"both": (1 - p) ** 2 + p ** 2, "sv": p * (1 - p), "aerial": p * (1 - p)}
+    expected = {"both": (1 - p) ** 2 + p**2, "sv": p * (1 - p), "aerial": p * (1 - p)}
     obs = [counts[k] for k in expected]
     exp = [n * v for v in expected.values()]
     stat, pvalue = chisquare(obs, exp)
@@ -308,8 +314,14 @@ def test_presets_round_trip_through_json():
         cfg = MapperConfig.preset(name)
         assert MapperConfig.from_dict(cfg.to_dict()) == cfg
     paper = MapperConfig.preset("paper")
-    assert (paper.backbone_blocks, paper.feature_dim, paper.matching_dim, paper.height_planes,
-            paper.depth_bins, paper.views_per_point) == ([3, 4, 6, 3], 128, 32, 60, 32, 4)
+    assert (
+        paper.backbone_blocks,
+        paper.feature_dim,
+        paper.matching_dim,
+        paper.height_planes,
+        paper.depth_bins,
+        paper.views_per_point,
+    ) == ([3, 4, 6, 3], 128, 32, 60, 32, 4)
     with pytest.raises(InputError):
         MapperConfig.from_dict({"bogus": 1})
 

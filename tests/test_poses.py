@@ -6,8 +6,16 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from pretrain.poses import (grid_offsets, info_nce, kabsch_2d, refine_on_grid, sample_correspondences,
-                            sample_poses_ransac, score_poses, similarity_maps)
+from pretrain.poses import (
+    grid_offsets,
+    info_nce,
+    kabsch_2d,
+    refine_on_grid,
+    sample_correspondences,
+    sample_poses_ransac,
+    score_poses,
+    similarity_maps,
+)
 from snapseg.geometry import Pose2
 from snapseg.tiles import Tile
 
@@ -28,8 +36,13 @@ def _grid_sample_scores(sim, q_points, q_valid, poses, tile, map_valid=None):
     e = e[:, 0, :, 0].T  # (S, N)
     w = q_valid.float().expand_as(e)
     if map_valid is not None:
-        m = F.grid_sample(map_valid.float()[None, None].expand(len(sim), 1, rows, cols), grid, mode="bilinear",
-                          padding_mode="border", align_corners=False)[:, 0, :, 0].T
+        m = F.grid_sample(
+            map_valid.float()[None, None].expand(len(sim), 1, rows, cols),
+            grid,
+            mode="bilinear",
+            padding_mode="border",
+            align_corners=False,
+        )[:, 0, :, 0].T
         inside = (uv[..., 0] >= 0) & (uv[..., 0] < cols) & (uv[..., 1] >= 0) & (uv[..., 1] < rows)
         w = w * (inside & (m >= 1 - 1e-4))
     return (e * w).sum(-1) / q_valid.sum().clamp(min=1)
@@ -38,7 +51,9 @@ def _grid_sample_scores(sim, q_points, q_valid, poses, tile, map_valid=None):
 # --- Kabsch --------------------------------------------------------------------------------------
 def test_kabsch_recovers_random_poses_exactly():
     g = torch.Generator().manual_seed(0)
-    T = Pose2((torch.rand(100, generator=g) * 2 - 1) * math.pi, torch.randn(100, 2, generator=g, dtype=torch.float64) * 20)
+    T = Pose2(
+        (torch.rand(100, generator=g) * 2 - 1) * math.pi, torch.randn(100, 2, generator=g, dtype=torch.float64) * 20
+    )
     T = Pose2(T.angle.double(), T.t)
     for k in (2, 3, 7):
         q = torch.randn(100, k, 2, generator=g, dtype=torch.float64) * 5
@@ -50,7 +65,9 @@ def test_kabsch_recovers_random_poses_exactly():
 def test_kabsch_least_squares_with_noise_beats_perturbations():
     g = torch.Generator().manual_seed(1)
     q = torch.randn(20, 2, generator=g, dtype=torch.float64)
-    m = Pose2.from_xy_angle(1.0, -2.0, 0.7, dtype=torch.float64).transform(q) + 0.05 * torch.randn(20, 2, generator=g, dtype=torch.float64)
+    m = Pose2.from_xy_angle(1.0, -2.0, 0.7, dtype=torch.float64).transform(q) + 0.05 * torch.randn(
+        20, 2, generator=g, dtype=torch.float64
+    )
     est = kabsch_2d(q, m)
     cost = lambda T: ((T.transform(q) - m) ** 2).sum()  # noqa: E731
     for d in ((1e-3, 0, 0), (0, 1e-3, 0), (0, 0, 1e-3), (-1e-3, 0, 0), (0, 0, -1e-3)):
@@ -162,7 +179,9 @@ def test_score_poses_unbatched_pose_and_out_of_map_border_clamp():
     tile = Tile(0.0, 0.0, 0.0, length=0.6, width=0.4, cell=0.2)
     far = Pose2.from_xy_angle(100.0, 100.0, 0.0)  # far beyond the +x, +y corner: reads the corner cell
     assert score_poses(sim, torch.zeros(1, 2), torch.tensor([True]), far, tile).item() == pytest.approx(4.0)
-    masked = score_poses(sim, torch.zeros(1, 2), torch.tensor([True]), far, tile, map_valid=torch.ones(2, 3, dtype=torch.bool))
+    masked = score_poses(
+        sim, torch.zeros(1, 2), torch.tensor([True]), far, tile, map_valid=torch.ones(2, 3, dtype=torch.bool)
+    )
     assert masked.item() == 0.0
 
 
@@ -186,8 +205,7 @@ def test_similarity_maps_relu_dot():
     q = F.normalize(torch.randn(5, 8), dim=-1)
     m = F.normalize(torch.randn(8, 3, 4), dim=0)
     sim = similarity_maps(q, m)
-    ref = torch.tensor([[[max(0.0, float(q[n] @ m[:, i, j])) for j in range(4)] for i in range(3)]
-                        for n in range(5)])
+    ref = torch.tensor([[[max(0.0, float(q[n] @ m[:, i, j])) for j in range(4)] for i in range(3)] for n in range(5)])
     assert sim.shape == (5, 3, 4) and sim.dtype == torch.float32
     assert torch.allclose(sim, ref.float(), atol=1e-6)
 
@@ -215,8 +233,18 @@ def test_refine_on_grid_finds_offset_on_the_grid():
     sim, q = _exact_pair(T, tile, 200, g)
     offset = Pose2(torch.tensor(math.radians(-0.75)), torch.tensor([0.6, -1.2]))
     init = T @ offset.inverse()
-    best, vol = refine_on_grid(sim, q, torch.ones(200, dtype=torch.bool), tile, init,
-                               xy_range=2.0, xy_step=0.2, deg_range=2.0, deg_step=0.25, chunk=1000)
+    best, vol = refine_on_grid(
+        sim,
+        q,
+        torch.ones(200, dtype=torch.bool),
+        tile,
+        init,
+        xy_range=2.0,
+        xy_step=0.2,
+        deg_range=2.0,
+        deg_step=0.25,
+        chunk=1000,
+    )
     assert vol.shape == (17, 21, 21)
     a, x, y = (int(i) for i in torch.unravel_index(vol.argmax(), vol.shape))
     assert (a, x, y) == (8 - 3, 10 + 3, 10 - 6)
@@ -238,8 +266,9 @@ def test_coarse_to_fine_refinement_reaches_the_fine_grid_optimum():
 
     tile = Tile(0.0, 0.0, 0.0, length=19.2, width=12.8, cell=0.2)
     T = Pose2.from_xy_angle(-6.0, 0.4, -math.pi / 2)  # frustum cell centres land on map cell centres
-    pair = synthetic_pair(tile, T, dim=16, smooth=1.0, query_points=query_grid(6.0, 72.0, 0.2),
-                          generator=torch.Generator().manual_seed(0))
+    pair = synthetic_pair(
+        tile, T, dim=16, smooth=1.0, query_points=query_grid(6.0, 72.0, 0.2), generator=torch.Generator().manual_seed(0)
+    )
     q = pair.query
     sim = similarity_maps(q.matching, pair.nmap.matching)
     init = T @ Pose2(torch.tensor(math.radians(1.25)), torch.tensor([-0.8, 0.4])).inverse()

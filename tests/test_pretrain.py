@@ -5,16 +5,15 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-import numpy as np
 import pytest
 import torch
+from pretrain_scene import write_dataset
 
 from pretrain.config import PretrainConfig
 from pretrain.data import MapDataModule, MapDataset, photometric_jitter
 from pretrain.module import lr_factor
 from pretrain.objective import PoseObjective, point_loss, pose_metrics
 from pretrain.poses import info_nce, sample_correspondences, score_poses, similarity_maps
-from pretrain_scene import write_dataset
 from snapseg.errors import InputError
 from snapseg.geometry import Pose2
 from snapseg.model import NeuralMap, NeuralMapper, QueryBEV
@@ -34,9 +33,18 @@ def test_config_presets_round_trip():
     paper = PretrainConfig.preset("paper")
     assert (paper.num_poses, paper.retries, paper.init_log_temperature, paper.lr) == (10_000, 8, 2.0, 5e-5)
     # the paper preset keeps the paper's objective: every departure is off
-    assert (paper.point_loss_weight, paper.exclude_near_gt, paper.curriculum_radius, paper.queries_per_map,
-            paper.view_queries, paper.train_cell, paper.off_map, paper.lr_schedule, paper.warmup_steps,
-            paper.clip_negative_scores) == (0.0, None, None, 1, 0, None, "border", "half-cosine", 0, True)
+    assert (
+        paper.point_loss_weight,
+        paper.exclude_near_gt,
+        paper.curriculum_radius,
+        paper.queries_per_map,
+        paper.view_queries,
+        paper.train_cell,
+        paper.off_map,
+        paper.lr_schedule,
+        paper.warmup_steps,
+        paper.clip_negative_scores,
+    ) == (0.0, None, None, 1, 0, None, "border", "half-cosine", 0, True)
     with pytest.raises(InputError):
         PretrainConfig.from_dict({"nope": 1})
     with pytest.raises(InputError, match="lr_schedule"):
@@ -120,8 +128,10 @@ def test_photometric_jitter_changes_appearance_within_range():
 def test_pose_metrics_thresholds():
     gt = Pose2(torch.tensor(0.0), torch.tensor([0.0, 0.0]))
     pred = Pose2(torch.tensor(math.radians(3.0)), torch.tensor([1.5, 0.0]))
-    samples = Pose2(torch.tensor([0.0, math.radians(8.0), 1.0, 0.0]),
-                    torch.tensor([[0.5, 0.0], [3.0, 0.0], [0.0, 0.0], [10.0, 0.0]]))
+    samples = Pose2(
+        torch.tensor([0.0, math.radians(8.0), 1.0, 0.0]),
+        torch.tensor([[0.5, 0.0], [3.0, 0.0], [0.0, 0.0], [10.0, 0.0]]),
+    )
     m = pose_metrics(pred, samples, gt)
     assert (float(m["recall_1m_2deg"]), float(m["recall_2m_5deg"]), float(m["recall_5m_10deg"])) == (0, 1, 1)
     assert float(m["samples_near_1m_2deg"]) == 0.25
@@ -258,8 +268,9 @@ def test_negatives_near_the_gt_are_left_out_of_the_infonce(monkeypatch):
     qb, nm, gt = _pair()
     near = Pose2(gt.angle + math.radians(0.5), gt.t + torch.tensor([0.2, 0.0]))
     far = Pose2(gt.angle + 1.0, gt.t + torch.tensor([1.0, 0.0]))
-    samples = Pose2(torch.stack([near.angle, far.angle, far.angle, near.angle]),
-                    torch.stack([near.t, far.t, far.t + 0.3, near.t]))
+    samples = Pose2(
+        torch.stack([near.angle, far.angle, far.angle, near.angle]), torch.stack([near.t, far.t, far.t + 0.3, near.t])
+    )
     import pretrain.objective as objective_module
 
     monkeypatch.setattr(objective_module, "sample_poses_ransac", lambda *a, **k: samples)

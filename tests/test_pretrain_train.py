@@ -13,12 +13,12 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+from pretrain_scene import DETERMINISTIC_DATA, seeded_per_example, write_dataset
 from safetensors.torch import load_file
 
 from pretrain.config import PretrainConfig
 from pretrain.data import MapDataset
 from pretrain.module import PretrainModule
-from pretrain_scene import DETERMINISTIC_DATA, seeded_per_example, write_dataset
 from snapseg.cli import main
 from snapseg.model import NeuralMapper
 
@@ -46,7 +46,7 @@ def test_a_few_steps_lower_the_loss(dataset):
             return sum(float(module.objective(module.mapper, ex, train=False, generator=g)[0]) for ex in examples)
 
     before = loss_now()
-    for step in range(12):
+    for _ in range(12):
         loss = sum(module.objective(module.mapper, ex, train=True)[0] for ex in examples)
         opt.zero_grad()
         loss.backward()
@@ -64,11 +64,28 @@ def test_a_few_steps_lower_the_loss(dataset):
 @pytest.mark.slow
 def test_cli_run_folder_and_resume(dataset, tmp_path, capsys):
     run = tmp_path / "run"
-    args = ["pretrain", "--data", str(dataset), "--out", str(run), "--preset", "tiny", "--max-steps", "3",
-            "--val-every", "2"]
+    args = [
+        "pretrain",
+        "--data",
+        str(dataset),
+        "--out",
+        str(run),
+        "--preset",
+        "tiny",
+        "--max-steps",
+        "3",
+        "--val-every",
+        "2",
+    ]
     assert main(args) == 0
-    for name in ("mapper.json", "mapper.safetensors", "last/mapper.json", "pretrain.json", "logs/version_0/metrics.csv",
-                 "checkpoints/last.ckpt"):
+    for name in (
+        "mapper.json",
+        "mapper.safetensors",
+        "last/mapper.json",
+        "pretrain.json",
+        "logs/version_0/metrics.csv",
+        "checkpoints/last.ckpt",
+    ):
         assert (run / name).is_file(), name
     assert list((run / "tensorboard").glob("events.*"))
     header = (run / "logs" / "version_0" / "metrics.csv").read_text().splitlines()[0]
@@ -159,7 +176,10 @@ def test_resume_after_an_interruption_matches_an_uninterrupted_run(one_map_datas
     assert moved > 1e-3 and diff < 1e-6, (moved, diff)
     (ea,), (eb,) = ([c for c in t.callbacks if isinstance(c, ExportMapper)] for t in (full, resumed))
     assert ea.best == pytest.approx(eb.best, abs=1e-6)
-    best_a, best_b = load_file(tmp_path / "full" / "mapper.safetensors"), load_file(tmp_path / "cut" / "mapper.safetensors")
+    best_a, best_b = (
+        load_file(tmp_path / "full" / "mapper.safetensors"),
+        load_file(tmp_path / "cut" / "mapper.safetensors"),
+    )
     assert max(float((best_a[k] - best_b[k]).abs().max()) for k in best_a) < 1e-6
     oa, ob = (json.loads((tmp_path / r / "objective.json").read_text()) for r in ("full", "cut"))
     assert oa["log_temperature"] == pytest.approx(ob["log_temperature"], abs=1e-6)
@@ -207,8 +227,14 @@ def _run_script(data: Path, out: Path, devices: int, batch: int) -> None:
     script = out / "run.py"
     script.write_text(textwrap.dedent(DDP_SCRIPT))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]), OMP_NUM_THREADS="1")
-    r = subprocess.run([sys.executable, str(script), str(data), str(out), str(devices), str(batch)], env=env,
-                       cwd=out, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, str(script), str(data), str(out), str(devices), str(batch)],
+        env=env,
+        cwd=out,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
 
 
@@ -220,14 +246,17 @@ def test_ddp_two_processes_match_one_process_with_twice_the_batch(two_map_datase
     (example, step) in both runs (pretrain_scene.seeded_per_example)."""
     _run_script(two_map_dataset, tmp_path / "ddp", devices=2, batch=1)
     _run_script(two_map_dataset, tmp_path / "one", devices=1, batch=2)
-    seen0, seen1, seen = (json.loads((tmp_path / d / f"seen_rank{r}.json").read_text())
-                          for d, r in (("ddp", 0), ("ddp", 1), ("one", 0)))
+    seen0, seen1, seen = (
+        json.loads((tmp_path / d / f"seen_rank{r}.json").read_text()) for d, r in (("ddp", 0), ("ddp", 1), ("one", 0))
+    )
     maps = {"s0/t0", "s1/t0"}
     assert [s for s, _ in seen0] == [s for s, _ in seen1] == [s for s, _ in seen] == [0, 1]
     for (_, a), (_, b), (_, both) in zip(seen0, seen1, seen):
         assert len(a) == len(b) == 1 and {a[0], b[0]} == maps and set(both) == maps
-    w0, w1, w = (torch.load(tmp_path / d / f"weights_rank{r}.pt", weights_only=True)
-                 for d, r in (("ddp", 0), ("ddp", 1), ("one", 0)))
+    w0, w1, w = (
+        torch.load(tmp_path / d / f"weights_rank{r}.pt", weights_only=True)
+        for d, r in (("ddp", 0), ("ddp", 1), ("one", 0))
+    )
     init = w["init"]
     assert all(torch.equal(init[k], w0["init"][k]) for k in init)  # the same seeded initial weights
     moved = max(float((w["final"][k] - init[k]).abs().max()) for k in init)

@@ -33,13 +33,20 @@ def points_in(tile, spec):
 
 
 def test_majority_ties_thresholds_and_ignored():
-    xyz, ids = points_in(SMALL, [
-        (0, 0, ROAD, 2), (0, 0, SIDEWALK, 1),          # majority road
-        (0, 1, SIDEWALK, 2), (0, 1, BUILDING, 2),      # tie -> the earlier class (sidewalk)
-        (0, 2, -1, 3),                                 # ignored labels only: observed, no surface
-        (0, 3, POLE, 1), (0, 3, SIGN, 2),              # objects: pole below 2 points, sign present
-        (1, 0, TREE, 1), (1, 0, FENCE, 5),             # object points do not vote for the surface
-    ])
+    xyz, ids = points_in(
+        SMALL,
+        [
+            (0, 0, ROAD, 2),
+            (0, 0, SIDEWALK, 1),  # majority road
+            (0, 1, SIDEWALK, 2),
+            (0, 1, BUILDING, 2),  # tie -> the earlier class (sidewalk)
+            (0, 2, -1, 3),  # ignored labels only: observed, no surface
+            (0, 3, POLE, 1),
+            (0, 3, SIGN, 2),  # objects: pole below 2 points, sign present
+            (1, 0, TREE, 1),
+            (1, 0, FENCE, 5),  # object points do not vote for the surface
+        ],
+    )
     r = bin_points(xyz, ids, SMALL)
     assert r.surface.shape == (2, 4) and r.surface.dtype == np.uint8
     assert r.surface.tolist() == [[ROAD, SIDEWALK, 255, 255], [TREE, 255, 255, 255]]
@@ -66,8 +73,16 @@ def test_min_surface_points_and_object_min_points():
 
 def test_cell_boundaries_are_half_open():
     # tile corner at world (-2, -1); boundaries at integer offsets from it
-    pts = np.array([[-2.0, -1.0, 0], [-1.0, -1.0, 0], [2.0, 0.0, 0], [-2.0 - 1e-12, 0.5, 0], [1.999999, 0.999999, 0],
-                    [0.5, 1.0, 0]])
+    pts = np.array(
+        [
+            [-2.0, -1.0, 0],
+            [-1.0, -1.0, 0],
+            [2.0, 0.0, 0],
+            [-2.0 - 1e-12, 0.5, 0],
+            [1.999999, 0.999999, 0],
+            [0.5, 1.0, 0],
+        ]
+    )
     key, keep = cell_keys(pts, SMALL)
     assert keep.tolist() == [True, True, False, False, True, False]
     assert key[:2].tolist() == [0, 1]  # (row 0, col 0), (row 0, col 1)
@@ -88,7 +103,9 @@ def test_rotated_tile():
     xt, yt = 4.5 * math.cos(math.radians(30)), -4.5 * math.sin(math.radians(30))
     assert abs(xt) < 4 and abs(yt) > 2
     assert bin_points(np.array([[14.5, -5.0, 0]]), np.array([0]), tile).num_in_tile == 0
-    assert bin_points(np.array([[14.5, -5.0, 0]]), np.array([0]), Tile(10.0, -5.0, 0.0, 10.0, 4.0, 0.5)).num_in_tile == 1
+    assert (
+        bin_points(np.array([[14.5, -5.0, 0]]), np.array([0]), Tile(10.0, -5.0, 0.0, 10.0, 4.0, 0.5)).num_in_tile == 1
+    )
 
 
 def test_z_filter_inclusive():
@@ -157,8 +174,15 @@ def brute_force(xyz, ids, tile, min_surface, min_object):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_matches_brute_force_and_tile_world_to_cell(seed):
     rng = np.random.default_rng(seed)
-    tile = Tile(*rng.uniform(-50, 50, 2), rng.uniform(-math.pi, math.pi), 6.4, 3.2, 0.2,
-                z_min=-0.5 if seed else None, z_max=2.0 if seed else None)
+    tile = Tile(
+        *rng.uniform(-50, 50, 2),
+        rng.uniform(-math.pi, math.pi),
+        6.4,
+        3.2,
+        0.2,
+        z_min=-0.5 if seed else None,
+        z_max=2.0 if seed else None,
+    )
     n = 5000
     world = tile.tile_to_world(np.stack([rng.uniform(-4, 4, n), rng.uniform(-2, 2, n)], -1))
     # snap a third of the points onto exact cell corners (boundaries) in the tile frame
@@ -168,7 +192,9 @@ def test_matches_brute_force_and_tile_world_to_cell(seed):
     ids = rng.integers(-1, 10, n).astype(np.int16)
     params = RasterParams(int(rng.integers(1, 3)), int(rng.integers(1, 4)))
     r = bin_points(xyz, ids, tile, params)
-    counts, surface, objects, observed = brute_force(xyz, ids, tile, params.min_surface_points, params.object_min_points)
+    counts, surface, objects, observed = brute_force(
+        xyz, ids, tile, params.min_surface_points, params.object_min_points
+    )
     np.testing.assert_array_equal(r.counts, counts)
     np.testing.assert_array_equal(r.surface, surface)
     np.testing.assert_array_equal(r.objects, objects)

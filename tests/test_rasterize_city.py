@@ -10,10 +10,10 @@ from pathlib import Path
 
 import laspy
 import numpy as np
-import pytest
 import pyproj
-
+import pytest
 from fault_run import kill_when
+
 from rasterize import RasterResult, bin_points
 from rasterize.core import RasterParams
 from rasterize.sources import PointSource, load_sources
@@ -88,8 +88,24 @@ def load_dir(out: Path) -> dict[str, RasterResult]:
 def test_tiles_across_chunks_and_files_equal_single_tile_path(tmp_path, capsys):
     files = collection(tmp_path)
     out = tmp_path / "out"
-    code, err = run_cli(capsys, *files, "--classes", "asprs", "--tiles", tiles_csv(tmp_path), "--out", out,
-                        "--workers", 1, "--chunk-points", 700, "--object-min-points", 1, "--z-range", "0.5,4.5")
+    code, err = run_cli(
+        capsys,
+        *files,
+        "--classes",
+        "asprs",
+        "--tiles",
+        tiles_csv(tmp_path),
+        "--out",
+        out,
+        "--workers",
+        1,
+        "--chunk-points",
+        700,
+        "--object-min-points",
+        1,
+        "--z-range",
+        "0.5,4.5",
+    )
     assert code == 0, err
     assert "d.npz: no point falls inside the tile" in err
     tiles, _ = read_tiles(tmp_path / "tiles.csv", TileDefaults(z_min=0.5, z_max=4.5))
@@ -135,8 +151,15 @@ def test_dask_cluster_equals_process_pool(tmp_path):
     tiles, _ = read_tiles(tiles_csv(tmp_path))
     rasterize_tiles(files, tiles, ASPRS, tmp_path / "pool", workers=2, chunk_points=500, progress=False)
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
-        rasterize_tiles(files, tiles, ASPRS, tmp_path / "dask", scheduler=cluster.scheduler_address,
-                        chunk_points=500, progress=False)
+        rasterize_tiles(
+            files,
+            tiles,
+            ASPRS,
+            tmp_path / "dask",
+            scheduler=cluster.scheduler_address,
+            chunk_points=500,
+            progress=False,
+        )
     pool, dask = load_dir(tmp_path / "pool"), load_dir(tmp_path / "dask")
     assert sorted(pool) == sorted(dask) == ["a", "b", "c", "d"]
     for tid in pool:
@@ -184,9 +207,21 @@ def test_crs_mismatch_refused(tmp_path, capsys):
     # a tile list in another CRS than the points: refused too
     gj = tmp_path / "t.geojson"
     ring = [[1000, 2000], [1008, 2000], [1008, 2004], [1000, 2004], [1000, 2000]]
-    gj.write_text(json.dumps({"type": "FeatureCollection", "crs": {"type": "name", "properties": {"name": "EPSG:4326"}},
-                              "features": [{"type": "Feature", "properties": {"id": "t"},
-                                            "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))
+    gj.write_text(
+        json.dumps(
+            {
+                "type": "FeatureCollection",
+                "crs": {"type": "name", "properties": {"name": "EPSG:4326"}},
+                "features": [
+                    {
+                        "type": "Feature",
+                        "properties": {"id": "t"},
+                        "geometry": {"type": "Polygon", "coordinates": [ring]},
+                    }
+                ],
+            }
+        )
+    )
     code, err = run_cli(capsys, a, "--classes", "asprs", "--tiles", gj, "--out", out, "--length", 8, "--width", 4)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "WGS 84" in err and "reproject" in err, err
     assert not out.exists()
@@ -195,13 +230,25 @@ def test_crs_mismatch_refused(tmp_path, capsys):
 def test_kill_then_rerun_completes_identically(tmp_path, capsys):
     files = collection(tmp_path, n=4000)
     tiles = tiles_csv(tmp_path)
-    argv = ["rasterize", *map(str, files), "--classes", "asprs", "--tiles", str(tiles), "--workers", "1",
-            "--chunk-points", "500", "--geotiff"]
+    argv = [
+        "rasterize",
+        *map(str, files),
+        "--classes",
+        "asprs",
+        "--tiles",
+        str(tiles),
+        "--workers",
+        "1",
+        "--chunk-points",
+        "500",
+        "--geotiff",
+    ]
     clean, killed = tmp_path / "clean", tmp_path / "killed"
     assert main([*argv, "--out", str(clean)]) == 0
     # slowed after every task, killed once a (done after part0 and part1) is written; c waits for part2
-    kill_when([*argv, "--out", str(killed)], lambda: (killed / "a.npz").exists(),
-              slow=[("rasterize.stream", "run_task", 0.4)])
+    kill_when(
+        [*argv, "--out", str(killed)], lambda: (killed / "a.npz").exists(), slow=[("rasterize.stream", "run_task", 0.4)]
+    )
     assert not (killed / "c.npz").exists() and not (killed / "index.geojson").exists()
     capsys.readouterr()
     assert main([*argv, "--out", str(killed)]) == 0
@@ -221,14 +268,34 @@ BAD_LISTS = [
     ("t.csv", "id,cx,cy,yaw\n../a,1,2,0\n", "line 2: tile id '../a' is not a file name"),
     ("t.csv", "id,cx,cy,yaw,cell\na,1,2,0,0.3\n", "line 2: tile length 64.0 is not a whole number"),
     ("t.csv", "id,cx,cy,yaw\na,1,2\n", "line 2: 3 values for 4 columns"),
-    ("t.geojson", {"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {"id": "q"},
-         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [8, 0], [8, 4], [1, 4], [0, 0]]]}}]},
-     "feature 0: polygon is not a rectangle"),
-    ("t.geojson", {"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {},
-         "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [8, 0], [8, 4], [0, 4], [0, 0]]]}}]},
-     "feature 0: lacks an 'id' property"),
+    (
+        "t.geojson",
+        {
+            "type": "FeatureCollection",
+            "features": [
+                {
+                    "type": "Feature",
+                    "properties": {"id": "q"},
+                    "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [8, 0], [8, 4], [1, 4], [0, 0]]]},
+                }
+            ],
+        },
+        "feature 0: polygon is not a rectangle",
+    ),
+    (
+        "t.geojson",
+        {
+            "type": "FeatureCollection",
+            "features": [
+                {
+                    "type": "Feature",
+                    "properties": {},
+                    "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [8, 0], [8, 4], [0, 4], [0, 0]]]},
+                }
+            ],
+        },
+        "feature 0: lacks an 'id' property",
+    ),
     ("t.geojson", "{not json", "not valid JSON"),
 ]
 
@@ -251,8 +318,20 @@ def test_geojson_rectangles_read_as_tiles(tmp_path):
 
     ring = footprint(tile)[[1, 2, 3, 0, 1]].tolist()  # starts at another corner: first edge is now the short one
     p = tmp_path / "t.geojson"
-    p.write_text(json.dumps({"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {"id": "g", "cell": 0.5}, "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))
+    p.write_text(
+        json.dumps(
+            {
+                "type": "FeatureCollection",
+                "features": [
+                    {
+                        "type": "Feature",
+                        "properties": {"id": "g", "cell": 0.5},
+                        "geometry": {"type": "Polygon", "coordinates": [ring]},
+                    }
+                ],
+            }
+        )
+    )
     (got,), crs = read_tiles(p)
     assert crs is None and got.id == "g" and (got.tile.length, got.tile.width, got.tile.cell) == (32.0, 8.0, 0.5)
     # +x along the long side: yaw is the tile's or the opposite direction (the ring's order picks which)
@@ -262,16 +341,24 @@ def test_geojson_rectangles_read_as_tiles(tmp_path):
 
 def test_tiles_from_line(tmp_path, capsys):
     line = tmp_path / "street.geojson"
-    line.write_text(json.dumps({"type": "Feature", "properties": {},
-                                "geometry": {"type": "LineString", "coordinates": [[0, 0], [40, 0], [40, 30]]}}))
+    line.write_text(
+        json.dumps(
+            {
+                "type": "Feature",
+                "properties": {},
+                "geometry": {"type": "LineString", "coordinates": [[0, 0], [40, 0], [40, 30]]},
+            }
+        )
+    )
     out = tmp_path / "out"
     code, err = run_cli(capsys, "--tiles-from-line", line, "--spacing", 16, "--out", out)
     assert code == 0, err
     tiles, _ = read_tiles(out / "tiles.csv")
     assert tiles == tiles_along_lines(line, 16.0)  # the CSV reads back exactly
     got = np.array([(t.tile.cx, t.tile.cy, t.tile.yaw) for t in tiles])
-    np.testing.assert_allclose(got, [(0, 0, 0), (16, 0, 0), (32, 0, 0), (40, 8, math.pi / 2), (40, 24, math.pi / 2)],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        got, [(0, 0, 0), (16, 0, 0), (32, 0, 0), (40, 8, math.pi / 2), (40, 24, math.pi / 2)], atol=1e-12
+    )
     assert [t.id for t in tiles][:2] == ["l0-0-00000", "l0-0-00001"]
     assert isinstance(tiles[0], NamedTile) and tiles[0].tile.shape == (80, 320)
 
@@ -281,8 +368,7 @@ def _view(vid: str, seq: str, time: float, x: float, y: float):
 
     pose = np.eye(4)
     pose[:3, 3] = [x, y, 1.5]
-    return View(vid, f"images/{vid}.png", CameraSpec("pinhole", 32, 24, 20.0, 20.0, 16.0, 12.0), pose, time,
-                "car", seq)
+    return View(vid, f"images/{vid}.png", CameraSpec("pinhole", 32, 24, 20.0, 20.0, 16.0, 12.0), pose, time, "car", seq)
 
 
 def test_tiles_from_trajectory(tmp_path, capsys):
@@ -295,7 +381,12 @@ def test_tiles_from_trajectory(tmp_path, capsys):
     # "b": (0,0) -> (0,-20); "still": one position twice (no travel, no tile)
     rig = lambda t, x, y: [_view(f"f{t}", "drive/A", t, x, y + 0.5), _view(f"r{t}", "drive/A", t, x, y - 0.5)]
     s0 = rig(2, 10, 0) + rig(0, 0, 0) + rig(1, 10, 0) + [_view("b1", "b", 6.0, 0, -20), _view("b0", "b", 5.0, 0, 0)]
-    s1 = rig(4, 20, 30) + rig(3, 20, 0) + rig(2, 10, 0) + [_view("s0", "still", 7.0, 5, 5), _view("s1", "still", 8.0, 5, 5)]
+    s1 = (
+        rig(4, 20, 30)
+        + rig(3, 20, 0)
+        + rig(2, 10, 0)
+        + [_view("s0", "still", 7.0, 5, 5), _view("s1", "still", 8.0, 5, 5)]
+    )
     ds = tmp_path / "ds"
     w = DatasetWriter(ds, "traj")
     tile = TileRecord("t", Tile(0.0, 0.0, 0.0, 8.0, 4.0, 1.0))
@@ -306,12 +397,18 @@ def test_tiles_from_trajectory(tmp_path, capsys):
     assert crs == "EPSG:28992"
     # by hand, in local metres: "b" has length 20 -> s = 0, 16 heading -y; "drive/A" is (0,0) (10,0) (20,0)
     # (20,30), 50 m -> s = 0 (0,0), 16 (16,0) along +x; 32 (20,12), 48 (20,28) along +y. Plus the origin.
-    want = [("b-00000", 0, 0, -math.pi / 2), ("b-00001", 0, -16, -math.pi / 2),
-            ("drive_A-00000", 0, 0, 0), ("drive_A-00001", 16, 0, 0),
-            ("drive_A-00002", 20, 12, math.pi / 2), ("drive_A-00003", 20, 28, math.pi / 2)]
+    want = [
+        ("b-00000", 0, 0, -math.pi / 2),
+        ("b-00001", 0, -16, -math.pi / 2),
+        ("drive_A-00000", 0, 0, 0),
+        ("drive_A-00001", 16, 0, 0),
+        ("drive_A-00002", 20, 12, math.pi / 2),
+        ("drive_A-00003", 20, 28, math.pi / 2),
+    ]
     assert [t.id for t in tiles] == [w[0] for w in want]
-    np.testing.assert_allclose([(t.tile.cx, t.tile.cy, t.tile.yaw) for t in tiles],
-                               [(1000 + x, 2000 + y, a) for _, x, y, a in want], atol=1e-9)
+    np.testing.assert_allclose(
+        [(t.tile.cx, t.tile.cy, t.tile.yaw) for t in tiles], [(1000 + x, 2000 + y, a) for _, x, y, a in want], atol=1e-9
+    )
     assert all(t.tile.shape == (80, 320) for t in tiles)
     # the CLI writes them to OUT/tiles.csv (no INPUT: only the list)
     out = tmp_path / "out"
@@ -372,14 +469,30 @@ def test_grid_candidates_hold_every_kept_point():
     from rasterize.stream import TileGrid
 
     rng = np.random.default_rng(9)
-    tiles = [Tile(float(rng.uniform(0, 200)), float(rng.uniform(0, 200)), float(rng.uniform(-4, 4)),
-                  float(rng.choice([8.0, 64.0])), float(rng.choice([4.0, 16.0])), 0.5) for _ in range(60)]
+    tiles = [
+        Tile(
+            float(rng.uniform(0, 200)),
+            float(rng.uniform(0, 200)),
+            float(rng.uniform(-4, 4)),
+            float(rng.choice([8.0, 64.0])),
+            float(rng.choice([4.0, 16.0])),
+            0.5,
+        )
+        for _ in range(60)
+    ]
     grid = TileGrid.build(tiles)
     # points inside the tiles, many of them on cell edges and corners of the tile (exact multiples of 0.5)
     pts = []
     for t in tiles:
-        u = np.concatenate([rng.uniform(-t.length / 2, t.length / 2, 400), np.round(rng.uniform(-t.length / 2, t.length / 2, 200) * 2) / 2])
-        v = np.concatenate([rng.uniform(-t.width / 2, t.width / 2, 400), np.round(rng.uniform(-t.width / 2, t.width / 2, 200) * 2) / 2])
+        u = np.concatenate(
+            [
+                rng.uniform(-t.length / 2, t.length / 2, 400),
+                np.round(rng.uniform(-t.length / 2, t.length / 2, 200) * 2) / 2,
+            ]
+        )
+        v = np.concatenate(
+            [rng.uniform(-t.width / 2, t.width / 2, 400), np.round(rng.uniform(-t.width / 2, t.width / 2, 200) * 2) / 2]
+        )
         pts.append(t.tile_to_world(np.column_stack([u, v])))
     xy = np.concatenate(pts + [rng.uniform(-20, 220, (5000, 2))])
     xyz = np.column_stack([xy, np.zeros(len(xy))])

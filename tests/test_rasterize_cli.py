@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from rasterize import RasterResult, bin_points, rasterize
-from snapseg.cli import main
 from snapseg.classes import get_class_map
+from snapseg.cli import main
 from snapseg.pointio import write_labelled_ply, write_points_npz
 from snapseg.tiles import Tile
 
@@ -42,9 +42,30 @@ def test_file_mode_matches_api(tmp_path, capsys):
     xyz, labels = cloud()
     write_labelled_ply(tmp_path / "p.ply", xyz, labels)
     out, png = tmp_path / "out" / "r.npz", tmp_path / "out" / "r.png"
-    code, err = run_cli(capsys, tmp_path / "p.ply", "--classes", "snapseg", "--tile", "0.5,-0.25,0.3", "--out", out,
-                        "--length", "8", "--width", "4", "--cell", "0.25", "--z-range", "0.2,1.8",
-                        "--object-min-points", "1", "--min-surface-points", "2", "--preview", png)
+    code, err = run_cli(
+        capsys,
+        tmp_path / "p.ply",
+        "--classes",
+        "snapseg",
+        "--tile",
+        "0.5,-0.25,0.3",
+        "--out",
+        out,
+        "--length",
+        "8",
+        "--width",
+        "4",
+        "--cell",
+        "0.25",
+        "--z-range",
+        "0.2,1.8",
+        "--object-min-points",
+        "1",
+        "--min-surface-points",
+        "2",
+        "--preview",
+        png,
+    )
     assert code == 0 and err == ""
     tile = Tile(0.5, -0.25, 0.3, 8.0, 4.0, 0.25, 0.2, 1.8)
     expect = rasterize(xyz, labels, tile, "snapseg", min_surface_points=2, object_min_points=1)
@@ -58,14 +79,29 @@ def test_file_mode_matches_api(tmp_path, capsys):
 @real
 def test_file_mode_real_kitti_and_las(tmp_path, capsys):
     out = tmp_path / "k.npz"
-    code, _ = run_cli(capsys, REAL / "semantickitti" / "000000.bin", "--classes", "semantickitti",
-                      "--tile", "0,0,0", "--out", out)
+    code, _ = run_cli(
+        capsys, REAL / "semantickitti" / "000000.bin", "--classes", "semantickitti", "--tile", "0,0,0", "--out", out
+    )
     r = RasterResult.load(out)
     assert code == 0 and r.surface.shape == (80, 320)
     present = {int(k) for k in np.unique(r.surface)} | {5 + k for k in range(5) if r.objects[..., k].any()}
     assert {0, 1, 3, 4, 6, 8} <= present  # road, sidewalk, building, tree, pole, traffic_sign
-    code, _ = run_cli(capsys, REAL / "las" / "sample_c.las", "--classes", "asprs", "--tile", "674563,1206778,0",
-                      "--length", "80", "--width", "80", "--cell", "1", "--out", tmp_path / "l.npz")
+    code, _ = run_cli(
+        capsys,
+        REAL / "las" / "sample_c.las",
+        "--classes",
+        "asprs",
+        "--tile",
+        "674563,1206778,0",
+        "--length",
+        "80",
+        "--width",
+        "80",
+        "--cell",
+        "1",
+        "--out",
+        tmp_path / "l.npz",
+    )
     r = RasterResult.load(tmp_path / "l.npz")
     assert code == 0 and (r.surface == 3).sum() > 500  # ASPRS 6 buildings -> building
 
@@ -77,8 +113,10 @@ def test_nonfinite_points_dropped_with_warning(tmp_path, capsys):
     out = tmp_path / "r.npz"
     code, err = run_cli(capsys, tmp_path / "p.npz", "--classes", "snapseg", "--tile", "0,0,0", "--out", out)
     assert code == 0 and f"{tmp_path / 'p.npz'}: dropped 3 points with non-finite" in err and out.exists()
-    assert RasterResult.load(out).counts.sum() == bin_points(xyz[3:], get_class_map("snapseg").apply(labels[3:]),
-                                                             Tile(0, 0, 0)).counts.sum()
+    assert (
+        RasterResult.load(out).counts.sum()
+        == bin_points(xyz[3:], get_class_map("snapseg").apply(labels[3:]), Tile(0, 0, 0)).counts.sum()
+    )
 
 
 def test_empty_tile_is_valid_with_warning(tmp_path, capsys):
@@ -101,8 +139,13 @@ def kitti_scan(tmp_path):
 def test_bad_label_length(tmp_path, capsys, kitti_scan):
     np.full(9, 40, np.uint32).tofile(tmp_path / "000000.label")
     out = tmp_path / "r.npz"
-    assert_error(capsys, out, tmp_path / "000000.label",
-                 [kitti_scan, "--classes", "semantickitti", "--tile", "0,0,0", "--out", out], "9 labels")
+    assert_error(
+        capsys,
+        out,
+        tmp_path / "000000.label",
+        [kitti_scan, "--classes", "semantickitti", "--tile", "0,0,0", "--out", out],
+        "9 labels",
+    )
 
 
 @pytest.mark.parametrize("suffix", [".bin", ".ply", ".las", ".laz", ".npz", ".pcd"])
@@ -136,8 +179,13 @@ def test_truncated_files(tmp_path, capsys, kitti_scan, suffix):
 def test_unknown_format(tmp_path, capsys):
     (tmp_path / "p.xyz").write_text("1 2 3\n")
     out = tmp_path / "r.npz"
-    assert_error(capsys, out, tmp_path / "p.xyz", [tmp_path / "p.xyz", "--classes", "snapseg", "--tile", "0,0,0",
-                                                    "--out", out], "unknown point file format")
+    assert_error(
+        capsys,
+        out,
+        tmp_path / "p.xyz",
+        [tmp_path / "p.xyz", "--classes", "snapseg", "--tile", "0,0,0", "--out", out],
+        "unknown point file format",
+    )
 
 
 @pytest.mark.parametrize("container", ["npz", "ply"])
@@ -162,8 +210,9 @@ def test_unknown_class_name_in_json(tmp_path, capsys):
     cmap = tmp_path / "map.json"
     cmap.write_text(json.dumps({"name": "mine", "map": {"1": "road", "2": "lamp_post"}}))
     out = tmp_path / "r.npz"
-    assert_error(capsys, out, cmap, [tmp_path / "p.npz", "--classes", cmap, "--tile", "0,0,0", "--out", out],
-                 "lamp_post")
+    assert_error(
+        capsys, out, cmap, [tmp_path / "p.npz", "--classes", cmap, "--tile", "0,0,0", "--out", out], "lamp_post"
+    )
 
 
 def test_user_json_map_works(tmp_path, capsys):
@@ -174,7 +223,9 @@ def test_user_json_map_works(tmp_path, capsys):
     out = tmp_path / "r.npz"
     code, _ = run_cli(capsys, tmp_path / "p.npz", "--classes", cmap, "--tile", "0,0,0", "--out", out)
     r = RasterResult.load(out)
-    assert code == 0 and r.counts[..., 3].sum() == (labels == 11).sum() and r.counts[..., 0].sum() == (labels == 3).sum()
+    assert (
+        code == 0 and r.counts[..., 3].sum() == (labels == 11).sum() and r.counts[..., 0].sum() == (labels == 3).sum()
+    )
     assert r.counts.sum() == ((labels == 11) | (labels == 3)).sum()
 
 
@@ -190,8 +241,13 @@ def test_bad_tile_size_and_unknown_class_map(tmp_path, capsys):
     xyz, labels = cloud()
     write_points_npz(tmp_path / "p.npz", xyz, labels)
     out = tmp_path / "r.npz"
-    assert_error(capsys, out, "--tile", [tmp_path / "p.npz", "--classes", "snapseg", "--tile", "0,0,0", "--out", out,
-                                         "--cell", "0.3"], "whole number")
+    assert_error(
+        capsys,
+        out,
+        "--tile",
+        [tmp_path / "p.npz", "--classes", "snapseg", "--tile", "0,0,0", "--out", out, "--cell", "0.3"],
+        "whole number",
+    )
     assert_error(capsys, out, "nope", [tmp_path / "p.npz", "--classes", "nope", "--tile", "0,0,0", "--out", out])
 
 
@@ -209,12 +265,28 @@ def make_dataset(root: Path, segments: int = 1) -> dict:
         xyz[:, 0] += 10 * s
         write_labelled_ply(writer.segment_dir(sid) / "lidar.ply", xyz, labels)
         write_image(writer.segment_dir(sid) / "v0.png", np.full((6, 8, 3), 100, np.uint8))
-        view = View("v0", f"segments/{sid}/v0.png", CameraSpec("pinhole", 8, 6, 5.0, 5.0, 4.0, 3.0), np.eye(4),
-                    0.0, "car", "seq")
-        tiles = [TileRecord("t0", Tile(10 * s, 0.0, 0.0, 6.0, 2.0, 0.5)),
-                 TileRecord("t1", Tile(10 * s + 1, 0.5, 0.7, 4.0, 2.0, 0.25, z_min=0.5, z_max=1.5))]
-        writer.write_segment(Segment(sid, "train", [view], tiles,
-                                     points=[PointCloud("lidar", f"segments/{sid}/lidar.ply", "lidar", "snapseg")]))
+        view = View(
+            "v0",
+            f"segments/{sid}/v0.png",
+            CameraSpec("pinhole", 8, 6, 5.0, 5.0, 4.0, 3.0),
+            np.eye(4),
+            0.0,
+            "car",
+            "seq",
+        )
+        tiles = [
+            TileRecord("t0", Tile(10 * s, 0.0, 0.0, 6.0, 2.0, 0.5)),
+            TileRecord("t1", Tile(10 * s + 1, 0.5, 0.7, 4.0, 2.0, 0.25, z_min=0.5, z_max=1.5)),
+        ]
+        writer.write_segment(
+            Segment(
+                sid,
+                "train",
+                [view],
+                tiles,
+                points=[PointCloud("lidar", f"segments/{sid}/lidar.ply", "lidar", "snapseg")],
+            )
+        )
         clouds[sid] = (xyz, labels, tiles)
     writer.write_index({"train": list(clouds)})
     return clouds

@@ -5,16 +5,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_rasterize import brute_force
 
 from rasterize import bin_points, read_points
-from snapseg.kitti import read_calib, read_poses, world_T_scans
 from rasterize.readers import detect_format, read_semantickitti
 from rasterize.sources import PointSource, load_sources
 from snapseg.classes import CLASS_IDS, get_class_map
 from snapseg.errors import InputError
+from snapseg.kitti import read_calib, read_poses, world_T_scans
 from snapseg.pointio import write_labelled_ply, write_points_npz
 from snapseg.tiles import Tile
-from test_rasterize import brute_force
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real data folder {REAL} is absent (fresh clone)")
@@ -36,8 +36,18 @@ def test_semantickitti_reader_and_class_map():
     sem = labels & 0xFFFF
     assert hits(ids) >= {"road", "sidewalk", "building", "tree", "pole", "traffic_sign"}
     # independent check of the map on the real ids
-    expect = {40: "road", 44: "road", 60: "road", 48: "sidewalk", 50: "building", 70: "tree", 71: "tree",
-              51: "fence", 80: "pole", 81: "traffic_sign"}
+    expect = {
+        40: "road",
+        44: "road",
+        60: "road",
+        48: "sidewalk",
+        50: "building",
+        70: "tree",
+        71: "tree",
+        51: "fence",
+        80: "pole",
+        81: "traffic_sign",
+    }
     for raw_id in np.unique(sem):
         got = set(np.unique(ids[sem == raw_id]).tolist())
         assert got == {CLASS_IDS[expect[raw_id]] if raw_id in expect else -1}, raw_id
@@ -59,8 +69,15 @@ def test_semantickitti_raster_matches_brute_force():
 
 
 @real
-@pytest.mark.parametrize("name,n", [("sample_c.las", 14408), ("autzen_trim.las", 110000),
-                                    ("ign_lidarhd_subset.las", 70840), ("ahn3_delft_1.laz", 640510)])
+@pytest.mark.parametrize(
+    "name,n",
+    [
+        ("sample_c.las", 14408),
+        ("autzen_trim.las", 110000),
+        ("ign_lidarhd_subset.las", 70840),
+        ("ahn3_delft_1.laz", 640510),
+    ],
+)
 def test_las_readers(name, n):
     import laspy
 
@@ -135,7 +152,9 @@ def test_las_and_laz_files_written_by_laspy(las_files, name):
     np.testing.assert_allclose(xyz, X * LAS_SCALES + LAS_OFFSETS, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(labels, cls)
     ids = get_class_map("asprs").apply(labels)
-    assert np.array_equal(ids == CLASS_IDS["building"], cls == 6) and np.array_equal(ids == CLASS_IDS["road"], cls == 11)
+    assert np.array_equal(ids == CLASS_IDS["building"], cls == 6) and np.array_equal(
+        ids == CLASS_IDS["road"], cls == 11
+    )
     assert np.array_equal(ids == CLASS_IDS["tree"], cls == 5) and np.array_equal(ids == -1, np.isin(cls, [1, 2, 9, 17]))
 
 
@@ -179,7 +198,9 @@ def test_kitti_poses_accumulate_in_velodyne_frame(tmp_path):
     R = np.array([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]])  # cam0_R_velo of KITTI (velo x forward = cam z)
     tr = np.eye(4)
     tr[:3, :3], tr[:3, 3] = R, [0.0, -0.08, -0.27]
-    (tmp_path / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(map(str, tr[:3].ravel())) + "\n")
+    (tmp_path / "calib.txt").write_text(
+        "P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(map(str, tr[:3].ravel())) + "\n"
+    )
     yaw = math.radians(90)  # second scan: 10 m forward, turned left by 90 degrees (about cam -y = up)
     pose1 = np.eye(4)
     pose1[:3, :3] = [[math.cos(yaw), 0, -math.sin(yaw)], [0, 1, 0], [math.sin(yaw), 0, math.cos(yaw)]]

@@ -15,7 +15,9 @@ CFG = PretrainConfig.preset("tiny")
 
 def _ckpt(path, step: int) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    AtomicCheckpointIO().save_checkpoint({"state_dict": {"w": torch.full((3,), float(step))}, "global_step": step}, path)
+    AtomicCheckpointIO().save_checkpoint(
+        {"state_dict": {"w": torch.full((3,), float(step))}, "global_step": step}, path
+    )
 
 
 def _started(run, cfg=CFG, step: int = 4):
@@ -57,8 +59,7 @@ def test_a_started_folder_resumes_with_the_same_config(tmp_path):
     assert (run / "pretrain.json").is_file()
 
 
-@pytest.mark.parametrize("change, key", [({"lr": 1.0}, "lr"), ({"num_poses": 7}, "num_poses"),
-                                         ({"seed": 3}, "seed")])
+@pytest.mark.parametrize("change, key", [({"lr": 1.0}, "lr"), ({"num_poses": 7}, "num_poses"), ({"seed": 3}, "seed")])
 def test_a_changed_model_or_objective_key_is_refused_and_named(tmp_path, change, key):
     run = _started(tmp_path / "run")
     before = sorted(p.relative_to(run) for p in run.rglob("*"))

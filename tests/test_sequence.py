@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from test_localize import _cam
 from torch import nn
 
 from pretrain.localize import SolverConfig, align
@@ -19,7 +20,6 @@ from snapseg.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, T
 from snapseg.geometry import Pose2, Pose3, gravity_frame
 from snapseg.model import NeuralMap, QueryBEV, query_grid
 from snapseg.tiles import Tile
-from test_localize import _cam
 
 CELL = 0.2
 
@@ -109,8 +109,9 @@ def _lattice_world_field(dim: int = 6, seed: int = 0):
     return features
 
 
-@pytest.mark.parametrize("first", [(1, -2, math.pi / 2), (-15, 25, 0.0), (25, 25, math.pi)],
-                         ids=["shift", "shift+90deg", "shift-90deg"])
+@pytest.mark.parametrize(
+    "first", [(1, -2, math.pi / 2), (-15, 25, 0.0), (25, 25, math.pi)], ids=["shift", "shift+90deg", "shift-90deg"]
+)
 def test_shifted_frames_put_every_feature_at_its_world_point(first):
     """Two frames whose gravity frames differ by a whole number of cells (and quarter turns): every
     feature either frame saw at world point X sits at X in the fused grid, the overlap is the cell-wise
@@ -127,7 +128,7 @@ def test_shifted_frames_put_every_feature_at_its_world_point(first):
     noisy = QueryBEV(b0.points, b0.features + 0.5, b0.valid, b0.matching)  # frame 0 reads brighter: max = it
     rel = relative_poses(Pose3.from_matrix(torch.as_tensor(np.stack([first_T, last_T]))))
     fused = fuse_queries([noisy, b1], rel, CELL)
-    assert torch.equal(fused.points[:len(b1.points)], b1.points)  # the last frame's grid first, in order
+    assert torch.equal(fused.points[: len(b1.points)], b1.points)  # the last frame's grid first, in order
     assert bool(fused.valid.all())  # extension cells are kept only where a frame sees them
 
     def world_cells(bev_points: torch.Tensor, world_T_grav: Pose2) -> list[tuple[int, int]]:
@@ -149,8 +150,10 @@ def test_rotated_frames_fuse_at_the_nearest_cell_and_localize_as_one_body():
     (so within half a cell diagonal of the same world point); the fused query localizes at the last pose."""
     field = Field(seed=2)
     tile = Tile(2.0, 1.0, 0.25, length=24.0, width=12.0, cell=CELL)
-    poses = [_cam(*tile.tile_to_world(np.array(xy)), tile.yaw + h) for xy, h in
-             (([-7.0, -2.5], 0.1), ([-4.5, -1.0], 0.5), ([-2.0, 0.5], 0.8))]
+    poses = [
+        _cam(*tile.tile_to_world(np.array(xy)), tile.yaw + h)
+        for xy, h in (([-7.0, -2.5], 0.1), ([-4.5, -1.0], 0.5), ([-2.0, 0.5], 0.8))
+    ]
     bevs = [_frame_bev(field, T) for T in poses]
     rel = relative_poses(Pose3.from_matrix(torch.as_tensor(np.stack(poses))))
     fused = fuse_queries(bevs, rel, CELL)
@@ -169,8 +172,12 @@ def test_rotated_frames_fuse_at_the_nearest_cell_and_localize_as_one_body():
     f = field(torch.from_numpy(tile.cell_centers("world"))).permute(2, 0, 1)
     nmap = NeuralMap(f, torch.ones(tile.shape, dtype=torch.bool), f, tile)
     gt = (tile.world_T_tile(torch.float64).inverse() @ world_last).to(torch.float32)
-    res = align(fused, nmap, SolverConfig(num_poses=1000, log_temperature=3.0, xy_range=0.6, deg_range=2.0),
-                torch.Generator().manual_seed(0))
+    res = align(
+        fused,
+        nmap,
+        SolverConfig(num_poses=1000, log_temperature=3.0, xy_range=0.6, deg_range=2.0),
+        torch.Generator().manual_seed(0),
+    )
     dt, dr = res.pose.error(gt)
     assert float(dt) < 0.25 and float(dr) < 1.0
 
@@ -227,18 +234,45 @@ def dataset(tmp_path_factory):
     write_image(root / "img.png", np.zeros((12, 16, 3), np.uint8))
     write_image(root / "aerial.png", np.zeros((40, 40, 3), np.uint8))
     day = 86400.0
-    views = [View(f"v{i}", "img.png", cam, _cam(*TILE.tile_to_world(np.array([-6.0 + 3 * i, -3.5])), TILE.yaw + 1.2),
-                  100 * day + i, "car", "map", "c0") for i in range(5)]
+    views = [
+        View(
+            f"v{i}",
+            "img.png",
+            cam,
+            _cam(*TILE.tile_to_world(np.array([-6.0 + 3 * i, -3.5])), TILE.yaw + 1.2),
+            100 * day + i,
+            "car",
+            "map",
+            "c0",
+        )
+        for i in range(5)
+    ]
     aerial = Aerial("a0", "aerial.png", (-10.0, 30.0), 1.0, 90 * day)
     seg = Segment("seg0", "test", views, [TileRecord("t0", TILE)], [aerial])
     w.write_segment(seg)
     queries = []
     for i in range(4):  # walking along +x of the tile, turning slightly; ids out of time order
-        v = View(f"w{3 - i}", "img.png", cam, _cam(*TILE.tile_to_world(np.array([-6.0 + 1.0 * i, -1.0 + 0.3 * i])),
-                                                   TILE.yaw + 0.1 * i), 100.5 * day + i, "backpack", "walk", "c1")
+        v = View(
+            f"w{3 - i}",
+            "img.png",
+            cam,
+            _cam(*TILE.tile_to_world(np.array([-6.0 + 1.0 * i, -1.0 + 0.3 * i])), TILE.yaw + 0.1 * i),
+            100.5 * day + i,
+            "backpack",
+            "walk",
+            "c1",
+        )
         queries.append(Query(v.id, "seg0", "t0", v))
-    v = View("car0", "img.png", cam, _cam(*TILE.tile_to_world(np.array([5.0, 1.0])), TILE.yaw + math.pi), 160 * day,
-             "car", "drive", "c2")
+    v = View(
+        "car0",
+        "img.png",
+        cam,
+        _cam(*TILE.tile_to_world(np.array([5.0, 1.0])), TILE.yaw + math.pi),
+        160 * day,
+        "car",
+        "drive",
+        "c2",
+    )
     queries.append(Query("car0", "seg0", "t0", v))
     w.write_queries(queries)
     w.write_index({"test": ["seg0"]})
@@ -250,12 +284,37 @@ def test_cli_sequence_localizes_fused_queries_under_seq_keys(dataset, tmp_path, 
     from snapseg.cli import main
 
     mappers = []
-    monkeypatch.setattr(snapseg.model.NeuralMapper, "load",
-                        classmethod(lambda cls, path: mappers.append(FieldMapper()) or mappers[-1]))
+    monkeypatch.setattr(
+        snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: mappers.append(FieldMapper()) or mappers[-1])
+    )
     out = tmp_path / "loc"
-    rc = main(["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(out), "--sequence", "3",
-               "--solver", "ransac", "--modalities", "multi", "--num-poses", "300", "--refine-range", "0.6,2",
-               "--log-temperature", "3", "--figures", "1", "--chance-draws", "0"])
+    rc = main(
+        [
+            "localize",
+            "--data",
+            str(dataset),
+            "--mapper",
+            str(tmp_path),
+            "--out",
+            str(out),
+            "--sequence",
+            "3",
+            "--solver",
+            "ransac",
+            "--modalities",
+            "multi",
+            "--num-poses",
+            "300",
+            "--refine-range",
+            "0.6,2",
+            "--log-temperature",
+            "3",
+            "--figures",
+            "1",
+            "--chance-draws",
+            "0",
+        ]
+    )
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"ransac-multi-seq3"}
@@ -275,8 +334,9 @@ def test_cli_sequence_localizes_fused_queries_under_seq_keys(dataset, tmp_path, 
 def test_cli_rejects_a_sequence_below_one(dataset, tmp_path, capsys):
     from snapseg.cli import main
 
-    rc = main(["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(tmp_path / "o"),
-               "--sequence", "0"])
+    rc = main(
+        ["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(tmp_path / "o"), "--sequence", "0"]
+    )
     assert rc == 2 and "sequence must be >= 1" in capsys.readouterr().err
 
 
@@ -295,9 +355,32 @@ def test_cli_sequence_on_the_tiny_synthetic_city(tmp_path_factory):
     reader = DatasetReader(data)
     split = next(s for s, ids in reader.splits.items() if any(q.segment in ids for q in reader.queries()))
     out = run / "loc"
-    rc = main(["localize", "--data", str(data), "--mapper", str(run), "--out", str(out), "--split", split,
-               "--sequence", "2", "--solver", "ransac", "--modalities", "multi", "--num-poses", "200",
-               "--coarse-to-fine", "--figures", "0", "--chance-draws", "0"])
+    rc = main(
+        [
+            "localize",
+            "--data",
+            str(data),
+            "--mapper",
+            str(run),
+            "--out",
+            str(out),
+            "--split",
+            split,
+            "--sequence",
+            "2",
+            "--solver",
+            "ransac",
+            "--modalities",
+            "multi",
+            "--num-poses",
+            "200",
+            "--coarse-to-fine",
+            "--figures",
+            "0",
+            "--chance-draws",
+            "0",
+        ]
+    )
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"ransac-multi-seq2"}

@@ -13,11 +13,19 @@ import torch
 pycolmap = pytest.importorskip("pycolmap")
 
 from pretrain.sfm_baseline import (  # noqa: E402
-    MapImage, QueryLocalizer, SfmConfig, SfmMap, colmap_camera, colmap_model, localize_query, neural_map_bytes,
-    spatial_pairs, tile_T_query, uint8_image,
+    MapImage,
+    QueryLocalizer,
+    SfmConfig,
+    SfmMap,
+    colmap_camera,
+    colmap_model,
+    localize_query,
+    neural_map_bytes,
+    spatial_pairs,
+    tile_T_query,
+    uint8_image,
 )
 from snapseg.camera import Camera  # noqa: E402
-
 
 # --------------------------------------------------------------------------------------------
 # (c) cameras: snapseg's projection == the converted pycolmap camera's
@@ -72,24 +80,38 @@ def test_tile_T_query_is_the_ground_truth_formula():
 
     tile = Tile(3.0, -2.0, 0.4, length=32.0, width=16.0, cell=0.5)
     yaw, pitch = 0.9, -0.1
-    R = torch.tensor([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1.0]],
-                     dtype=torch.float64)
-    look = torch.tensor([[0.0, math.sin(pitch), math.cos(pitch)], [-1.0, 0, 0], [0, -math.cos(pitch), math.sin(pitch)]],
-                        dtype=torch.float64)
+    R = torch.tensor(
+        [[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1.0]], dtype=torch.float64
+    )
+    look = torch.tensor(
+        [[0.0, math.sin(pitch), math.cos(pitch)], [-1.0, 0, 0], [0, -math.cos(pitch), math.sin(pitch)]],
+        dtype=torch.float64,
+    )
     T = torch.eye(4, dtype=torch.float64)
     T[:3, :3], T[:3, 3] = R @ look, torch.tensor([5.0, 1.0, 1.7], dtype=torch.float64)
-    views = ViewTensors(torch.zeros(1, 3, 4, 4), Camera.stack([Camera.create("pinhole", 4, 4, 2, 2, 2, 2)]),
-                        Pose3.from_matrix(T[None]), torch.zeros(1))
+    views = ViewTensors(
+        torch.zeros(1, 3, 4, 4),
+        Camera.stack([Camera.create("pinhole", 4, 4, 2, 2, 2, 2)]),
+        Pose3.from_matrix(T[None]),
+        torch.zeros(1),
+    )
     mine, gt = tile_T_query(tile, T.numpy()), gt_pose(tile, views)
     dt, dr = mine.error(gt)
     assert float(dt) < 1e-5 and float(dr) < 1e-4
 
 
 def test_storage_formulas():
-    smap = SfmMap(np.zeros(3), np.zeros((10, 3)), [
-        MapImage("a", np.zeros((4, 128), np.uint8), np.arange(4), np.zeros((4, 2))),
-        MapImage("b", np.zeros((7, 128), np.uint8), np.arange(7), np.zeros((7, 2)))], views=2, keypoints=30,
-        verified_pairs=1)
+    smap = SfmMap(
+        np.zeros(3),
+        np.zeros((10, 3)),
+        [
+            MapImage("a", np.zeros((4, 128), np.uint8), np.arange(4), np.zeros((4, 2))),
+            MapImage("b", np.zeros((7, 128), np.uint8), np.arange(7), np.zeros((7, 2))),
+        ],
+        views=2,
+        keypoints=30,
+        verified_pairs=1,
+    )
     assert smap.observations == 11 and smap.storage_bytes() == 12 * 10 + 132 * 11
 
     class _Map:
@@ -106,8 +128,8 @@ def test_config_validation():
 
 
 def test_localize_options_accept_sfm_sift():
-    from pretrain.localize_run import LocalizeOptions, solver_configs, RunSettings
     from pretrain.config import PretrainConfig
+    from pretrain.localize_run import LocalizeOptions, RunSettings, solver_configs
 
     opts = LocalizeOptions(solvers=["sfm-sift", "ransac"])
     assert opts.solvers == ["sfm-sift", "ransac"]
@@ -135,14 +157,17 @@ def city(tmp_path_factory):
     test_seg = reader.segment(reader.splits["test"][0])
     q0 = next(q for q in reader.queries() if q.segment == test_seg.id)
     tile = test_seg.tile(q0.tile)
-    extra = [Query(f"dup_{test_seg.views[i].id}", test_seg.id, tile.id, test_seg.views[i])
-             for i in views_for_tile(test_seg, tile.tile, 16.0, 0.0)]
+    extra = [
+        Query(f"dup_{test_seg.views[i].id}", test_seg.id, tile.id, test_seg.views[i])
+        for i in views_for_tile(test_seg, tile.tile, 16.0, 0.0)
+    ]
     w, h = q0.view.camera.width, q0.view.camera.height
     write_image(data / "segments" / test_seg.id / "queries" / "blank.png", np.full((h, w, 3), 128, np.uint8))
     from dataclasses import replace
 
-    blank = Query("blank", q0.segment, q0.tile, replace(q0.view, id="blank",
-                                                         image=f"segments/{test_seg.id}/queries/blank.png"))
+    blank = Query(
+        "blank", q0.segment, q0.tile, replace(q0.view, id="blank", image=f"segments/{test_seg.id}/queries/blank.png")
+    )
     DatasetWriter(data).write_queries(reader.queries() + extra + [blank])
     return data
 
@@ -156,9 +181,30 @@ def localized(city, tmp_path_factory):
     torch.manual_seed(0)
     NeuralMapper(MapperConfig.preset("tiny")).save(run)
     out = run / "loc"
-    rc = main(["localize", "--data", str(city), "--mapper", str(run), "--out", str(out), "--split", "test",
-               "--solver", "ransac,sfm-sift", "--modalities", "multi", "--num-poses", "200", "--coarse-to-fine",
-               "--figures", "0", "--chance-draws", "10"])
+    rc = main(
+        [
+            "localize",
+            "--data",
+            str(city),
+            "--mapper",
+            str(run),
+            "--out",
+            str(out),
+            "--split",
+            "test",
+            "--solver",
+            "ransac,sfm-sift",
+            "--modalities",
+            "multi",
+            "--num-poses",
+            "200",
+            "--coarse-to-fine",
+            "--figures",
+            "0",
+            "--chance-draws",
+            "10",
+        ]
+    )
     assert rc == 0
     return out, run
 
@@ -208,8 +254,9 @@ def test_mb_per_tile_of_every_entry(localized, city):
     rows, cols = seg.tiles[0].tile.shape
     assert all(t.tile.shape == (rows, cols) for t in seg.tiles)
     cm = MapperConfig.preset("tiny").matching_dim
-    assert summary["ransac-multi"]["mb_per_tile"] == pytest.approx((cm * rows * cols * 2 + rows * cols / 8) / 1e6,
-                                                                   abs=1e-6)
+    assert summary["ransac-multi"]["mb_per_tile"] == pytest.approx(
+        (cm * rows * cols * 2 + rows * cols / 8) / 1e6, abs=1e-6
+    )
     mb = summary["sfm-sift-streetview"]["mb_per_tile"]
     assert mb is not None and mb > 0
     assert "mb_per_tile" not in summary["chance"]
@@ -238,14 +285,17 @@ def test_map_building_and_blank_query(city):
         db.close()
     # a query's extraction (from the tensor) gives the very features extract_features stored (from the PNG)
     kps, desc = QueryLocalizer(SfmConfig()).extractor.extract(
-        pycolmap.Bitmap.from_array(uint8_image(views.images[0])).clone_as_grey())
+        pycolmap.Bitmap.from_array(uint8_image(views.images[0])).clone_as_grey()
+    )
     np.testing.assert_array_equal(np.asarray(pycolmap.keypoints_to_matrix(kps))[:, :2], stored[0])
     np.testing.assert_array_equal(np.asarray(desc.data), stored[1])
     assert len(smap.points) > 0 and smap.views == len(views) and smap.observations >= 2 * len(smap.points)
     assert np.abs(smap.points).max() < 100  # map frame: centred on the map cameras
-    for cfg in (SfmConfig(exhaustive_max_images=4, spatial_neighbors=3),  # spatial pairs, pose-guided
-                SfmConfig(guided=False),  # COLMAP's exhaustive matcher, pose-free verification
-                SfmConfig(guided=False, exhaustive_max_images=4)):  # COLMAP's matcher on the spatial pairs
+    for cfg in (
+        SfmConfig(exhaustive_max_images=4, spatial_neighbors=3),  # spatial pairs, pose-guided
+        SfmConfig(guided=False),  # COLMAP's exhaustive matcher, pose-free verification
+        SfmConfig(guided=False, exhaustive_max_images=4),
+    ):  # COLMAP's matcher on the spatial pairs
         with tempfile.TemporaryDirectory() as tmp:
             other = build_sfm_map(views, maps.view_poses, tmp, cfg)
         assert other.views == len(views) and other.storage_bytes() >= 0

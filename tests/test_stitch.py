@@ -34,8 +34,12 @@ def _map(tile: Tile, seed: int, invalid: float = 0.15, smooth: bool = False) -> 
     g = torch.Generator().manual_seed(seed)
     rows, cols = tile.shape
     if smooth:
-        f = torch.nn.functional.interpolate(torch.randn(1, C, rows // 2 + 1, cols // 2 + 1, generator=g),
-                                            size=(rows, cols), mode="bilinear", align_corners=False)[0]
+        f = torch.nn.functional.interpolate(
+            torch.randn(1, C, rows // 2 + 1, cols // 2 + 1, generator=g),
+            size=(rows, cols),
+            mode="bilinear",
+            align_corners=False,
+        )[0]
     else:
         f = torch.randn(C, rows, cols, generator=g)
     valid = torch.rand(rows, cols, generator=g) >= invalid
@@ -116,8 +120,14 @@ def test_a_rotated_tile_is_resampled_bilinearly():
     _, _, inside = tile.world_to_cell(xy)
     assert torch.equal(st.valid, torch.as_tensor(inside))
     uv = tile.tile_to_grid(tile.world_to_tile(xy))
-    want = np.stack([map_coordinates(m.features[c].numpy().astype(np.float64), [uv[..., 1] - 0.5, uv[..., 0] - 0.5],
-                                     order=1, mode="nearest") for c in range(C)])
+    want = np.stack(
+        [
+            map_coordinates(
+                m.features[c].numpy().astype(np.float64), [uv[..., 1] - 0.5, uv[..., 0] - 0.5], order=1, mode="nearest"
+            )
+            for c in range(C)
+        ]
+    )
     got = st.features.numpy()
     assert np.abs(got[:, inside] - want[:, inside]).max() < 1e-5
     assert (got[:, ~inside] == 0).all()
@@ -163,8 +173,14 @@ def test_crop_of_a_rotated_tile_is_bilinear_on_the_grid():
     f, v = crop_tile(st, small)
     assert v.all()
     uv = st.grid.world_to_grid(small.cell_centers("world"))
-    want = np.stack([map_coordinates(st.features[c].numpy().astype(np.float64), [uv[..., 1] - 0.5, uv[..., 0] - 0.5],
-                                     order=1, mode="nearest") for c in range(C)])
+    want = np.stack(
+        [
+            map_coordinates(
+                st.features[c].numpy().astype(np.float64), [uv[..., 1] - 0.5, uv[..., 0] - 0.5], order=1, mode="nearest"
+            )
+            for c in range(C)
+        ]
+    )
     assert np.abs(f.numpy() - want).max() < 1e-5
 
 
@@ -180,8 +196,9 @@ def test_map_files_round_trip(tmp_path):
     st = stitch(maps)
     georef = Georef("EPSG:32633", (500000.0, 5000000.0, 30.0))
     tiles = [{"segment": "s", "tile": str(i)} for i in range(len(maps))]
-    st.meta = map_meta(st.grid, georef, C, "multi", tiles, {"digest": "abc", "config": {}}, int(st.valid.sum()),
-                       "name", "test")
+    st.meta = map_meta(
+        st.grid, georef, C, "multi", tiles, {"digest": "abc", "config": {}}, int(st.valid.sum()), "name", "test"
+    )
     save_stitched(tmp_path, st)
     back = load_stitched(tmp_path)
     assert back.grid == st.grid and torch.equal(back.valid, st.valid)
@@ -249,8 +266,24 @@ def test_snapseg_map_writes_the_stitched_map_of_the_splits_tiles(city, tmp_path)
 
     data, run, split = city
     out = tmp_path / "map"
-    assert main(["map", "--data", str(data), "--mapper", str(run), "--out", str(out), "--split", split,
-                 "--modality", "aerial"]) == 0
+    assert (
+        main(
+            [
+                "map",
+                "--data",
+                str(data),
+                "--mapper",
+                str(run),
+                "--out",
+                str(out),
+                "--split",
+                split,
+                "--modality",
+                "aerial",
+            ]
+        )
+        == 0
+    )
     assert {p.name for p in out.iterdir()} == {"map.safetensors", "map.json", "preview.png", "map.yaml"}
     meta = json.loads((out / "map.json").read_text())
     reader = DatasetReader(data)
@@ -269,10 +302,42 @@ def test_snapseg_map_writes_the_stitched_map_of_the_splits_tiles(city, tmp_path)
     assert st.grid == ref.grid and torch.equal(st.valid, ref.valid)
     assert torch.allclose(st.features, ref.features, atol=2e-3 * ref.features.abs().max())  # float16
     assert main(["map", "--data", str(data), "--mapper", str(run), "--out", str(out), "--split", split]) == 2  # exists
-    assert main(["map", "--data", str(data), "--mapper", str(run), "--out", str(tmp_path / "x"), "--split", split,
-                 "--segments", "nope"]) == 2
-    assert main(["map", "--data", str(data), "--mapper", str(run), "--out", str(tmp_path / "y"), "--split", split,
-                 "--max-gigabytes", "1e-6"]) == 2
+    assert (
+        main(
+            [
+                "map",
+                "--data",
+                str(data),
+                "--mapper",
+                str(run),
+                "--out",
+                str(tmp_path / "x"),
+                "--split",
+                split,
+                "--segments",
+                "nope",
+            ]
+        )
+        == 2
+    )
+    assert (
+        main(
+            [
+                "map",
+                "--data",
+                str(data),
+                "--mapper",
+                str(run),
+                "--out",
+                str(tmp_path / "y"),
+                "--split",
+                split,
+                "--max-gigabytes",
+                "1e-6",
+            ]
+        )
+        == 2
+    )
 
 
 def test_stitched_mapper_crops_instead_of_building(city, tmp_path):
@@ -292,8 +357,14 @@ def test_stitched_mapper_crops_instead_of_building(city, tmp_path):
         wrapped.build_map(tile, None, object())
     from pretrain.localize import EvalPlan, tile_maps
 
-    tm = tile_maps(reader, wrapped, EvalPlan(variants=["multi"], split=split, map_views=2), seg.id,
-                   seg.tiles[0].id, torch.device("cpu"))
+    tm = tile_maps(
+        reader,
+        wrapped,
+        EvalPlan(variants=["multi"], split=split, map_views=2),
+        seg.id,
+        seg.tiles[0].id,
+        torch.device("cpu"),
+    )
     nm = tm.maps["multi"][0]
     f, v = crop_tile(st, tile)
     assert torch.equal(nm.features, f) and torch.equal(nm.valid, v)
@@ -313,12 +384,53 @@ def test_localize_against_a_stitched_map(city, tmp_path, capsys):
 
     data, run, split = city
     mapdir = tmp_path / "map"
-    assert main(["map", "--data", str(data), "--mapper", str(run), "--out", str(mapdir), "--split", split,
-                 "--modality", "aerial", "--no-preview"]) == 0
+    assert (
+        main(
+            [
+                "map",
+                "--data",
+                str(data),
+                "--mapper",
+                str(run),
+                "--out",
+                str(mapdir),
+                "--split",
+                split,
+                "--modality",
+                "aerial",
+                "--no-preview",
+            ]
+        )
+        == 0
+    )
     out = tmp_path / "loc"
-    assert main(["localize", "--data", str(data), "--mapper", str(run), "--out", str(out), "--split", split,
-                 "--stitched", str(mapdir), "--num-poses", "200", "--coarse-to-fine", "--max-queries", "2",
-                 "--figures", "0", "--chance-draws", "0"]) == 0
+    assert (
+        main(
+            [
+                "localize",
+                "--data",
+                str(data),
+                "--mapper",
+                str(run),
+                "--out",
+                str(out),
+                "--split",
+                split,
+                "--stitched",
+                str(mapdir),
+                "--num-poses",
+                "200",
+                "--coarse-to-fine",
+                "--max-queries",
+                "2",
+                "--figures",
+                "0",
+                "--chance-draws",
+                "0",
+            ]
+        )
+        == 0
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"ransac-aerial"} and summary["ransac-aerial"]["queries"] == 2
     assert "replaces --modalities" in capsys.readouterr().err
@@ -329,25 +441,63 @@ def test_localize_against_a_stitched_map(city, tmp_path, capsys):
     assert len(rows) == 2 and {r["segment"] for r in rows} <= ids
     assert all(math.isfinite(float(r["err_m"])) for r in rows)
     # a map folder that is not one
-    assert main(["localize", "--data", str(data), "--mapper", str(run), "--out", str(tmp_path / "loc2"),
-                 "--split", split, "--stitched", str(tmp_path), "--num-poses", "200"]) == 2
+    assert (
+        main(
+            [
+                "localize",
+                "--data",
+                str(data),
+                "--mapper",
+                str(run),
+                "--out",
+                str(tmp_path / "loc2"),
+                "--split",
+                split,
+                "--stitched",
+                str(tmp_path),
+                "--num-poses",
+                "200",
+            ]
+        )
+        == 2
+    )
 
 
 def test_localize_stitched_evaluates_only_the_segments_on_the_map(tmp_path):
     """A map of one of a split's two segments: only that segment's queries are localized (the others' tiles
     are not on it), and every query of the dataset is still checked."""
-    from pretrain.localize_run import LocalizeOptions, localize
     from pretrain_scene import write_dataset
+
+    from pretrain.localize_run import LocalizeOptions, localize
     from snapseg.cli import main
     from snapseg.model import MapperConfig, NeuralMapper
 
     data = write_dataset(tmp_path / "data", {"s0": "test", "s1": "test"}, queries_per_segment=2)
     run = tmp_path / "run"
     NeuralMapper.fresh(MapperConfig.preset("tiny"), 0).save(run)
-    assert main(["map", "--data", str(data), "--mapper", str(run), "--out", str(tmp_path / "map"),
-                 "--segments", "s1", "--no-preview"]) == 0
-    res = localize(data, run, tmp_path / "loc", LocalizeOptions(stitched=str(tmp_path / "map"), num_poses=100,
-                                                                 coarse_to_fine=True, figures=0, chance_draws=0),
-                   progress=False)
+    assert (
+        main(
+            [
+                "map",
+                "--data",
+                str(data),
+                "--mapper",
+                str(run),
+                "--out",
+                str(tmp_path / "map"),
+                "--segments",
+                "s1",
+                "--no-preview",
+            ]
+        )
+        == 0
+    )
+    res = localize(
+        data,
+        run,
+        tmp_path / "loc",
+        LocalizeOptions(stitched=str(tmp_path / "map"), num_poses=100, coarse_to_fine=True, figures=0, chance_draws=0),
+        progress=False,
+    )
     assert {r.segment for r in res.records} == {"s1"} and len(res.records) == 2
     assert {r.modality for r in res.records} == {"multi"}

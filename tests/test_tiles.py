@@ -17,8 +17,14 @@ from snapseg.tiles import Tile
 @st.composite
 def tiles(draw) -> Tile:
     cell = draw(st.sampled_from([0.1, 0.2, 0.25, 0.5, 1.0]))
-    return Tile(draw(st.floats(-1e4, 1e4)), draw(st.floats(-1e4, 1e4)), draw(st.floats(-math.pi, math.pi)),
-                cell * draw(st.integers(1, 400)), cell * draw(st.integers(1, 100)), cell)
+    return Tile(
+        draw(st.floats(-1e4, 1e4)),
+        draw(st.floats(-1e4, 1e4)),
+        draw(st.floats(-math.pi, math.pi)),
+        cell * draw(st.integers(1, 400)),
+        cell * draw(st.integers(1, 100)),
+        cell,
+    )
 
 
 def hand_cell(tile_xy: tuple[float, float, float], L: float, W: float, cell: float, x: float, y: float):
@@ -37,19 +43,30 @@ def test_known_cells_of_a_rotated_tile():
     assert tile.shape == (8, 16)
     ex, ey = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])  # tile axes
     c = np.array([10.0, -5.0])
-    pts = np.array([  # (x_t, y_t) kept off cell borders
-        c + 0.1 * ex + 0.1 * ey,     # col floor((0.1 + 4) / 0.5) = 8, row floor((0.1 + 2) / 0.5) = 4
-        c + 1.2 * ex + 0.1 * ey,     # col floor(5.2 / 0.5) = 10, row 4
-        c + 0.1 * ex - 1.9 * ey,     # col 8, row floor(0.1 / 0.5) = 0
-        c - 3.9 * ex + 1.8 * ey,     # col floor(0.1 / 0.5) = 0, row floor(3.8 / 0.5) = 7
-        c + 3.99 * ex - 0.26 * ey,   # col floor(7.99 / 0.5) = 15, row floor(1.74 / 0.5) = 3
-        c + 4.1 * ex + 0.1 * ey,     # x_t = 4.1 > L/2: outside (col 16)
-        c + 0.1 * ex + 2.1 * ey,     # y_t = 2.1 > W/2: outside (row 8)
-        c - 0.1 * ex - 0.1 * ey,     # col 7, row 3
-        c - 4.1 * ex - 2.1 * ey,     # below both lower edges: col -1, row -1, outside
-    ])
-    expected = [(4, 8, True), (4, 10, True), (0, 8, True), (7, 0, True), (3, 15, True), (4, 16, False),
-                (8, 8, False), (3, 7, True), (-1, -1, False)]
+    pts = np.array(
+        [  # (x_t, y_t) kept off cell borders
+            c + 0.1 * ex + 0.1 * ey,  # col floor((0.1 + 4) / 0.5) = 8, row floor((0.1 + 2) / 0.5) = 4
+            c + 1.2 * ex + 0.1 * ey,  # col floor(5.2 / 0.5) = 10, row 4
+            c + 0.1 * ex - 1.9 * ey,  # col 8, row floor(0.1 / 0.5) = 0
+            c - 3.9 * ex + 1.8 * ey,  # col floor(0.1 / 0.5) = 0, row floor(3.8 / 0.5) = 7
+            c + 3.99 * ex - 0.26 * ey,  # col floor(7.99 / 0.5) = 15, row floor(1.74 / 0.5) = 3
+            c + 4.1 * ex + 0.1 * ey,  # x_t = 4.1 > L/2: outside (col 16)
+            c + 0.1 * ex + 2.1 * ey,  # y_t = 2.1 > W/2: outside (row 8)
+            c - 0.1 * ex - 0.1 * ey,  # col 7, row 3
+            c - 4.1 * ex - 2.1 * ey,  # below both lower edges: col -1, row -1, outside
+        ]
+    )
+    expected = [
+        (4, 8, True),
+        (4, 10, True),
+        (0, 8, True),
+        (7, 0, True),
+        (3, 15, True),
+        (4, 16, False),
+        (8, 8, False),
+        (3, 7, True),
+        (-1, -1, False),
+    ]
     row, col, inside = tile.world_to_cell(pts)
     assert list(zip(row.tolist(), col.tolist(), inside.tolist())) == expected
     for (r, cl, _), (x, y) in zip(expected, pts):
@@ -59,8 +76,9 @@ def test_known_cells_of_a_rotated_tile():
 def test_quarter_turn_tile_axes():
     # yaw 90 deg: tile +x is world +y, tile +y is world -x
     tile = Tile(0.0, 0.0, math.pi / 2, 4.0, 2.0, 1.0)
-    np.testing.assert_allclose(tile.world_to_tile(np.array([[0.0, 1.5], [-0.5, 0.0]])), [[1.5, 0.0], [0.0, 0.5]],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        tile.world_to_tile(np.array([[0.0, 1.5], [-0.5, 0.0]])), [[1.5, 0.0], [0.0, 0.5]], atol=1e-12
+    )
     row, col, inside = tile.world_to_cell(np.array([[0.0, 1.5], [-0.5, 0.0], [0.9, -1.9]]))
     assert row.tolist() == [1, 1, 0] and col.tolist() == [3, 2, 0] and inside.all()
 
@@ -68,8 +86,9 @@ def test_quarter_turn_tile_axes():
 def test_grid_coordinates_and_centres():
     tile = Tile(3.0, 4.0, 0.0, 6.4, 1.6, 0.2)
     assert tile.shape == (8, 32)
-    np.testing.assert_allclose(tile.tile_to_grid(np.array([[-3.2, -0.8], [0.0, 0.0], [3.2, 0.8]])),
-                               [[0, 0], [16, 4], [32, 8]], atol=1e-12)
+    np.testing.assert_allclose(
+        tile.tile_to_grid(np.array([[-3.2, -0.8], [0.0, 0.0], [3.2, 0.8]])), [[0, 0], [16, 4], [32, 8]], atol=1e-12
+    )
     centres = tile.cell_centers()
     assert centres.shape == (8, 32, 2)
     np.testing.assert_allclose(centres[0, 0], [-3.1, -0.7])
@@ -88,13 +107,16 @@ def test_paper_default_shape_and_array_round_trip():
     assert Tile.from_array(arr) == tile
 
 
-@pytest.mark.parametrize("kw, match", [
-    (dict(length=6.3, cell=0.2), "whole number"),
-    (dict(width=-1.0), "positive"),
-    (dict(cell=0.0), "positive"),
-    (dict(yaw=float("nan")), "finite"),
-    (dict(z_min=2.0, z_max=1.0), "z_min"),
-])
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(length=6.3, cell=0.2), "whole number"),
+        (dict(width=-1.0), "positive"),
+        (dict(cell=0.0), "positive"),
+        (dict(yaw=float("nan")), "finite"),
+        (dict(z_min=2.0, z_max=1.0), "z_min"),
+    ],
+)
 def test_invalid_tiles(kw, match):
     args = dict(cx=0.0, cy=0.0, yaw=0.0, length=6.4, width=1.6, cell=0.2) | kw
     with pytest.raises(ValueError, match=match):
@@ -107,12 +129,14 @@ def test_world_cell_centre_round_trip(tile, rel):
     # points spread over the tile and a margin around it
     ext = np.array([tile.length, tile.width]) * 0.6
     pts = tile.tile_to_world(np.array(rel) * ext)
-    np.testing.assert_allclose(tile.world_to_tile(tile.tile_to_world(np.array(rel) * ext)), np.array(rel) * ext,
-                               atol=1e-8)
+    np.testing.assert_allclose(
+        tile.world_to_tile(tile.tile_to_world(np.array(rel) * ext)), np.array(rel) * ext, atol=1e-8
+    )
     row, col, inside = tile.world_to_cell(pts)
-    for r, c, ok, p in zip(row, col, inside, pts):
-        assert (r, c) == hand_cell((tile.cx, tile.cy, tile.yaw), tile.length, tile.width, tile.cell, *p) or \
-            _on_cell_border(tile, p)
+    for r, c, p in zip(row, col, pts):
+        assert (r, c) == hand_cell(
+            (tile.cx, tile.cy, tile.yaw), tile.length, tile.width, tile.cell, *p
+        ) or _on_cell_border(tile, p)
     centres = tile.cell_centers("world")
     rows, cols = tile.shape
     assert inside.tolist() == ((row >= 0) & (row < rows) & (col >= 0) & (col < cols)).tolist()

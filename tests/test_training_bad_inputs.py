@@ -21,9 +21,9 @@ from __future__ import annotations
 import json
 import re
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 # Lightning binds its log handler to the sys.stderr of its first import: imported here, at collection, that is
 # pytest's session capture, not a capfd stream a later test has closed. Its start-up lines ("GPU available: ...",
@@ -64,8 +64,7 @@ def base(tmp_path_factory) -> Path:
 def pretrain_run(base, tmp_path_factory) -> Path:
     """A finished 1-step pretraining run folder on the base data (resumed by the run-folder faults)."""
     run = tmp_path_factory.mktemp("pt-run") / "run"
-    assert main(["pretrain", "--data", str(base / "data"), "--out", str(run), *PRETRAIN[:3], "1",
-                 *PRETRAIN[4:]]) == 0
+    assert main(["pretrain", "--data", str(base / "data"), "--out", str(run), *PRETRAIN[:3], "1", *PRETRAIN[4:]]) == 0
     assert (run / "checkpoints" / "last.ckpt").is_file() and (run / "mapper.json").is_file()
     return run
 
@@ -241,7 +240,9 @@ FAULTS: dict[str, Fault] = {
     "aerial_mapper_without_orthophoto": Fault(_aerial_mapper_without_orthophoto, _const(SEG_JSON), r"no aerial image"),
     # 7. finetune: zero-byte weights; pretrain: a zero-byte / truncated last.ckpt of a resumed run
     "zero_byte_weights": Fault(_zero_byte_weights, _const("mapper.safetensors"), r"empty|unreadable|not a"),
-    "zero_byte_checkpoint": Fault(_zero_byte_checkpoint, _const("last.ckpt"), r"empty|unreadable|not a|corrupt|truncated"),
+    "zero_byte_checkpoint": Fault(
+        _zero_byte_checkpoint, _const("last.ckpt"), r"empty|unreadable|not a|corrupt|truncated"
+    ),
     "truncated_checkpoint": Fault(_truncated_checkpoint, _const("last.ckpt"), r"unreadable|not a|corrupt|truncated"),
     # 8. finetune: mapper.json does not match mapper.safetensors; pretrain: an existing run folder rerun with
     # another model preset / another model option
@@ -253,18 +254,47 @@ FAULTS: dict[str, Fault] = {
 RUN_FOLDER_FAULTS = {"zero_byte_checkpoint", "truncated_checkpoint", "run_other_preset", "run_other_modalities"}
 EXTRA_ARGS = {"run_other_preset": ["--preset", "cpu"], "run_other_modalities": ["--modalities", "aerial"]}
 
-PRETRAIN_FAULTS = ["missing_image", "truncated_png", "truncated_jpeg", "nan_pose", "bad_rotation", "empty_split",
-                   "no_train_queries", "tile_without_views", "tile_out_of_view", "zero_byte_checkpoint",
-                   "truncated_checkpoint", "run_other_preset", "run_other_modalities"]
-FINETUNE_FAULTS = ["missing_image", "truncated_png", "truncated_jpeg", "nan_pose", "bad_rotation", "empty_split",
-                   "tile_without_views", "tile_out_of_view", "aerial_mapper_without_orthophoto", "zero_byte_weights",
-                   "mapper_other_config",
-                   "mapper_other_modalities"]
+PRETRAIN_FAULTS = [
+    "missing_image",
+    "truncated_png",
+    "truncated_jpeg",
+    "nan_pose",
+    "bad_rotation",
+    "empty_split",
+    "no_train_queries",
+    "tile_without_views",
+    "tile_out_of_view",
+    "zero_byte_checkpoint",
+    "truncated_checkpoint",
+    "run_other_preset",
+    "run_other_modalities",
+]
+FINETUNE_FAULTS = [
+    "missing_image",
+    "truncated_png",
+    "truncated_jpeg",
+    "nan_pose",
+    "bad_rotation",
+    "empty_split",
+    "tile_without_views",
+    "tile_out_of_view",
+    "aerial_mapper_without_orthophoto",
+    "zero_byte_weights",
+    "mapper_other_config",
+    "mapper_other_modalities",
+]
 # found only when a tile's inputs are loaded, i.e. in a DataLoader worker with --workers 2: pretrain's and
 # finetune --from-scratch's (finetune's frozen modes load them in the main process while caching the maps)
-IN_WORKER = {("pretrain", False): {"truncated_png", "truncated_jpeg"},
-             ("finetune", True): {"truncated_png", "truncated_jpeg", "tile_without_views", "tile_out_of_view",
-                                  "aerial_mapper_without_orthophoto"}}
+IN_WORKER = {
+    ("pretrain", False): {"truncated_png", "truncated_jpeg"},
+    ("finetune", True): {
+        "truncated_png",
+        "truncated_jpeg",
+        "tile_without_views",
+        "tile_out_of_view",
+        "aerial_mapper_without_orthophoto",
+    },
+}
 LAZY = set().union(*IN_WORKER.values())
 SCRATCH_FAULTS = ["missing_image", *sorted(LAZY)]
 
@@ -273,19 +303,25 @@ def _param(stage: str, fault: str, workers: int, scratch: bool = False):
     # cases that start a Trainer (a fault found only when a tile is loaded, a resumed run folder) cost seconds
     slow = fault in LAZY or fault in RUN_FOLDER_FAULTS
     mode = "-scratch" if scratch else ""
-    return pytest.param(stage, fault, workers, scratch, id=f"{stage}{mode}-{fault}-w{workers}",
-                        marks=[pytest.mark.slow] if slow else [])
+    return pytest.param(
+        stage, fault, workers, scratch, id=f"{stage}{mode}-{fault}-w{workers}", marks=[pytest.mark.slow] if slow else []
+    )
 
 
-CASES = ([_param("pretrain", f, w) for f in PRETRAIN_FAULTS for w in (0, 2)]
-         + [_param("finetune", f, w) for f in FINETUNE_FAULTS for w in (0, 2)]
-         + [_param("finetune", f, w, scratch=True) for f in SCRATCH_FAULTS for w in (0, 2)])
+CASES = (
+    [_param("pretrain", f, w) for f in PRETRAIN_FAULTS for w in (0, 2)]
+    + [_param("finetune", f, w) for f in FINETUNE_FAULTS for w in (0, 2)]
+    + [_param("finetune", f, w, scratch=True) for f in SCRATCH_FAULTS for w in (0, 2)]
+)
 
 
 def _listing(folder: Path) -> dict[str, tuple[int, int]]:
     """{relative path: (size, mtime_ns)} of every file under ``folder``."""
-    return {p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture
@@ -306,8 +342,9 @@ def raised_here(monkeypatch) -> list[str]:
 
 @pytest.mark.usefixtures("one_thread")
 @pytest.mark.parametrize(("stage", "fault", "workers", "scratch"), CASES)
-def test_bad_input_gives_one_line_and_exit_2(stage, fault, workers, scratch, base, request, tmp_path, capfd,
-                                            raised_here):
+def test_bad_input_gives_one_line_and_exit_2(
+    stage, fault, workers, scratch, base, request, tmp_path, capfd, raised_here
+):
     case = Case(tmp_path / "data", tmp_path / "mapper", tmp_path / "run", tmp_path / "out")
     shutil.copytree(base / "data", case.data)
     shutil.copytree(base / "mapper", case.mapper)
@@ -319,11 +356,31 @@ def test_bad_input_gives_one_line_and_exit_2(stage, fault, workers, scratch, bas
     capfd.readouterr()
 
     if stage == "pretrain":
-        argv = ["pretrain", "--data", str(case.data), "--out", str(case.run), *PRETRAIN,
-                "--workers", str(workers), *EXTRA_ARGS.get(fault, [])]
+        argv = [
+            "pretrain",
+            "--data",
+            str(case.data),
+            "--out",
+            str(case.run),
+            *PRETRAIN,
+            "--workers",
+            str(workers),
+            *EXTRA_ARGS.get(fault, []),
+        ]
     else:
-        argv = ["finetune", "--data", str(case.data), "--mapper", str(case.mapper), "--out", str(case.out),
-                *FINETUNE, "--workers", str(workers), *(["--from-scratch"] if scratch else [])]
+        argv = [
+            "finetune",
+            "--data",
+            str(case.data),
+            "--mapper",
+            str(case.mapper),
+            "--out",
+            str(case.out),
+            *FINETUNE,
+            "--workers",
+            str(workers),
+            *(["--from-scratch"] if scratch else []),
+        ]
     status = main(argv)
     err = capfd.readouterr().err
 
@@ -368,9 +425,13 @@ def test_read_image_checks_png_and_jpeg_files_are_whole(tmp_path, capfd):
     png = (tmp_path / "a.png").read_bytes()
     flipped = bytearray(png)
     flipped[len(png) // 2] ^= 0xFF
-    bad = {"cut.png": (png[: len(png) // 2], "truncated PNG"), "flip.png": (bytes(flipped), "corrupt PNG"),
-           "cut.jpg": ((tmp_path / "p.jpg").read_bytes()[:300], "truncated JPEG"), "empty.png": (b"", "empty file"),
-           "text.png": (b"not an image", "corrupt or unknown format")}
+    bad = {
+        "cut.png": (png[: len(png) // 2], "truncated PNG"),
+        "flip.png": (bytes(flipped), "corrupt PNG"),
+        "cut.jpg": ((tmp_path / "p.jpg").read_bytes()[:300], "truncated JPEG"),
+        "empty.png": (b"", "empty file"),
+        "text.png": (b"not an image", "corrupt or unknown format"),
+    }
     capfd.readouterr()
     for name, (data, problem) in bad.items():
         (tmp_path / name).write_bytes(data)

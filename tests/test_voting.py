@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from score_ref import reference_score
 from torch import Tensor
 
 from pretrain import voting
@@ -17,8 +18,6 @@ from pretrain.voting import Template, exhaustive_voting, query_template, rotate_
 from snapseg.geometry import Pose2
 from snapseg.model import query_grid
 from snapseg.tiles import Tile
-
-from score_ref import reference_score
 
 TILE = Tile(3.0, -2.0, 0.4, length=32.0, width=12.8, cell=0.2)  # 64 x 160 cells
 POINTS = query_grid(10.0, 72.0, 0.2)
@@ -62,8 +61,15 @@ def test_voting_finds_a_known_pose_exactly():
     # angle on the 72-bin grid, translation on a cell corner of the tile grid
     T = Pose2.from_xy_angle(-4.0 + 0.0, 1.2, 2 * math.pi * 7 / 72)
     pair = synthetic_pair(TILE, T, dim=8, query_points=POINTS, generator=g)
-    res = exhaustive_voting(pair.query.points, pair.query.matching, pair.query.valid, pair.nmap.matching,
-                            pair.nmap.valid, TILE, num_rotations=72)
+    res = exhaustive_voting(
+        pair.query.points,
+        pair.query.matching,
+        pair.query.valid,
+        pair.nmap.matching,
+        pair.nmap.valid,
+        TILE,
+        num_rotations=72,
+    )
     dt, dr = res.pose.error(T)
     assert dt < 1e-4 and dr < 1e-3
     assert res.rotation_scores.shape == (72,) and res.score == res.rotation_scores.max()
@@ -79,7 +85,7 @@ def test_voting_finds_a_known_pose_exactly():
 # coarse voting pose (5 deg bins) is 1.78 deg off, so a skipped refinement fails the angle bound.
 XY_STEP, DEG_STEP = 0.2, 0.25
 _P = POINTS.double()
-_LEVER = float(_P.mean(0).norm() / (_P ** 2).sum(1).mean())  # |mean p| / mean |p|^2 (1/m)
+_LEVER = float(_P.mean(0).norm() / (_P**2).sum(1).mean())  # |mean p| / mean |p|^2 (1/m)
 T_BOUND = XY_STEP / math.sqrt(2) + math.radians(DEG_STEP / 2) * float(_P.mean(0).norm()) + 0.1
 R_BOUND = DEG_STEP / 2 + math.degrees(XY_STEP / math.sqrt(2) * _LEVER) + 0.5
 
@@ -90,8 +96,12 @@ def test_voting_and_ransac_agree_on_an_easy_pair():
     pair = synthetic_pair(TILE, T, dim=8, noise=0.2, query_points=POINTS, map_invalid=0.1, generator=g)
     steps = dict(xy_range=1.0, deg_range=3.0, xy_step=XY_STEP, deg_step=DEG_STEP)
     vote = align(pair.query, pair.nmap, SolverConfig("voting", num_rotations=72, refine=True, **steps))
-    ransac = align(pair.query, pair.nmap, SolverConfig("ransac", num_poses=2000, log_temperature=3.0, **steps),
-                   torch.Generator().manual_seed(0))
+    ransac = align(
+        pair.query,
+        pair.nmap,
+        SolverConfig("ransac", num_poses=2000, log_temperature=3.0, **steps),
+        torch.Generator().manual_seed(0),
+    )
     assert 1.0 < R_BOUND < 1.78 and 0.2 < T_BOUND < 0.3  # the derivation above, evaluated
     for res in (vote, ransac):
         dt, dr = res.pose.error(T)
@@ -115,8 +125,9 @@ def test_voting_masks_translations_without_overlap():
     valid = torch.zeros(TILE.shape, dtype=torch.bool)
     valid[:, :90] = True
     m = pair.nmap.matching * valid
-    res = exhaustive_voting(pair.query.points, pair.query.matching, pair.query.valid, m, valid, TILE,
-                            num_rotations=36, min_overlap=0.3)
+    res = exhaustive_voting(
+        pair.query.points, pair.query.matching, pair.query.valid, m, valid, TILE, num_rotations=36, min_overlap=0.3
+    )
     assert math.isfinite(res.score)
     dt, dr = res.pose.error(T)
     assert dt < 0.3 and dr < 5.1
@@ -130,15 +141,23 @@ def _templates_all_at_once(t: Template, num_rotations: int) -> tuple[Tensor, Ten
     angles = torch.arange(num_rotations, dtype=torch.float64) * (2 * math.pi / num_rotations)
     if num_rotations % 4:
         return (angles, *rotate_template(t, angles))
-    f0, v0 = rotate_template(t, angles[:num_rotations // 4])
+    f0, v0 = rotate_template(t, angles[: num_rotations // 4])
     feats = torch.cat([torch.rot90(f0, -k, dims=(-2, -1)) for k in range(4)])
     valid = torch.cat([torch.rot90(v0, -k, dims=(-2, -1)) for k in range(4)])
     return angles, feats, valid
 
 
-def _voting_all_at_once(q_points: Tensor, q_matching: Tensor, q_valid: Tensor, m_matching: Tensor,
-                        m_valid: Tensor, tile: Tile, num_rotations: int, min_overlap: float = 0.3,
-                        chunk: int = 8) -> voting.VotingResult:
+def _voting_all_at_once(
+    q_points: Tensor,
+    q_matching: Tensor,
+    q_valid: Tensor,
+    m_matching: Tensor,
+    m_valid: Tensor,
+    tile: Tile,
+    num_rotations: int,
+    min_overlap: float = 0.3,
+    chunk: int = 8,
+) -> voting.VotingResult:
     """The former ``exhaustive_voting``, kept as the reference (also the "before" of
     bench/bench_voting_memory.py): all R templates first (R x Cm x S x S), then correlated ``chunk`` at a
     time in the angle order."""
@@ -154,13 +173,13 @@ def _voting_all_at_once(q_points: Tensor, q_matching: Tensor, q_valid: Tensor, m
     best_score = torch.full((num_rotations,), -math.inf)
     best_idx = torch.zeros(num_rotations, dtype=torch.long)
     for s in range(0, num_rotations, chunk):
-        f, v = feats[s:s + chunk], valid[s:s + chunk].float()
+        f, v = feats[s : s + chunk], valid[s : s + chunk].float()
         ft = torch.fft.rfft2(f, s=(ph, pw))
         corr = torch.fft.irfft2((fm[None] * ft.conj()).sum(1), s=(ph, pw))[:, ii][:, :, jj]
         overlap = torch.fft.irfft2(fmv[None] * torch.fft.rfft2(v, s=(ph, pw)).conj(), s=(ph, pw))[:, ii][:, :, jj]
         n_valid = v.sum((-2, -1)).clamp(min=1)[:, None, None]
         score = (corr / n_valid).masked_fill(overlap < min_overlap * n_valid - 0.5, -math.inf)
-        best_score[s:s + chunk], best_idx[s:s + chunk] = score.flatten(1).max(1)
+        best_score[s : s + chunk], best_idx[s : s + chunk] = score.flatten(1).max(1)
     r = int(best_score.argmax())
     i, j = divmod(int(best_idx[r]), len(dj))
     uv = torch.tensor([size / 2 + float(dj[j]), size / 2 + float(di[i])], dtype=torch.float64)
@@ -177,9 +196,13 @@ def _small_inputs(seed: int, dim: int = 4) -> tuple[Tensor, Tensor, Tensor, Tens
     invalid) and a random map on SMALL_TILE (20 % invalid cells)."""
     g = torch.Generator().manual_seed(seed)
     rows, cols = SMALL_TILE.shape
-    return (SMALL_POINTS, torch.randn(len(SMALL_POINTS), dim, generator=g),
-            torch.rand(len(SMALL_POINTS), generator=g) > 0.1, torch.randn(dim, rows, cols, generator=g),
-            torch.rand(rows, cols, generator=g) > 0.2)
+    return (
+        SMALL_POINTS,
+        torch.randn(len(SMALL_POINTS), dim, generator=g),
+        torch.rand(len(SMALL_POINTS), generator=g) > 0.1,
+        torch.randn(dim, rows, cols, generator=g),
+        torch.rand(rows, cols, generator=g) > 0.2,
+    )
 
 
 @pytest.mark.parametrize("num_rotations", [4, 10, 12, 13, 36])
@@ -190,8 +213,10 @@ def test_rotated_templates_equal_the_all_at_once_templates(num_rotations):
 
 
 # (R, chunk): R divisible by 4 or not, chunk dividing R / 4 or not, chunk 1, chunk > R, the default chunk
-@pytest.mark.parametrize("num_rotations,chunk", [(36, 3), (36, 8), (64, 16), (64, 5), (40, 1), (30, 4), (13, 5),
-                                                 (4, 8), (3, 2), (360, 8), (1440, 8)])
+@pytest.mark.parametrize(
+    "num_rotations,chunk",
+    [(36, 3), (36, 8), (64, 16), (64, 5), (40, 1), (30, 4), (13, 5), (4, 8), (3, 2), (360, 8), (1440, 8)],
+)
 def test_chunked_voting_equals_the_all_at_once_algorithm(num_rotations, chunk):
     for seed in range(2):
         inputs = _small_inputs(seed)
@@ -256,8 +281,15 @@ def _rss_growth(mode: str) -> int:
     """Bytes by which a fresh process's peak RSS grows from 96 rotations to 1440 (``mode``: "voting", or
     "templates" = materialising all rotated templates, as the former algorithm did)."""
     root = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, "-c", _PEAK_SCRIPT, mode], capture_output=True, text=True, cwd=root,
-                         env={"PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}, timeout=120, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", _PEAK_SCRIPT, mode],
+        capture_output=True,
+        text=True,
+        cwd=root,
+        env={"PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"},
+        timeout=120,
+        check=True,
+    ).stdout
     return json.loads(out.strip().splitlines()[-1])["growth"]
 
 

@@ -40,22 +40,46 @@ _MODELS = {
     "SIMPLE_FISHEYE": ("fisheye", lambda p: (p[0], p[0], p[1], p[2], [0, 0, 0, 0])),
     "FISHEYE": ("fisheye", lambda p: (p[0], p[1], p[2], p[3], [0, 0, 0, 0])),
 }
-_NPARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8, "OPENCV_FISHEYE": 8,
-            "SIMPLE_FISHEYE": 3, "FISHEYE": 4}
+_NPARAMS = {
+    "SIMPLE_PINHOLE": 3,
+    "PINHOLE": 4,
+    "SIMPLE_RADIAL": 4,
+    "RADIAL": 5,
+    "OPENCV": 8,
+    "OPENCV_FISHEYE": 8,
+    "SIMPLE_FISHEYE": 3,
+    "FISHEYE": 4,
+}
 FAR = 1e4  # metres: recentre a world whose mean camera centre is farther than this from 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("sparse", type=Path, metavar="SPARSE_DIR",
-                   help="COLMAP sparse model folder (cameras, images, points3D as .bin or .txt)")
-    p.add_argument("--images", type=Path, required=True, metavar="DIR", help="folder the model's image names are relative to")
+    p.add_argument(
+        "sparse",
+        type=Path,
+        metavar="SPARSE_DIR",
+        help="COLMAP sparse model folder (cameras, images, points3D as .bin or .txt)",
+    )
+    p.add_argument(
+        "--images", type=Path, required=True, metavar="DIR", help="folder the model's image names are relative to"
+    )
     p.add_argument("--platform", choices=("car", "backpack"), default="car", help="platform of every view")
-    p.add_argument("--sequence", default=None,
-                   help="sequence id of every view (default: each image's first subfolder, else 'colmap')")
-    p.add_argument("--up", choices=("auto", "z", "-y"), default=None,
-                   help="the model's up axis (write --up=-y): auto = estimated from the cameras (default; z with --crs)")
-    p.add_argument("--crs", default=None,
-                   help="the model's world frame is this projected CRS (EPSG:<code> or WKT), e.g. after model_aligner")
+    p.add_argument(
+        "--sequence",
+        default=None,
+        help="sequence id of every view (default: each image's first subfolder, else 'colmap')",
+    )
+    p.add_argument(
+        "--up",
+        choices=("auto", "z", "-y"),
+        default=None,
+        help="the model's up axis (write --up=-y): auto = estimated from the cameras (default; z with --crs)",
+    )
+    p.add_argument(
+        "--crs",
+        default=None,
+        help="the model's world frame is this projected CRS (EPSG:<code> or WKT), e.g. after model_aligner",
+    )
     add_label_arguments(p)
 
 
@@ -87,8 +111,11 @@ def place_image(src: Path, root: Path, name: str, width: int, height: int, what:
     if size != (width, height):
         raise InputError(src, f"{what}: image is {size[0]}x{size[1]}, its camera is {width}x{height}")
     if orientation not in (1, None):
-        raise InputError(src, f"{what}: EXIF orientation {orientation}: snapseg decodes images upright (the "
-                              f"orientation applied), so they would not match the camera; remove the tag first")
+        raise InputError(
+            src,
+            f"{what}: EXIF orientation {orientation}: snapseg decodes images upright (the "
+            f"orientation applied), so they would not match the camera; remove the tag first",
+        )
     return place_file(src, root, f"images/{pure.as_posix()}")
 
 
@@ -122,8 +149,11 @@ def estimate_up(world_R_cam: np.ndarray) -> np.ndarray:
     x, y = world_R_cam[:, :, 0], world_R_cam[:, :, 1]
     down = y.mean(0)
     if np.linalg.norm(down) < 0.5:
-        raise InputError(None, f"--up auto: the cameras' down axes disagree (mean length {np.linalg.norm(down):.2f} "
-                               f"< 0.5), so the up direction cannot be estimated; pass --up z or --up -y")
+        raise InputError(
+            None,
+            f"--up auto: the cameras' down axes disagree (mean length {np.linalg.norm(down):.2f} "
+            f"< 0.5), so the up direction cannot be estimated; pass --up z or --up -y",
+        )
     evals, evecs = np.linalg.eigh(x.T @ x / len(x))  # ascending
     if evals[1] > 0.05:  # x axes span a plane: its normal
         up = evecs[:, 0]
@@ -134,8 +164,9 @@ def estimate_up(world_R_cam: np.ndarray) -> np.ndarray:
     return -up if up @ down > 0 else up
 
 
-def level_and_recentre(world_T_cams: list[np.ndarray], xyz: np.ndarray, up: str | np.ndarray
-                       ) -> tuple[list[np.ndarray], np.ndarray, tuple[float, float, float]]:
+def level_and_recentre(
+    world_T_cams: list[np.ndarray], xyz: np.ndarray, up: str | np.ndarray
+) -> tuple[list[np.ndarray], np.ndarray, tuple[float, float, float]]:
     """Rotate the world so that ``up`` ("z", "-y", "auto" or a (3,) vector) is +z, then recentre it on the
     rounded mean camera centre when that is farther than FAR from 0. Returns the new (4, 4) poses, the (N, 3)
     points and the origin (the recentring offset, in the rotated frame)."""
@@ -175,6 +206,7 @@ def camera_spec(model: str, width: int, height: int, params: list[float], where:
 def find_model(sparse: Path) -> Path:
     """``sparse`` itself when it holds a model, else its only numbered subfolder holding one (COLMAP writes
     sparse/0, sparse/1, ...)."""
+
     def has_model(d: Path) -> bool:
         return any((d / f"cameras.{e}").is_file() for e in ("bin", "txt"))
 
@@ -227,7 +259,9 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
     if args.crs is not None:
         crs = crs_string(parse_crs(args.crs, "--crs"))
         if args.up not in (None, "z"):
-            raise InputError(None, "--crs declares the model's frame as it is: it cannot be combined with --up auto or -y")
+            raise InputError(
+                None, "--crs declares the model's frame as it is: it cannot be combined with --up auto or -y"
+            )
     up = args.up or ("z" if crs else "auto")
 
     poses, specs = [], []
@@ -250,8 +284,17 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
     views = []
     for k, (im, spec, T) in enumerate(zip(images, specs, poses)):
         rel = place_image(args.images / im.name, root, im.name, spec.width, spec.height, f"COLMAP image {im.image_id}")
-        views.append(View(id=im.name, image=rel, camera=spec, world_T_cam=T, time=float(k), platform=args.platform,
-                          sequence=args.sequence or sequence_of(im.name, "colmap")))
+        views.append(
+            View(
+                id=im.name,
+                image=rel,
+                camera=spec,
+                world_T_cam=T,
+                time=float(k),
+                platform=args.platform,
+                sequence=args.sequence or sequence_of(im.name, "colmap"),
+            )
+        )
 
     obs = Observations.empty()
     if getattr(args, "labels", None) is not None:

@@ -40,8 +40,16 @@ from ..capture import Capture, place_file
 from ..dataset import CameraSpec, PointCloud, View
 from ..errors import InputError
 from ..georef import Georef
-from ..kitti import read_calib_file, read_labels, read_poses, read_scan, read_times, rectified_camera, \
-    transform_points, world_T_scans
+from ..kitti import (
+    read_calib_file,
+    read_labels,
+    read_poses,
+    read_scan,
+    read_times,
+    rectified_camera,
+    transform_points,
+    world_T_scans,
+)
 from ..progress import log
 
 
@@ -51,12 +59,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cameras", default="2", metavar="K[,K]", help="camera indices 0-3 to import (image_K)")
     p.add_argument("--every", type=int, default=1, metavar="K", help="keep every K-th frame")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="keep at most N frames")
-    p.add_argument("--start-time", type=float, default=0.0, metavar="T",
-                   help="Unix time (s) of the sequence's first frame; times.txt is added to it")
-    p.add_argument("--labels", action=argparse.BooleanOptionalAction, default=None,
-                   help="use SemanticKITTI labels/ (default: when the folder exists)")
-    p.add_argument("--voxel", type=float, default=0.05, metavar="M",
-                   help="voxel size (m) of the point files, first point per voxel kept; 0 keeps all")
+    p.add_argument(
+        "--start-time",
+        type=float,
+        default=0.0,
+        metavar="T",
+        help="Unix time (s) of the sequence's first frame; times.txt is added to it",
+    )
+    p.add_argument(
+        "--labels",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="use SemanticKITTI labels/ (default: when the folder exists)",
+    )
+    p.add_argument(
+        "--voxel",
+        type=float,
+        default=0.05,
+        metavar="M",
+        help="voxel size (m) of the point files, first point per voxel kept; 0 keeps all",
+    )
     p.add_argument("--scans-per-file", type=int, default=10, metavar="N", help="scans accumulated per point file")
 
 
@@ -134,8 +156,11 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
     pose_files = [args.root / "poses" / f"{seq}.txt", seq_dir / "poses.txt"]
     pose_file = next((p for p in pose_files if p.is_file()), None)
     if pose_file is None:
-        raise InputError(pose_files[0], f"no poses: neither this file nor {pose_files[1]} exists "
-                                        f"(KITTI test sequences 11-21 have no ground-truth poses)")
+        raise InputError(
+            pose_files[0],
+            f"no poses: neither this file nor {pose_files[1]} exists "
+            f"(KITTI test sequences 11-21 have no ground-truth poses)",
+        )
     poses = read_poses(pose_file)
     times = read_times(seq_dir / "times.txt")
     if len(times) < len(poses):
@@ -152,19 +177,31 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
         for i in frames:
             src = seq_dir / cam / f"{i:06d}.png"
             w, h = _image_size(src)
-            spec = CameraSpec("pinhole", w, h, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) + 0.5,
-                              float(K[1, 2]) + 0.5, [0.0] * 5)
+            spec = CameraSpec(
+                "pinhole", w, h, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]) + 0.5, float(K[1, 2]) + 0.5, [0.0] * 5
+            )
             world_T_cam = _project_rotation(velo_inv @ poses[i] @ cam0_T_camk)
             rel = place_file(src, root, f"images/{cam}/{i:06d}.png")
-            views.append(View(f"{cam}_{i:06d}", rel, spec, world_T_cam, float(args.start_time + times[i]),
-                              "car", f"{seq}-{cam}", seq))
+            views.append(
+                View(
+                    f"{cam}_{i:06d}",
+                    rel,
+                    spec,
+                    world_T_cam,
+                    float(args.start_time + times[i]),
+                    "car",
+                    f"{seq}-{cam}",
+                    seq,
+                )
+            )
 
     points = _write_points(args, seq_dir, root, poses, calib.Tr, frames)
     return Capture(f"kitti-{seq}", "kitti", Georef(), views, points, [])
 
 
-def _write_points(args: argparse.Namespace, seq_dir: Path, root: Path, poses: np.ndarray, Tr: np.ndarray,
-                  frames: list[int]) -> list[PointCloud]:
+def _write_points(
+    args: argparse.Namespace, seq_dir: Path, root: Path, poses: np.ndarray, Tr: np.ndarray, frames: list[int]
+) -> list[PointCloud]:
     """Accumulate the kept frames' scans into world (first velodyne frame) point files; their records."""
     from ..pointio import write_points_npz
 
@@ -178,13 +215,14 @@ def _write_points(args: argparse.Namespace, seq_dir: Path, root: Path, poses: np
     world_T_velo = world_T_scans(poses, Tr)
     records: list[PointCloud] = []
     for start in range(0, len(frames), args.scans_per_file):
-        chunk = frames[start:start + args.scans_per_file]
+        chunk = frames[start : start + args.scans_per_file]
         xyz, labels = [], []
         for i in chunk:
             scan = read_scan(velo_dir / f"{i:06d}.bin")
             xyz.append(transform_points(world_T_velo[i], scan[:, :3].astype(np.float64)))
-            labels.append(read_labels(label_dir / f"{i:06d}.label", len(scan)) if use_labels
-                          else np.zeros(len(scan), np.uint32))
+            labels.append(
+                read_labels(label_dir / f"{i:06d}.label", len(scan)) if use_labels else np.zeros(len(scan), np.uint32)
+            )
         xyz_all, lab_all = np.concatenate(xyz), np.concatenate(labels)
         keep = voxel_first(xyz_all, args.voxel)
         pid = f"scans_{chunk[0]:06d}"

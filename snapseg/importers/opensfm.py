@@ -39,16 +39,35 @@ SUPPORTED = ("perspective", "simple_radial", "radial", "brown", "fisheye")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("reconstruction", type=Path, metavar="RECONSTRUCTION.json", help="OpenSfM reconstruction file")
-    p.add_argument("--images", type=Path, default=None, metavar="DIR",
-                   help="folder of the shots' images (default: images/ beside the reconstruction file)")
-    p.add_argument("--reconstruction", dest="index", type=int, default=None, metavar="K",
-                   help="which reconstruction of the file to import (0-based), needed when it holds several")
-    p.add_argument("--tracks", type=Path, default=None, metavar="FILE",
-                   help="OpenSfM tracks.csv for track lengths and label observations "
-                        "(default: tracks.csv beside the reconstruction file, if present)")
+    p.add_argument(
+        "--images",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="folder of the shots' images (default: images/ beside the reconstruction file)",
+    )
+    p.add_argument(
+        "--reconstruction",
+        dest="index",
+        type=int,
+        default=None,
+        metavar="K",
+        help="which reconstruction of the file to import (0-based), needed when it holds several",
+    )
+    p.add_argument(
+        "--tracks",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="OpenSfM tracks.csv for track lengths and label observations "
+        "(default: tracks.csv beside the reconstruction file, if present)",
+    )
     p.add_argument("--platform", choices=("car", "backpack"), default="car", help="platform of every view")
-    p.add_argument("--sequence", default=None,
-                   help="sequence id of every view (default: each image's first subfolder, else 'opensfm')")
+    p.add_argument(
+        "--sequence",
+        default=None,
+        help="sequence id of every view (default: each image's first subfolder, else 'opensfm')",
+    )
     add_label_arguments(p)
 
 
@@ -59,8 +78,11 @@ def camera_spec(key: str, d: dict, where: Path) -> CameraSpec:
     """An OpenSfM camera as a snapseg camera (corner convention; see the module docstring)."""
     pt = d.get("projection_type", "perspective")
     if pt not in SUPPORTED:
-        raise InputError(where, f"camera {key!r}: projection {pt!r} is not supported (snapseg needs pinhole or "
-                                f"fisheye cameras); supported: {', '.join(SUPPORTED)}")
+        raise InputError(
+            where,
+            f"camera {key!r}: projection {pt!r} is not supported (snapseg needs pinhole or "
+            f"fisheye cameras); supported: {', '.join(SUPPORTED)}",
+        )
     try:
         w, h = int(d["width"]), int(d["height"])
         g = lambda k: float(d.get(k, 0.0))  # noqa: E731
@@ -82,8 +104,9 @@ def camera_spec(key: str, d: dict, where: Path) -> CameraSpec:
         dist = [g("k1"), g("k2"), g("p1"), g("p2"), g("k3")]
     else:  # perspective, simple_radial, radial: radial terms only
         dist = [g("k1"), g("k2"), 0.0, 0.0, 0.0]
-    spec = CameraSpec("fisheye" if pt == "fisheye" else "pinhole", w, h, fxn * s, fyn * s,
-                      w / 2 + cxn * s, h / 2 + cyn * s, dist)
+    spec = CameraSpec(
+        "fisheye" if pt == "fisheye" else "pinhole", w, h, fxn * s, fyn * s, w / 2 + cxn * s, h / 2 + cyn * s, dist
+    )
     if not (spec.fx > 0 and spec.fy > 0) or not all(map(math.isfinite, [spec.cx, spec.cy, *dist])):
         raise InputError(where, f"camera {key!r}: focal lengths must be positive and parameters finite")
     return spec
@@ -129,9 +152,13 @@ class EnuToUtm:
         self.ecef0 = np.array(self._to_ecef.transform(lon0, lat0, alt0), np.float64)
         la, lo = math.radians(lat0), math.radians(lon0)
         # columns: east, north, up unit vectors in ECEF
-        self.ecef_R_enu = np.array([[-math.sin(lo), -math.sin(la) * math.cos(lo), math.cos(la) * math.cos(lo)],
-                                    [math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la) * math.sin(lo)],
-                                    [0.0, math.cos(la), math.sin(la)]])
+        self.ecef_R_enu = np.array(
+            [
+                [-math.sin(lo), -math.sin(la) * math.cos(lo), math.cos(la) * math.cos(lo)],
+                [math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la) * math.sin(lo)],
+                [0.0, math.cos(la), math.sin(la)],
+            ]
+        )
         e0, n0 = self._to_utm.transform(lon0, lat0)
         self.origin = (float(e0), float(n0), float(alt0))
 
@@ -186,11 +213,16 @@ def _pick(recs, path: Path, index: int | None) -> dict:
     if index is None:
         if len(recs) > 1:
             sizes = ", ".join(str(len(r.get("shots", {}))) for r in recs)
-            raise InputError(path, f"holds {len(recs)} reconstructions (shots: {sizes}); pick one with "
-                                   f"--reconstruction K (0 to {len(recs) - 1})")
+            raise InputError(
+                path,
+                f"holds {len(recs)} reconstructions (shots: {sizes}); pick one with "
+                f"--reconstruction K (0 to {len(recs) - 1})",
+            )
         index = 0
     if not 0 <= index < len(recs):
-        raise InputError(path, f"--reconstruction {index}: the file holds {len(recs)} reconstruction(s) (0 to {len(recs) - 1})")
+        raise InputError(
+            path, f"--reconstruction {index}: the file holds {len(recs)} reconstruction(s) (0 to {len(recs) - 1})"
+        )
     return recs[index]
 
 
@@ -212,8 +244,11 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
         except (KeyError, TypeError, ValueError):
             raise InputError(path, "reference_lla: expected latitude, longitude (and altitude) numbers") from None
         if not (-80.0 <= lat <= 84.0 and all(map(math.isfinite, (lon, alt)))):
-            raise InputError(path, f"reference_lla: needs finite numbers and a latitude within the UTM zones "
-                                   f"(80S to 84N), got ({lat}, {lon}, {alt})")
+            raise InputError(
+                path,
+                f"reference_lla: needs finite numbers and a latitude within the UTM zones "
+                f"(80S to 84N), got ({lat}, {lon}, {alt})",
+            )
         conv = EnuToUtm(lat, lon, alt)
 
     local_R_enu = conv.local_R_enu() if conv is not None else np.eye(3)
@@ -228,7 +263,9 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
             t = np.array(s["translation"], np.float64).reshape(3)
             cam_key = s["camera"]
         except (KeyError, TypeError, ValueError):
-            raise InputError(path, f"{where}: expected rotation (3 numbers), translation (3 numbers) and camera") from None
+            raise InputError(
+                path, f"{where}: expected rotation (3 numbers), translation (3 numbers) and camera"
+            ) from None
         if not isinstance(cams_json.get(cam_key), dict):
             raise InputError(path, f"{where}: unknown camera {cam_key!r}")
         if cam_key not in cams:
@@ -239,10 +276,21 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
             centre = conv.utm(world_T_cam[:3, 3])[0] - np.array(conv.origin)
             world_T_cam = pose_matrix(local_R_enu @ world_T_cam[:3, :3], centre)
         ct = s.get("capture_time")
-        time = float(ct) if isinstance(ct, (int, float)) and not isinstance(ct, bool) and math.isfinite(ct) else float(k)
+        time = (
+            float(ct) if isinstance(ct, (int, float)) and not isinstance(ct, bool) and math.isfinite(ct) else float(k)
+        )
         rel = place_image(images_dir / name, root, name, spec.width, spec.height, f"OpenSfM {where}")
-        views.append(View(id=name, image=rel, camera=spec, world_T_cam=world_T_cam, time=time,
-                          platform=args.platform, sequence=args.sequence or sequence_of(name, "opensfm")))
+        views.append(
+            View(
+                id=name,
+                image=rel,
+                camera=spec,
+                world_T_cam=world_T_cam,
+                time=time,
+                platform=args.platform,
+                sequence=args.sequence or sequence_of(name, "opensfm"),
+            )
+        )
         shot_R.append(R)
         shot_t.append(t)
 
@@ -288,8 +336,9 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
     return Capture(name=name, source="opensfm", georef=georef, views=views, points=[cloud])
 
 
-def reprojected_observations(xyz: np.ndarray, shot_R: list[np.ndarray], shot_t: list[np.ndarray],
-                             views: list[View]) -> Observations:
+def reprojected_observations(
+    xyz: np.ndarray, shot_R: list[np.ndarray], shot_t: list[np.ndarray], views: list[View]
+) -> Observations:
     """Observations of the world points ``xyz`` (N, 3) (OpenSfM's frame) in every shot where they project in
     front, within the field of view and inside the image (snapseg's camera model; no occlusion test)."""
     import torch

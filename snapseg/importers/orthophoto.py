@@ -28,9 +28,9 @@ import contextlib
 import logging
 import math
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -46,8 +46,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, metavar="FILE", help="GeoTIFF/COG, or PNG/JPEG with a world file")
     p.add_argument("--data", type=Path, required=True, metavar="DATASET", help="dataset folder to add it to")
     p.add_argument("--margin", type=float, default=8.0, metavar="M", help="metres around the segment's tiles")
-    p.add_argument("--crs", default=None, metavar="CRS",
-                   help="CRS of the file's coordinates (EPSG:<code> or WKT), for files without one")
+    p.add_argument(
+        "--crs",
+        default=None,
+        metavar="CRS",
+        help="CRS of the file's coordinates (EPSG:<code> or WKT), for files without one",
+    )
     p.add_argument("--time", type=float, default=None, metavar="T", help="capture time, Unix seconds")
     p.add_argument("--id", default=None, metavar="NAME", help="aerial id (default: the file's stem)")
 
@@ -170,8 +174,11 @@ def _open(spec: dict) -> Iterator[_Source]:
                         lut[i] = rgba[:3]
             file_crs = CRS.from_wkt(ds.crs.to_wkt()) if ds.crs else None
         if dtypes != {"uint8"}:
-            raise InputError(path, f"only 8-bit orthophotos are supported, this one has {sorted(dtypes)} bands "
-                                   f"(convert with gdal_translate -ot Byte -scale)")
+            raise InputError(
+                path,
+                f"only 8-bit orthophotos are supported, this one has {sorted(dtypes)} bands "
+                f"(convert with gdal_translate -ot Byte -scale)",
+            )
         world = world_file_of(path)
         if spec["kind"] == "worldfile" or (ds.transform == Affine.identity() and world is not None):
             if world is None:
@@ -290,7 +297,7 @@ def _crop(m: _Mapper, box: tuple[float, float, float, float], dst_crs) -> tuple[
         out = np.zeros((3, r1 - r0, c1 - c0), np.uint8)
         ic0, ic1, ir0, ir1 = max(c0, 0), min(c1, w_src), max(r0, 0), min(r1, h_src)
         if ic0 < ic1 and ir0 < ir1:
-            out[:, ir0 - r0:ir1 - r0, ic0 - c0:ic1 - c0] = src.read_rgb(ic0, ir0, ic1, ir1)
+            out[:, ir0 - r0 : ir1 - r0, ic0 - c0 : ic1 - c0] = src.read_rgb(ic0, ir0, ic1, ir1)
         return out, t.c + c0 * g, t.f - r0 * gy, g
 
     from affine import Affine
@@ -319,8 +326,17 @@ def _crop(m: _Mapper, box: tuple[float, float, float, float], dst_crs) -> tuple[
     d_crs = RioCRS.from_wkt(dst_crs.to_wkt()) if dst_crs is not None and not m.same else placeholder
     nodata = src.ds.nodata if src.lut is None else None
     with _gdal_errors(src.path):
-        reproject(arr, out, src_transform=_shifted(t, c0, r0), src_crs=s_crs, src_nodata=nodata,
-                  dst_transform=dst_t, dst_crs=d_crs, dst_nodata=0, resampling=Resampling.bilinear)
+        reproject(
+            arr,
+            out,
+            src_transform=_shifted(t, c0, r0),
+            src_crs=s_crs,
+            src_nodata=nodata,
+            dst_transform=dst_t,
+            dst_crs=d_crs,
+            dst_nodata=0,
+            resampling=Resampling.bilinear,
+        )
     return out, xmin, ymax, g
 
 
@@ -333,8 +349,11 @@ def _shifted(t, c0: int, r0: int):
 
 def _check_size(path: Path, w: int, h: int) -> None:
     if w * h > MAX_PIXELS:
-        raise InputError(path, f"a segment's crop would be {w} x {h} pixels (more than {MAX_PIXELS:,}); "
-                               f"use smaller segments or a coarser orthophoto")
+        raise InputError(
+            path,
+            f"a segment's crop would be {w} x {h} pixels (more than {MAX_PIXELS:,}); "
+            f"use smaller segments or a coarser orthophoto",
+        )
 
 
 def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
@@ -358,8 +377,11 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
     with _open(spec) as src:
         name = src.path.name
         if dst_crs is None and src.crs is not None:
-            raise InputError(src.path, f"is in {src.crs.name!r} but the dataset has no CRS (a local frame), so "
-                                       f"it cannot be placed; import the capture with a CRS")
+            raise InputError(
+                src.path,
+                f"is in {src.crs.name!r} but the dataset has no CRS (a local frame), so "
+                f"it cannot be placed; import the capture with a CRS",
+            )
         if dst_crs is not None and src.crs is None:
             raise InputError(src.path, f"has no CRS of its own; pass --crs (the dataset is in {dst_crs.name!r})")
         m = _Mapper(src, dst_crs)
@@ -376,8 +398,10 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
             lo, hi = corners.min(0) - margin, corners.max(0) + margin
             img, x0, y0, gsd = _crop(m, (lo[0], lo[1], hi[0], hi[1]), dst_crs)
             if cover < 1:
-                notes.append(f"segment {seg.id}: {name} covers only {100 * cover:.0f}% of its tiles; "
-                             f"the rest of its aerial image is black")
+                notes.append(
+                    f"segment {seg.id}: {name} covers only {100 * cover:.0f}% of its tiles; "
+                    f"the rest of its aerial image is black"
+                )
             rel = f"aerial/{seg.id}/{aid}.png"
             write_image(root / rel, np.ascontiguousarray(img.transpose(1, 2, 0)))
             seg.aerial.append(Aerial(aid, rel, (float(x0 - origin[0]), float(y0 - origin[1])), float(gsd), time))
@@ -395,8 +419,14 @@ def run(args: argparse.Namespace) -> int:
     path = args.file.resolve()
     if not path.is_file():
         raise InputError(args.file, "orthophoto file does not exist")
-    spec = {"file": str(path), "kind": detect_kind(path), "crs": args.crs, "time": args.time,
-            "id": args.id or path.stem, "margin": args.margin}
+    spec = {
+        "file": str(path),
+        "kind": detect_kind(path),
+        "crs": args.crs,
+        "time": args.time,
+        "id": args.id or path.stem,
+        "margin": args.margin,
+    }
     segments = reader.segments()
     notes = attach(root, reader.georef, segments, spec)
     done = [s for s in segments if any(a.id == spec["id"] for a in s.aerial)]
@@ -413,6 +443,8 @@ def run(args: argparse.Namespace) -> int:
     for n in notes:
         log.info(n)
     gsd = done[0].aerial[-1].gsd
-    print(f"{root}: orthophoto {spec['id']} ({spec['kind']}) attached to {len(done)} of {len(segments)} "
-          f"segments, {gsd:.3g} m/pixel" + (f"; recorded in {CAPTURE}" if cap.is_file() else ""))
+    print(
+        f"{root}: orthophoto {spec['id']} ({spec['kind']}) attached to {len(done)} of {len(segments)} "
+        f"segments, {gsd:.3g} m/pixel" + (f"; recorded in {CAPTURE}" if cap.is_file() else "")
+    )
     return 0

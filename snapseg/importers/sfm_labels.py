@@ -31,13 +31,22 @@ POINTS_FILE = "points/sfm.npz"
 
 def add_label_arguments(p: argparse.ArgumentParser) -> None:
     """--labels, --class-map, --min-votes (shared by the COLMAP and OpenSfM importers)."""
-    p.add_argument("--labels", type=Path, default=None, metavar="DIR",
-                   help="folder of per-image label masks (<image name>.png or the name with .png as extension); "
-                        "SfM points are labelled by majority vote over their observations")
-    p.add_argument("--class-map", default="snapseg",
-                   help="how mask ids map to snapseg classes: a registered class map or a .json class-map file")
-    p.add_argument("--min-votes", type=int, default=2,
-                   help="votes a point needs to be labelled (fewer, or a tie: label 255)")
+    p.add_argument(
+        "--labels",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="folder of per-image label masks (<image name>.png or the name with .png as extension); "
+        "SfM points are labelled by majority vote over their observations",
+    )
+    p.add_argument(
+        "--class-map",
+        default="snapseg",
+        help="how mask ids map to snapseg classes: a registered class map or a .json class-map file",
+    )
+    p.add_argument(
+        "--min-votes", type=int, default=2, help="votes a point needs to be labelled (fewer, or a tie: label 255)"
+    )
 
 
 @dataclass
@@ -57,14 +66,20 @@ class Observations:
     def concat(cls, parts: Sequence[Observations]) -> Observations:
         if not parts:
             return cls.empty()
-        return cls(np.concatenate([o.point for o in parts]).astype(np.int64),
-                   np.concatenate([o.image for o in parts]).astype(np.int64),
-                   np.concatenate([o.uv for o in parts]).astype(np.float64).reshape(-1, 2))
+        return cls(
+            np.concatenate([o.point for o in parts]).astype(np.int64),
+            np.concatenate([o.image for o in parts]).astype(np.int64),
+            np.concatenate([o.uv for o in parts]).astype(np.float64).reshape(-1, 2),
+        )
 
 
-def vote_labels(num_points: int, obs: Observations,
-                masks: Sequence[np.ndarray | None] | Callable[[int], np.ndarray | None], class_map: ClassMap,
-                min_votes: int = 2) -> np.ndarray:
+def vote_labels(
+    num_points: int,
+    obs: Observations,
+    masks: Sequence[np.ndarray | None] | Callable[[int], np.ndarray | None],
+    class_map: ClassMap,
+    min_votes: int = 2,
+) -> np.ndarray:
     """(num_points,) int32 snapseg class ids by majority vote, 255 where unlabelled (see the module rule).
 
     ``masks``: per image index a (H, W) integer mask or None (no mask: no votes); a sequence or a function of
@@ -116,8 +131,9 @@ def read_mask(path: Path, width: int, height: int) -> np.ndarray:
     return arr.astype(np.int64)
 
 
-def label_points(args: argparse.Namespace, num_points: int, obs: Observations,
-                 images: Sequence[tuple[str, int, int]]) -> np.ndarray:
+def label_points(
+    args: argparse.Namespace, num_points: int, obs: Observations, images: Sequence[tuple[str, int, int]]
+) -> np.ndarray:
     """Labels (num_points,) int32 from ``args.labels`` (all 255 without it). ``images``: per image index its
     (name, width, height); ``obs`` index into it. InputError if no image has a mask."""
     from ..classes import get_class_map
@@ -133,8 +149,10 @@ def label_points(args: argparse.Namespace, num_points: int, obs: Observations,
     paths = [find_mask(labels_dir, name) for name, _, _ in images]
     if images and not any(paths):
         name = images[0][0]
-        raise InputError(labels_dir, f"no label mask for any image (looked for e.g. {name}.png and "
-                                     f"{Path(name).with_suffix('.png').as_posix()})")
+        raise InputError(
+            labels_dir,
+            f"no label mask for any image (looked for e.g. {name}.png and {Path(name).with_suffix('.png').as_posix()})",
+        )
 
     def load(i: int) -> np.ndarray | None:
         return None if paths[i] is None else read_mask(paths[i], images[i][1], images[i][2])
@@ -142,17 +160,26 @@ def label_points(args: argparse.Namespace, num_points: int, obs: Observations,
     return vote_labels(num_points, obs, load, cmap, args.min_votes)
 
 
-def write_sfm_points(root: Path, xyz: np.ndarray, labels: np.ndarray, colors: np.ndarray,
-                     track_length: np.ndarray, reprojection_error: np.ndarray) -> PointCloud:
+def write_sfm_points(
+    root: Path,
+    xyz: np.ndarray,
+    labels: np.ndarray,
+    colors: np.ndarray,
+    track_length: np.ndarray,
+    reprojection_error: np.ndarray,
+) -> PointCloud:
     """Write ``root/points/sfm.npz``: xyz (N, 3) float64 local metres, labels (N,) int32 snapseg ids (255 none),
     colors (N, 3) uint8, track_length (N,) int32, reprojection_error (N,) float32 pixels (0 = unknown).
     Returns its Points record (kind "sfm", class map "snapseg": the labels are already snapseg ids)."""
     from ..atomic import save_npz
 
     n = len(xyz)
-    save_npz(root / POINTS_FILE, xyz=np.asarray(xyz, np.float64).reshape(n, 3),
-             labels=np.asarray(labels, np.int32).reshape(n),
-             colors=np.clip(np.rint(np.asarray(colors, np.float64)), 0, 255).astype(np.uint8).reshape(n, 3),
-             track_length=np.asarray(track_length, np.int32).reshape(n),
-             reprojection_error=np.asarray(reprojection_error, np.float32).reshape(n))
+    save_npz(
+        root / POINTS_FILE,
+        xyz=np.asarray(xyz, np.float64).reshape(n, 3),
+        labels=np.asarray(labels, np.int32).reshape(n),
+        colors=np.clip(np.rint(np.asarray(colors, np.float64)), 0, 255).astype(np.uint8).reshape(n, 3),
+        track_length=np.asarray(track_length, np.int32).reshape(n),
+        reprojection_error=np.asarray(reprojection_error, np.float32).reshape(n),
+    )
     return PointCloud("sfm", POINTS_FILE, kind="sfm", class_map="snapseg")

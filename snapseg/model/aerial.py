@@ -37,8 +37,9 @@ class AerialBranch(nn.Module):
 
     def __init__(self, config: MapperConfig, margin: float = 4.0):
         super().__init__()
-        self.encoder = AerialEncoder(config.aerial_blocks, config.aerial_width, config.feature_dim,
-                                     config.checkpoint_backbones)
+        self.encoder = AerialEncoder(
+            config.aerial_blocks, config.aerial_width, config.feature_dim, config.checkpoint_backbones
+        )
         self.margin = margin  # metres of context encoded around the tile's bounding box
         self.cell = config.cell
 

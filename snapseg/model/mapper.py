@@ -59,8 +59,9 @@ class NeuralMapper(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.image_encoder = ImageEncoder(c.backbone_blocks, c.backbone_width, c.feature_dim, c.depth_bins,
-                                          c.checkpoint_backbones)
+        self.image_encoder = ImageEncoder(
+            c.backbone_blocks, c.backbone_width, c.feature_dim, c.depth_bins, c.checkpoint_backbones
+        )
         self.lifter = ColumnLifter(c)
         self.aerial = AerialBranch(c) if "aerial" in c.modalities else None
         self.matching_head = nn.Linear(c.feature_dim, c.matching_dim)
@@ -93,8 +94,10 @@ class NeuralMapper(nn.Module):
             cams = _resize_camera(cams, nw / w, nh / h)
         n = self.config.encoder_chunk
         if n > 0 and torch.is_grad_enabled() and images.shape[0] > n:
-            outs = [checkpoint(self.image_encoder, images[i : i + n], use_reentrant=False)
-                    for i in range(0, images.shape[0], n)]
+            outs = [
+                checkpoint(self.image_encoder, images[i : i + n], use_reentrant=False)
+                for i in range(0, images.shape[0], n)
+            ]
             feats, scores = torch.cat([o[0] for o in outs]), torch.cat([o[1] for o in outs])
         else:
             feats, scores = self.image_encoder(images)
@@ -128,8 +131,9 @@ class NeuralMapper(nn.Module):
         return m * valid[..., None]
 
     # --- public API ----------------------------------------------------------------------------
-    def build_map(self, tile: Tile, views: ViewTensors | None, aerial: AerialTensor | None,
-                  train: bool = False) -> NeuralMap:
+    def build_map(
+        self, tile: Tile, views: ViewTensors | None, aerial: AerialTensor | None, train: bool = False
+    ) -> NeuralMap:
         """Neural map of ``tile`` from the modalities in config.modalities that are given. At train
         time each modality is dropped with probability config.modality_dropout (never all, and never so
         that no valid cell is left)."""
@@ -176,8 +180,13 @@ class NeuralMapper(nn.Module):
         state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         with atomic_path(run_dir / WEIGHTS) as tmp:
             save_file(state, str(tmp))
-        write_text(run_dir / CONFIG, json.dumps({"format": "snapseg.mapper", "version": 1,
-                                                 "config": self.config.to_dict()}, indent=2, sort_keys=True) + "\n")
+        write_text(
+            run_dir / CONFIG,
+            json.dumps(
+                {"format": "snapseg.mapper", "version": 1, "config": self.config.to_dict()}, indent=2, sort_keys=True
+            )
+            + "\n",
+        )
         return run_dir / CONFIG
 
     @classmethod
@@ -191,7 +200,11 @@ class NeuralMapper(nn.Module):
         if not cfg_path.is_file():
             raise InputError(cfg_path, "mapper config file does not exist")
         meta = read_json(cfg_path)
-        if not isinstance(meta, dict) or meta.get("format") != "snapseg.mapper" or not isinstance(meta.get("config"), dict):
+        if (
+            not isinstance(meta, dict)
+            or meta.get("format") != "snapseg.mapper"
+            or not isinstance(meta.get("config"), dict)
+        ):
             raise InputError(cfg_path, "not a snapseg mapper config (expected format 'snapseg.mapper')")
         model = cls(MapperConfig.from_dict(meta["config"], str(cfg_path)))
         weights = cfg_path.parent / WEIGHTS
@@ -204,12 +217,24 @@ class NeuralMapper(nn.Module):
         expected = model.state_dict()
         missing = [k for k in expected if k not in state]
         unexpected = [k for k in state if k not in expected]
-        shapes = [f"{k} {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in expected.items()
-                  if k in state and state[k].shape != v.shape]
+        shapes = [
+            f"{k} {tuple(state[k].shape)} vs {tuple(v.shape)}"
+            for k, v in expected.items()
+            if k in state and state[k].shape != v.shape
+        ]
         if missing or unexpected or shapes:
-            raise InputError(weights, f"weights do not match the config {cfg_path.name}: "
-                             + ", ".join(f"{what} {names[:3]}" for what, names in
-                                         (("missing", missing), ("unexpected", unexpected), ("shape saved vs config", shapes))
-                                         if names))
+            raise InputError(
+                weights,
+                f"weights do not match the config {cfg_path.name}: "
+                + ", ".join(
+                    f"{what} {names[:3]}"
+                    for what, names in (
+                        ("missing", missing),
+                        ("unexpected", unexpected),
+                        ("shape saved vs config", shapes),
+                    )
+                    if names
+                ),
+            )
         model.load_state_dict(state)
         return model

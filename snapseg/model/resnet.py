@@ -61,8 +61,14 @@ class Bottleneck(nn.Module):
 class ResNetV2(nn.Module):
     """Returns the output of every stage, finest first: list of (B, 4*width*2^i, H/s_i, W/s_i)."""
 
-    def __init__(self, blocks: list[int], width: int = 64, root: bool = True, in_channels: int = 3,
-                 checkpoint_units: bool = False):
+    def __init__(
+        self,
+        blocks: list[int],
+        width: int = 64,
+        root: bool = True,
+        in_channels: int = 3,
+        checkpoint_units: bool = False,
+    ):
         super().__init__()
         self.root = root
         self.checkpoint_units = checkpoint_units  # recompute each unit in backward (keeps only unit inputs)
@@ -73,8 +79,9 @@ class ResNetV2(nn.Module):
         stages, cin = [], width
         for i, n in enumerate(blocks):
             mid = width * 2**i
-            units = [Bottleneck(cin if u == 0 else 4 * mid, mid, 4 * mid, 2 if (u == 0 and i > 0) else 1)
-                     for u in range(n)]
+            units = [
+                Bottleneck(cin if u == 0 else 4 * mid, mid, 4 * mid, 2 if (u == 0 and i > 0) else 1) for u in range(n)
+            ]
             stages.append(nn.Sequential(*units))
             cin = 4 * mid
         self.stages = nn.ModuleList(stages)

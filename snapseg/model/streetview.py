@@ -70,15 +70,17 @@ class ColumnLifter(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(n_in, config.fusion_hidden), nn.ReLU(), nn.Linear(config.fusion_hidden, c))
         layers = [self.mlp[0], self.mlp[2]]
         if config.monocular_prior == "ray_mlp":  # ablation (d): conditions each observation on its ray
-            self.ray_mlp = nn.Sequential(nn.Linear(c + 4, config.fusion_hidden), nn.ReLU(),
-                                         nn.Linear(config.fusion_hidden, c))
+            self.ray_mlp = nn.Sequential(
+                nn.Linear(c + 4, config.fusion_hidden), nn.ReLU(), nn.Linear(config.fusion_hidden, c)
+            )
             layers += [self.ray_mlp[0], self.ray_mlp[2]]
         for layer in layers:
             nn.init.xavier_uniform_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def forward(self, xy: Tensor, z: Tensor, feats: Tensor, scores: Tensor, cameras: Camera,
-                F_T_cam: Pose3) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, xy: Tensor, z: Tensor, feats: Tensor, scores: Tensor, cameras: Camera, F_T_cam: Pose3
+    ) -> tuple[Tensor, Tensor]:
         """xy (M, 2) column positions and z (K,) plane heights in frame F; feats (V, C, h, w) and
         scores (V, D, h, w) per view; cameras (V,) of the feature maps; F_T_cam (V,) view poses.
         Returns features (M, C) (0 where invalid) and validity (M,)."""
@@ -97,8 +99,16 @@ class ColumnLifter(nn.Module):
             valids.append(m)
         return torch.cat(outs), torch.cat(valids)
 
-    def _chunk(self, xy: Tensor, z: Tensor, table: Tensor, hw: tuple[int, int], cameras: Camera,
-               cam_T_F: Pose3, centers: Tensor) -> tuple[Tensor, Tensor]:
+    def _chunk(
+        self,
+        xy: Tensor,
+        z: Tensor,
+        table: Tensor,
+        hw: tuple[int, int],
+        cameras: Camera,
+        cam_T_F: Pose3,
+        centers: Tensor,
+    ) -> tuple[Tensor, Tensor]:
         cfg = self.config
         m, k, c = xy.shape[0], z.shape[0], cfg.feature_dim
         p = torch.cat([xy[:, None, :].expand(m, k, 2), z[None, :, None].expand(m, k, 1)], -1).reshape(-1, 3)
@@ -151,7 +161,9 @@ class ColumnLifter(nn.Module):
             n = valid.reshape(m, k).sum(1, keepdim=True).clamp_min(1).to(y.dtype)
             return y.reshape(m, k, c).sum(1) / n, any_valid
         if cfg.column_pooling == "depth":  # weights: softmax over the column's points of their best depth score
-            w = torch.full((valid.shape[0],), -math.inf, dtype=y.dtype, device=y.device).index_copy(0, sel, smax.float())
+            w = torch.full((valid.shape[0],), -math.inf, dtype=y.dtype, device=y.device).index_copy(
+                0, sel, smax.float()
+            )
             w = torch.softmax(w.reshape(m, k), 1).nan_to_num(0.0).reshape(-1)[sel]
             y = torch.zeros(valid.shape[0], c, dtype=y.dtype, device=y.device).index_copy(0, sel, y * w[:, None])
             return y.reshape(m, k, c).sum(1), any_valid

@@ -27,8 +27,15 @@ class Capture:
     ambient: float  # ambient light strength
 
     def to_dict(self) -> dict:
-        return {"id": self.id, "time": self.time, "season": self.season, "sun_dir": list(self.sun_dir),
-                "sun_color": list(self.sun_color), "sky_color": list(self.sky_color), "ambient": self.ambient}
+        return {
+            "id": self.id,
+            "time": self.time,
+            "season": self.season,
+            "sun_dir": list(self.sun_dir),
+            "sun_color": list(self.sun_color),
+            "sky_color": list(self.sky_color),
+            "ambient": self.ambient,
+        }
 
 
 def make_capture(cid: str, rng: np.random.Generator, day: int) -> Capture:

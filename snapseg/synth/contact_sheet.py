@@ -10,8 +10,13 @@ import numpy as np
 from ..classes import CLASS_COLORS, CLASSES, NO_LABEL_COLOR, SYNTH_EXTRA_IDS
 
 # figure colours of the synthetic ids >= 10 (car, terrain, curb, clutter, other_structure)
-EXTRA_COLORS: dict[int, tuple[int, int, int]] = {10: (0, 0, 142), 11: (152, 251, 152), 12: (196, 196, 196),
-                                                 13: (120, 120, 0), 14: (102, 102, 156)}
+EXTRA_COLORS: dict[int, tuple[int, int, int]] = {
+    10: (0, 0, 142),
+    11: (152, 251, 152),
+    12: (196, 196, 196),
+    13: (120, 120, 0),
+    14: (102, 102, 156),
+}
 
 
 def class_palette() -> np.ndarray:
@@ -63,8 +68,14 @@ def _legend(height: int) -> np.ndarray:
     return out
 
 
-def contact_sheet(views: list[tuple[str, np.ndarray, np.ndarray]], aerial: np.ndarray, aerial_cls: np.ndarray,
-                  lidar_bev: np.ndarray, tile_polys: list[np.ndarray], title: str) -> np.ndarray:
+def contact_sheet(
+    views: list[tuple[str, np.ndarray, np.ndarray]],
+    aerial: np.ndarray,
+    aerial_cls: np.ndarray,
+    lidar_bev: np.ndarray,
+    tile_polys: list[np.ndarray],
+    title: str,
+) -> np.ndarray:
     """Compose the sheet (RGB uint8).
 
     views: (name, rgb (H, W, 3), class (H, W)); aerial (Ha, Wa, 3) and its class (Ha, Wa); lidar_bev (Ha, Wa)
@@ -79,8 +90,12 @@ def contact_sheet(views: list[tuple[str, np.ndarray, np.ndarray]], aerial: np.nd
     for k, poly in enumerate(tile_polys):
         cv2.polylines(air, [np.round(poly).astype(np.int32)], True, (255, 255, 0) if k == 0 else (0, 255, 255), 1)
     ah = 256
-    bottom = [_label(_fit(air, ah), "aerial + tiles"), _label(_fit(colorize(aerial_cls), ah), "aerial class"),
-              _label(_fit(colorize(lidar_bev), ah), "LiDAR BEV (top label)"), _legend(ah)[:ah]]
+    bottom = [
+        _label(_fit(air, ah), "aerial + tiles"),
+        _label(_fit(colorize(aerial_cls), ah), "aerial class"),
+        _label(_fit(colorize(lidar_bev), ah), "LiDAR BEV (top label)"),
+        _legend(ah)[:ah],
+    ]
     width = max(sum(i.shape[1] + 4 for i in top), sum(i.shape[1] + 4 for i in bottom))
     head = np.full((18, width, 3), 255, np.uint8)
     cv2.putText(head, title, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)

@@ -28,8 +28,11 @@ def _segment_done(out: Path, index: int, seed: int, preset: str) -> bool:
         return False
     made = (meta.get("seed"), meta.get("preset"), meta.get("generator_version"))
     if made != (seed, preset, GENERATOR_VERSION):
-        raise InputError(path, f"segment was made with seed/preset/version {made}, not {(seed, preset, GENERATOR_VERSION)};"
-                               " use a fresh --out folder")
+        raise InputError(
+            path,
+            f"segment was made with seed/preset/version {made}, not {(seed, preset, GENERATOR_VERSION)};"
+            " use a fresh --out folder",
+        )
     return True
 
 
@@ -41,8 +44,14 @@ def _build(job: tuple[str, int, int, str, int]) -> int:
     return index
 
 
-def generate(out: str | Path, preset: str = "tiny", segments: int | None = None, seed: int = 0, workers: int = 1,
-             progress: bool = False) -> Path:
+def generate(
+    out: str | Path,
+    preset: str = "tiny",
+    segments: int | None = None,
+    seed: int = 0,
+    workers: int = 1,
+    progress: bool = False,
+) -> Path:
     """Generate (or complete) a synthetic-city dataset in ``out`` and return its path.
 
     ``segments`` defaults to the preset's number. Segments already complete in ``out`` are kept;
@@ -96,7 +105,14 @@ def _write_index(out: Path, n: int, seed: int, preset: str) -> None:
         path = out / "segments" / sid / "queries.json"
         queries += [_query_from_json(d) for d in json.loads(path.read_text())]
     writer.write_queries(queries)
-    writer.write_index({s: ids for s, ids in splits.items() if ids},
-                       {"generator": "snapseg.synth", "generator_version": GENERATOR_VERSION, "preset": preset,
-                        "seed": seed, "synthetic_class_ids": {str(k): v for k, v in SYNTH_EXTRA_IDS.items()}})
+    writer.write_index(
+        {s: ids for s, ids in splits.items() if ids},
+        {
+            "generator": "snapseg.synth",
+            "generator_version": GENERATOR_VERSION,
+            "preset": preset,
+            "seed": seed,
+            "synthetic_class_ids": {str(k): v for k, v in SYNTH_EXTRA_IDS.items()},
+        },
+    )
     DatasetReader(out).validate()

@@ -8,8 +8,14 @@ from .presets import LIDAR_FOV_DEG, LIDAR_HEIGHT, LIDAR_RANGE_NOISE, SFM_LABEL_N
 from .render import Renderer
 
 
-def lidar_sweeps(renderer: Renderer, centres: np.ndarray, beams: int, azimuth_step_deg: float, max_range: float,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def lidar_sweeps(
+    renderer: Renderer,
+    centres: np.ndarray,
+    beams: int,
+    azimuth_step_deg: float,
+    max_range: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
     """Sweeps of a spinning multi-beam LiDAR at street-frame sensor centres (S, 3).
 
     Beams are spread evenly over LIDAR_FOV_DEG in elevation; one firing per ``azimuth_step_deg``.
@@ -37,9 +43,14 @@ def lidar_centres(x0: float, x1: float, step: float, y: float) -> np.ndarray:
     return np.stack([xs, np.full_like(xs, y), np.full_like(xs, LIDAR_HEIGHT)], 1)
 
 
-def sfm_points(points: list[np.ndarray], labels: list[np.ndarray], cams: list[tuple[np.ndarray, dict]],
-               depths: list[np.ndarray], label_ids: np.ndarray, rng: np.random.Generator
-               ) -> tuple[np.ndarray, np.ndarray]:
+def sfm_points(
+    points: list[np.ndarray],
+    labels: list[np.ndarray],
+    cams: list[tuple[np.ndarray, dict]],
+    depths: list[np.ndarray],
+    label_ids: np.ndarray,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
     """Triangulation-like points: surface samples of each view that at least one other view also sees.
 
     ``points``/``labels``: per view, candidate surface points (M, 3) and their true labels (M,), both in
@@ -76,8 +87,9 @@ def sfm_points(points: list[np.ndarray], labels: list[np.ndarray], cams: list[tu
     return xyz, lab
 
 
-def bev_top_labels(xyz: np.ndarray, labels: np.ndarray, origin: tuple[float, float], gsd: float,
-                   shape: tuple[int, int]) -> np.ndarray:
+def bev_top_labels(
+    xyz: np.ndarray, labels: np.ndarray, origin: tuple[float, float], gsd: float, shape: tuple[int, int]
+) -> np.ndarray:
     """Label of the top-most point in each cell of a north-up grid (H, W) (255 where empty).
 
     Cell (row, col) covers x in [x0 + col*gsd, ...) and y in (y0 - (row+1)*gsd, y0 - row*gsd].
@@ -93,4 +105,3 @@ def bev_top_labels(xyz: np.ndarray, labels: np.ndarray, origin: tuple[float, flo
     out = np.full(H * W, 255, np.int64)
     out[cell[last]] = lab[last]
     return out.reshape(H, W)
-

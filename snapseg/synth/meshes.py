@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -25,7 +25,7 @@ class Material:
     params: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _unit(shape: str, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit primitives centred at the origin: (vertices (V, 3) float64, triangles (T, 3) int32)."""
     import open3d as o3d
@@ -50,7 +50,9 @@ def _unit(shape: str, resolution: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _prism() -> tuple[np.ndarray, np.ndarray]:
     """A unit gable prism: ridge along x at z = +0.5, eaves at z = -0.5, y in [-0.5, 0.5]."""
-    v = np.array([[-.5, -.5, -.5], [.5, -.5, -.5], [.5, .5, -.5], [-.5, .5, -.5], [-.5, 0, .5], [.5, 0, .5]])
+    v = np.array(
+        [[-0.5, -0.5, -0.5], [0.5, -0.5, -0.5], [0.5, 0.5, -0.5], [-0.5, 0.5, -0.5], [-0.5, 0, 0.5], [0.5, 0, 0.5]]
+    )
     t = np.array([[0, 2, 1], [0, 3, 2], [0, 1, 5], [0, 5, 4], [3, 4, 5], [3, 5, 2], [0, 4, 3], [1, 2, 5]], np.int32)
     return v, t
 
@@ -97,8 +99,9 @@ class MeshBuilder:
     _tri_obj: list = field(default_factory=list)
     _objs: list = field(default_factory=list)
 
-    def new_object(self, cls: int, material: Material, yaw: float = 0.0,
-                   origin: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> int:
+    def new_object(
+        self, cls: int, material: Material, yaw: float = 0.0, origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    ) -> int:
         self._objs.append((cls, material, (yaw, *origin)))
         return len(self._objs) - 1
 
@@ -161,5 +164,9 @@ class MeshBuilder:
     def extend(self, other: MeshBuilder) -> MeshBuilder:
         """A new builder holding this builder's objects followed by ``other``'s."""
         off = len(self._objs)
-        return MeshBuilder(self._verts + other._verts, self._tris + other._tris,
-                           self._tri_obj + [o + off for o in other._tri_obj], self._objs + other._objs)
+        return MeshBuilder(
+            self._verts + other._verts,
+            self._tris + other._tris,
+            self._tri_obj + [o + off for o in other._tri_obj],
+            self._objs + other._objs,
+        )

@@ -77,8 +77,9 @@ class Renderer:
             if lit.any():
                 o = hits.points[h][lit] + n[lit] * 0.03
                 rays = np.concatenate([o, np.broadcast_to(self.sun, o.shape)], 1).astype(np.float32)
-                blocked = self.scene.test_occlusions(o3d.core.Tensor(rays), tnear=0.0, tfar=300.0,
-                                                     nthreads=self.nthreads).numpy()
+                blocked = self.scene.test_occlusions(
+                    o3d.core.Tensor(rays), tnear=0.0, tfar=300.0, nthreads=self.nthreads
+                ).numpy()
                 cos[np.flatnonzero(lit)[blocked]] = 0
             sky_light = np.asarray(cap.sky_color) * cap.ambient * (0.75 + 0.25 * n[:, 2:3])
             light = sky_light + np.asarray(cap.sun_color) * cos[:, None]
@@ -90,8 +91,9 @@ class Renderer:
             rgb[~h] = horizon * (1 - e) + np.asarray(cap.sky_color) * e
         return np.clip(rgb, 0, 1)
 
-    def pinhole(self, street_T_cam: np.ndarray, width: int, height: int, fx: float, fy: float, cx: float,
-                cy: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pinhole(
+        self, street_T_cam: np.ndarray, width: int, height: int, fx: float, fy: float, cx: float, cy: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render a pinhole camera (corner pixel convention, OpenCV axes).
 
         Returns rgb (H, W, 3) uint8, class (H, W) uint8 (255 = sky) and z-depth (H, W) float32 metres
@@ -104,8 +106,11 @@ class Renderer:
         origins = np.broadcast_to(t, dirs.shape).astype(np.float32)
         hits = self.cast(origins, dirs)  # t_hit is the z-depth: the camera-frame ray has z = 1
         rgb = self.shade(hits, dirs)
-        return (_to_u8(rgb).reshape(height, width, 3), hits.cls.astype(np.uint8).reshape(height, width),
-                hits.t.reshape(height, width).astype(np.float32))
+        return (
+            _to_u8(rgb).reshape(height, width, 3),
+            hits.cls.astype(np.uint8).reshape(height, width),
+            hits.t.reshape(height, width).astype(np.float32),
+        )
 
     def orthophoto(self, xy: np.ndarray, z_top: float = 120.0) -> tuple[np.ndarray, np.ndarray]:
         """Rays straight down through street-frame pixel centres ``xy`` (H, W, 2) -> rgb (H, W, 3) uint8 and

@@ -114,16 +114,35 @@ class SegmentBuilder:
     def points_to_world(self, p: np.ndarray) -> np.ndarray:
         return p @ self.world_T_street[:3, :3].T + self.world_T_street[:3, 3]
 
-    def _shoot(self, k: int, street_T_cam: np.ndarray, cam: CameraSpec, vid: str, sub: str, time: float,
-               platform: str, sequence: str) -> _Shot:
+    def _shoot(
+        self,
+        k: int,
+        street_T_cam: np.ndarray,
+        cam: CameraSpec,
+        vid: str,
+        sub: str,
+        time: float,
+        platform: str,
+        sequence: str,
+    ) -> _Shot:
         rgb, cls, depth = self.renderer(k).pinhole(street_T_cam, cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
         base = f"{sub}/{vid}"
         write_image(self.folder / f"{base}.png", rgb)
         write_image(self.folder / f"{base}_class.png", cls)
         mm = np.where(np.isfinite(depth) & (depth < 65.535), np.round(depth / DEPTH_SCALE), 0).astype(np.uint16)
         write_image(self.folder / f"{base}_depth.png", mm)
-        view = View(vid, f"{self.rel}/{base}.png", cam, self.to_world(street_T_cam), time, platform, sequence,
-                    self.captures[k].id, f"{self.rel}/{base}_class.png", f"{self.rel}/{base}_depth.png")
+        view = View(
+            vid,
+            f"{self.rel}/{base}.png",
+            cam,
+            self.to_world(street_T_cam),
+            time,
+            platform,
+            sequence,
+            self.captures[k].id,
+            f"{self.rel}/{base}_class.png",
+            f"{self.rel}/{base}_depth.png",
+        )
         return _Shot(view, street_T_cam, rgb, cls, depth)
 
     # --- parts -------------------------------------------------------------------------------
@@ -137,8 +156,18 @@ class SegmentBuilder:
             time = cap.time + f * p.view_step / 8.0  # driving at 8 m/s
             for side, heading in (("L", math.pi / 2), ("R", -math.pi / 2)):
                 T = look(float(x), self.drive_y, CAR_CAMERA_HEIGHT, heading, math.radians(MAP_PITCH_DEG))
-                shots.append(self._shoot(0, T, cam, f"{self.id}_{cap.id}_{f:03d}{side}", "views", time, "car",
-                                         f"{self.id}_{cap.id}_car_{side}"))
+                shots.append(
+                    self._shoot(
+                        0,
+                        T,
+                        cam,
+                        f"{self.id}_{cap.id}_{f:03d}{side}",
+                        "views",
+                        time,
+                        "car",
+                        f"{self.id}_{cap.id}_car_{side}",
+                    )
+                )
         return shots
 
     def tiles(self) -> list[TileRecord]:
@@ -147,13 +176,17 @@ class SegmentBuilder:
         out = []
         for tid, sgn, yaw in (("left", 1, 0.0), ("right", -1, math.pi)):
             c = self.world_T_street @ np.array([0.0, self.drive_y + sgn * TILE_WIDTH / 2, 0.0, 1.0])
-            out.append(TileRecord(tid, Tile(float(c[0]), float(c[1]), float(_wrap(self.yaw + yaw)), TILE_LENGTH,
-                                            TILE_WIDTH, CELL)))
+            out.append(
+                TileRecord(
+                    tid, Tile(float(c[0]), float(c[1]), float(_wrap(self.yaw + yaw)), TILE_LENGTH, TILE_WIDTH, CELL)
+                )
+            )
         return out
 
     def aerial(self, tiles: list[TileRecord]) -> tuple[Aerial, np.ndarray, np.ndarray, tuple[float, float]]:
-        corners = np.concatenate([t.tile.tile_to_world(np.array([[-32.0, -8.0], [32, -8], [32, 8], [-32, 8]]))
-                                  for t in tiles])
+        corners = np.concatenate(
+            [t.tile.tile_to_world(np.array([[-32.0, -8.0], [32, -8], [32, 8], [-32, 8]])) for t in tiles]
+        )
         lo, hi = corners.min(0) - AERIAL_MARGIN, corners.max(0) + AERIAL_MARGIN
         x0, y0 = math.floor(lo[0] / AERIAL_GSD) * AERIAL_GSD, math.ceil(hi[1] / AERIAL_GSD) * AERIAL_GSD
         W = math.ceil((hi[0] - x0) / AERIAL_GSD)
@@ -172,8 +205,14 @@ class SegmentBuilder:
     def lidar(self) -> tuple[np.ndarray, np.ndarray]:
         p = self.preset
         centres = lidar_centres(-p.view_span / 2 - 4, p.view_span / 2 + 4, p.lidar_sweep_step, self.drive_y)
-        xyz, lab = lidar_sweeps(self.renderer(0), centres, p.lidar_beams, p.lidar_azimuth_step_deg, p.lidar_max_range,
-                                rng_for(self.seed, self.index, 2))
+        xyz, lab = lidar_sweeps(
+            self.renderer(0),
+            centres,
+            p.lidar_beams,
+            p.lidar_azimuth_step_deg,
+            p.lidar_max_range,
+            rng_for(self.seed, self.index, 2),
+        )
         xyz = self.points_to_world(xyz)
         write_labelled_ply(self.folder / "points" / "lidar.ply", xyz, lab)
         return xyz, lab
@@ -190,8 +229,12 @@ class SegmentBuilder:
             pc = np.stack([(u + 0.5 - cam.cx) / cam.fx * z, (v + 0.5 - cam.cy) / cam.fy * z, z], 1)
             pts.append(pc @ s.street_T_cam[:3, :3].T + s.street_T_cam[:3, 3])
             labs.append(s.cls.reshape(-1)[pick].astype(np.int32))
-            cams.append((s.street_T_cam, {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
-                                          "width": cam.width, "height": cam.height}))
+            cams.append(
+                (
+                    s.street_T_cam,
+                    {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height},
+                )
+            )
             depths.append(s.depth)
         ids = np.unique(np.concatenate(labs))
         xyz, lab = sfm_points(pts, labs, cams, depths, ids, rng)
@@ -210,10 +253,16 @@ class SegmentBuilder:
                     platform = "car"
                     lane = 1 if rng.random() < 0.5 else -1
                     drive = 0.0 if lane < 0 else math.pi
-                    heading = drive + float(rng.choice([math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, 0.0, math.pi]))
+                    heading = drive + float(
+                        rng.choice([math.pi / 2, -math.pi / 2, math.pi / 2, -math.pi / 2, 0.0, math.pi])
+                    )
                     heading += float(rng.normal(0, math.radians(10)))
                     x, y = float(rng.uniform(-26, 26)), lane * st.lane_width / 2
-                    z, pitch, roll = CAR_CAMERA_HEIGHT + float(rng.normal(0, 0.05)), math.radians(float(rng.normal(-3, 2))), 0.0
+                    z, pitch, roll = (
+                        CAR_CAMERA_HEIGHT + float(rng.normal(0, 0.05)),
+                        math.radians(float(rng.normal(-3, 2))),
+                        0.0,
+                    )
                 else:
                     platform = "backpack"
                     side = 1 if rng.random() < 0.5 else -1
@@ -228,8 +277,16 @@ class SegmentBuilder:
                     break
             cap = self.captures[k]
             vid = f"{self.id}_q{qi:02d}"
-            shot = self._shoot(k, T, cam, vid, "queries", cap.time + float(rng.uniform(0, 900)), platform,
-                               f"{self.id}_{cap.id}_{platform}")
+            shot = self._shoot(
+                k,
+                T,
+                cam,
+                vid,
+                "queries",
+                cap.time + float(rng.uniform(0, 900)),
+                platform,
+                f"{self.id}_{cap.id}_{platform}",
+            )
             out.append(Query(vid, self.id, tile_id, shot.view))
         return out
 
@@ -242,27 +299,60 @@ class SegmentBuilder:
         self.sfm(shots)
         queries = self.queries(tiles)
         bev = bev_top_labels(xyz, lab, origin, AERIAL_GSD, a_cls.shape)
-        polys = [((t.tile.tile_to_world(np.array([[-32.0, -8.0], [32, -8], [32, 8], [-32, 8]])) - origin)
-                  * [1, -1] / AERIAL_GSD) for t in tiles]
+        polys = [
+            (
+                (t.tile.tile_to_world(np.array([[-32.0, -8.0], [32, -8], [32, 8], [-32, 8]])) - origin)
+                * [1, -1]
+                / AERIAL_GSD
+            )
+            for t in tiles
+        ]
         n = self.preset.sheet_views
         pick = np.linspace(0, len(shots) - 1, n).round().astype(int)
-        sheet = contact_sheet([(shots[i].view.id, shots[i].rgb, shots[i].cls) for i in pick], a_rgb, a_cls, bev, polys,
-                              f"{self.id} ({self.preset.name}, seed {self.seed}, split {split_of(self.index)})")
+        sheet = contact_sheet(
+            [(shots[i].view.id, shots[i].rgb, shots[i].cls) for i in pick],
+            a_rgb,
+            a_cls,
+            bev,
+            polys,
+            f"{self.id} ({self.preset.name}, seed {self.seed}, split {split_of(self.index)})",
+        )
         write_contact_sheet(self.folder / "contact_sheet.png", sheet)
         st = self.street
         meta = {
-            "generator": "snapseg.synth", "generator_version": GENERATOR_VERSION, "seed": self.seed,
-            "preset": self.preset.name, "index": self.index, "world_T_street": self.world_T_street.tolist(),
-            "street": {"half_width": st.half_width, "lane_width": st.lane_width, "curb_height": st.curb_height,
-                       "sidewalk_width": st.sidewalk_width, "crossing_x": st.crossing_x,
-                       "cross_half_width": st.cross_half_width, "parking_lane": st.parking_lane},
-            "map_capture": self.captures[0].id, "captures": [c.to_dict() for c in self.captures],
-            "aerial_class": f"{self.rel}/aerial/aerial_class.png", "depth_scale": DEPTH_SCALE,
+            "generator": "snapseg.synth",
+            "generator_version": GENERATOR_VERSION,
+            "seed": self.seed,
+            "preset": self.preset.name,
+            "index": self.index,
+            "world_T_street": self.world_T_street.tolist(),
+            "street": {
+                "half_width": st.half_width,
+                "lane_width": st.lane_width,
+                "curb_height": st.curb_height,
+                "sidewalk_width": st.sidewalk_width,
+                "crossing_x": st.crossing_x,
+                "cross_half_width": st.cross_half_width,
+                "parking_lane": st.parking_lane,
+            },
+            "map_capture": self.captures[0].id,
+            "captures": [c.to_dict() for c in self.captures],
+            "aerial_class": f"{self.rel}/aerial/aerial_class.png",
+            "depth_scale": DEPTH_SCALE,
             "contact_sheet": f"{self.rel}/contact_sheet.png",
         }
-        seg = Segment(self.id, split_of(self.index), [s.view for s in shots], tiles, [aerial],
-                      [PointCloud("lidar", f"{self.rel}/points/lidar.ply", "lidar"),
-                       PointCloud("sfm", f"{self.rel}/points/sfm.ply", "sfm")], meta)
+        seg = Segment(
+            self.id,
+            split_of(self.index),
+            [s.view for s in shots],
+            tiles,
+            [aerial],
+            [
+                PointCloud("lidar", f"{self.rel}/points/lidar.ply", "lidar"),
+                PointCloud("sfm", f"{self.rel}/points/sfm.ply", "sfm"),
+            ],
+            meta,
+        )
         write_json(self.folder / "queries.json", [q.to_dict() for q in queries])
         write_json(self.folder / "segment.json", seg.to_dict())  # last: marks the segment complete
         return seg, queries
@@ -272,8 +362,9 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def _best_tile(world_T_cam: np.ndarray, tiles: list[TileRecord], hfov_deg: float, depth: float = 16.0
-               ) -> tuple[str, float]:
+def _best_tile(
+    world_T_cam: np.ndarray, tiles: list[TileRecord], hfov_deg: float, depth: float = 16.0
+) -> tuple[str, float]:
     """The tile that the camera's ground frustum (to ``depth`` m) overlaps most, and the overlap fraction."""
     fwd = world_T_cam[:2, 2]
     heading = math.atan2(fwd[1], fwd[0])

@@ -6,9 +6,9 @@ stick to the object whatever the camera. Value noise is hash-based (no state, de
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property, partial
-from typing import Callable
 
 import numpy as np
 
@@ -18,8 +18,12 @@ ASPHALT, PAVING, CROSSWALK, FACADE, ROOF, BARK, FOLIAGE, METAL, SIGN, SIGNAL, CA
 
 def _hash(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
     """Integer lattice coordinates (int64 arrays) -> pseudo-random values in [0, 1)."""
-    h = (ix.astype(np.uint32) * np.uint32(73856093)) ^ (iy.astype(np.uint32) * np.uint32(19349663)) \
-        ^ (iz.astype(np.uint32) * np.uint32(83492791)) ^ np.uint32(seed * 2654435761 & 0xFFFFFFFF)
+    h = (
+        (ix.astype(np.uint32) * np.uint32(73856093))
+        ^ (iy.astype(np.uint32) * np.uint32(19349663))
+        ^ (iz.astype(np.uint32) * np.uint32(83492791))
+        ^ np.uint32(seed * 2654435761 & 0xFFFFFFFF)
+    )
     h ^= h >> np.uint32(13)
     h *= np.uint32(1274126177)
     h ^= h >> np.uint32(16)
@@ -48,7 +52,7 @@ def fbm(p: np.ndarray, freq: float, octaves: int = 3, seed: int = 0) -> np.ndarr
     """Fractal sum of value noise, (N,) in [0, 1]."""
     out, amp, total = np.zeros(len(p), np.float32), 1.0, 0.0
     for o in range(octaves):
-        out += amp * value_noise(p, freq * 2 ** o, seed + 101 * o)
+        out += amp * value_noise(p, freq * 2**o, seed + 101 * o)
         total += amp
         amp *= 0.5
     return out / total
@@ -243,14 +247,27 @@ def _plain(h: _Hits, amount: float) -> np.ndarray:
 
 # the albedo of each material kind
 _ALBEDO: dict[int, Callable[[_Hits], np.ndarray]] = {
-    ASPHALT: _asphalt, CROSSWALK: _crosswalk, PAVING: _paving, FACADE: _facade, ROOF: _roof, BARK: _bark,
-    FOLIAGE: _foliage, GRASS: _grass, SIGN: _sign, SIGNAL: _signal, CAR: _car, LAMP: _lamp,
-    METAL: partial(_plain, amount=0.12), CURB: partial(_plain, amount=0.25), PLAIN: partial(_plain, amount=0.3),
+    ASPHALT: _asphalt,
+    CROSSWALK: _crosswalk,
+    PAVING: _paving,
+    FACADE: _facade,
+    ROOF: _roof,
+    BARK: _bark,
+    FOLIAGE: _foliage,
+    GRASS: _grass,
+    SIGN: _sign,
+    SIGNAL: _signal,
+    CAR: _car,
+    LAMP: _lamp,
+    METAL: partial(_plain, amount=0.12),
+    CURB: partial(_plain, amount=0.25),
+    PLAIN: partial(_plain, amount=0.3),
 }
 
 
-def albedo(kind: int, pl: np.ndarray, nl: np.ndarray, c1: np.ndarray, c2: np.ndarray, prm: np.ndarray,
-           seed: np.ndarray) -> np.ndarray:
+def albedo(
+    kind: int, pl: np.ndarray, nl: np.ndarray, c1: np.ndarray, c2: np.ndarray, prm: np.ndarray, seed: np.ndarray
+) -> np.ndarray:
     """Albedo (N, 3) in [0, 1] of N hits on objects of one material ``kind``.
 
     pl, nl: hit points and normals (N, 3) in the object's local frame; c1, c2 (N, 3) colours;

@@ -23,24 +23,52 @@ HALF_LENGTH = 60.0  # the stretch spans x in [-60, 60] m
 DEPTH = 45.0  # lots reach |y| = 45 m
 
 # class ids (snapseg 0-9 and the synthetic extras, see classes.SYNTH_EXTRA_IDS)
-ROAD, SIDEWALK, CROSSWALK, BUILDING, TREE = (CLASS_IDS[c] for c in ("road", "sidewalk", "crosswalk", "building", "tree"))
+ROAD, SIDEWALK, CROSSWALK, BUILDING, TREE = (
+    CLASS_IDS[c] for c in ("road", "sidewalk", "crosswalk", "building", "tree")
+)
 FENCE, POLE, STREET_LIGHT, TRAFFIC_SIGN, TRAFFIC_LIGHT = (
-    CLASS_IDS[c] for c in ("fence", "pole", "street_light", "traffic_sign", "traffic_light"))
+    CLASS_IDS[c] for c in ("fence", "pole", "street_light", "traffic_sign", "traffic_light")
+)
 CAR, TERRAIN, CURB, CLUTTER, OTHER = 10, 11, 12, 13, 14
 
-WALLS = [(0.85, 0.8, 0.7), (0.75, 0.72, 0.68), (0.6, 0.35, 0.28), (0.9, 0.88, 0.82), (0.55, 0.6, 0.65),
-         (0.8, 0.65, 0.45), (0.45, 0.45, 0.48), (0.7, 0.55, 0.5), (0.88, 0.78, 0.6), (0.5, 0.55, 0.45)]
+WALLS = [
+    (0.85, 0.8, 0.7),
+    (0.75, 0.72, 0.68),
+    (0.6, 0.35, 0.28),
+    (0.9, 0.88, 0.82),
+    (0.55, 0.6, 0.65),
+    (0.8, 0.65, 0.45),
+    (0.45, 0.45, 0.48),
+    (0.7, 0.55, 0.5),
+    (0.88, 0.78, 0.6),
+    (0.5, 0.55, 0.45),
+]
 GLASS = [(0.2, 0.28, 0.35), (0.25, 0.3, 0.3), (0.3, 0.33, 0.4), (0.15, 0.2, 0.25)]
 ROOFS = [(0.55, 0.25, 0.2), (0.35, 0.35, 0.38), (0.45, 0.3, 0.25), (0.25, 0.28, 0.3)]
-CAR_PAINT = [(0.7, 0.05, 0.05), (0.05, 0.1, 0.4), (0.9, 0.9, 0.9), (0.1, 0.1, 0.1), (0.5, 0.5, 0.55),
-             (0.2, 0.4, 0.2), (0.8, 0.6, 0.1), (0.3, 0.5, 0.7)]
+CAR_PAINT = [
+    (0.7, 0.05, 0.05),
+    (0.05, 0.1, 0.4),
+    (0.9, 0.9, 0.9),
+    (0.1, 0.1, 0.1),
+    (0.5, 0.5, 0.55),
+    (0.2, 0.4, 0.2),
+    (0.8, 0.6, 0.1),
+    (0.3, 0.5, 0.7),
+]
 SIGN_STYLES = [  # (face colour, border colour, shape resolution 3/4/8/32)
-    ((0.95, 0.95, 0.95), (0.8, 0.05, 0.05), 3), ((0.8, 0.05, 0.05), (0.95, 0.95, 0.95), 8),
-    ((0.1, 0.25, 0.7), (0.95, 0.95, 0.95), 32), ((0.95, 0.8, 0.1), (0.1, 0.1, 0.1), 4),
-    ((0.9, 0.9, 0.9), (0.8, 0.05, 0.05), 32), ((0.1, 0.5, 0.25), (0.95, 0.95, 0.95), 4)]
+    ((0.95, 0.95, 0.95), (0.8, 0.05, 0.05), 3),
+    ((0.8, 0.05, 0.05), (0.95, 0.95, 0.95), 8),
+    ((0.1, 0.25, 0.7), (0.95, 0.95, 0.95), 32),
+    ((0.95, 0.8, 0.1), (0.1, 0.1, 0.1), 4),
+    ((0.9, 0.9, 0.9), (0.8, 0.05, 0.05), 32),
+    ((0.1, 0.5, 0.25), (0.95, 0.95, 0.95), 4),
+]
 SPECIES = {  # name: (summer crown, second crown colour)
-    "round": ((0.2, 0.42, 0.12), (0.1, 0.28, 0.06)), "conifer": ((0.08, 0.25, 0.1), (0.05, 0.15, 0.06)),
-    "column": ((0.28, 0.45, 0.15), (0.15, 0.3, 0.08)), "cluster": ((0.25, 0.38, 0.1), (0.12, 0.25, 0.05))}
+    "round": ((0.2, 0.42, 0.12), (0.1, 0.28, 0.06)),
+    "conifer": ((0.08, 0.25, 0.1), (0.05, 0.15, 0.06)),
+    "column": ((0.28, 0.45, 0.15), (0.15, 0.3, 0.08)),
+    "cluster": ((0.25, 0.38, 0.1), (0.12, 0.25, 0.05)),
+}
 AUTUMN = [(0.8, 0.45, 0.1), (0.85, 0.7, 0.15), (0.7, 0.2, 0.08)]
 
 
@@ -124,8 +152,12 @@ def generate_street(rng: np.random.Generator) -> Street:
     opening = (xi - chw, xi + chw) if intersection else None
 
     # --- per side: curb, sidewalk, grass strip, cross street -------------------------------------
-    pave_mat = Material(T.PAVING, _grey(rng, (0.62, 0.6, 0.57), 0.1), _col(rng, (0.55, 0.42, 0.38), 0.08),
-                        (float(rng.uniform(0.3, 0.8)), float(rng.random() < 0.5), 0, 0))
+    pave_mat = Material(
+        T.PAVING,
+        _grey(rng, (0.62, 0.6, 0.57), 0.1),
+        _col(rng, (0.55, 0.42, 0.38), 0.08),
+        (float(rng.uniform(0.3, 0.8)), float(rng.random() < 0.5), 0, 0),
+    )
     curb_mat = Material(T.CURB, _grey(rng, (0.7, 0.7, 0.68), 0.05))
     strip = float(rng.uniform(1.0, 1.6)) if rng.random() < 0.5 else 0.0
     for s in (1, -1):
@@ -144,15 +176,23 @@ def generate_street(rng: np.random.Generator) -> Street:
             b.slab(walk, x0, x1, ya, yb, -0.3, curb_h)
         if opening:
             # the cross street continues away from the main road, with a zebra and sidewalks
-            croad = b.new_object(ROAD, Material(T.ASPHALT, asphalt, params=(chw, lane_w, 1, 0.0)),
-                                 yaw=math.pi / 2, origin=(xi, 0.0, 0.0))
+            croad = b.new_object(
+                ROAD, Material(T.ASPHALT, asphalt, params=(chw, lane_w, 1, 0.0)), yaw=math.pi / 2, origin=(xi, 0.0, 0.0)
+            )
             z0, z1 = hw + 0.6, hw + 3.6
             for ya, yb in ((hw, z0), (z1, DEPTH)):
                 ya, yb = sorted((s * ya, s * yb))
                 b.slab(croad, xi - chw, xi + chw, ya, yb, -0.3, 0.0)
             ya, yb = sorted((s * z0, s * z1))
-            b.slab(b.new_object(CROSSWALK, zebra, yaw=math.pi / 2, origin=(xi, 0.0, 0.0)), xi - chw, xi + chw,
-                   ya, yb, -0.3, 0.0)
+            b.slab(
+                b.new_object(CROSSWALK, zebra, yaw=math.pi / 2, origin=(xi, 0.0, 0.0)),
+                xi - chw,
+                xi + chw,
+                ya,
+                yb,
+                -0.3,
+                0.0,
+            )
             for sx in (-1, 1):
                 xa, xb = sorted((xi + sx * chw, xi + sx * (chw + 0.15)))
                 xc, xd = sorted((xi + sx * (chw + 0.15), xi + sx * (chw + sw)))
@@ -204,8 +244,12 @@ def _building(b: MeshBuilder, rng: np.random.Generator, x0: float, x1: float, s:
     depth = float(rng.uniform(8, 16))
     style = int(rng.integers(0, 3))
     spacing = float(rng.uniform(2.0, 3.5))
-    mat = Material(T.FACADE, _col(rng, WALLS[int(rng.integers(len(WALLS)))]), _col(rng, GLASS[int(rng.integers(len(GLASS)))]),
-                   (floor_h, spacing, float(rng.uniform(0.35, 0.6)), float(style)))
+    mat = Material(
+        T.FACADE,
+        _col(rng, WALLS[int(rng.integers(len(WALLS)))]),
+        _col(rng, GLASS[int(rng.integers(len(GLASS)))]),
+        (floor_h, spacing, float(rng.uniform(0.35, 0.6)), float(style)),
+    )
     # texture frame: origin at the facade's foot, local x along the facade
     obj = b.new_object(BUILDING, mat, yaw=0.0 if s > 0 else math.pi, origin=((x0 + x1) / 2, s * y_front, 0.0))
     ya, yb = sorted((s * y_front, s * (y_front + depth)))
@@ -217,17 +261,29 @@ def _building(b: MeshBuilder, rng: np.random.Generator, x0: float, x1: float, s:
     elif floors <= 2 and rng.random() < 0.6:  # gable roof
         roof = b.new_object(BUILDING, Material(T.ROOF, _col(rng, ROOFS[int(rng.integers(len(ROOFS)))])))
         rise = float(rng.uniform(2.0, 4.0))
-        b.prism(roof, (x1 - x0 + 0.4, depth + 0.4, rise), ((x0 + x1) / 2, s * (y_front + depth / 2), height + rise / 2 - 0.05))
+        b.prism(
+            roof,
+            (x1 - x0 + 0.4, depth + 0.4, rise),
+            ((x0 + x1) / 2, s * (y_front + depth / 2), height + rise / 2 - 0.05),
+        )
     if style != 2 and rng.random() < 0.5:  # a porch / canopy over the door
         cx = (x0 + x1) / 2
-        b.slab(b.new_object(BUILDING, Material(T.METAL, _col(rng, (0.3, 0.3, 0.32)))), cx - 1.2, cx + 1.2,
-               *sorted((s * (y_front - 0.8), s * y_front)), 2.6, 2.75)
+        b.slab(
+            b.new_object(BUILDING, Material(T.METAL, _col(rng, (0.3, 0.3, 0.32)))),
+            cx - 1.2,
+            cx + 1.2,
+            *sorted((s * (y_front - 0.8), s * y_front)),
+            2.6,
+            2.75,
+        )
 
 
 def _fence(b: MeshBuilder, rng: np.random.Generator, x0: float, x1: float, y: float, z: float) -> None:
     h = float(rng.uniform(1.0, 1.8))
     style = int(rng.integers(0, 3))
-    colour = _col(rng, [(0.45, 0.3, 0.18), (0.15, 0.15, 0.15), (0.2, 0.35, 0.2), (0.75, 0.75, 0.72)][int(rng.integers(4))])
+    colour = _col(
+        rng, [(0.45, 0.3, 0.18), (0.15, 0.15, 0.15), (0.2, 0.35, 0.2), (0.75, 0.75, 0.72)][int(rng.integers(4))]
+    )
     obj = b.new_object(FENCE, Material(T.METAL if style else T.PLAIN, colour))
     n_posts = max(2, int((x1 - x0) / 2.0) + 1)
     for px in np.linspace(x0, x1, n_posts):
@@ -245,8 +301,17 @@ def _fence(b: MeshBuilder, rng: np.random.Generator, x0: float, x1: float, y: fl
 def _add_tree(st: Street, rng: np.random.Generator, x: float, y: float, z: float) -> None:
     species = str(rng.choice(list(SPECIES)))
     size = float(rng.uniform(0.7, 1.4))
-    st.trees.append(Tree(species, x, y, z, float(rng.uniform(1.8, 3.0)) * size, float(rng.uniform(1.4, 2.6)) * size,
-                         AUTUMN[int(rng.integers(len(AUTUMN)))]))
+    st.trees.append(
+        Tree(
+            species,
+            x,
+            y,
+            z,
+            float(rng.uniform(1.8, 3.0)) * size,
+            float(rng.uniform(1.4, 2.6)) * size,
+            AUTUMN[int(rng.integers(len(AUTUMN)))],
+        )
+    )
 
 
 def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, float]]) -> None:
@@ -254,8 +319,12 @@ def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, floa
     b, hw, z = st.static, st.half_width, st.curb_height
     crossings = list(cws)
     if st.cross_half_width:
-        crossings.append((st.crossing_x - st.cross_half_width - st.sidewalk_width,
-                          st.crossing_x + st.cross_half_width + st.sidewalk_width))
+        crossings.append(
+            (
+                st.crossing_x - st.cross_half_width - st.sidewalk_width,
+                st.crossing_x + st.cross_half_width + st.sidewalk_width,
+            )
+        )
     blocked = list(crossings)
     metal = lambda c=(0.45, 0.46, 0.48): Material(T.METAL, _grey(rng, c, 0.08))  # noqa: E731
     y_furn = hw + 0.5
@@ -267,14 +336,20 @@ def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, floa
             hl = float(rng.uniform(3.2, 4.2))
             b.cylinder(pole, 0.08, z, z + hl, xl, s * y_furn, 8)
             facing = math.pi if s < 0 else 0.0
-            box = b.new_object(TRAFFIC_LIGHT, Material(T.SIGNAL, _col(rng, (0.12, 0.12, 0.1), 0.03),
-                                                       params=(float(rng.integers(0, 3)), 0, 0, 0)),
-                               yaw=facing - math.pi / 2, origin=(xl, s * y_furn, z + hl - 0.55))
+            box = b.new_object(
+                TRAFFIC_LIGHT,
+                Material(T.SIGNAL, _col(rng, (0.12, 0.12, 0.1), 0.03), params=(float(rng.integers(0, 3)), 0, 0, 0)),
+                yaw=facing - math.pi / 2,
+                origin=(xl, s * y_furn, z + hl - 0.55),
+            )
             b.box(box, (0.36, 0.3, 1.0), (xl, s * y_furn, z + hl - 0.55), yaw=facing - math.pi / 2)
             # a second head turned towards the road, visible to the side cameras
-            box2 = b.new_object(TRAFFIC_LIGHT, Material(T.SIGNAL, _col(rng, (0.12, 0.12, 0.1), 0.03),
-                                                        params=(float(rng.integers(0, 3)), 0, 0, 0)),
-                                yaw=(-s * math.pi / 2) - math.pi / 2, origin=(xl, s * (y_furn - 0.35), z + hl - 1.8))
+            box2 = b.new_object(
+                TRAFFIC_LIGHT,
+                Material(T.SIGNAL, _col(rng, (0.12, 0.12, 0.1), 0.03), params=(float(rng.integers(0, 3)), 0, 0, 0)),
+                yaw=(-s * math.pi / 2) - math.pi / 2,
+                origin=(xl, s * (y_furn - 0.35), z + hl - 1.8),
+            )
             b.box(box2, (0.36, 0.3, 1.0), (xl, s * (y_furn - 0.35), z + hl - 1.8), yaw=(-s * math.pi / 2) - math.pi / 2)
         blocked.append((x0 - 1.5, x1 + 1.5))
     # street lights with arms over the road
@@ -283,15 +358,21 @@ def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, floa
     for k, xl in enumerate(np.arange(-HALF_LENGTH + offset, HALF_LENGTH, light_step)):
         if not _x_free(xl, blocked, 1.0):
             continue
-        for s in ((1, -1) if rng.random() < 0.4 else ((1,) if k % 2 else (-1,))):
+        for s in (1, -1) if rng.random() < 0.4 else ((1,) if k % 2 else (-1,)):
             h = float(rng.uniform(6.5, 9.0))
             arm = float(rng.uniform(1.5, 3.0))
             pole = b.new_object(STREET_LIGHT, metal((0.35, 0.37, 0.38)))
             b.cylinder(pole, 0.12, z, z + h, xl, s * y_furn, 10)
             b.slab(pole, xl - 0.06, xl + 0.06, *sorted((s * y_furn, s * (y_furn - arm))), z + h - 0.12, z + h)
             head = b.new_object(STREET_LIGHT, Material(T.LAMP, _col(rng, (0.4, 0.4, 0.42), 0.05), (0.95, 0.93, 0.8)))
-            b.slab(head, xl - 0.35, xl + 0.35, *sorted((s * (y_furn - arm + 0.05), s * (y_furn - arm - 0.55))),
-                   z + h - 0.3, z + h - 0.05)
+            b.slab(
+                head,
+                xl - 0.35,
+                xl + 0.35,
+                *sorted((s * (y_furn - arm + 0.05), s * (y_furn - arm - 0.55))),
+                z + h - 0.3,
+                z + h - 0.05,
+            )
         blocked.append((xl - 1.0, xl + 1.0))
     # signs (some changeable) and plain poles (bollards, utility poles)
     n_signs = int(rng.integers(3, 7))
@@ -303,8 +384,18 @@ def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, floa
         s = 1 if i % 2 else -1
         traffic = math.pi if s < 0 else 0.0  # facing the approaching traffic
         facing = float(rng.choice([traffic, -s * math.pi / 2, traffic - math.pi / 4]))
-        st.signs.append((xs, s * y_furn, z, facing, int(rng.integers(len(SIGN_STYLES))), float(rng.uniform(0.3, 0.45)),
-                         bool(rng.random() < 0.4), _col(rng, (0.55, 0.56, 0.58), 0.05)))
+        st.signs.append(
+            (
+                xs,
+                s * y_furn,
+                z,
+                facing,
+                int(rng.integers(len(SIGN_STYLES))),
+                float(rng.uniform(0.3, 0.45)),
+                bool(rng.random() < 0.4),
+                _col(rng, (0.55, 0.56, 0.58), 0.05),
+            )
+        )
         blocked.append((xs - 0.8, xs + 0.8))
     for i in range(int(rng.integers(3, 8))):
         xs = float(rng.uniform(-HALF_LENGTH + 3, HALF_LENGTH - 3))
@@ -351,11 +442,22 @@ def capture_mesh(st: Street, rng: np.random.Generator, season: str, is_map: bool
     """The street as seen in one capture: static layout + trees/grass in ``season`` + parked cars,
     clutter and signs drawn with ``rng`` (the map capture keeps every sign)."""
     b = MeshBuilder()
-    gc = {"winter": ((0.42, 0.4, 0.3), (0.35, 0.32, 0.25)), "spring": ((0.35, 0.55, 0.18), (0.3, 0.45, 0.15)),
-          "summer": ((0.28, 0.45, 0.14), (0.38, 0.4, 0.18)), "autumn": ((0.4, 0.42, 0.18), (0.5, 0.4, 0.2))}[season]
+    gc = {
+        "winter": ((0.42, 0.4, 0.3), (0.35, 0.32, 0.25)),
+        "spring": ((0.35, 0.55, 0.18), (0.3, 0.45, 0.15)),
+        "summer": ((0.28, 0.45, 0.14), (0.38, 0.4, 0.18)),
+        "autumn": ((0.4, 0.42, 0.18), (0.5, 0.4, 0.2)),
+    }[season]
     for x0, x1, y0, y1, zt in st.grass:
-        b.slab(b.new_object(TERRAIN, Material(T.GRASS, _col(rng, gc[0], 0.03), _col(rng, gc[1], 0.03))),
-               x0, x1, y0, y1, -0.3, zt)
+        b.slab(
+            b.new_object(TERRAIN, Material(T.GRASS, _col(rng, gc[0], 0.03), _col(rng, gc[1], 0.03))),
+            x0,
+            x1,
+            y0,
+            y1,
+            -0.3,
+            zt,
+        )
     for tr in st.trees:
         c1, c2 = SPECIES[tr.species]
         if tr.species != "conifer":
@@ -370,8 +472,9 @@ def capture_mesh(st: Street, rng: np.random.Generator, season: str, is_map: bool
         r = tr.crown_r
         top = tr.z + tr.trunk_h
         b.cylinder(trunk, 0.12 + 0.04 * r, tr.z - 0.05, top + r * 0.5, tr.x, tr.y, 8)
-        crown = b.new_object(TREE, Material(T.FOLIAGE, _col(rng, c1, 0.03), _col(rng, c2, 0.03)),
-                             origin=(tr.x, tr.y, top))
+        crown = b.new_object(
+            TREE, Material(T.FOLIAGE, _col(rng, c1, 0.03), _col(rng, c2, 0.03)), origin=(tr.x, tr.y, top)
+        )
         if tr.species == "round":
             b.sphere(crown, (r, r, r * 0.9), (tr.x, tr.y, top + r * 0.8))
         elif tr.species == "conifer":
@@ -393,8 +496,12 @@ def capture_mesh(st: Street, rng: np.random.Generator, season: str, is_map: bool
             pole = b.new_object(POLE, Material(T.METAL, pole_c))
             h = 2.2 + size
             b.cylinder(pole, 0.05, z, z + h + size, x, y, 8)
-            plate_obj = b.new_object(TRAFFIC_SIGN, Material(T.SIGN, face, border, (size, float(bar), 0, 0)),
-                                     yaw=facing - math.pi / 2, origin=(x + 0.08 * math.cos(facing), y + 0.08 * math.sin(facing), z + h))
+            plate_obj = b.new_object(
+                TRAFFIC_SIGN,
+                Material(T.SIGN, face, border, (size, float(bar), 0, 0)),
+                yaw=facing - math.pi / 2,
+                origin=(x + 0.08 * math.cos(facing), y + 0.08 * math.sin(facing), z + h),
+            )
             centre = (x + 0.08 * math.cos(facing), y + 0.08 * math.sin(facing), z + h)
             if res == 4 and style == 5:  # rectangular information sign
                 b.box(plate_obj, (size * 1.8, 0.04, size * 1.2), centre, yaw=facing - math.pi / 2)
@@ -408,7 +515,12 @@ def _car(b: MeshBuilder, rng: np.random.Generator, x: float, y: float, yaw: floa
     length, width = float(rng.uniform(3.8, 4.8)), float(rng.uniform(1.7, 1.9))
     body = b.new_object(CAR, Material(T.CAR, paint, params=(1.05, 0, 0, 0)), yaw=yaw, origin=(x, y, 0.0))
     b.box(body, (length, width, 0.75), (x, y, 0.675), yaw=yaw)
-    b.box(body, (length * 0.55, width * 0.9, 0.55), (x - 0.1 * length * math.cos(yaw), y - 0.1 * length * math.sin(yaw), 1.32), yaw=yaw)
+    b.box(
+        body,
+        (length * 0.55, width * 0.9, 0.55),
+        (x - 0.1 * length * math.cos(yaw), y - 0.1 * length * math.sin(yaw), 1.32),
+        yaw=yaw,
+    )
     wheels = b.new_object(CAR, Material(T.PLAIN, (0.08, 0.08, 0.08)))
     c, s = math.cos(yaw), math.sin(yaw)
     for lx in (-0.33 * length, 0.33 * length):
