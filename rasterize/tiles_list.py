@@ -344,19 +344,9 @@ def tiles_along_trajectory(
 
 def _stations(xy: np.ndarray, spacing: float) -> list[tuple[float, float, float]]:
     """(x, y, yaw) every ``spacing`` m along the polyline xy (V, 2), from its first vertex."""
-    seg = np.diff(xy, axis=0)
-    seglen = np.hypot(seg[:, 0], seg[:, 1])
-    keep = seglen > 0
-    seg, seglen, starts = seg[keep], seglen[keep], xy[:-1][keep]
-    if not len(seg):
-        return []
-    cum = np.concatenate([[0.0], np.cumsum(seglen)])
-    s = np.arange(0.0, cum[-1] + 1e-9, spacing)
-    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
-    frac = (s - cum[k]) / seglen[k]
-    pos = starts[k] + seg[k] * frac[:, None]
-    yaw = np.arctan2(seg[k, 1], seg[k, 0])
-    return [(float(x), float(y), float(a)) for (x, y), a in zip(pos, yaw)]
+    from snapseg.layout import stations_along
+
+    return [(float(x), float(y), float(a)) for x, y, a in stations_along(xy, spacing)]
 
 
 def write_tiles_csv(path: str | Path, tiles: list[NamedTile]) -> None:
