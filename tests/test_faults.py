@@ -100,7 +100,7 @@ def test_kill_9_during_pretraining_resumes_from_the_checkpoint(one_map, tmp_path
     probe = _Steps()
     config = settings(build_parser("pretrain").parse_args(_pretrain_args(one_map, cut)))
     train(one_map, cut, config, callbacks=[probe], progress=False)
-    assert "held no checkpoint" not in capsys.readouterr().out
+    assert "held no checkpoint" not in capsys.readouterr().err
     assert probe.steps == [2, 3, 4, 5]
     assert _step(last) == _step(full / "checkpoints" / "last.ckpt") == 6
     assert (cut / "pretrain.json").read_bytes() == (full / "pretrain.json").read_bytes()
@@ -114,7 +114,7 @@ def test_kill_9_before_the_first_checkpoint_leaves_a_folder_that_starts_afresh(o
     assert not (out / "checkpoints" / "last.ckpt").exists()
     capsys.readouterr()
     assert main(_pretrain_args(one_map, out, steps=2)) == 0
-    assert "held no checkpoint" in capsys.readouterr().out
+    assert "held no checkpoint" in capsys.readouterr().err
     assert _step(out / "checkpoints" / "last.ckpt") == 2
     assert sorted(p.name for p in (out / "logs").iterdir()) == ["version_0"]  # the dead attempt's log is gone
 

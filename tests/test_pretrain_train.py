@@ -108,7 +108,7 @@ def test_cli_run_folder_and_resume(dataset, tmp_path, capsys):
     assert all(torch.equal(final[k], again[k]) for k in final)
     # a runtime key may change: more steps extend the run from step 3, and pretrain.json records them
     assert main(args[:-4] + ["--max-steps", "5", "--val-every", "2"]) == 0
-    assert "max_steps 3 -> 5" in capsys.readouterr().out
+    assert "max_steps 3 -> 5" in capsys.readouterr().err
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 5
     assert json.loads((run / "pretrain.json").read_text())["max_steps"] == 5
 
