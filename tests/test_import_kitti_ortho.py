@@ -6,7 +6,6 @@ the source files."""
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 from pathlib import Path
@@ -25,21 +24,6 @@ from snapseg.tiles import Tile
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real data folder {REAL} is absent (fresh clone)")
 
-
-def _cli_ready() -> str | None:
-    """Why `snapseg import` cannot run through snapseg.cli.main yet (None when it can)."""
-    from snapseg.cli import COMMANDS
-
-    if "import" not in COMMANDS:
-        return "snapseg.cli has no 'import' command registered"
-    try:
-        importlib.import_module("snapseg.layout")
-    except ImportError as e:
-        return f"snapseg.layout is not importable ({e})"
-    return None
-
-
-needs_cli = pytest.mark.skipif(_cli_ready() is not None, reason=str(_cli_ready()))
 
 # --- KITTI ------------------------------------------------------------------------------------------
 # KITTI odometry sequence 00, calib.txt (rectified projection matrices and velodyne -> cam0)
@@ -272,7 +256,6 @@ def test_kitti_missing_files_are_input_errors(tmp_path, missing):
     assert Path(missing).name in str(e.value) and "\n" not in str(e.value)
 
 
-@needs_cli
 def test_kitti_missing_calib_cli_one_line(tmp_path, capsys):
     from snapseg.cli import main
 
@@ -283,7 +266,6 @@ def test_kitti_missing_calib_cli_one_line(tmp_path, capsys):
     assert rc == 2 and len(err.splitlines()) == 1 and "calib.txt" in err and "Traceback" not in err
 
 
-@needs_cli
 def test_kitti_import_end_to_end_validates(tmp_path, capsys):
     from snapseg.cli import main
 
@@ -525,7 +507,6 @@ def test_corrupt_geotiff_is_one_line_error(tmp_path):
 
 
 @real
-@needs_cli
 def test_corrupt_geotiff_cli_exit_2(tmp_path, capsys):
     from snapseg.cli import main
 
@@ -595,7 +576,6 @@ def test_world_file_orthophoto_in_feet(tmp_path):
     assert good < 3.0 and off > 2 * good, (good, off)
 
 
-@needs_cli
 def test_kitti_orthophoto_and_relayout_end_to_end(tmp_path, capsys):
     """import kitti -> import orthophoto (no CRS on either side: the file is in KITTI's world frame) ->
     snapseg layout with other tiles: the orthophoto is re-attached to the new segments."""

@@ -635,7 +635,6 @@ def test_opensfm_several_reconstructions(tmp_path, capsys):
 
 @real
 def test_opensfm_import_end_to_end(tmp_path, capsys):
-    pytest.importorskip("snapseg.layout")
     from snapseg.capture import read_capture
     from snapseg.dataset import DatasetReader
 
@@ -663,7 +662,6 @@ def test_opensfm_import_end_to_end(tmp_path, capsys):
 
 
 def test_colmap_import_end_to_end(tmp_path, capsys):
-    pytest.importorskip("snapseg.layout")
     from snapseg.dataset import DatasetReader
 
     rec, _ = build_model()
