@@ -15,16 +15,23 @@ Every function accepts numpy arrays (computed in float64 when given float64) or 
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from .geometry import Pose2
+if TYPE_CHECKING:
+    import torch
+
+    from .geometry import Pose2
 
 
 def _xp(a):
-    return torch if isinstance(a, torch.Tensor) else np
+    """torch for a tensor, else numpy. torch is not imported here: a tensor means it already is, and numpy-only
+    users (the rasterizer and its worker processes) save its 1 s and 230 MB of import."""
+    torch = sys.modules.get("torch")
+    return torch if torch is not None and isinstance(a, torch.Tensor) else np
 
 
 @dataclass(frozen=True)
@@ -68,8 +75,13 @@ class Tile:
     def to_dict(self) -> dict:
         return asdict(self)
 
-    def world_T_tile(self, dtype: torch.dtype = torch.float64) -> Pose2:
-        return Pose2.from_xy_angle(self.cx, self.cy, self.yaw, dtype=dtype)
+    def world_T_tile(self, dtype: torch.dtype | None = None) -> Pose2:
+        """The tile's pose in the world (``dtype`` default float64)."""
+        import torch
+
+        from .geometry import Pose2
+
+        return Pose2.from_xy_angle(self.cx, self.cy, self.yaw, dtype=dtype or torch.float64)
 
     # --- frames -----------------------------------------------------------------------------
     def world_to_tile(self, xy):

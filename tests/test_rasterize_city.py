@@ -6,6 +6,9 @@ from __future__ import annotations
 import json
 import math
 import re
+import subprocess
+import sys
+import zipfile
 from pathlib import Path
 
 import laspy
@@ -107,7 +110,7 @@ def test_tiles_across_chunks_and_files_equal_single_tile_path(tmp_path, capsys):
         "0.5,4.5",
     )
     assert code == 0, err
-    assert "d.npz: no point falls inside the tile" in err
+    assert "1 of 4 tiles have no point inside (empty rasters: d;" in err
     tiles, _ = read_tiles(tmp_path / "tiles.csv", TileDefaults(z_min=0.5, z_max=4.5))
     got = load_dir(out)
     assert sorted(got) == ["a", "b", "c", "d"]
@@ -462,6 +465,38 @@ def test_fast_npz_holds_the_arrays_of_raster_save(tmp_path):
         for name in a.files:
             assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
     assert_same(RasterResult.load(tmp_path / "fast.npz"), r)
+    with zipfile.ZipFile(tmp_path / "fast.npz") as z:  # a valid zip: CRCs and sizes checked by zipfile itself
+        assert z.testzip() is None and [i.compress_type for i in z.infolist()] == [zipfile.ZIP_DEFLATED] * 9
+    save_raster_npz(r, tmp_path / "again.npz")  # no timestamps inside: equal rasters give equal bytes
+    assert (tmp_path / "again.npz").read_bytes() == (tmp_path / "fast.npz").read_bytes()
+
+
+def test_npz_bytes_round_trips_any_plain_array(tmp_path):
+    from rasterize.output import npz_bytes
+
+    rng = np.random.default_rng(4)
+    arrays = {
+        "empty": np.zeros((0, 3), np.float32),
+        "scalar": np.array(7, np.int16),
+        "strided": rng.integers(0, 9, (40, 30), np.uint32)[::3, ::-2],  # not contiguous: written in C order
+        "text": np.array(["road", "sidewalk"]),
+        "big_endian": np.arange(5, dtype=">f8"),
+        "flags": rng.random((50, 4)) < 0.1,
+    }
+    (tmp_path / "a.npz").write_bytes(npz_bytes(arrays))
+    with np.load(tmp_path / "a.npz") as z:
+        assert z.files == list(arrays)
+        for name, a in arrays.items():
+            assert z[name].dtype == a.dtype and z[name].shape == a.shape and np.array_equal(z[name], a), name
+    with pytest.raises(TypeError, match="object"):
+        npz_bytes({"o": np.array([{}], dtype=object)})
+
+
+def test_rasterizer_does_not_import_torch():
+    """The many-tile path and its worker processes stay numpy-only (torch costs ~1 s and ~230 MB per process)."""
+    code = "import sys, rasterize.stream, rasterize.output, rasterize.cli; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
 
 
 def test_grid_candidates_hold_every_kept_point():
