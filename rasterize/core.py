@@ -255,13 +255,23 @@ def finalize(
     (any integer dtype): counts, observed, surface argmax and object thresholds. ``num_in_tile``
     defaults to the histogram's total."""
     rows, cols = tile.shape
-    hist = hist.reshape(rows, cols, SLOTS)
-    counts = hist[..., 1:].astype(np.uint32)
-    observed = hist.any(axis=-1)
-    surf = counts[..., :NUM_SURFACE]
-    surface = np.argmax(surf, axis=-1).astype(np.uint8)  # ties go to the earlier class
-    surface[surf.sum(axis=-1, dtype=np.int64) < params.min_surface_points] = NO_SURFACE
-    objects = counts[..., NUM_SURFACE:] >= params.object_min_points
+    hist = hist.reshape(rows * cols, SLOTS)
+    counts = hist[:, 1:].astype(np.uint32)
+    # slot-major copy (11, cells): the reductions over a cell's slots run as whole-array operations along
+    # the cells (numpy reduces a 5- or 11-long row axis ~10x slower, one row at a time)
+    slot = np.ascontiguousarray(hist.T)
+    observed = np.logical_or.reduce(slot, axis=0)
+    surf = slot[1 : 1 + NUM_SURFACE]
+    best = surf[0].copy()
+    surface = np.zeros(rows * cols, np.uint8)
+    for k in range(1, NUM_SURFACE):  # argmax over the surface classes; ties go to the earlier class
+        np.copyto(surface, np.uint8(k), where=surf[k] > best)
+        np.maximum(best, surf[k], out=best)
+    total = np.add.reduce(surf, axis=0, dtype=np.int64)
+    np.copyto(surface, np.uint8(NO_SURFACE), where=total < params.min_surface_points)
+    objects = counts[:, NUM_SURFACE:] >= params.object_min_points
+    surface, observed = surface.reshape(rows, cols), observed.reshape(rows, cols)
+    counts, objects = counts.reshape(rows, cols, -1), objects.reshape(rows, cols, -1)
     num_in = int(hist.sum(dtype=np.int64)) if num_in_tile is None else num_in_tile
     return RasterResult(surface, objects, counts, observed, tile, params, num_points, num_in, num_nonfinite)
 
