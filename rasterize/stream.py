@@ -287,7 +287,8 @@ class Partial:
 
 
 def _chunks(job: Job, task: Task) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """(xyz (n, 3) float64, labels (n,) integer) chunks of the task's points, in file order."""
+    """(xyz (n, 3) float64, labels (n,) integer) chunks of the task's points, in file order. The arrays of a
+    LAS chunk are overwritten by the next one: use them before advancing."""
     f = job.files[task.file]
     if f.fmt not in _LAS:
         xyz, labels = read_points(f.path, f.fmt, job.label_attribute)
@@ -308,13 +309,17 @@ def _chunks(job: Job, task: Task) -> Iterator[tuple[np.ndarray, np.ndarray]]:
             if task.start:
                 reader.seek(task.start)
             left = task.stop - task.start
+            buf = np.empty((min(job.chunk_points, left), 3), np.float64)  # reused: the chunks are yielded as views
             while left > 0:
                 pts = reader.read_points(min(job.chunk_points, left))
                 if len(pts) == 0:
                     raise InputError(f.path, f"truncated: ends before the {f.count} points its header declares")
                 left -= len(pts)
-                xyz = np.empty((len(pts), 3), np.float64)
-                xyz[:, 0], xyz[:, 1], xyz[:, 2] = pts.x, pts.y, pts.z  # as read_las: bit-identical values
+                xyz = buf[: len(pts)]
+                for k, name in enumerate("XYZ"):  # laspy's own scaling, (X * scale) + offset in float64, in place:
+                    col = xyz[:, k]  # bit-identical to pts.x (read_las), without its temporaries
+                    np.multiply(pts.array[name], pts.scales[k], out=col)
+                    col += pts.offsets[k]
                 yield xyz, np.asarray(pts.classification, np.uint8)
     except InputError:
         raise
@@ -775,11 +780,13 @@ def rasterize_tiles(
                 bar.close()
         index.update(writer.features)
         summary.written = [t.id for t in pending if t.id in writer.features]
-        summary.warnings += [
-            f"{out / t.id}.npz: no point falls inside the tile: the raster is empty"
-            for t in pending
-            if t.id in writer.empty
-        ]
+        empty = [t.id for t in pending if t.id in writer.empty]
+        if empty:
+            shown = ", ".join(empty[:3]) + (", ..." if len(empty) > 3 else "")
+            summary.warnings.append(
+                f"{out}: {len(empty)} of {len(pending)} tiles have no point inside (empty rasters: {shown}; "
+                f"index.geojson lists every tile's points)"
+            )
         summary.warnings += [
             f"{files[i].path}: dropped {n} points with non-finite coordinates" for i, n in sorted(nonfinite.items())
         ]
