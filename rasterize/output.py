@@ -66,8 +66,8 @@ _DOS_DATE = (1 << 5) | 1  # 1980-01-01 00:00: fixed, so equal rasters give equal
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    """An NPZ (zip of ``<name>.npy`` members, deflated with ``Z_RLE``) of ``arrays`` (none may be an object
-    array). Written here rather than through ``zipfile``, whose members always use zlib's default
+    """An NPZ (zip of ``<name>.npy`` members, deflated with ``Z_RLE``, those under 1 KB stored) of ``arrays``
+    (none may be an object array). Written here rather than through ``zipfile``, whose members always use zlib's default
     strategy and its slower implementation; members stay under 4 GiB (tiles), so no zip64 is needed."""
     out, central = io.BytesIO(), []
     for name, a in arrays.items():
@@ -78,12 +78,16 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
         npy = io.BytesIO()  # the .npy header (format 1.0), then the array's bytes, uncopied
         np.lib.format.write_array_header_1_0(npy, np.lib.format.header_data_from_array_1_0(a))
         header, body = npy.getvalue(), memoryview(a.reshape(-1)).cast("B")
-        comp = _zlib.compressobj(1, _zlib.DEFLATED, -15, 8, _zlib.Z_RLE)
-        data = comp.compress(header) + comp.compress(body) + comp.flush()
-        crc, size, fname = _zlib.crc32(body, _zlib.crc32(header)), len(header) + len(body), f"{name}.npy".encode()
+        size = len(header) + len(body)
+        if size < 1024:  # stored: deflating a few bytes costs more (~40 us per stream) than it saves
+            method, data = 0, header + body.tobytes()
+        else:
+            comp = _zlib.compressobj(1, _zlib.DEFLATED, -15, 8, _zlib.Z_RLE)
+            method, data = 8, comp.compress(header) + comp.compress(body) + comp.flush()
+        crc, fname = _zlib.crc32(body, _zlib.crc32(header)), f"{name}.npy".encode()
         if max(size, len(data), out.tell()) >= 0xFFFFFFFF:
             raise ValueError(f"array {name!r} is too large for a tile NPZ (zip64 needed)")
-        head = (20, 0, 8, 0, _DOS_DATE, crc, len(data), size, len(fname))
+        head = (20, 0, method, 0, _DOS_DATE, crc, len(data), size, len(fname))
         central.append(_CENTRAL.pack(0x02014B50, 0x0314, *head, 0, 0, 0, 0, 0o100644 << 16, out.tell()) + fname)
         out.write(_LOCAL.pack(0x04034B50, *head, 0) + fname)
         out.write(data)

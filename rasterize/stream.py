@@ -578,8 +578,11 @@ def occupied_cells(tile: Tile, counts: np.ndarray | Counts) -> tuple[np.ndarray,
             first = np.flatnonzero(np.concatenate([[True], nz[1:] != nz[:-1]]))
             nz, vals = nz[first], np.add.reduceat(vals, first).astype(np.uint32)
     nz = nz.astype(np.int64)
-    cell = nz // SLOTS
-    cells, row = np.unique(cell, return_inverse=True)
+    cell = nz // SLOTS  # non-decreasing, as nz ascends: a cell's entries are adjacent
+    new = np.empty(len(cell), bool)
+    new[:1] = True
+    np.not_equal(cell[1:], cell[:-1], out=new[1:])
+    cells, row = cell[new], np.cumsum(new) - 1
     hist = np.zeros((len(cells), SLOTS), np.uint32)
     hist[row, nz - cell * SLOTS] = vals  # entries are unique: plain assignment
     return cells, hist

@@ -466,7 +466,12 @@ def test_fast_npz_holds_the_arrays_of_raster_save(tmp_path):
             assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
     assert_same(RasterResult.load(tmp_path / "fast.npz"), r)
     with zipfile.ZipFile(tmp_path / "fast.npz") as z:  # a valid zip: CRCs and sizes checked by zipfile itself
-        assert z.testzip() is None and [i.compress_type for i in z.infolist()] == [zipfile.ZIP_DEFLATED] * 9
+        assert z.testzip() is None
+        assert all(
+            i.compress_type == (zipfile.ZIP_STORED if i.file_size < 1024 else zipfile.ZIP_DEFLATED)
+            for i in z.infolist()
+        )
+        assert z.getinfo("counts.npy").compress_type == zipfile.ZIP_DEFLATED
     save_raster_npz(r, tmp_path / "again.npz")  # no timestamps inside: equal rasters give equal bytes
     assert (tmp_path / "again.npz").read_bytes() == (tmp_path / "fast.npz").read_bytes()
 
