@@ -13,7 +13,8 @@ RSS of the largest process (getrusage(RUSAGE_CHILDREN)), and the peak of the who
 0.2 s, as summed RSS (shared pages counted once per process) and as summed PSS (shared pages split between
 the processes: what the tree really holds). Runs:
   - bare decode: laspy + lazrs chunked reads of x, y, z, classification of every file, one process, with
-    laspy's default (parallel, rayon) lazrs backend and with the single-threaded one;
+    laspy's default (parallel, rayon) lazrs backend and with the single-threaded one, decompressing every
+    LAZ layer; and the parallel one decompressing only the layers the CLI decodes (x/y, z, classification);
   - the CLI end to end with --workers 1 and 2 (ratio to the parallel bare decode's points/s);
   - at --small: --scheduler local (dask LocalCluster, 2 workers) against --workers 2 (same outputs,
     overhead), and 5 tiles checked cell for cell against bin_points on all points.
@@ -142,9 +143,11 @@ def make_collection(folder: Path, n: int) -> list[Path]:
 BARE = r"""
 import sys, time, laspy, numpy as np
 backend = {"parallel": laspy.LazBackend.LazrsParallel, "single": laspy.LazBackend.Lazrs}[sys.argv[1]]
+sel = laspy.DecompressionSelection
+layers = {"all": sel.all(), "xyzc": sel.XY_RETURNS_CHANNEL | sel.Z | sel.CLASSIFICATION}[sys.argv[2]]
 t = time.perf_counter(); n = 0
-for path in sys.argv[2:]:
-    with laspy.open(path, laz_backend=backend) as f:
+for path in sys.argv[3:]:
+    with laspy.open(path, laz_backend=backend, decompression_selection=layers) as f:
         for p in f.chunk_iterator(1_000_000):
             x, y, z, c = np.asarray(p.x), np.asarray(p.y), np.asarray(p.z), np.asarray(p.classification)
             n += len(x)
@@ -284,11 +287,12 @@ def run_size(work: Path, n: int, tiles: Path, dask: bool, repeat: int, tree: Pat
     their median reported; walls and CPU times are medians over the rounds, RSS the maximum."""
     files = make_collection(work / f"laz_{n}", n)
     size_mb = sum(f.stat().st_size for f in files) / 2**20
-    runs = {
-        "bare_parallel": ("bare", "parallel"),
-        "bare_single": ("bare", "single"),
-        "w1": ("cli", "--workers", "1"),
+    runs = {  # in this order: each CLI run next to the reference of its ratio, so both see about the same load
+        "bare_parallel": ("bare", "parallel", "all"),
         "w2": ("cli", "--workers", "2"),
+        "bare_parallel_layers": ("bare", "parallel", "xyzc"),  # only the layers the CLI decodes
+        "w1": ("cli", "--workers", "1"),
+        "bare_single": ("bare", "single", "all"),
     }
     if dask:
         runs["dask"] = ("cli", "--workers", "2", "--scheduler", "local")
@@ -314,8 +318,9 @@ def run_size(work: Path, n: int, tiles: Path, dask: bool, repeat: int, tree: Pat
             "tree_pss_mb": max(r["tree_pss_mb"] for r in rs),
             "loads": [r["load"] for r in rs],
         }
-        if name not in ("bare_parallel", "bare_single"):
+        if not name.startswith("bare"):
             row[name]["ratio"] = med([b["wall"] / r["wall"] for b, r in zip(got["bare_parallel"], rs)])
+            row[name]["ratio_layers"] = med([b["wall"] / r["wall"] for b, r in zip(got["bare_parallel_layers"], rs)])
             row[name]["ratio_single"] = med([b["wall"] / r["wall"] for b, r in zip(got["bare_single"], rs)])
     hashes = {name: outputs_hash(work / f"out_{n}_{name}") for name in runs if not name.startswith("bare")}
     row["hashes"] = hashes
@@ -365,7 +370,9 @@ def main() -> None:
         )
         print(
             f"{'':>11} loads {r['w2']['loads']}, bare decode CPU {r['bare_single']['cpu']:.1f} s (1 thread) / "
-            f"{r['bare_parallel']['cpu']:.1f} s (parallel)"
+            f"{r['bare_parallel']['cpu']:.1f} s (parallel); bare parallel of the CLI's layers only "
+            f"{r['bare_parallel_layers']['pts_s'] / 1e6:.2f} Mpt/s: w1 {r['w1']['ratio_layers']:.2f}x, "
+            f"w2 {r['w2']['ratio_layers']:.2f}x of it; w2 walls {r['w2']['walls']}"
         )
     small = rows[args.small]
     if "dask" in small:
