@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.atomic import save_npz
+from snapseg.atomic import write_bytes
 from snapseg.classes import (
     CLASSES,
     IGNORED,
@@ -38,6 +38,7 @@ from snapseg.classes import (
     get_class_map,
 )
 from snapseg.errors import InputError
+from snapseg.npz import npz_bytes
 from snapseg.tiles import Tile
 
 SLOTS = len(CLASSES) + 1  # slot 0 = ignored label, slot 1 + c = class c
@@ -81,22 +82,26 @@ class RasterResult:
     num_in_tile: int = 0  # points binned (inside the tile and z-range, finite)
     num_nonfinite: int = 0  # points dropped for a NaN/inf coordinate
 
-    def save(self, path: str | Path) -> Path:
-        """Write the raster NPZ atomically (format in docs/rasterize.md; loadable without pickle)."""
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The named arrays of the raster NPZ (format in docs/format.md; no copies where dtypes are right)."""
         t = self.tile
         z_range = [np.nan if t.z_min is None else t.z_min, np.nan if t.z_max is None else t.z_max]
-        save_npz(
-            path,
-            surface=self.surface.astype(np.uint8),
-            objects=self.objects.astype(bool),
-            counts=self.counts.astype(np.uint32),
-            observed=self.observed.astype(bool),
+        return dict(
+            surface=np.asarray(self.surface, np.uint8),
+            objects=np.asarray(self.objects, bool),
+            counts=np.asarray(self.counts, np.uint32),
+            observed=np.asarray(self.observed, bool),
             surface_classes=np.array(SURFACE_CLASSES),
             object_classes=np.array(OBJECT_CLASSES),
             tile=t.to_array(),
             z_range=np.array(z_range, np.float64),
             min_points=np.array([self.params.min_surface_points, self.params.object_min_points], np.int64),
         )
+
+    def save(self, path: str | Path) -> Path:
+        """Write the raster NPZ atomically (:mod:`snapseg.npz`: deflated with ``Z_RLE``, ~18 KB and ~1 ms
+        for an 80 x 320 tile; loadable by np.load without pickle)."""
+        write_bytes(path, npz_bytes(self.arrays()))
         return Path(path)
 
     @classmethod

@@ -652,13 +652,13 @@ class TileWriter:
         self._collect([f for f in self._futures if f.done()])  # a failed write stops the run early
 
     def _write(self, name: str, tile: Tile, counts: np.ndarray | Counts) -> tuple[str, dict, bool]:
-        from .output import save_raster_npz, tile_index_feature, write_geotiff
+        from .output import tile_index_feature, write_geotiff
 
         result = finalize_sparse(tile, counts, self.params)
         del counts
         if self.geotiff:
             write_geotiff(result, self.out / f"{name}.tif", self.crs)
-        save_raster_npz(result, self.out / f"{name}.npz")  # last: an existing NPZ means the tile is complete
+        result.save(self.out / f"{name}.npz")  # last: an existing NPZ means the tile is complete
         return name, tile_index_feature(name, result), result.num_in_tile == 0
 
     def _collect(self, done) -> None:

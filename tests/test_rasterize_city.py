@@ -8,7 +8,6 @@ import math
 import re
 import subprocess
 import sys
-import zipfile
 from pathlib import Path
 
 import laspy
@@ -450,51 +449,6 @@ def test_finalize_sparse_equals_finalize():
                 a, b = getattr(got, name), getattr(exp, name)
                 assert a.dtype == b.dtype and np.array_equal(a, b), (trial, name)
             assert (got.num_in_tile, got.tile, got.params) == (exp.num_in_tile, exp.tile, exp.params)
-
-
-def test_fast_npz_holds_the_arrays_of_raster_save(tmp_path):
-    from rasterize.output import save_raster_npz
-
-    rng = np.random.default_rng(2)
-    xyz = np.column_stack([rng.uniform(-5, 5, 500), rng.uniform(-3, 3, 500), rng.uniform(0, 3, 500)])
-    r = bin_points(xyz, rng.integers(-1, 10, 500), Tile(0.0, 0.0, 0.2, 8.0, 4.0, 0.5, z_min=0.5), RasterParams(1, 2))
-    r.save(tmp_path / "ref.npz")
-    save_raster_npz(r, tmp_path / "fast.npz")
-    with np.load(tmp_path / "ref.npz") as a, np.load(tmp_path / "fast.npz") as b:
-        assert a.files == b.files
-        for name in a.files:
-            assert a[name].dtype == b[name].dtype and a[name].tobytes() == b[name].tobytes(), name
-    assert_same(RasterResult.load(tmp_path / "fast.npz"), r)
-    with zipfile.ZipFile(tmp_path / "fast.npz") as z:  # a valid zip: CRCs and sizes checked by zipfile itself
-        assert z.testzip() is None
-        assert all(
-            i.compress_type == (zipfile.ZIP_STORED if i.file_size < 1024 else zipfile.ZIP_DEFLATED)
-            for i in z.infolist()
-        )
-        assert z.getinfo("counts.npy").compress_type == zipfile.ZIP_DEFLATED
-    save_raster_npz(r, tmp_path / "again.npz")  # no timestamps inside: equal rasters give equal bytes
-    assert (tmp_path / "again.npz").read_bytes() == (tmp_path / "fast.npz").read_bytes()
-
-
-def test_npz_bytes_round_trips_any_plain_array(tmp_path):
-    from rasterize.output import npz_bytes
-
-    rng = np.random.default_rng(4)
-    arrays = {
-        "empty": np.zeros((0, 3), np.float32),
-        "scalar": np.array(7, np.int16),
-        "strided": rng.integers(0, 9, (40, 30), np.uint32)[::3, ::-2],  # not contiguous: written in C order
-        "text": np.array(["road", "sidewalk"]),
-        "big_endian": np.arange(5, dtype=">f8"),
-        "flags": rng.random((50, 4)) < 0.1,
-    }
-    (tmp_path / "a.npz").write_bytes(npz_bytes(arrays))
-    with np.load(tmp_path / "a.npz") as z:
-        assert z.files == list(arrays)
-        for name, a in arrays.items():
-            assert z[name].dtype == a.dtype and z[name].shape == a.shape and np.array_equal(z[name], a), name
-    with pytest.raises(TypeError, match="object"):
-        npz_bytes({"o": np.array([{}], dtype=object)})
 
 
 def test_rasterizer_does_not_import_torch():
