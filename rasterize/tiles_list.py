@@ -171,6 +171,9 @@ def _read_geojson(path: Path, text: str, defaults: TileDefaults) -> tuple[list[t
     return out, _crs_name(path, doc)
 
 
+_GEOMETRIES = ("Point", "MultiPoint", "LineString", "MultiLineString", "Polygon", "MultiPolygon", "GeometryCollection")
+
+
 def _geojson(path: Path, text: str) -> dict:
     try:
         doc = json.loads(text)
@@ -178,10 +181,12 @@ def _geojson(path: Path, text: str) -> dict:
         raise InputError(path, f"not valid JSON: {e.msg} at line {e.lineno}") from None
     if not isinstance(doc, dict):
         raise InputError(path, "GeoJSON must be an object")
+    if doc.get("type") in _GEOMETRIES:  # a bare geometry (valid GeoJSON, RFC 7946 section 3.1) is one Feature
+        doc = {"type": "Feature", "geometry": doc, "properties": {}, "crs": doc.get("crs")}
     if doc.get("type") == "Feature":
         doc = {"type": "FeatureCollection", "features": [doc], "crs": doc.get("crs")}
     elif doc.get("type") != "FeatureCollection" or not isinstance(doc.get("features"), list):
-        raise InputError(path, "GeoJSON must be a FeatureCollection (or one Feature)")
+        raise InputError(path, "GeoJSON must be a FeatureCollection, a Feature or a geometry")
     return doc
 
 

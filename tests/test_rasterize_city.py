@@ -132,6 +132,32 @@ def test_tiles_across_chunks_and_files_equal_single_tile_path(tmp_path, capsys):
         assert np.allclose(u.tile.to_array(), t.tile.to_array(), atol=1e-9)
 
 
+REAL_LAZ = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "las" / "ahn3_delft_1.laz"
+
+
+@pytest.mark.skipif(not REAL_LAZ.is_file(), reason=f"real data file {REAL_LAZ} is absent (fresh clone)")
+def test_real_ahn3_laz_tiles_along_a_line_equal_single_tile_path(tmp_path, capsys):
+    """The real AHN3 Delft crop (LAZ 1.2, point format 1: no layered compression, 640k points, classes 1, 2,
+    6, 9, 26) streamed in 50k-point chunks by 2 workers into tiles along a diagonal: each tile equals the
+    single-tile path on all points of the file."""
+    line = tmp_path / "line.geojson"
+    line.write_text(json.dumps({"type": "LineString", "coordinates": [[84820.0, 447430.0], [84985.0, 447625.0]]}))
+    out = tmp_path / "out"
+    code, err = run_cli(
+        capsys, REAL_LAZ, "--classes", "asprs", "--tiles-from-line", line, "--spacing", 40, "--out", out,
+        "--workers", 2, "--chunk-points", 50_000,
+    )  # fmt: skip
+    assert code == 0, err
+    got = load_dir(out)
+    tiles, _ = read_tiles(out / "tiles.csv")  # the tiles the line gave, as the run wrote them
+    assert len(got) == len(tiles) >= 5
+    pts = load_sources([PointSource(REAL_LAZ, ASPRS)])
+    for t in tiles:
+        exp = bin_points(pts.xyz, pts.ids, t.tile)
+        assert exp.num_in_tile > 5_000  # every tile lies inside the crop (~15 points per m^2)
+        assert_same(got[t.id], exp)
+
+
 def test_shuffled_tasks_and_workers_give_identical_output(tmp_path):
     files = collection(tmp_path)
     tiles, _ = read_tiles(tiles_csv(tmp_path))
