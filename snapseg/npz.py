@@ -23,13 +23,14 @@ _LOCAL = struct.Struct("<IHHHHHIIIHH")  # zip local file header (APPNOTE 4.3.7)
 _CENTRAL = struct.Struct("<IHHHHHHIIIHHHHHII")  # central directory header (4.3.12)
 _END = struct.Struct("<IHHHHIIH")  # end of central directory record (4.3.16)
 _DOS_DATE = (1 << 5) | 1  # 1980-01-01 00:00: fixed, so equal rasters give equal files
-# central entries are "made by" Unix (3 << 8) zip 2.0, so that the external attributes hold a file mode
+_MADE_BY, _FILE_MODE = (3 << 8) | 20, 0o100644 << 16  # "made by" Unix, zip 2.0: the attributes are a file mode
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     """An NPZ (zip of ``<name>.npy`` members, those under 1 KB stored, the others deflated with ``Z_RLE``) of
-    ``arrays`` (none may be an object array). Written here rather than through ``zipfile``, whose members always use zlib's default
-    strategy and its slower implementation; members stay under 4 GiB (tiles), so no zip64 is needed."""
+    ``arrays`` (none may be an object array). Written here rather than through ``zipfile``, whose members
+    always use zlib's default strategy and its slower implementation. No zip64: every member and the whole
+    file must stay under 4 GiB (a ValueError otherwise), far above a raster's size."""
     out, central = io.BytesIO(), []
     for name, a in arrays.items():
         a = np.asarray(a)
@@ -47,9 +48,9 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
             method, data = 8, comp.compress(header) + comp.compress(body) + comp.flush()
         crc, fname = _zlib.crc32(body, _zlib.crc32(header)), f"{name}.npy".encode()
         if max(size, len(data), out.tell()) >= 0xFFFFFFFF:
-            raise ValueError(f"array {name!r} is too large for a tile NPZ (zip64 needed)")
+            raise ValueError(f"array {name!r} is too large for this NPZ writer (zip64 needed)")
         head = (20, 0, method, 0, _DOS_DATE, crc, len(data), size, len(fname))
-        central.append(_CENTRAL.pack(0x02014B50, 0x0314, *head, 0, 0, 0, 0, 0o100644 << 16, out.tell()) + fname)
+        central.append(_CENTRAL.pack(0x02014B50, _MADE_BY, *head, 0, 0, 0, 0, _FILE_MODE, out.tell()) + fname)
         out.write(_LOCAL.pack(0x04034B50, *head, 0) + fname)
         out.write(data)
     start = out.tell()
