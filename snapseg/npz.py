@@ -39,7 +39,7 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
             raise TypeError(f"array {name!r} has dtype object; refusing to pickle")
         npy = io.BytesIO()  # the .npy header (format 1.0), then the array's bytes, uncopied
         np.lib.format.write_array_header_1_0(npy, np.lib.format.header_data_from_array_1_0(a))
-        header, body = npy.getvalue(), memoryview(a.reshape(-1)).cast("B")
+        header, body = npy.getvalue(), a.reshape(-1).view(np.uint8)  # any plain dtype, as raw bytes
         size = len(header) + len(body)
         if size < 1024:  # stored: deflating a few bytes costs more (~40 us per stream) than it saves
             method, data = 0, header + body.tobytes()

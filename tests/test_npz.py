@@ -45,6 +45,8 @@ def test_npz_bytes_round_trips_any_plain_array(tmp_path):
         "text": np.array(["road", "sidewalk"]),
         "big_endian": np.arange(5, dtype=">f8"),
         "flags": rng.random((50, 40)) < 0.1,  # 2 KB: deflated
+        "times": np.array(["2026-12-17T09:00", "1970-01-01"], "datetime64[s]"),
+        "records": np.array([(1, 2.5), (3, -1.0)], [("id", "<i4"), ("v", "<f8")]),
     }
     (tmp_path / "a.npz").write_bytes(npz_bytes(arrays))
     with np.load(tmp_path / "a.npz") as z:
