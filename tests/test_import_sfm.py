@@ -11,6 +11,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pycolmap  # a dependency (pyproject): a missing one must fail, not skip
 import pytest
 import torch
 
@@ -19,8 +20,6 @@ from snapseg.cli import main
 from snapseg.importers import colmap as colmap_imp
 from snapseg.importers import opensfm as opensfm_imp
 from snapseg.importers.sfm_labels import Observations, vote_labels
-
-pycolmap = pytest.importorskip("pycolmap")
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 BERLIN = REAL / "opensfm_berlin"

@@ -7,12 +7,11 @@ import json
 import math
 
 import numpy as np
+import pycolmap  # a dependency (pyproject): a missing one must fail, not skip
 import pytest
 import torch
 
-pycolmap = pytest.importorskip("pycolmap")
-
-from pretrain.sfm_baseline import (  # noqa: E402
+from pretrain.sfm_baseline import (
     MapImage,
     QueryLocalizer,
     SfmConfig,
