@@ -213,7 +213,7 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeOptions, pr
         raise InputError(data, "no query could be evaluated (missing modalities for every variant)")
     # the same solver on a frozen, freshly initialised mapper: what training added
     if opts.random_control and plan.solvers:
-        fresh = NeuralMapper.fresh(mapper.config, opts.seed).to(device).eval()
+        fresh = NeuralMapper.fresh(mapper.config, opts.seed, backbone_weights=False).to(device).eval()
         untrained = replace(plan.solvers[0], log_temperature=run.config.init_log_temperature)
         with tqdm(
             total=n, desc="localize (random-init control)", unit="query", disable=None if progress else True

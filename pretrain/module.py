@@ -41,7 +41,8 @@ class PretrainModule(L.LightningModule):
         super().__init__()
         self.config = config
         self.save_hyperparameters({"config": config.to_dict()})
-        self.mapper = NeuralMapper(config.mapper)
+        self.mapper = NeuralMapper(config.mapper)  # drawn from the global RNG, which the trainer seeded
+        self.mapper.load_backbones()  # = NeuralMapper.fresh(config.mapper, config.seed): the ImageNet-init control
         self.objective = PoseObjective(config)
         self.time_budget_s = time_budget_s
         self._elapsed_before = 0.0  # training seconds of earlier attempts (from the checkpoint)

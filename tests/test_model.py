@@ -327,7 +327,7 @@ def test_presets_round_trip_through_json():
 
 
 def test_checkpointed_backbone_gives_the_same_gradients():
-    from snapseg.model.resnet import ResNetV2
+    from snapseg.model.backbones.resnet import ResNetV2
 
     torch.manual_seed(0)
     net = ResNetV2([1, 1], 8, checkpoint_units=True)

@@ -37,26 +37,26 @@ class AerialBranch(nn.Module):
 
     def __init__(self, config: MapperConfig, margin: float = 4.0):
         super().__init__()
-        self.encoder = AerialEncoder(
-            config.aerial_blocks, config.aerial_width, config.feature_dim, config.checkpoint_backbones
-        )
+        self.encoder = AerialEncoder(config.aerial_spec, config.feature_dim, config.checkpoint_backbones)
         self.margin = margin  # metres of context encoded around the tile's bounding box
         self.cell = config.cell
+        self.zoom = self.encoder.stride  # the crop is sampled at cell / stride: the features land at the cell size
 
     def forward(self, tile: Tile, aerial: AerialTensor) -> tuple[Tensor, Tensor]:
         image = aerial.image
         dev = image.device
         cell = self.cell
+        zoom = self.zoom
         hl, hw = tile.length / 2 + self.margin, tile.width / 2 + self.margin
         corners = tile.tile_to_world(np.array([[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]], np.float64))
         x0, y0 = aerial.origin
         # a north-up crop at the mapper's cell size, snapped to the orthophoto's pixel grid
         xmin = x0 + math.floor((corners[:, 0].min() - x0) / cell) * cell
         ymax = y0 - math.floor((y0 - corners[:, 1].max()) / cell) * cell
-        ncols = math.ceil((corners[:, 0].max() - xmin) / cell)
-        nrows = math.ceil((ymax - corners[:, 1].min()) / cell)
-        px = torch.tensor(xmin + (np.arange(ncols) + 0.5) * cell, dtype=torch.float64)
-        py = torch.tensor(ymax - (np.arange(nrows) + 0.5) * cell, dtype=torch.float64)
+        ncols = math.ceil((corners[:, 0].max() - xmin) / cell) * zoom
+        nrows = math.ceil((ymax - corners[:, 1].min()) / cell) * zoom
+        px = torch.tensor(xmin + (np.arange(ncols) + 0.5) * (cell / zoom), dtype=torch.float64)
+        py = torch.tensor(ymax - (np.arange(nrows) + 0.5) * (cell / zoom), dtype=torch.float64)
         grid = torch.stack(torch.meshgrid(px, py, indexing="xy"), -1).to(dev)  # (nrows, ncols, 2)
         crop, crop_valid = sample_north_up(image, aerial.origin, aerial.gsd, grid)
         crop = crop * crop_valid

@@ -11,6 +11,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
 from ..errors import InputError
+from .backbones import BackboneSpec
 
 MODALITIES = ("streetview", "aerial")
 COLUMN_POOLINGS = ("max", "mean", "depth")
@@ -19,13 +20,25 @@ MONOCULAR_PRIORS = ("occupancy", "none", "ray_mlp")
 
 @dataclass
 class MapperConfig:
-    # --- image backbone (BiT ResNet-v2) of the ground-level encoder
-    backbone_blocks: list[int] = field(default_factory=lambda: [3, 4, 6, 3])  # units per stage (R50)
-    backbone_width: int = 64  # root width; stage i has 64*w*2^i mid channels, 4x that out
+    # --- image backbone of the ground-level encoder (snapseg.model.backbones)
+    backbone: str = "bit_resnet"  # "bit_resnet" (the paper's BiT ResNet-v2) or "efficientnet_lite0" / 1 / 2
+    backbone_weights: str = "none"  # "none" (fresh), "imagenet" (EfficientNet's, from its wheel) or a file path
+    backbone_frozen_stages: int = 0  # 0: train all; 1: freeze the stem; k: the stem and the first k - 1 stages
+    # BatchNorm of EfficientNet: "frozen" (ImageNet statistics, eval mode; measured in docs/benchmarks.md) or
+    # "batch" (statistics of each batch of map views)
+    backbone_norm: str = "frozen"
+    backbone_blocks: list[int] = field(default_factory=lambda: [3, 4, 6, 3])  # bit_resnet: units per stage (R50)
+    backbone_width: int = 64  # bit_resnet: root width; stage i has 64*w*2^i mid channels, 4x that out
+    backbone_levels: int = 3  # EfficientNet: FPN levels at strides 4, 8, 16 (4: also 32)
     image_scale: float = 1.0  # input images are resized by this factor before encoding
-    # --- aerial backbone (stride 1, no root block)
+    # --- aerial backbone: bit_resnet at stride 1 (no root block), or EfficientNet at stride 2 on a crop
+    # sampled at half the cell size, so that both give features at the cell size
+    aerial_backbone: str = "bit_resnet"
+    aerial_weights: str = "none"
+    aerial_frozen_stages: int = 0
     aerial_blocks: list[int] = field(default_factory=lambda: [3, 4, 6, 3])
     aerial_width: int = 64
+    aerial_levels: int = 4  # EfficientNet: FPN levels at strides 2, 4, 8, 16
     # --- features
     feature_dim: int = 128  # C: neural-map feature channels
     matching_dim: int = 32  # Cm: matching features (L2-normalised)
@@ -77,6 +90,8 @@ class MapperConfig:
             raise ValueError(f"modalities must be a non-empty subset of {MODALITIES}, got {self.modalities}")
         if not self.backbone_blocks or not self.aerial_blocks or min(self.backbone_blocks + self.aerial_blocks) < 1:
             raise ValueError("backbone_blocks and aerial_blocks need at least one stage of >= 1 unit")
+        self.image_spec.check("backbone")
+        self.aerial_spec.check("aerial_backbone")
         if self.query_cell < self.cell - 1e-9:
             raise ValueError("query_cell must be >= cell")
         if self.column_pooling not in COLUMN_POOLINGS:
@@ -93,6 +108,34 @@ class MapperConfig:
             raise ValueError("modality_dropout must be in [0, 1)")
         if self.depth_bins < 2 or self.depth_min <= 0 or self.depth_max <= self.depth_min:
             raise ValueError("need depth_bins >= 2 and 0 < depth_min < depth_max")
+
+    @property
+    def image_spec(self) -> BackboneSpec:
+        """The ground-level encoder's backbone."""
+        return BackboneSpec(
+            self.backbone,
+            self.backbone_weights,
+            self.backbone_frozen_stages,
+            self.backbone_norm,
+            tuple(self.backbone_blocks),
+            self.backbone_width,
+            self.backbone_levels,
+            first_stride=4,
+        )
+
+    @property
+    def aerial_spec(self) -> BackboneSpec:
+        """The aerial encoder's backbone (its BatchNorm follows ``backbone_norm``)."""
+        return BackboneSpec(
+            self.aerial_backbone,
+            self.aerial_weights,
+            self.aerial_frozen_stages,
+            self.backbone_norm,
+            tuple(self.aerial_blocks),
+            self.aerial_width,
+            self.aerial_levels,
+            first_stride=1 if self.aerial_backbone == "bit_resnet" else 2,
+        )
 
     @property
     def plane_spacing(self) -> float:

@@ -59,9 +59,7 @@ class NeuralMapper(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.image_encoder = ImageEncoder(
-            c.backbone_blocks, c.backbone_width, c.feature_dim, c.depth_bins, c.checkpoint_backbones
-        )
+        self.image_encoder = ImageEncoder(c.image_spec, c.feature_dim, c.depth_bins, c.checkpoint_backbones)
         self.lifter = ColumnLifter(c)
         self.aerial = AerialBranch(c) if "aerial" in c.modalities else None
         self.matching_head = nn.Linear(c.feature_dim, c.matching_dim)
@@ -70,12 +68,31 @@ class NeuralMapper(nn.Module):
         nn.init.zeros_(self.matching_head.bias)
 
     @classmethod
-    def fresh(cls, config: MapperConfig, seed: int) -> NeuralMapper:
-        """A mapper of ``config`` with freshly initialised weights drawn from ``seed`` (the random-init
-        control of pretraining); the global torch RNG is left as it was."""
+    def fresh(cls, config: MapperConfig, seed: int, backbone_weights: bool = True) -> NeuralMapper:
+        """A mapper of ``config`` with freshly initialised weights drawn from ``seed``, then (``backbone_weights``)
+        its backbones filled from config.backbone_weights / aerial_weights: with the pretraining run's seed, the
+        mapper exactly as pretraining started (the ImageNet-init control); without, every weight fresh (the
+        random-init control). The global torch RNG is left as it was."""
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            return cls(config)
+            mapper = cls(config)
+        if backbone_weights:
+            mapper.load_backbones()
+        return mapper
+
+    def load_backbones(self) -> dict[str, str | None]:
+        """Fill the backbones from config.backbone_weights and aerial_weights (strict; an InputError names the
+        file and the tensors that do not fit). Returns {"streetview": file or None, "aerial": ...}."""
+        out = {"streetview": self.image_encoder.load_backbone()}
+        if self.aerial is not None:
+            out["aerial"] = self.aerial.encoder.load_backbone()
+        return out
+
+    @property
+    def has_pretrained_backbones(self) -> bool:
+        """Whether the config names backbone weights (so ``fresh(..., backbone_weights=False)`` differs)."""
+        c = self.config
+        return c.backbone_weights != "none" or (self.aerial is not None and c.aerial_weights != "none")
 
     @property
     def device(self) -> torch.device:

@@ -88,6 +88,11 @@ class ResNetV2(nn.Module):
         self.channels = [4 * width * 2**i for i in range(len(blocks))]
         self.strides = [(4 if root else 1) * 2**i for i in range(len(blocks))]
 
+    @property
+    def units(self) -> list[nn.Module]:
+        """The freezable units in order: the stem, then each stage."""
+        return [self.stem, *self.stages]
+
     def forward(self, x: Tensor) -> list[Tensor]:
         x = self.stem(x * 2 - 1)  # [0, 1] -> [-1, 1]
         if self.root:
