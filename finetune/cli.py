@@ -66,12 +66,15 @@ def settings(args: argparse.Namespace):
     from snapseg import config as settings_io
     from snapseg.errors import InputError
 
+    from .head import WEIGHT_SCHEMES
     from .pipeline import MODES, FinetuneOptions
 
     opts = settings_io.resolve(FinetuneOptions, args, FinetuneOptions(), file_key="options")
     opts = replace(opts, progress=opts.progress and not getattr(args, "quiet", False))
     if opts.mode not in MODES:
         raise InputError("--mode", f"must be one of {', '.join(MODES)}, got {opts.mode!r}")
+    if opts.class_weights not in WEIGHT_SCHEMES:
+        raise InputError("--class-weights", f"must be one of {', '.join(WEIGHT_SCHEMES)}, got {opts.class_weights!r}")
     if min(opts.max_steps, opts.batch_size, opts.val_every, 1 if opts.patience is None else opts.patience) < 1:
         raise InputError(None, "--max-steps, --batch-size, --val-every and --patience must be >= 1")
     if opts.workers < 0:
@@ -85,18 +88,24 @@ def settings(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from .pipeline import finetune, sweep
+    from .report import headline_text
 
     opts = settings(args)
     if args.sweep:
         rows = sweep(args.data, args.mapper, args.out, args.sweep, opts)
+        f = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
         for r in rows:
-            mr = "n/a" if r.mean_recall is None else f"{r.mean_recall:.3f}"
-            print(f"{r.mode:10s} fraction {r.fraction:<5g} tiles {r.num_train_tiles:4d} mean recall {mr}")
+            print(
+                f"{r.mode:10s} fraction {r.fraction:<5g} tiles {r.num_train_tiles:4d} mean AP {f(r.mean_ap)} "
+                f"calibrated mean F1 {f(r.calibrated_mean_f1)} mean recall {f(r.mean_recall)}"
+            )
         print(f"sweep written to {args.out}/sweep.json")
         return 0
     report = finetune(args.data, args.mapper, args.out, opts, fallback=args.fallback_checkpoint)
     if not report:  # a DDP rank other than 0
         return 0
-    mr = "n/a" if report["mean_recall"] is None else f"{report['mean_recall']:.3f}"
-    print(f"{opts.mode}: mean recall {mr} over {report['num_test_tiles']} test tiles; report in {args.out}/report.md")
+    print(
+        f"{opts.mode}: {headline_text(report)} over {report['num_test_tiles']} test tiles; "
+        f"report in {args.out}/report.md"
+    )
     return 0

@@ -15,6 +15,7 @@ from matplotlib.patches import Patch
 from snapseg.classes import CLASS_COLORS, CLASSES, NO_LABEL_COLOR, NO_SURFACE, NUM_SURFACE
 
 _RGB = np.array([CLASS_COLORS[c] for c in CLASSES], np.uint8)
+METRIC_NAMES = {"ap": "average precision", "mean_ap": "mean AP", "calibrated_mean_f1": "calibrated mean F1"}
 
 
 def _rgb01(name: str) -> tuple[float, float, float]:
@@ -52,16 +53,17 @@ def _legend(fig: Figure, names: Sequence[str] = CLASSES) -> None:
     )
 
 
-def recall_bars(reports: dict[str, dict], metric: str = "recall") -> Figure:
-    """Grouped per-class bars of ``metric`` for each labelled report (e.g. pretrained vs scratch).
-    Classes without support (null) are marked "n/a" instead of drawn as 0."""
+def class_bars(reports: dict[str, dict], metric: str = "recall") -> Figure:
+    """Grouped per-class bars of ``metric`` (a class entry key: "recall", "ap", ...) for each labelled report
+    (e.g. pretrained, the controls, the trivial row). Classes without support (null) are marked "n/a" instead
+    of drawn as 0."""
     fig = Figure(figsize=(11, 4), layout="constrained")
     ax = fig.add_subplot()
     n = len(reports)
     width = 0.8 / max(n, 1)
     x = np.arange(len(CLASSES))
     for i, (label, rep) in enumerate(reports.items()):
-        vals = [rep["classes"][c][metric] for c in CLASSES]
+        vals = [rep["classes"][c].get(metric) for c in CLASSES]
         pos = x - 0.4 + width * (i + 0.5)
         ax.bar(
             pos,
@@ -74,10 +76,11 @@ def recall_bars(reports: dict[str, dict], metric: str = "recall") -> Figure:
                 ax.text(p, 0.01, "n/a", ha="center", va="bottom", fontsize=7, rotation=90)
     ax.set_xticks(x, CLASSES, rotation=30, ha="right")
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel(metric)
+    name = METRIC_NAMES.get(metric, metric)
+    ax.set_ylabel(name)
     ax.axvline(NUM_SURFACE - 0.5, color="0.6", lw=0.8, ls="--")
     ax.legend(fontsize=8, loc="upper right")
-    ax.set_title(f"per-class {metric} (surfaces | objects)")
+    ax.set_title(f"per-class {name} (surfaces | objects)")
     return fig
 
 
@@ -85,9 +88,9 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
-def raster_comparison(tiles: Sequence[dict], titles: Sequence[str]) -> Figure:
-    """GT (top) vs prediction (bottom) per tile. ``tiles``: prediction-file dicts with surface, objects,
-    gt_surface, gt_objects, valid_objects (cells shown) and map_valid."""
+def raster_comparison(tiles: Sequence[dict], titles: Sequence[str], predicted: str = "prediction") -> Figure:
+    """GT (top) vs prediction (bottom, titled ``predicted``) per tile. ``tiles``: prediction-file dicts with
+    surface, objects, gt_surface, gt_objects, valid_objects (cells shown) and map_valid."""
     n = len(tiles)
     rows, cols = tiles[0]["gt_surface"].shape if n else (1, 4)
     fig = Figure(figsize=(10, max(1.0, 2 * n * 10 * rows / cols + 0.8 * n + 0.6)), layout="constrained")
@@ -96,7 +99,7 @@ def raster_comparison(tiles: Sequence[dict], titles: Sequence[str]) -> Figure:
         shown = t["valid_objects"]
         gt = class_image(np.where(t["valid"], t["gt_surface"], NO_SURFACE), t["gt_objects"], shown)
         pred = class_image(t["surface"], t["objects"], shown)
-        for ax, img, what in ((axes[2 * i], gt, "ground truth"), (axes[2 * i + 1], pred, "prediction")):
+        for ax, img, what in ((axes[2 * i], gt, "ground truth"), (axes[2 * i + 1], pred, predicted)):
             ax.imshow(img, interpolation="nearest")
             ax.set_title(f"{title}: {what}", fontsize=8)
             ax.set_axis_off()
@@ -188,17 +191,17 @@ def tsne_figure(features: np.ndarray, class_ids: np.ndarray, seed: int = 0, max_
 
 
 def label_efficiency(rows: Sequence[dict], metric: str = "mean_recall") -> Figure:
-    """``metric`` against the number of labelled train tiles, one line per mode. ``rows``: sweep rows
-    with mode, num_train_tiles and the metric."""
+    """``metric`` against the number of labelled train tiles, one line per mode (the trivial rows dashed).
+    ``rows``: sweep rows with mode, num_train_tiles and the metric."""
     fig = Figure(figsize=(6, 4), layout="constrained")
     ax = fig.add_subplot()
     for mode in sorted({r["mode"] for r in rows}):
-        pts = sorted((r["num_train_tiles"], r[metric]) for r in rows if r["mode"] == mode and r[metric] is not None)
+        pts = sorted((r["num_train_tiles"], r[metric]) for r in rows if r["mode"] == mode and r.get(metric) is not None)
         if pts:
             x, y = zip(*pts)
-            ax.plot(x, y, "o-", label=mode)
+            ax.plot(x, y, "o--" if mode == "trivial" else "o-", label=mode, color="0.5" if mode == "trivial" else None)
     ax.set_xlabel("labelled train tiles")
-    ax.set_ylabel(metric.replace("_", " "))
+    ax.set_ylabel(METRIC_NAMES.get(metric, metric.replace("_", " ")))
     ax.set_ylim(0, 1.05)
     ax.grid(alpha=0.3)
     ax.legend()

@@ -66,45 +66,86 @@ class SemanticHead(nn.Module):
 
 
 # --------------------------------------------------------------------------------------------
-# class-frequency weights (the official `balancing_weights` scheme)
+# class-frequency weights: the official `balancing_weights` scheme and the alternatives
 # --------------------------------------------------------------------------------------------
+WEIGHT_SCHEMES = ("paper", "sqrt", "capped", "posweight", "focal", "none")
+WEIGHT_CAP = 10.0  # "capped": the largest surface weight and positive/negative object weight ratio
+FOCAL_GAMMA = 2.0  # "focal": the focusing exponent of both losses
+
+
 @dataclass
 class ClassWeights:
-    """Per-class loss weights: ``surface`` (5,), ``object_pos`` (5,), ``object_neg`` (5,)."""
+    """Per-class loss weights: ``surface`` (5,), ``object_pos`` (5,), ``object_neg`` (5,); ``focal_gamma`` > 0
+    multiplies every per-cell loss term by (1 - p_t)^gamma (focal loss); ``scheme`` names where they came from."""
 
     surface: Tensor
     object_pos: Tensor
     object_neg: Tensor
+    focal_gamma: float = 0.0
+    scheme: str = "none"
 
     @classmethod
     def uniform(cls) -> ClassWeights:
         return cls(torch.ones(NUM_SURFACE), torch.ones(NUM_OBJECT), torch.ones(NUM_OBJECT))
 
     @classmethod
-    def from_frequencies(cls, surface_freq: Tensor, object_freq: Tensor) -> ClassWeights:
-        """Multi-class: renormalise to sum 1, clip >= 1e-3, w_c = 1 / (f_c K).
-        Binary (per object class, K = number of object classes): f clipped >= 1e-3 first, then
-        w_pos = 1 / (f K), w_neg = 1 / (clip(1 - f) K)."""
+    def from_frequencies(cls, surface_freq: Tensor, object_freq: Tensor, scheme: str = "paper") -> ClassWeights:
+        """Weights of ``scheme`` from the train labels' frequencies (surface shares (5,), object positive rates (5,)).
+
+        - ``paper`` (official): multi-class: renormalise to sum 1, clip >= 1e-3, w_c = 1 / (f_c K). Binary (per
+          object class, K = number of object classes): f clipped >= 1e-3 first, then w_pos = 1 / (f K),
+          w_neg = 1 / (clip(1 - f) K): positives and negatives weigh the same in total;
+        - ``sqrt``: surfaces w_c ~ 1 / sqrt(f_c); objects w_pos / w_neg = sqrt((1 - f) / f);
+        - ``capped``: surfaces min(paper w_c, 10); objects w_pos / w_neg = min((1 - f) / f, 10);
+        - ``posweight``: surfaces as paper; objects BCE with torch's ``pos_weight`` = (1 - f) / f, w_neg = 1;
+        - ``focal``: no weights, focal loss (gamma 2) on both heads;
+        - ``none``: weight 1 everywhere.
+
+        ``sqrt`` and ``capped`` are normalised to a mean weight of 1 over the train cells (surfaces: sum f_c w_c
+        = 1, as paper's; objects: f w_pos + (1 - f) w_neg = 1 per class)."""
+        if scheme not in WEIGHT_SCHEMES:
+            raise ValueError(f"class weights must be one of {WEIGHT_SCHEMES}, got {scheme!r}")
+        if scheme in ("none", "focal"):
+            w = cls.uniform()
+            return cls(w.surface, w.object_pos, w.object_neg, FOCAL_GAMMA if scheme == "focal" else 0.0, scheme)
         fs = surface_freq.double()
         fs = (fs / fs.sum().clamp_min(1e-12)).clamp_min(EPS_FREQUENCY)
         fo = object_freq.double().clamp_min(EPS_FREQUENCY)
+        not_fo = (1 - fo).clamp_min(EPS_FREQUENCY)
         k = len(fo)
-        return cls(
-            (1.0 / (fs * len(fs))).float(),
-            (1.0 / (fo * k)).float(),
-            (1.0 / ((1 - fo).clamp_min(EPS_FREQUENCY) * k)).float(),
-        )
+        paper_surface = 1.0 / (fs * len(fs))
+        if scheme == "paper":
+            surface, pos, neg = paper_surface, 1.0 / (fo * k), 1.0 / (not_fo * k)
+        elif scheme == "posweight":
+            surface, pos, neg = paper_surface, not_fo / fo, torch.ones_like(fo)
+        else:
+            ratio = (not_fo / fo).sqrt() if scheme == "sqrt" else (not_fo / fo).clamp_max(WEIGHT_CAP)
+            neg = 1.0 / (fo * ratio + not_fo)
+            pos = ratio * neg
+            if scheme == "sqrt":
+                surface = fs.rsqrt() / (fs * fs.rsqrt()).sum()
+            else:
+                surface = paper_surface.clamp_max(WEIGHT_CAP)
+        return cls(surface.float(), pos.float(), neg.float(), 0.0, scheme)
 
     def to_dict(self) -> dict:
         return {
+            "scheme": self.scheme,
             "surface": self.surface.tolist(),
             "object_pos": self.object_pos.tolist(),
             "object_neg": self.object_neg.tolist(),
+            "focal_gamma": self.focal_gamma,
         }
 
     @classmethod
     def from_json(cls, d: dict) -> ClassWeights:
-        return cls(torch.tensor(d["surface"]), torch.tensor(d["object_pos"]), torch.tensor(d["object_neg"]))
+        return cls(
+            torch.tensor(d["surface"]),
+            torch.tensor(d["object_pos"]),
+            torch.tensor(d["object_neg"]),
+            float(d.get("focal_gamma", 0.0)),
+            d.get("scheme", "paper"),
+        )
 
 
 def label_frequencies(surface: Tensor, objects: Tensor, object_mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -126,6 +167,11 @@ def _masked_mean(x: Tensor, mask: Tensor) -> Tensor:
     return (x * mask).sum() / mask.sum().clamp_min(1)
 
 
+def _focal(nll: Tensor, gamma: float) -> Tensor:
+    """Per-element negative log-likelihoods -> focal terms (1 - exp(-nll))^gamma * nll (unchanged at gamma 0)."""
+    return nll if gamma == 0 else (-torch.expm1(-nll)).pow(gamma) * nll
+
+
 def semantic_losses(
     surface_logits: Tensor,
     object_logits: Tensor,
@@ -138,17 +184,19 @@ def semantic_losses(
 
     surface: per-cell softmax CE x w[label], averaged over cells with a label (255 ignored).
     objects: per-cell, per-class sigmoid BCE x (w_pos if positive else w_neg), mean over classes,
-    averaged over ``object_mask`` cells. total = (surface + objects) / 2.
+    averaged over ``object_mask`` cells. total = (surface + objects) / 2. With ``weights.focal_gamma`` = g > 0
+    each per-cell term (CE, and each class's BCE) is first multiplied by (1 - p_t)^g, p_t = exp(-term): the
+    probability given to the true label (focal loss, Lin et al. 2017).
     """
     w = weights or ClassWeights.uniform()
     dev = surface_logits.device
     labelled = surface != NO_SURFACE
     target = torch.where(labelled, surface, torch.zeros_like(surface))
-    ce = F.cross_entropy(surface_logits.float(), target, reduction="none")
+    ce = _focal(F.cross_entropy(surface_logits.float(), target, reduction="none"), w.focal_gamma)
     ce = ce * w.surface.to(dev)[target]
     l_surface = _masked_mean(ce, labelled)
 
-    bce = F.binary_cross_entropy_with_logits(object_logits.float(), objects, reduction="none")
+    bce = _focal(F.binary_cross_entropy_with_logits(object_logits.float(), objects, reduction="none"), w.focal_gamma)
     wp, wn = (t.to(dev).view(1, -1, 1, 1) for t in (w.object_pos, w.object_neg))
     bce = (bce * torch.where(objects > 0.5, wp, wn)).mean(1)
     l_objects = _masked_mean(bce, object_mask)

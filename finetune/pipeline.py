@@ -21,13 +21,17 @@ from snapseg.errors import InputError
 from .callbacks import KeepBest
 from .data import CachedTileDataset, RawTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
 from .features import ViewChoice, extract_split, file_digest, labelled_tiles, load_raster, module_digest, tile_key
-from .head import ClassWeights, HeadConfig, SemanticHead
-from .metrics import AGGREGATION, SemanticMetrics
+from .head import WEIGHT_SCHEMES, ClassWeights, HeadConfig, SemanticHead
+from .metrics import AGGREGATION, SemanticMetrics, headline, trivial_metrics
 from .module import SemanticModule
+from .thresholds import ObjectThresholds, read_thresholds
 
 MODES = ("pretrained", "random", "scratch")
 REPORT_FORMAT = "snapseg.finetune.report"
+REPORT_VERSION = 2  # 2: average precision, calibrated object thresholds, the trivial row
 HEAD_FORMAT = "snapseg.finetune.head"
+HEAD_VERSION = 2  # 2: object_thresholds (a version-1 head loads with 0.5 for every class)
+PREDICTION_KEYS = ("surface", "surface_probs", "object_probs", "gt_surface", "gt_objects", "valid", "valid_objects")
 
 
 @dataclass
@@ -43,7 +47,8 @@ class FinetuneOptions:
     batch_size: int = 4  # tiles per step
     lr: float = 1e-3  # Adam learning rate (head, and mapper in scratch mode)
     hidden: int = 64  # channels of the head's 3x3 convs
-    class_weighting: bool = True  # official inverse-frequency weights from the train labels
+    # loss weighting from the train labels: paper (official inverse frequency), sqrt, capped, posweight, focal, none
+    class_weights: str = "paper"
     flips: bool = True  # random x/y flips of maps and labels at train time
     val_every: int = 250  # steps between validations (best val loss is kept)
     patience: int | None = None  # stop after this many validations without a lower val loss (None: never)
@@ -84,9 +89,13 @@ def _load_mapper(cfg: Path, fresh: bool, seed: int):
 # prediction and scoring
 # --------------------------------------------------------------------------------------------
 @torch.no_grad()
-def predict_tile(head: SemanticHead, features: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Neural map (C, R, W) + validity (R, W) -> surface (R, W) uint8 (argmax, 255 where the map is invalid)
-    and objects (R, W, 5) bool (sigmoid > 0.5, False where invalid)."""
+def predict_tile(
+    head: SemanticHead, features: np.ndarray, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Neural map (C, R, W) + validity (R, W) -> surface (R, W) uint8 (argmax of the logits, 255 where the map
+    is invalid), surface_probs (R, W, 5) float16 (softmax) and object_probs (R, W, 5) float16 (sigmoid), both 0
+    where invalid. Objects are thresholded by the caller (:meth:`ObjectThresholds.apply` on these float16
+    values, so the saved files reproduce every decision)."""
     dev = next(head.parameters()).device
     f = torch.from_numpy(features.astype(np.float32))[None].to(dev)
     v = torch.from_numpy(valid)[None].to(dev)
@@ -94,23 +103,53 @@ def predict_tile(head: SemanticHead, features: np.ndarray, valid: np.ndarray) ->
     v = v[0].cpu()
     surface = s_logits[0].argmax(0).cpu().to(torch.uint8)
     surface[~v] = NO_SURFACE
-    objects = (torch.sigmoid(o_logits[0]) > 0.5).cpu().permute(1, 2, 0) & v[..., None]
-    return surface.numpy(), objects.numpy()
+    keep = v[..., None]
+    surface_probs = torch.softmax(s_logits[0].float(), 0).cpu().permute(1, 2, 0) * keep
+    object_probs = torch.sigmoid(o_logits[0].float()).cpu().permute(1, 2, 0) * keep
+    return surface.numpy(), surface_probs.half().numpy(), object_probs.half().numpy()
 
 
-def write_predictions(head: SemanticHead, test: CachedTileDataset, out_dir: Path) -> SemanticMetrics:
+def predict_objects(object_probs: np.ndarray, valid: np.ndarray, thresholds: ObjectThresholds) -> np.ndarray:
+    """(R, W, 5) probabilities + (R, W) map validity -> (R, W, 5) bool objects at ``thresholds`` (False where
+    invalid): the predicted object map a user gets."""
+    return thresholds.apply(object_probs) & valid[..., None]
+
+
+def calibrate(head: SemanticHead, val: CachedTileDataset) -> ObjectThresholds:
+    """The object thresholds of maximum F1 on the scored cells of the val tiles (:mod:`finetune.thresholds`),
+    from the float16 probabilities :func:`predict_tile` gives. No val tile: 0.5 for every class."""
+    if not len(val):
+        return ObjectThresholds.default()
+    was_training = head.training
+    head.eval()
+    scores, labels = [], []
+    for t in val.tiles:
+        _, _, object_probs = predict_tile(head, t.features, t.valid)
+        _, valid_objects = t.scored()
+        scores.append(object_probs[valid_objects])
+        labels.append(t.objects[valid_objects])
+    head.train(was_training)
+    return ObjectThresholds.fit(torch.from_numpy(np.concatenate(scores)), torch.from_numpy(np.concatenate(labels)))
+
+
+def write_predictions(
+    head: SemanticHead, test: CachedTileDataset, out_dir: Path, thresholds: ObjectThresholds | None = None
+) -> SemanticMetrics:
     """One NPZ per test tile (``<key>.npz``) in a folder swapped in atomically; returns the metrics
-    accumulated from exactly the arrays written."""
-    metrics = SemanticMetrics()
+    accumulated from exactly the arrays written. Objects are at ``thresholds`` (None: 0.5)."""
+    thresholds = thresholds or ObjectThresholds.default()
+    metrics = SemanticMetrics(thresholds)
     was_training = head.training
     head.eval()
     with atomic_dir(out_dir) as tmp:
         for t in test.tiles:
-            surface, objects = predict_tile(head, t.features, t.valid)
+            surface, surface_probs, object_probs = predict_tile(head, t.features, t.valid)
             valid, valid_objects = t.scored()
             arrays = dict(
                 surface=surface,
-                objects=objects,
+                objects=predict_objects(object_probs, t.valid, thresholds),
+                surface_probs=surface_probs,
+                object_probs=object_probs,
                 gt_surface=t.surface,
                 gt_objects=t.objects,
                 valid=valid,
@@ -122,31 +161,91 @@ def write_predictions(head: SemanticHead, test: CachedTileDataset, out_dir: Path
                 tile_id=np.array(t.tile_id),
             )
             save_npz(tmp / f"{t.key}.npz", **arrays)
-            metrics.update(surface, t.surface, valid, objects, t.objects, valid_objects)
+            metrics.update(surface, surface_probs, t.surface, valid, object_probs, t.objects, valid_objects)
     head.train(was_training)
     return metrics
 
 
-def metrics_from_predictions(pred_dir: Path) -> tuple[SemanticMetrics, int]:
-    """Re-accumulate the metrics from a predictions folder alone -> (metrics, number of tiles)."""
+def _read_prediction(p: Path) -> dict[str, np.ndarray]:
+    """The arrays of one prediction file; InputError if unreadable or written before probabilities were saved."""
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            missing = [k for k in PREDICTION_KEYS if k not in z.files]
+            if missing:
+                raise InputError(
+                    p,
+                    f"prediction file lacks {', '.join(missing)} (written before scores were saved): rerun "
+                    "`snapseg finetune` with the same options to rewrite the predictions",
+                )
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, KeyError) as e:
+        raise InputError(p, f"not a readable prediction file: {e}") from None
+
+
+def metrics_from_predictions(
+    pred_dir: Path, thresholds: ObjectThresholds | None = None, majority_surface: int | None = None
+) -> tuple[SemanticMetrics, int, dict | None]:
+    """Re-accumulate the metrics from a predictions folder alone -> (metrics with objects at ``thresholds``,
+    number of tiles, the trivial row of ``majority_surface`` on the same GT, or None without it)."""
     files = sorted(Path(pred_dir).glob("*.npz"))
     if not files:
         raise InputError(pred_dir, "no prediction files (*.npz) here")
-    metrics = SemanticMetrics()
+    metrics = SemanticMetrics(thresholds)
+    gts = []
     for p in files:
-        try:
-            with np.load(p, allow_pickle=False) as z:
-                metrics.update(
-                    z["surface"], z["gt_surface"], z["valid"], z["objects"], z["gt_objects"], z["valid_objects"]
-                )
-        except (OSError, ValueError, KeyError) as e:
-            raise InputError(p, f"not a readable prediction file: {e}") from None
-    return metrics, len(files)
+        z = _read_prediction(p)
+        metrics.update(
+            z["surface"],
+            z["surface_probs"],
+            z["gt_surface"],
+            z["valid"],
+            z["object_probs"],
+            z["gt_objects"],
+            z["valid_objects"],
+        )
+        gts.append((z["gt_surface"], z["valid"], z["gt_objects"], z["valid_objects"]))
+    trivial = None if majority_surface is None else trivial_metrics(gts, majority_surface)
+    return metrics, len(files), trivial
 
 
-def build_report(metrics: SemanticMetrics, **info) -> dict:
-    """The report.json document: info fields + the metric summary (all 10 classes)."""
-    return {"format": REPORT_FORMAT, "version": 1, "aggregation": AGGREGATION, **info, **metrics.compute()}
+def trivial_row(test: CachedTileDataset, majority_surface: int) -> dict:
+    """The trivial row (:func:`finetune.metrics.trivial_metrics`) on a test set's GT."""
+    gts = []
+    for t in test.tiles:
+        valid, valid_objects = t.scored()
+        gts.append((t.surface, valid, t.objects, valid_objects))
+    return trivial_metrics(gts, majority_surface)
+
+
+def build_report(metrics: SemanticMetrics, trivial: dict | None = None, **info) -> dict:
+    """The report.json document: info fields, the metric summary (all 10 classes), its ``headline`` (mean AP,
+    calibrated mean F1, mean recall) and the ``trivial`` row (:func:`finetune.metrics.trivial_metrics`, with
+    its own headline) when given."""
+    m = metrics.compute()
+    report = {"format": REPORT_FORMAT, "version": REPORT_VERSION, "aggregation": AGGREGATION, **info, **m}
+    report["headline"] = headline(m)
+    if trivial is not None:
+        report["trivial"] = {**trivial, "headline": headline(trivial)}
+    return report
+
+
+def load_head(run: Path) -> tuple[SemanticHead, ObjectThresholds, dict]:
+    """A fine-tuning run's head (``run/head.json`` + ``run/head.safetensors``, eval mode) -> (head, its object
+    thresholds, the head.json document). A head saved without thresholds loads at 0.5 (a one-line note); a
+    thresholds entry that does not match the head's object classes is an InputError."""
+    from safetensors.torch import load_file
+
+    run = Path(run)
+    doc = read_json(run / "head.json")
+    if doc.get("format") != HEAD_FORMAT:
+        raise InputError(run / "head.json", f"not a {HEAD_FORMAT} file")
+    thresholds = read_thresholds(doc, run / "head.json")
+    head = SemanticHead(HeadConfig.from_json(doc["config"]))
+    try:
+        head.load_state_dict(load_file(run / "head.safetensors"))
+    except (OSError, RuntimeError) as e:
+        raise InputError(run / "head.safetensors", f"not this head's weights: {e}") from None
+    return head.eval(), thresholds, doc
 
 
 # --------------------------------------------------------------------------------------------
@@ -280,6 +379,8 @@ def _check_options(opts: FinetuneOptions) -> None:
     """Refuse an unknown mode, a train fraction outside (0, 1], a batch that does not split over the devices."""
     if opts.mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {opts.mode!r}")
+    if opts.class_weights not in WEIGHT_SCHEMES:
+        raise InputError("--class-weights", f"must be one of {', '.join(WEIGHT_SCHEMES)}, got {opts.class_weights!r}")
     if not 0 < opts.train_fraction <= 1:
         raise InputError(None, f"--train-fraction must be in (0, 1], got {opts.train_fraction}")
     if opts.devices < 1 or opts.batch_size % opts.devices:
@@ -349,11 +450,7 @@ def _datasets(
 def _semantic_module(mapper, train_set, opts: FinetuneOptions) -> SemanticModule:
     """The loss weights (from the train labels' frequencies, or uniform) and a fresh head (seeded by
     ``opts.seed``) in a :class:`SemanticModule`, which also trains the mapper in scratch mode."""
-    weights = (
-        ClassWeights.from_frequencies(*dataset_frequencies(train_set))
-        if opts.class_weighting
-        else ClassWeights.uniform()
-    )
+    weights = ClassWeights.from_frequencies(*dataset_frequencies(train_set), scheme=opts.class_weights)
     torch.manual_seed(opts.seed)
     head = SemanticHead(HeadConfig(in_dim=mapper.config.feature_dim, hidden=opts.hidden))
     return SemanticModule(head, weights, opts.lr, mapper if opts.mode == "scratch" else None, opts.flips, opts.seed)
@@ -410,25 +507,50 @@ def _fit(
     return trainer
 
 
-def _test(
+@dataclass
+class _Evaluation:
+    """What :func:`_evaluate` settles: the test maps (and their cache folder), the calibrated thresholds, the
+    test metrics and the trivial row."""
+
+    test_set: CachedTileDataset
+    cache: Path
+    thresholds: ObjectThresholds
+    metrics: SemanticMetrics
+    trivial: dict
+
+
+def _evaluate(
     plan: _Plan,
     module: SemanticModule,
     mapper,
     init_digest: str,
     views: ViewChoice,
     opts: FinetuneOptions,
-    test_cache: Path,
+    cache: Path,
+    train_set,
+    val_set,
     out: Path,
-) -> tuple[CachedTileDataset, SemanticMetrics]:
-    """The test maps (the frozen mapper's cache, or the trained scratch mapper's own maps) and the metrics of
-    the predictions written to ``out/predictions``; the module must hold its kept (best) state."""
+) -> _Evaluation:
+    """The object thresholds calibrated on the val maps, the test maps, the metrics of the predictions
+    written to ``out/predictions`` at those thresholds, and the trivial row (the train labels' majority
+    surface). Maps: the frozen mapper's cache, or the trained scratch mapper's own (val and test, cached in
+    ``cache``); the module must hold its kept (best) state."""
     module.cpu().eval()
     if opts.mode != "scratch" and module_digest(mapper) != init_digest:
         raise RuntimeError("the frozen mapper changed during fine-tuning")
-    test_set = CachedTileDataset.from_files(
-        extract_split(plan.reader, mapper, opts.splits[2], test_cache, opts.progress, views=views)
-    )
-    return test_set, write_predictions(module.head, test_set, out / "predictions")
+    _, val_split, test_split = opts.splits
+
+    def maps(split: str) -> CachedTileDataset:
+        return CachedTileDataset.from_files(
+            extract_split(plan.reader, mapper, split, cache, opts.progress, views=views)
+        )
+
+    val_maps = maps(val_split) if opts.mode == "scratch" and len(val_set) else val_set
+    thresholds = calibrate(module.head, val_maps)
+    test_set = maps(test_split)
+    metrics = write_predictions(module.head, test_set, out / "predictions", thresholds)
+    majority = int(dataset_frequencies(train_set)[0].argmax())
+    return _Evaluation(test_set, cache, thresholds, metrics, trivial_row(test_set, majority))
 
 
 def _write_run(
@@ -441,12 +563,10 @@ def _write_run(
     steps: int,
     init_seed: int,
     views: ViewChoice,
-    test_set: CachedTileDataset,
-    metrics: SemanticMetrics,
-    test_cache: Path,
+    ev: _Evaluation,
 ) -> dict:
-    """The head (head.safetensors, head.json), the scratch mapper (mapper/), then the report (report.json last);
-    returns the report dict."""
+    """The head (head.safetensors, head.json with its object thresholds), the scratch mapper (mapper/), then
+    the report (report.json last); returns the report dict."""
     from safetensors.torch import save_file
 
     from snapseg.atomic import atomic_path
@@ -464,12 +584,13 @@ def _write_run(
         out / "head.json",
         {
             "format": HEAD_FORMAT,
-            "version": 1,
+            "version": HEAD_VERSION,
             "config": head.config.to_dict(),
             "options": opts.to_dict(),
             "mapper": str(plan.cfg),
             "mapper_digest": module_digest(mapper),
             "class_weights": weights.to_dict(),
+            "object_thresholds": ev.thresholds.to_dict(),
             "train_tiles": sorted(plan.chosen),
             "val_tiles": keys[val_split],
             "test_tiles": keys[test_split],
@@ -481,7 +602,8 @@ def _write_run(
     )
     mapper_weights = "pretrained" if opts.mode == "pretrained" else f"fresh (seed {init_seed})"
     report = build_report(
-        metrics,
+        ev.metrics,
+        ev.trivial,
         mode=opts.mode,
         data=str(plan.reader.root),
         mapper=str(plan.cfg),
@@ -489,13 +611,14 @@ def _write_run(
         mapper_digest=module_digest(mapper),
         map_inputs=views.tag,
         split=test_split,
-        num_test_tiles=len(test_set),
+        num_test_tiles=len(ev.test_set),
         num_train_tiles=len(plan.chosen),
         num_labelled_train_tiles=len(plan.items[train_split]),
         train_fraction=opts.train_fraction,
         steps=steps,
         best_step=keep.best_step,
-        features=os.path.relpath(test_cache / test_split, out),
+        class_weights=opts.class_weights,
+        features=os.path.relpath(ev.cache / test_split, out),
     )
     write_report(out, report)
     return report
@@ -535,11 +658,9 @@ def finetune(
     if trainer.global_rank != 0:  # DDP: the other ranks only train; rank 0 evaluates and writes
         return {}
     keep.restore(module, trainer)
-    test_cache = features_dir if opts.mode != "scratch" else out / "features"
-    test_set, metrics = _test(plan, module, mapper, init_digest, views, opts, test_cache, out)
-    return _write_run(
-        out, plan, opts, module, mapper, keep, int(trainer.global_step), init_seed, views, test_set, metrics, test_cache
-    )
+    cache = features_dir if opts.mode != "scratch" else out / "features"
+    ev = _evaluate(plan, module, mapper, init_digest, views, opts, cache, train_set, val_set, out)
+    return _write_run(out, plan, opts, module, mapper, keep, int(trainer.global_step), init_seed, views, ev)
 
 
 # --------------------------------------------------------------------------------------------
@@ -547,23 +668,34 @@ def finetune(
 # --------------------------------------------------------------------------------------------
 @dataclass
 class SweepRow:
+    """One sweep run (or, mode "trivial", the trivial row of a fraction): its headline numbers and per-class
+    recall and AP."""
+
     mode: str
     fraction: float
     num_train_tiles: int
     mean_recall: float | None
     mean_iou: float | None
+    mean_ap: float | None = None
+    calibrated_mean_f1: float | None = None
     recall: dict[str, float | None] = field(default_factory=dict)
+    ap: dict[str, float | None] = field(default_factory=dict)
     run: str = ""
 
 
-def sweep_row(report: dict, run: str) -> SweepRow:
+def sweep_row(report: dict, run: str, trivial: bool = False) -> SweepRow:
+    """The row of a run's report.json (``trivial``: of the report's trivial row instead)."""
+    m = report["trivial"] if trivial else report
     return SweepRow(
-        report["mode"],
+        "trivial" if trivial else report["mode"],
         report["train_fraction"],
         report["num_train_tiles"],
-        report["mean_recall"],
-        report["mean_iou"],
-        {k: v["recall"] for k, v in report["classes"].items()},
+        m["mean_recall"],
+        m["mean_iou"],
+        m.get("mean_ap"),
+        (m.get("calibrated") or {}).get("mean_f1"),
+        {k: v["recall"] for k, v in m["classes"].items()},
+        {k: v.get("ap") for k, v in m["classes"].items()},
         run,
     )
 
@@ -578,9 +710,10 @@ def sweep(
 ) -> list[SweepRow]:
     """Run :func:`finetune` for every (mode, fraction) into ``out/<mode>_f<fraction>/`` (frozen features
     shared in ``out/features``, ``out/features-random`` for the random control), then write
-    ``out/sweep.json``. Returns the rows."""
+    ``out/sweep.json``. Returns the rows: one per run, then a trivial row per fraction (of the fraction's first
+    run: the trivial row depends on the train tiles only through their majority surface)."""
     out = Path(out)
-    rows = []
+    rows, trivial = [], {}
     for mode in modes:
         for f in sorted(fractions):
             name = f"{mode}_f{f:g}"
@@ -592,6 +725,8 @@ def sweep(
                 features_dir=out / ("features" if mode == "pretrained" else f"features-{mode}"),
             )
             rows.append(sweep_row(report, name))
+            trivial.setdefault(f, sweep_row(report, name, trivial=True))
+    rows += [trivial[f] for f in sorted(trivial)]
     from .report import write_sweep_report
 
     dicts = [asdict(r) for r in rows]

@@ -1,6 +1,10 @@
 """Writing a run's report: figures/*.png, report.md (tables) and report.json (written last: a run folder
 without report.json is incomplete). Everything is rebuilt from files in the run folder, so
 `snapseg report` (:func:`rebuild`) and `snapseg finetune` share this code.
+
+report.md leads with the answer: one sentence and one table (this run, its baselines and the trivial row by
+mean AP, calibrated mean F1 and the paper's mean recall), the per-class AP chart, predicted against GT
+rasters of four test tiles (objects at the calibrated thresholds); the detailed tables follow.
 """
 
 from __future__ import annotations
@@ -10,8 +14,15 @@ from pathlib import Path
 import numpy as np
 
 from snapseg.atomic import atomic_path, read_json, write_json, write_text
-from snapseg.classes import CLASSES
+from snapseg.classes import CLASSES, OBJECT_CLASSES, SURFACE_CLASSES
 from snapseg.errors import InputError
+
+HEADLINE = (  # (report.json "headline" key, column name)
+    ("mean_ap", "mean AP"),
+    ("calibrated_mean_f1", "calibrated mean F1"),
+    ("mean_recall", "mean recall (paper)"),
+)
+TRIVIAL_LABEL = "trivial (constant)"
 
 
 def _fmt(v, pct: bool = True) -> str:
@@ -21,21 +32,96 @@ def _fmt(v, pct: bool = True) -> str:
 
 
 def markdown_table(report: dict) -> str:
-    """Per-class table of one report (percentages; n/a = no support / nothing predicted)."""
-    lines = ["| class | kind | recall | precision | IoU | support |", "|---|---|---:|---:|---:|---:|"]
+    """Per-class table of one report, the paper's protocol (objects at 0.5) and AP (percentages; n/a = no
+    support / nothing predicted)."""
+    lines = [
+        "| class | kind | AP | recall | precision | F1 | IoU | support |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for name in CLASSES:
         c = report["classes"][name]
         lines.append(
-            f"| {name} | {c['kind']} | {_fmt(c['recall'])} | {_fmt(c['precision'])} | {_fmt(c['iou'])} "
-            f"| {c['support']} |"
+            f"| {name} | {c['kind']} | {_fmt(c.get('ap'))} | {_fmt(c['recall'])} | {_fmt(c['precision'])} "
+            f"| {_fmt(c.get('f1'))} | {_fmt(c['iou'])} | {c['support']} |"
         )
-    lines.append(
-        f"| **mean** (classes with support) | | {_fmt(report['mean_recall'])} | | {_fmt(report['mean_iou'])} | |"
-    )
-    for kind in ("surface", "object"):
-        g = report[kind]
-        lines.append(f"| mean {kind}s | | {_fmt(g['mean_recall'])} | | {_fmt(g['mean_iou'])} | |")
+    for label, g in (
+        ("**mean** (classes with support)", report),
+        *((f"mean {k}s", report[k]) for k in ("surface", "object")),
+    ):
+        lines.append(
+            f"| {label} | | {_fmt(g.get('mean_ap'))} | {_fmt(g['mean_recall'])} | {_fmt(g.get('mean_precision'))} "
+            f"| {_fmt(g.get('mean_f1'))} | {_fmt(g['mean_iou'])} | |"
+        )
     return "\n".join(lines) + "\n"
+
+
+def calibrated_table(report: dict) -> str:
+    """Objects at their calibrated thresholds (test precision, recall, F1, IoU in %), their means, and the
+    calibrated mean F1 of all 10 classes (surfaces: argmax)."""
+    cal = report["calibrated"]
+    lines = ["| object | threshold | precision | recall | F1 | IoU | support |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for name in OBJECT_CLASSES:
+        c = cal["classes"][name]
+        lines.append(
+            f"| {name} | {c['threshold']:.3g} | {_fmt(c['precision'])} | {_fmt(c['recall'])} | {_fmt(c['f1'])} "
+            f"| {_fmt(c['iou'])} | {c['support']} |"
+        )
+    g = cal["object"]
+    lines.append(
+        f"| **mean** | | {_fmt(g['mean_precision'])} | {_fmt(g['mean_recall'])} | {_fmt(g['mean_f1'])} "
+        f"| {_fmt(g['mean_iou'])} | |"
+    )
+    how = "calibrated on the val split (max F1)" if cal.get("calibrated", True) else "not calibrated: 0.5"
+    return (
+        f"Thresholds {how}. Calibrated mean F1 of all 10 classes (surfaces argmax, mean F1 "
+        f"{_fmt(cal['surface']['mean_f1'])}; objects as below): **{_fmt(cal['mean_f1'])}**.\n\n"
+        + "\n".join(lines)
+        + "\n"
+    )
+
+
+def headline_text(report: dict) -> str:
+    """One line of a report's headline numbers beside the trivial row's (for the CLIs)."""
+    h, t = report.get("headline", {}), report.get("trivial", {}).get("headline", {})
+    f = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    return ", ".join(f"{name} {f(h.get(k))} (trivial {f(t.get(k))})" for k, name in HEADLINE)
+
+
+def headline_runs(report: dict, baselines: list[dict] = ()) -> dict[str, dict]:
+    """{label: metrics} of the headline table: this run, its baselines (labelled by mode) and the trivial row."""
+    runs = _labelled(report, list(baselines))
+    if "trivial" in report:
+        runs[TRIVIAL_LABEL] = report["trivial"]
+    return runs
+
+
+def headline_markdown(report: dict, baselines: list[dict] = ()) -> str:
+    """The one sentence and the small table report.md starts with (numbers in %)."""
+    runs = headline_runs(report, baselines)
+    h = report.get("headline", {})
+    trivial = report.get("trivial", {}).get("headline", {})
+    ratio = (
+        f" ({h['mean_ap'] / trivial['mean_ap']:.1f}x the trivial constant's {_fmt(trivial['mean_ap'])})"
+        if h.get("mean_ap") is not None and trivial.get("mean_ap")
+        else ""
+    )
+    others = [
+        f"{label} {_fmt(r.get('headline', {}).get('mean_ap'))}"
+        for label, r in list(runs.items())[1:]
+        if label != TRIVIAL_LABEL
+    ]
+    sentence = (
+        f"The {report['mode']} head reaches a test mean AP of {_fmt(h.get('mean_ap'))}{ratio}"
+        + (f" against {', '.join(others)}" if others else "")
+        + f", a calibrated mean F1 of {_fmt(h.get('calibrated_mean_f1'))} (trivial "
+        f"{_fmt(trivial.get('calibrated_mean_f1'))}) and the paper's mean recall of {_fmt(h.get('mean_recall'))} "
+        f"(trivial {_fmt(trivial.get('mean_recall'))}: a recall a constant reaches).\n\n"
+    )
+    lines = ["| run | " + " | ".join(c for _, c in HEADLINE) + " |", "|---|" + "---:|" * len(HEADLINE)]
+    for label, r in runs.items():
+        hl = r.get("headline", {})
+        lines.append(f"| {label} | " + " | ".join(_fmt(hl.get(k)) for k, _ in HEADLINE) + " |")
+    return sentence + "\n".join(lines) + "\n"
 
 
 def comparison_table(reports: dict[str, dict], metric: str = "recall") -> str:
@@ -43,8 +129,8 @@ def comparison_table(reports: dict[str, dict], metric: str = "recall") -> str:
     labels = list(reports)
     lines = ["| class | " + " | ".join(labels) + " |", "|---|" + "---:|" * len(labels)]
     for name in CLASSES:
-        lines.append(f"| {name} | " + " | ".join(_fmt(r["classes"][name][metric]) for r in reports.values()) + " |")
-    lines.append("| **mean** | " + " | ".join(_fmt(r[f"mean_{metric}"]) for r in reports.values()) + " |")
+        lines.append(f"| {name} | " + " | ".join(_fmt(r["classes"][name].get(metric)) for r in reports.values()) + " |")
+    lines.append("| **mean** | " + " | ".join(_fmt(r.get(f"mean_{metric}")) for r in reports.values()) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -60,22 +146,44 @@ def _labelled(report: dict, baselines: list[dict]) -> dict[str, dict]:
 
 
 def report_markdown(report: dict, baselines: list[dict] = ()) -> str:
-    head = (
+    """report.md: the headline (sentence + table), the AP chart and the rasters, then the run's details and
+    tables."""
+    top = (
         f"# Semantic fine-tuning report ({report['mode']})\n\n"
+        + headline_markdown(report, baselines)
+        + "\n![per-class average precision of each run](figures/ap.png)\n\n"
+        "![ground truth against prediction, objects at the calibrated thresholds](figures/rasters.png)\n\n"
+        "## Run\n\n"
+    )
+    head = (
         f"- data: `{report['data']}`, test split `{report['split']}` ({report['num_test_tiles']} tiles)\n"
         f"- mapper: `{report['mapper']}` ({report.get('mapper_weights', 'pretrained')} weights); head trained on "
         f"{report['num_train_tiles']} of {report['num_labelled_train_tiles']} labelled train tiles (fraction "
         f"{report['train_fraction']:g}), {report['steps']} steps, kept step {report['best_step']}\n"
+        f"- loss weighting: {report.get('class_weights', 'paper')}\n"
         f"- metrics in %: {report['aggregation']}\n\n"
     )
-    text = head + markdown_table(report)
-    if baselines:
+    text = top + head + "## Per class (paper protocol: argmax surfaces, objects at 0.5; AP threshold-free)\n\n"
+    text += markdown_table(report)
+    if "calibrated" in report:
+        text += "\n## Objects at calibrated thresholds\n\n" + calibrated_table(report)
+    if "trivial" in report:
+        t = report["trivial"]
         text += (
-            "\n## Recall: this run and its baselines\n\n"
+            f"\n## Trivial row\n\nThe best constant prediction (from the train labels): {t['majority_surface']} "
+            "everywhere (the train split's majority surface) and every object class everywhere, with constant "
+            "scores (the AP of a constant is the class's positive rate on the test split).\n\n" + markdown_table(t)
+        )
+    if baselines:
+        runs = headline_runs(report, baselines)
+        text += (
+            "\n## This run and its baselines\n\n"
             + "Each run's steps: "
             + ", ".join(f"{k} {r['steps']}" for k, r in _labelled(report, baselines).items())
-            + "\n\n"
-            + comparison_table(_labelled(report, baselines))
+            + "\n\nAverage precision:\n\n"
+            + comparison_table(runs, "ap")
+            + "\nRecall (paper protocol):\n\n"
+            + comparison_table(runs)
         )
     return text
 
@@ -98,7 +206,7 @@ def load_predictions(pred_dir: Path, limit: int | None = None) -> list[tuple[str
 
 
 def render_figures(
-    run: Path, report: dict, baselines: list[dict] = (), tiles: int = 3, tsne_per_class: int = 150, seed: int = 0
+    run: Path, report: dict, baselines: list[dict] = (), tiles: int = 4, tsne_per_class: int = 150, seed: int = 0
 ) -> list[Path]:
     """Write figures/*.png of a run from its predictions/ and cached test features."""
     from . import figures
@@ -112,10 +220,16 @@ def render_figures(
         save_figure(fig, fig_dir / name)
         written.append(fig_dir / name)
 
-    save(figures.recall_bars(_labelled(report, list(baselines))), "recall.png")
+    save(figures.class_bars(headline_runs(report, list(baselines)), "ap"), "ap.png")
+    save(figures.class_bars(_labelled(report, list(baselines))), "recall.png")
     preds = load_predictions(run / "predictions")
     shown = preds[:tiles]
-    save(figures.raster_comparison([p for _, p in shown], [k for k, _ in shown]), "rasters.png")
+    save(
+        figures.raster_comparison(
+            [p for _, p in shown], [k for k, _ in shown], "prediction (objects at calibrated thresholds)"
+        ),
+        "rasters.png",
+    )
 
     feat_dir = run / report.get("features", f"features/{report['split']}")
     cached = [load_cached(feat_dir / f"{k}.npz") for k, _ in preds if (feat_dir / f"{k}.npz").is_file()]
@@ -142,11 +256,16 @@ def write_report(run: Path, report: dict, baselines: list[dict] = (), **figure_k
 
 
 def sweep_markdown(rows: list[dict]) -> str:
-    lines = ["| mode | fraction | labelled tiles | mean recall | mean IoU |", "|---|---:|---:|---:|---:|"]
-    for r in sorted(rows, key=lambda r: (r["mode"], r["fraction"])):
+    """The sweep table (in %): every run and each fraction's trivial row, by mean AP, calibrated mean F1,
+    mean recall and mean IoU."""
+    lines = [
+        "| mode | fraction | labelled tiles | mean AP | calibrated mean F1 | mean recall | mean IoU |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in sorted(rows, key=lambda r: (r["fraction"], r["mode"] == "trivial", r["mode"])):
         lines.append(
-            f"| {r['mode']} | {r['fraction']:g} | {r['num_train_tiles']} | {_fmt(r['mean_recall'])} "
-            f"| {_fmt(r['mean_iou'])} |"
+            f"| {r['mode']} | {r['fraction']:g} | {r['num_train_tiles']} | {_fmt(r.get('mean_ap'))} "
+            f"| {_fmt(r.get('calibrated_mean_f1'))} | {_fmt(r['mean_recall'])} | {_fmt(r['mean_iou'])} |"
         )
     return "# Label efficiency sweep\n\n" + "\n".join(lines) + "\n"
 
@@ -155,7 +274,9 @@ def write_sweep_report(out: Path, rows: list[dict]) -> None:
     from .figures import label_efficiency
 
     out = Path(out)
-    save_figure(label_efficiency(rows), out / "figures" / "label_efficiency.png")
+    save_figure(label_efficiency(rows, "mean_recall"), out / "figures" / "label_efficiency.png")
+    save_figure(label_efficiency(rows, "mean_ap"), out / "figures" / "label_efficiency_ap.png")
+    save_figure(label_efficiency(rows, "calibrated_mean_f1"), out / "figures" / "label_efficiency_f1.png")
     write_text(out / "sweep.md", sweep_markdown(rows))
 
 
@@ -164,33 +285,31 @@ def rebuild_sweep(run_dir: Path) -> list[dict]:
     returns the rows (sweep.json's, with the sub-runs' current numbers)."""
     run_dir = Path(run_dir)
     sweep = read_json(run_dir / "sweep.json")
+    from dataclasses import asdict
+
+    from .pipeline import sweep_row
+
     rows = []
     for r in sweep.get("rows", []):
         rep = read_json(run_dir / r["run"] / "report.json")
-        rows.append(
-            {
-                **r,
-                "mean_recall": rep["mean_recall"],
-                "mean_iou": rep["mean_iou"],
-                "recall": {k: v["recall"] for k, v in rep["classes"].items()},
-            }
-        )
+        rows.append(asdict(sweep_row(rep, r["run"], trivial=r["mode"] == "trivial")))
     write_sweep_report(run_dir, rows)
     return rows
 
 
 def rebuild(
-    run_dir: Path, baselines: list[Path] = (), tiles: int = 3, tsne_per_class: int = 150, seed: int = 0
+    run_dir: Path, baselines: list[Path] = (), tiles: int = 4, tsne_per_class: int = 150, seed: int = 0
 ) -> dict:
     """Rebuild a fine-tuning run's figures, report.md and report.json from its saved outputs; returns the report.
 
-    The metrics are recomputed from predictions/*.npz alone; report.json keeps its run information and gets
-    the recomputed numbers (a note is printed when they differ). ``baselines``: other run folders shown beside
+    The metrics are recomputed from predictions/*.npz alone (objects at head.json's thresholds; the trivial row
+    from its recorded majority surface); report.json keeps its run information and gets the recomputed numbers
+    (a note is printed when they differ). ``baselines``: other run folders shown beside
     this one. A sweep folder (sweep.json, no report.json) gets its table and figure rebuilt instead
     (:func:`rebuild_sweep`), and the result is ``{"sweep": rows}``.
     """
-    from .metrics import AGGREGATION
-    from .pipeline import metrics_from_predictions
+    from .pipeline import build_report, metrics_from_predictions
+    from .thresholds import read_thresholds
 
     run_dir = Path(run_dir)
     if (run_dir / "sweep.json").is_file() and not (run_dir / "report.json").is_file():
@@ -198,9 +317,13 @@ def rebuild(
     old = read_json(run_dir / "report.json")
     if old.get("format") != "snapseg.finetune.report":
         raise InputError(run_dir / "report.json", "not a snapseg fine-tuning report")
-    metrics, n = metrics_from_predictions(run_dir / "predictions")
-    report = {**old, "aggregation": AGGREGATION, "num_test_tiles": n, **metrics.compute()}
-    if any(old.get(k) != report[k] for k in ("classes", "mean_recall", "mean_iou", "num_test_tiles")):
+    thresholds = read_thresholds(read_json(run_dir / "head.json"), run_dir / "head.json")
+    majority = old.get("trivial", {}).get("majority_surface")
+    metrics, n, trivial = metrics_from_predictions(
+        run_dir / "predictions", thresholds, None if majority is None else SURFACE_CLASSES.index(majority)
+    )
+    report = {**old, **build_report(metrics, trivial, num_test_tiles=n)}
+    if any(old.get(k) != report.get(k) for k in ("classes", "calibrated", "trivial", "mean_recall", "num_test_tiles")):
         print("note: report.json differed from its predictions; rewritten from predictions/")
     reports = [read_json(Path(b) / "report.json") for b in baselines]
     write_report(run_dir, report, reports, tiles=tiles, tsne_per_class=tsne_per_class, seed=seed)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 @dataclass
 class ReportOptions:
-    tiles: int = 3  # tiles shown in the raster and neural-map figures
+    tiles: int = 4  # tiles shown in the raster and neural-map figures
     tsne_per_class: int = 150  # cells per class sampled for the t-SNE
     seed: int = 0  # seed of the PCA/t-SNE sampling
 
@@ -40,7 +40,7 @@ def settings(args: argparse.Namespace) -> ReportOptions:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .report import rebuild
+    from .report import headline_text, rebuild
 
     o = settings(args)
     run_dir: Path = args.run
@@ -49,6 +49,5 @@ def run(args: argparse.Namespace) -> int:
     if "sweep" in report:
         print(f"rebuilt {run_dir}/sweep.md and figures/label_efficiency.png ({len(report['sweep'])} runs)")
         return 0
-    mr = "n/a" if report["mean_recall"] is None else f"{report['mean_recall']:.3f}"
-    print(f"rebuilt {run_dir}/report.md, report.json and figures/ (mean recall {mr})")
+    print(f"rebuilt {run_dir}/report.md, report.json and figures/ ({headline_text(report)})")
     return 0

@@ -9,13 +9,13 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from model_scene import aerial_for, make_views, scene
 
 from snapseg.data import read_image
 from snapseg.errors import InputError
 from snapseg.model import MapperConfig, NeuralMapper
 from snapseg.model.backbones import BackboneSpec, EfficientNetLite, ResNetV2
 from snapseg.model.backbones.weights import imagenet_file
-from model_scene import aerial_for, make_views, scene
 
 BERLIN_IMAGES = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "opensfm_berlin" / "images"
 CHURCH, ALTAR = 497, 406  # ImageNet class ids

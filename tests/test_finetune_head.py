@@ -118,3 +118,59 @@ def test_flips_keep_labels_aligned():
     back = flip_maps(out, fx, fy)
     for k in ("features", "valid", "surface", "objects"):
         assert torch.equal(back[k], {"features": features, "valid": valid, "surface": surface, "objects": objects}[k])
+
+
+FREQ_S = torch.tensor([0.5, 0.3, 0.04, 0.1, 0.06])
+FREQ_O = torch.tensor([0.02, 0.004, 0.003, 0.002, 0.0005])
+
+
+@pytest.mark.parametrize("scheme", ["sqrt", "capped"])
+def test_normalised_schemes_average_one_and_keep_their_ratio(scheme):
+    w = ClassWeights.from_frequencies(FREQ_S, FREQ_O, scheme)
+    fo = FREQ_O.clamp_min(1e-3).double()
+    assert (FREQ_S.double() * w.surface.double()).sum().item() == pytest.approx(1.0, rel=1e-5)
+    mean = fo * w.object_pos.double() + (1 - fo) * w.object_neg.double()
+    assert mean.tolist() == pytest.approx([1.0] * 5, rel=1e-5)
+    ratio = (w.object_pos / w.object_neg).double()
+    want = ((1 - fo) / fo).sqrt() if scheme == "sqrt" else ((1 - fo) / fo).clamp_max(10)
+    assert ratio.tolist() == pytest.approx(want.tolist(), rel=1e-5)
+    if scheme == "sqrt":  # w_c ~ 1 / sqrt(f_c)
+        assert (w.surface * FREQ_S.sqrt()).tolist() == pytest.approx([float(w.surface[0] * FREQ_S[0].sqrt())] * 5)
+    else:
+        paper = ClassWeights.from_frequencies(FREQ_S, FREQ_O, "paper").surface
+        assert w.surface.tolist() == pytest.approx(paper.clamp_max(10).tolist())
+    assert w.focal_gamma == 0 and w.scheme == scheme
+
+
+def test_posweight_focal_none_and_round_trip():
+    w = ClassWeights.from_frequencies(FREQ_S, FREQ_O, "posweight")
+    fo = FREQ_O.clamp_min(1e-3)
+    assert w.object_neg.tolist() == [1.0] * 5 and w.object_pos.tolist() == pytest.approx(((1 - fo) / fo).tolist())
+    f = ClassWeights.from_frequencies(FREQ_S, FREQ_O, "focal")
+    assert f.focal_gamma == 2.0 and f.surface.tolist() == [1.0] * 5 and f.object_pos.tolist() == [1.0] * 5
+    assert ClassWeights.from_frequencies(FREQ_S, FREQ_O, "none").focal_gamma == 0
+    back = ClassWeights.from_json(f.to_dict())
+    assert back.focal_gamma == 2.0 and back.scheme == "focal" and torch.equal(back.surface, f.surface)
+    with pytest.raises(ValueError, match="class weights must be one of"):
+        ClassWeights.from_frequencies(FREQ_S, FREQ_O, "inverse")
+
+
+def test_focal_loss_by_hand():
+    torch.manual_seed(2)
+    s_logits, o_logits = torch.randn(1, 5, 2, 2), torch.randn(1, 5, 2, 2)
+    surface = torch.tensor([[[0, 3], [N, 1]]])
+    objects = (torch.rand(1, 5, 2, 2) > 0.5).float()
+    mask = torch.ones(1, 2, 2, dtype=torch.bool)
+    w = ClassWeights.from_frequencies(FREQ_S, FREQ_O, "focal")
+    out = semantic_losses(s_logits, o_logits, surface, objects, mask, w)
+    terms = []
+    for r, c in [(0, 0), (0, 1), (1, 1)]:
+        p = F.softmax(s_logits[0, :, r, c], 0)[surface[0, r, c]]
+        terms.append(-((1 - p) ** 2) * torch.log(p))
+    assert out["surface"].item() == pytest.approx(sum(terms).item() / 3, rel=1e-5)
+    p = torch.sigmoid(o_logits)
+    pt = torch.where(objects > 0.5, p, 1 - p)
+    assert out["objects"].item() == pytest.approx((-((1 - pt) ** 2) * torch.log(pt)).mean().item(), rel=1e-5)
+    # gamma 0 is the plain (unweighted) loss
+    plain = semantic_losses(s_logits, o_logits, surface, objects, mask, ClassWeights.uniform())
+    assert plain["total"] > out["total"]

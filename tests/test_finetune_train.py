@@ -13,9 +13,20 @@ from finetune.data import CachedTileDataset, SemanticDataModule, dataset_frequen
 from finetune.features import CachedTile
 from finetune.head import ClassWeights, HeadConfig, SemanticHead
 from finetune.module import SemanticModule
-from finetune.pipeline import FinetuneOptions, _trainer, build_report, metrics_from_predictions, write_predictions
+from finetune.pipeline import (
+    FinetuneOptions,
+    _trainer,
+    build_report,
+    calibrate,
+    load_head,
+    metrics_from_predictions,
+    trivial_row,
+    write_predictions,
+)
 from finetune.report import write_report
-from snapseg.classes import CLASSES
+from finetune.thresholds import ObjectThresholds
+from snapseg.classes import CLASSES, OBJECT_CLASSES
+from snapseg.errors import InputError
 from snapseg.tiles import Tile
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -99,9 +110,12 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
             losses.append(module.step(batch, flip=False)["total"].item())
     assert sum(losses) / len(losses) == pytest.approx(keep.best, rel=1e-4)
 
-    metrics = write_predictions(head, test, tmp_path / "predictions")
+    thresholds = calibrate(head, val)
+    assert thresholds.calibrated and all(0 < t < 1 for t in thresholds.values)
+    metrics = write_predictions(head, test, tmp_path / "predictions", thresholds)
     report = build_report(
         metrics,
+        trivial_row(test, 0),
         mode="pretrained",
         data="synthetic",
         mapper="none",
@@ -116,13 +130,22 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     )
     assert report["surface"]["mean_recall"] > 0.8
     assert report["object"]["mean_recall"] > 0.6
+    # the labels are learnable: far above the trivial constant by AP and calibrated F1
+    assert report["mean_ap"] > 2 * report["trivial"]["mean_ap"]
+    assert report["calibrated"]["object"]["mean_f1"] > 0.5 > report["trivial"]["calibrated"]["object"]["mean_f1"]
 
     # prediction files alone reproduce the numbers exactly
-    again, n = metrics_from_predictions(tmp_path / "predictions")
+    again, n, trivial = metrics_from_predictions(tmp_path / "predictions", thresholds, 0)
     assert n == 2 and again.compute() == {k: report[k] for k in again.compute()}
+    assert trivial == {k: v for k, v in report["trivial"].items() if k != "headline"}
     z = np.load(tmp_path / "predictions" / "seg10__t0.npz", allow_pickle=False)
     assert z["surface"].dtype == np.uint8 and z["objects"].dtype == bool and z["objects"].shape == (R, W, 5)
+    assert z["surface_probs"].dtype == z["object_probs"].dtype == np.float16
+    assert z["object_probs"].shape == z["surface_probs"].shape == (R, W, 5)
     assert (z["surface"][:, :2] == 255).all() and not z["objects"][:, :2].any()
+    # the saved objects are the calibrated ones: p >= threshold on the saved float16 probabilities
+    want = z["object_probs"].astype(np.float32) >= np.array(thresholds.values, np.float32)
+    assert np.array_equal(z["objects"], want & z["map_valid"][..., None])
 
     # report + figures (the cached test features are found through report["features"])
     for t in test.tiles:
@@ -150,6 +173,71 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     md = (tmp_path / "report.md").read_text()
     assert all(c in md for c in CLASSES) and "| class | pretrained | random | scratch |" in md
     check_report_figures(tmp_path / "figures", spy.figures, num_tiles=2, num_reports=3, trained=True)
+
+
+METRIC_KEYS = ("tp", "fp", "fn", "support", "recall", "precision", "iou", "f1", "ap")
+
+
+def _numbers(m: dict) -> dict:
+    """The metric values of a report (or trivial row), without where the thresholds came from."""
+    out = {f"{k}.{c}": m["classes"][c].get(k) for c in CLASSES for k in METRIC_KEYS}
+    cal = m["calibrated"]
+    out |= {f"cal.{k}.{c}": cal["classes"][c][k] for c in CLASSES for k in METRIC_KEYS if k != "ap"}
+    for block, d in (("", m), ("cal.", cal)):
+        for g in ("", "surface", "object"):
+            src = d[g] if g else d
+            out |= {f"{block}{g}.{k}": v for k, v in src.items() if k.startswith("mean_")}
+    return out
+
+
+def test_a_constant_head_gets_exactly_the_trivial_row(tiles, tmp_path):
+    """A head that outputs constant logits (the train majority surface, every object) and is calibrated on val
+    like any head scores exactly the trivial row, whose numbers are the constant's by formula."""
+    train, val, test = CachedTileDataset(tiles[:8]), CachedTileDataset(tiles[8:10]), CachedTileDataset(tiles[10:])
+    majority = int(dataset_frequencies(train)[0].argmax())
+    head = SemanticHead(HeadConfig(in_dim=C, hidden=8))
+    with torch.no_grad():
+        head.out.weight.zero_()
+        head.out.bias.copy_(torch.tensor([0.0] * 5 + [1.5, 2.0, -0.5, 0.3, 2.5]))
+        head.out.bias[majority] = 3.0
+    thresholds = calibrate(head, val)
+    report = build_report(write_predictions(head, test, tmp_path / "p", thresholds), trivial_row(test, majority))
+    assert _numbers(report) == _numbers(report["trivial"])
+    assert report["headline"] == report["trivial"]["headline"]
+    # ... and those are the constant's numbers by formula: AP = positive rate, F1 = 2p / (1 + p), recall 1
+    scored = [t.scored() for t in test.tiles]
+    gt_o = np.concatenate([t.objects[vo] for t, (_, vo) in zip(test.tiles, scored)])
+    gt_s = np.concatenate([t.surface[v] for t, (v, _) in zip(test.tiles, scored)])
+    for k, name in enumerate(OBJECT_CLASSES):
+        p, c = gt_o[:, k].mean(), report["classes"][name]
+        assert c["ap"] == pytest.approx(p, rel=1e-6) and c["recall"] == 1.0
+        assert report["calibrated"]["classes"][name]["f1"] == pytest.approx(2 * p / (1 + p))
+    p = (gt_s == majority).mean()
+    assert report["classes"][CLASSES[majority]]["f1"] == pytest.approx(2 * p / (1 + p))
+
+
+def test_load_head_thresholds_old_and_mismatched(tmp_path, capsys):
+    from safetensors.torch import save_file
+
+    from snapseg.atomic import write_json
+
+    head = SemanticHead(HeadConfig(in_dim=C, hidden=8))
+    save_file(head.state_dict(), str(tmp_path / "head.safetensors"))
+    th = ObjectThresholds((0.2, 0.3, 0.4, 0.6, 0.7))
+    doc = {"format": "snapseg.finetune.head", "version": 2, "config": head.config.to_dict()}
+    write_json(tmp_path / "head.json", {**doc, "object_thresholds": th.to_dict()})
+    loaded, got, _ = load_head(tmp_path)
+    assert got == th and not loaded.training
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), head.state_dict().values()))
+    write_json(tmp_path / "head.json", {**doc, "version": 1})  # written before calibration
+    capsys.readouterr()
+    assert load_head(tmp_path)[1] == ObjectThresholds.default()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no object_thresholds" in err and "0.5" in err
+    bad = {**th.to_dict(), "classes": list(reversed(OBJECT_CLASSES))}
+    write_json(tmp_path / "head.json", {**doc, "object_thresholds": bad})
+    with pytest.raises(InputError, match="head.json: object_thresholds classes"):
+        load_head(tmp_path)
 
 
 def test_data_module_ranks_split_the_one_process_batch():
