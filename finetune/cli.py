@@ -44,6 +44,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=argparse.SUPPRESS,
         help="control (= --mode random): the same head on a FROZEN fresh mapper of the same config",
     )
+    mode.add_argument(
+        "--imagenet-init",
+        dest="settings.mode",
+        action="store_const",
+        const="imagenet",
+        default=argparse.SUPPRESS,
+        help="control (= --mode imagenet): the same head on the FROZEN mapper as pretraining started it "
+        "(ImageNet backbone, the rest fresh from the pretraining seed)",
+    )
     p.add_argument(
         "--sweep",
         type=_fractions,

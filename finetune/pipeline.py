@@ -17,6 +17,7 @@ from snapseg.atomic import atomic_dir, read_json, save_npz, write_json
 from snapseg.classes import NO_SURFACE
 from snapseg.dataset import DatasetReader
 from snapseg.errors import InputError
+from snapseg.outputs import PretrainRun
 
 from .callbacks import KeepBest
 from .data import CachedTileDataset, RawTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
@@ -26,7 +27,7 @@ from .metrics import AGGREGATION, SemanticMetrics, headline, trivial_metrics
 from .module import SemanticModule
 from .thresholds import ObjectThresholds, read_thresholds
 
-MODES = ("pretrained", "random", "scratch")
+MODES = ("pretrained", "random", "imagenet", "scratch")
 REPORT_FORMAT = "snapseg.finetune.report"
 REPORT_VERSION = 2  # 2: average precision, calibrated object thresholds, the trivial row
 HEAD_FORMAT = "snapseg.finetune.head"
@@ -38,8 +39,10 @@ PREDICTION_KEYS = ("surface", "surface_probs", "object_probs", "gt_surface", "gt
 class FinetuneOptions:
     """Training and evaluation settings (defaults are the CLI's)."""
 
-    # "pretrained": the run's mapper, frozen, + head; "random": a freshly initialised mapper of the run's config,
-    # frozen, + head (the control for pretraining); "scratch": a fresh mapper + head trained end to end
+    # "pretrained": the run's mapper, frozen, + head; "random": a mapper of the run's config with every weight fresh,
+    # frozen, + head (the control for pretraining); "imagenet": the mapper as pretraining started it (its backbone
+    # weights, e.g. ImageNet, the rest fresh from the pretraining seed), frozen, + head (what SNAP adds to ImageNet);
+    # "scratch": the pretraining start (backbone weights included) + head trained end to end
     mode: str = "pretrained"
     max_steps: int = 5000  # optimizer steps
     max_minutes: float | None = None  # wall-time cap on training (feature caching and prediction excluded)
@@ -53,7 +56,8 @@ class FinetuneOptions:
     val_every: int = 250  # steps between validations (best val loss is kept)
     patience: int | None = None  # stop after this many validations without a lower val loss (None: never)
     seed: int = 0  # subset choice, initialisation, sampling, flips
-    init_seed: int | None = None  # seed of the fresh mapper weights in random and scratch modes (None: seed)
+    # seed of the fresh mapper weights in random, imagenet and scratch modes (None: seed; imagenet: the run's seed)
+    init_seed: int | None = None
     splits: tuple[str, str, str] = ("train", "val", "test")  # train / val / test split names
     accelerator: str = "auto"  # Lightning accelerator ("auto": a GPU when there is one)
     devices: int = 1  # devices (processes) per node; > 1 trains with DDP, each rank drawing its own batches
@@ -78,11 +82,28 @@ def check_mapper_run(path: Path) -> Path:
     return cfg
 
 
-def _load_mapper(cfg: Path, fresh: bool, seed: int):
+def _init_seed(cfg: Path, opts: FinetuneOptions) -> int:
+    """The seed of a fresh mapper: ``init_seed``, else the pretraining run's seed in imagenet mode (the mapper
+    exactly as pretraining started), else ``seed``."""
+    if opts.init_seed is not None:
+        return opts.init_seed
+    settings = PretrainRun(cfg.parent).settings
+    if opts.mode == "imagenet" and settings.is_file():
+        return int(read_json(settings).get("seed", opts.seed))
+    return opts.seed
+
+
+def _load_mapper(cfg: Path, mode: str, seed: int):
+    """The mapper a run starts from: the pretrained one, or a fresh one of its config drawn from ``seed``, with
+    (imagenet, scratch) or without (random) the configured backbone weights."""
     from snapseg.model import NeuralMapper
 
     mapper = NeuralMapper.load(cfg)
-    return NeuralMapper.fresh(mapper.config, seed) if fresh else mapper
+    if mode == "pretrained":
+        return mapper
+    if mode == "imagenet" and not mapper.has_pretrained_backbones:
+        raise InputError(cfg, "the mapper's backbones start from no weights (backbone_weights none): use --random-init")
+    return NeuralMapper.fresh(mapper.config, seed, backbone_weights=mode != "random")
 
 
 # --------------------------------------------------------------------------------------------
@@ -600,7 +621,12 @@ def _write_run(
             "val_history": keep.history,
         },
     )
-    mapper_weights = "pretrained" if opts.mode == "pretrained" else f"fresh (seed {init_seed})"
+    mapper_weights = {
+        "pretrained": "pretrained",
+        "random": f"fresh (seed {init_seed})",
+        "imagenet": f"backbone weights, the rest fresh (seed {init_seed})",
+        "scratch": f"backbone weights, the rest fresh (seed {init_seed}), trained",
+    }[opts.mode]
     report = build_report(
         ev.metrics,
         ev.trivial,
@@ -646,8 +672,8 @@ def finetune(
     features_dir = Path(features_dir) if features_dir is not None else out / "features"
     plan = _plan(data, mapper_run, opts)
 
-    init_seed = opts.seed if opts.init_seed is None else opts.init_seed
-    mapper = _load_mapper(plan.cfg, fresh=opts.mode != "pretrained", seed=init_seed)
+    init_seed = _init_seed(plan.cfg, opts)
+    mapper = _load_mapper(plan.cfg, opts.mode, init_seed)
     init_digest = module_digest(mapper)  # the weights training starts from (and, frozen, must keep)
     views = replace(ViewChoice.of_run(plan.cfg), modalities=tuple(mapper.config.modalities))
     train_set, val_set = _datasets(plan, mapper, views, opts, features_dir)

@@ -265,15 +265,24 @@ def _pretrain_curve(run: Path) -> list[dict]:
     return [rows[k] for k in sorted(rows)]
 
 
+HEADLINE = (("mean_ap", "mean AP"), ("calibrated_mean_f1", "calibrated mean F1"), ("mean_recall", "mean recall"))
+
+
 def _summary(out: Path, times: dict[str, float]) -> dict:
+    """summary.json: stage times, the pretraining curve, localization, and ``finetune``: the report.json of
+    every fine-tuning mode (None if not run) plus ``trivial``, the pretrained run's trivial row (the best
+    constant prediction, from the train labels; the runs share the test split and the train fraction)."""
+    finetune = {
+        mode: FinetuneRun(out / run).report() if FinetuneRun(out / run).complete else None
+        for mode, run in FINETUNE_RUNS.items()
+    }
+    first = next((r for r in finetune.values() if r and "trivial" in r), None)
+    finetune["trivial"] = {"mode": "trivial", **first["trivial"]} if first else None
     return {
         "stage_seconds": times,
         "pretrain": {"validation": _pretrain_curve(out / "pretrain")},
         "localization": LocalizeRun(out / "localize").summary() if LocalizeRun(out / "localize").complete else None,
-        "finetune": {
-            mode: FinetuneRun(out / run).report() if FinetuneRun(out / run).complete else None
-            for mode, run in FINETUNE_RUNS.items()
-        },
+        "finetune": finetune,
     }
 
 
@@ -282,13 +291,13 @@ def _print_summary(summary: dict) -> None:
 
     runs = summary["finetune"]
     fmt = lambda v: "   -  " if v is None else f"{v:6.3f}"  # noqa: E731
-    print("\nper-class recall     " + "".join(f"{m:>12}" for m in runs) + "   support")
+    print("\nsemantic maps        " + "".join(f"{m:>12}" for m in runs))
+    for key, name in HEADLINE:
+        print(f"  {name:<18} " + "".join(f"      {fmt((r or {}).get('headline', {}).get(key))}" for r in runs.values()))
+    print("\nper-class AP         " + "".join(f"{m:>12}" for m in runs) + "   support")
     for c in CLASSES:
         vals = [(r or {}).get("classes", {}).get(c, {}) for r in runs.values()]
-        print(
-            f"  {c:<18} " + "".join(f"      {fmt(v.get('recall'))}" for v in vals) + f"   {vals[0].get('support', '-')}"
-        )
-    print(f"  {'mean':<18} " + "".join(f"      {fmt((r or {}).get('mean_recall'))}" for r in runs.values()))
+        print(f"  {c:<18} " + "".join(f"      {fmt(v.get('ap'))}" for v in vals) + f"   {vals[0].get('support', '-')}")
     curve = summary.get("pretrain", {}).get("validation") or []
     if curve:
         last = curve[-1]

@@ -1,8 +1,10 @@
 """The demo's static report page, DIR/report/index.html, from the stages' saved outputs.
 
-Figures are copied into DIR/report/figures/ so the folder can be moved or shared as a whole. The folder is
-built beside its place and swapped in whole (snapseg.atomic.atomic_dir): a killed run leaves the previous
-report or the new one, never a mix.
+The page leads with the answer: one sentence and one table (the fine-tuned heads and the trivial row by mean
+AP, calibrated mean F1 and the paper's mean recall, the numbers of summary.json), the per-class AP chart of
+the runs and the pretrained head's predicted against GT rasters. Figures are copied into DIR/report/figures/
+so the folder can be moved or shared as a whole. The folder is built beside its place and swapped in whole
+(snapseg.atomic.atomic_dir): a killed run leaves the previous report or the new one, never a mix.
 """
 
 from __future__ import annotations
@@ -18,7 +20,13 @@ FIGURE_SOURCES = (  # (stage folder, section title)
     ("localize", "Localization"),
     ("finetune-pretrained", "Fine-tuning on the frozen pretrained mapper"),
     ("finetune-random", "Control: fine-tuning on a frozen, randomly initialised mapper"),
+    ("finetune-imagenet", "Control: fine-tuning on the frozen mapper as pretraining started it (ImageNet backbone)"),
     ("finetune-scratch", "Baseline: fine-tuning from scratch"),
+)
+HEADLINE = (  # (report.json "headline" key, column name)
+    ("mean_ap", "mean AP"),
+    ("calibrated_mean_f1", "calibrated mean F1"),
+    ("mean_recall", "mean recall (paper)"),
 )
 
 
@@ -35,21 +43,73 @@ def _copy_figures(out: Path, stage: str, dest: Path) -> list[tuple[str, str]]:
     return figs
 
 
+def _runs(summary: dict) -> dict[str, dict]:
+    """The fine-tuning entries of summary.json that ran (mode -> report; "trivial" -> the trivial row)."""
+    return {m: r for m, r in (summary.get("finetune") or {}).items() if r}
+
+
+def headline_table(summary: dict) -> Table:
+    """The page's first table: each run's (and the trivial row's) headline numbers, as summary.json holds them."""
+    rows = [[m, *(r.get("headline", {}).get(k) for k, _ in HEADLINE)] for m, r in _runs(summary).items()]
+    return Table(
+        ["run", *(name for _, name in HEADLINE)],
+        rows,
+        "Semantic maps on the test split: mean average precision (threshold-free), mean F1 with objects at "
+        "thresholds calibrated on val, and the paper's mean recall; trivial = the best constant prediction",
+    )
+
+
+def headline_sentence(summary: dict) -> str:
+    """One sentence: the pretrained head against the trivial row and each control, by mean AP."""
+    runs = _runs(summary)
+    pre, trivial = runs.get("pretrained"), runs.get("trivial")
+    if not pre:
+        return "The pretrained fine-tuning run has not finished."
+    h = pre.get("headline", {})
+    f = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    text = f"The head on the pretrained mapper reaches a test mean AP of {f(h.get('mean_ap'))}"
+    t = (trivial or {}).get("headline", {})
+    if h.get("mean_ap") is not None and t.get("mean_ap"):
+        text += f", {h['mean_ap'] / t['mean_ap']:.1f}x the trivial constant's {f(t['mean_ap'])}"
+    controls = [
+        f"{m} {f(r.get('headline', {}).get('mean_ap'))}" for m, r in runs.items() if m not in ("pretrained", "trivial")
+    ]
+    if controls:
+        text += f" (controls: {', '.join(controls)})"
+    return (
+        text + f"; calibrated mean F1 {f(h.get('calibrated_mean_f1'))} (trivial {f(t.get('calibrated_mean_f1'))}), "
+        f"mean recall {f(h.get('mean_recall'))} (trivial {f(t.get('mean_recall'))})."
+    )
+
+
+def _ap_chart(summary: dict, dest: Path) -> list[tuple[str, str]]:
+    """The per-class AP bars of every run and the trivial row, drawn into ``dest`` (the report's figures/)."""
+    from finetune.figures import class_bars
+    from finetune.report import save_figure
+
+    runs = _runs(summary)
+    if not runs:
+        return []
+    save_figure(class_bars(runs, "ap"), dest / "ap.png")
+    return [(f"{dest.name}/ap.png", "per-class average precision of each fine-tuned head and the trivial row")]
+
+
 def _class_table(summary: dict) -> Table:
-    runs = {m: r or {"classes": {}} for m, r in summary["finetune"].items()}
+    runs = _runs(summary)
     rows = []
     for c in CLASSES:
         cells = [r["classes"].get(c, {}) for r in runs.values()]
-        rows.append([c, *(x.get("recall") for x in cells), *(x.get("iou") for x in cells), cells[0].get("support")])
+        support = next((x.get("support") for x in cells if x), None)
+        rows.append([c, *(x.get("ap") for x in cells), *(x.get("recall") for x in cells), support])
     rows.append(
-        ["mean", *(r.get("mean_recall") for r in runs.values()), *(r.get("mean_iou") for r in runs.values()), None]
+        ["mean", *(r.get("mean_ap") for r in runs.values()), *(r.get("mean_recall") for r in runs.values()), None]
     )
     rows.append(["head steps", *(r.get("steps") for r in runs.values()), *([None] * len(runs)), None])
     return Table(
-        ["class", *(f"recall ({m})" for m in runs), *(f"IoU ({m})" for m in runs), "support (cells)"],
+        ["class", *(f"AP ({m})" for m in runs), *(f"recall ({m})" for m in runs), "support (cells)"],
         rows,
         "Per-class semantic metrics on the test split (accumulated over all test tiles): the pretrained "
-        "mapper, the frozen random-init control (same head steps) and the scratch baseline",
+        "mapper, the frozen controls (same head steps), the scratch baseline and the trivial constant",
     )
 
 
@@ -115,7 +175,19 @@ def write_demo_report(out: Path, summary: dict) -> Path:
             shutil.copyfile(sheet, target)
             data_figs.append((str(target.relative_to(report)), f"contact sheet of segment {sheet.parent.name}"))
         times = summary.get("stage_seconds", {})
+        figs_dir.mkdir(parents=True, exist_ok=True)
+        rasters = out / "finetune-pretrained" / "figures" / "rasters.png"
+        lead_figs = _ap_chart(summary, figs_dir)
+        if rasters.is_file():
+            shutil.copyfile(rasters, figs_dir / "rasters.png")
+            lead_figs.append(
+                (
+                    "figures/rasters.png",
+                    "pretrained head: ground truth against prediction (objects at their calibrated thresholds)",
+                )
+            )
         sections = [
+            Section("Semantic maps", headline_sentence(summary), [headline_table(summary)], lead_figs),
             Section(
                 "Pipeline",
                 "Synthetic city -> rasters -> pretraining -> localization -> fine-tuning.",

@@ -99,13 +99,15 @@ def tab_colour(i: int) -> tuple[int, int, int]:
 
 
 def check_report_figures(fig_dir: Path, figures: dict, num_tiles: int, num_reports: int, trained: bool) -> None:
-    """The 4 figures of a fine-tuning report (finetune.report.render_figures), each PNG checked for its panels
+    """The 5 figures of a fine-tuning report (finetune.report.render_figures), each PNG checked for its panels
     and drawn data. ``trained``: the head has learnt, so its predictions are not one class everywhere."""
-    assert sorted(figures) == ["neural_maps.png", "rasters.png", "recall.png", "tsne.png"]
+    assert sorted(figures) == ["ap.png", "neural_maps.png", "rasters.png", "recall.png", "tsne.png"]
     assert sorted(p.name for p in Path(fig_dir).glob("*.png")) == sorted(figures)
-    # recall: one axes, one bar colour per report (pretrained, random, scratch ...), drawn outside the legend
-    (bars,) = panel_pixels(fig_dir / "recall.png", figures["recall.png"], dpi=120, inset=0.01)
-    assert all(has_colour(bars, tab_colour(i), min_pixels=30) for i in range(num_reports))
+    # recall: one axes, one bar colour per report (pretrained, random, scratch ...), drawn outside the legend;
+    # AP: the same, plus the trivial row's bars
+    for name, groups in (("recall.png", num_reports), ("ap.png", num_reports + 1)):
+        (bars,) = panel_pixels(fig_dir / name, figures[name], dpi=120, inset=0.01)
+        assert all(has_colour(bars, tab_colour(i), min_pixels=30) for i in range(groups)), name
     # rasters: ground truth and prediction per test tile, each a class image with several classes
     panels = panel_pixels(fig_dir / "rasters.png", figures["rasters.png"], dpi=120, inset=0.05)
     assert len(panels) == 2 * num_tiles

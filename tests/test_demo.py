@@ -12,6 +12,7 @@ from semantic_check import recompute
 
 from snapseg.classes import CLASSES
 from snapseg.cli import main
+from snapseg.demo import FINETUNE_RUNS
 
 pytestmark = pytest.mark.slow
 
@@ -84,20 +85,28 @@ def test_summary_matches_stage_outputs(demo):
     )
     curve = summary["pretrain"]["validation"]
     assert curve and all({"step", "loss", "loss_chance", "point_rank"} <= set(r) for r in curve)
-    for mode in ("pretrained", "random", "scratch"):
+    assert set(summary["finetune"]) == set(FINETUNE_RUNS) | {"trivial"}
+    for mode, run in FINETUNE_RUNS.items():
         report = summary["finetune"][mode]
-        assert report == json.loads((demo / f"finetune-{mode}" / "report.json").read_text())
-        again = recompute(demo / f"finetune-{mode}" / "predictions")
+        if report is None:  # a control that does not apply to this mapper (no ImageNet backbone)
+            assert mode == "imagenet" and not (demo / run / "report.json").exists()
+            continue
+        assert report == json.loads((demo / run / "report.json").read_text())
+        again = recompute(demo / run / "predictions")
         assert set(report["classes"]) == set(CLASSES)
         for name in CLASSES:
-            for key in ("recall", "precision", "iou", "support"):
+            for key in ("recall", "precision", "iou", "f1", "support"):
                 assert report["classes"][name][key] == pytest.approx(again[name][key]), (mode, name, key)
+    # the trivial row is the pretrained run's (the runs share the test split and train fraction)
+    trivial = summary["finetune"]["trivial"]
+    assert trivial == {"mode": "trivial", **summary["finetune"]["pretrained"]["trivial"]}
+    assert trivial["headline"]["mean_ap"] > 0
     # the control: the run's mapper config, other (fresh) weights, the same number of head steps
     pre, rnd = summary["finetune"]["pretrained"], summary["finetune"]["random"]
     assert rnd["mapper_weights"].startswith("fresh") and pre["mapper_weights"] == "pretrained"
     assert rnd["mapper_digest"] != pre["mapper_digest"] and rnd["steps"] == pre["steps"]
     page = (demo / "report" / "index.html").read_text()
-    assert "recall (random)" in page and "random-ransac-multi" in page and "chance" in page
+    assert "recall (random)" in page and "AP (trivial)" in page and "random-ransac-multi" in page and "chance" in page
 
 
 class _Rows(HTMLParser):
@@ -124,8 +133,41 @@ class _Rows(HTMLParser):
             self._cell.append(data)
 
 
+FMT = lambda v: "\u2014" if v is None else f"{v:.3f}"  # noqa: E731  (the page's number format)
+
+
+def _tables(page: str) -> list[list[list[str]]]:
+    """The rows (cells as text) of every table of a page, table by table."""
+    tables = [t.split("</table>")[0] for t in page.split("<table>")[1:]]
+    out = []
+    for t in tables:
+        parser = _Rows()
+        parser.feed(t)
+        out.append([r for r in parser.rows if r])
+    return out
+
+
+def test_report_page_leads_with_the_headline_table_of_summary(demo):
+    """The page's first table is summary.json's headline numbers: each run that ran, then the trivial row."""
+    summary = json.loads((demo / "summary.json").read_text())
+    page = (demo / "report" / "index.html").read_text()
+    first = _tables(page)[0]
+    assert first[0] == ["run", "mean AP", "calibrated mean F1", "mean recall (paper)"]
+    runs = {m: r for m, r in summary["finetune"].items() if r}
+    assert [r[0] for r in first[1:]] == list(runs) and list(runs)[-1] == "trivial"
+    for row in first[1:]:
+        h = runs[row[0]]["headline"]
+        assert row[1:] == [FMT(h["mean_ap"]), FMT(h["calibrated_mean_f1"]), FMT(h["mean_recall"])], row[0]
+    # the sentence before it, and the per-class AP chart and rasters after it, come before any other section
+    lead = page.split("<h2>")[1]
+    assert (
+        lead.startswith("Semantic maps</h2>") and "mean AP of " + FMT(runs["pretrained"]["headline"]["mean_ap"]) in lead
+    )
+    assert 'src="figures/ap.png"' in lead and 'src="figures/rasters.png"' in lead
+
+
 def test_report_page_numbers_equal_summary(demo):
-    """Every per-class recall/IoU cell and every localization recall on the page is summary.json's value."""
+    """Every per-class AP/recall cell and every localization recall on the page is summary.json's value."""
     summary = json.loads((demo / "summary.json").read_text())
     parser = _Rows()
     parser.feed((demo / "report" / "index.html").read_text())
@@ -133,12 +175,12 @@ def test_report_page_numbers_equal_summary(demo):
     for r in parser.rows:  # the first row of each name: the class table, then the main localization table
         if r:
             rows.setdefault(r[0], r[1:])
-    modes = ("pretrained", "random", "scratch")
-    fmt = lambda v: "\u2014" if v is None else f"{v:.3f}"  # noqa: E731  (the page's number format)
+    modes = [m for m, r in summary["finetune"].items() if r]
+    fmt = FMT
     for name in CLASSES:
         runs = [summary["finetune"][m]["classes"][name] for m in modes]
-        assert rows[name][:6] == [fmt(r["recall"]) for r in runs] + [fmt(r["iou"]) for r in runs], name
-    assert rows["mean"][:3] == [fmt(summary["finetune"][m]["mean_recall"]) for m in modes]
+        assert rows[name][: 2 * len(modes)] == [fmt(r["ap"]) for r in runs] + [fmt(r["recall"]) for r in runs], name
+    assert rows["mean"][: len(modes)] == [fmt(summary["finetune"][m]["mean_ap"]) for m in modes]
     for variant, s in summary["localization"].items():
         cells = rows[variant]
         for key in ("1m_2deg", "2.5m_5deg", "5m_10deg"):
@@ -225,5 +267,6 @@ def test_kill_9_during_the_demo_then_rerun_completes_with_the_same_data(demo, tm
     assert_same_outputs(demo / "data", out / "data")
     assert sorted(p.name for p in (out / "pretrain" / "logs").iterdir()) == ["version_0"]  # the dead attempt's went
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["finetune"]) == {"pretrained", "random", "scratch"} and all(summary["finetune"].values())
+    assert set(summary["finetune"]) == set(FINETUNE_RUNS) | {"trivial"}
+    assert all(r for m, r in summary["finetune"].items() if m != "imagenet")
     assert not list(out.rglob(".*.tmp*"))

@@ -95,7 +95,7 @@ def test_random_init_control_has_the_run_config_fresh_weights_and_stays_frozen(c
     assert head["steps"] == 4
 
 
-def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, loaded_mapper, monkeypatch):
+def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, loaded_mapper, monkeypatch, capsys):
     from finetune.features import module_digest
     from snapseg.model import NeuralMapper
 
@@ -125,7 +125,7 @@ def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, loade
     preds = sorted((out / "predictions").glob("*.npz"))
     assert [p.stem for p in preds] == ["s0002__left", "s0002__right"]
     z = np.load(preds[0], allow_pickle=False)
-    assert z["surface"].dtype == np.uint8 and z["objects"].dtype == bool
+    assert z["surface"].dtype == np.uint8 and z["objects"].dtype == bool and z["object_probs"].dtype == np.float16
     assert z["objects"].shape == z["gt_objects"].shape == z["surface"].shape + (5,)
     assert set(np.unique(z["surface"])) <= set(range(NUM_SURFACE)) | {NO_SURFACE}
 
@@ -139,8 +139,20 @@ def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, loade
     assert report["mean_recall"] == sum(with_support) / len(with_support)
     ious = [again[n]["iou"] for n in CLASSES if again[n]["support"] > 0]
     assert report["mean_iou"] == sum(ious) / len(ious)
+    cal = recompute(out / "predictions", calibrated=True)
+    for name in CLASSES:
+        assert {k: report["calibrated"]["classes"][name][k] for k in cal[name]} == cal[name], name
+    f1 = [cal[n]["f1"] for n in CLASSES if cal[n]["support"] > 0]
+    assert report["calibrated"]["mean_f1"] == sum(f1) / len(f1) == report["headline"]["calibrated_mean_f1"]
+    assert report["trivial"]["majority_surface"] in CLASSES and report["trivial"]["headline"]["mean_ap"] > 0
+    md = (out / "report.md").read_text()
+    assert md.splitlines()[2].startswith("The pretrained head reaches a test mean AP of")
+    assert "| trivial (constant) |" in md.split("## Run")[0]
 
     head = json.loads((out / "head.json").read_text())
+    assert head["version"] == 2 and head["object_thresholds"]["values"] == list(
+        report["calibrated"]["thresholds"].values()
+    )
     # validation at steps 2 and 4; the kept head is the one of the lowest validation loss (the first on a tie)
     hist = head["val_history"]
     assert head["steps"] == 4 and [h["step"] for h in hist] == [2, 4]
@@ -161,6 +173,22 @@ def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, loade
     assert json.loads((out / "report.json").read_text()) == report
     assert "baseline" in (out / "report.md").read_text()
     check_report_figures(out / "figures", figs.figures, num_tiles=2, num_reports=2, trained=False)
+
+    # a head.json whose thresholds are of other classes is refused in one line (exit 2); one without loads at 0.5
+    doc = json.loads((out / "head.json").read_text())
+    bad = {**doc, "object_thresholds": {**doc["object_thresholds"], "classes": ["fence", "pole"]}}
+    (out / "head.json").write_text(json.dumps(bad))
+    capsys.readouterr()
+    assert main(["report", "--run", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "head.json" in err and "object_thresholds classes" in err
+    (out / "head.json").write_text(json.dumps({k: v for k, v in doc.items() if k != "object_thresholds"}))
+    assert main(["report", "--run", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "no object_thresholds" in captured.err and "objects at 0.5" in captured.err
+    rebuilt = json.loads((out / "report.json").read_text())
+    assert rebuilt["calibrated"]["thresholds"] == dict.fromkeys(rebuilt["calibrated"]["thresholds"], 0.5)
+    assert rebuilt["classes"] == report["classes"]  # the paper protocol and AP do not depend on the thresholds
 
 
 def test_scratch_run_trains_a_fresh_mapper(city, tmp_path):
@@ -210,10 +238,14 @@ def test_sweep_and_label_efficiency(city, tmp_path):
     rows = sweep(data, mapper_dir, tmp_path / "sw", [0.5, 1.0], opts, modes=("pretrained",))
     assert [(r.fraction, r.num_train_tiles) for r in rows] == [(0.5, 1), (1.0, 2)]
     doc = json.loads((tmp_path / "sw" / "sweep.json").read_text())
-    assert [r["run"] for r in doc["rows"]] == ["pretrained_f0.5", "pretrained_f1"]
+    assert [r["run"] for r in doc["rows"]] == ["pretrained_f0.5", "pretrained_f1"] * 2
+    assert [r["mode"] for r in doc["rows"]] == ["pretrained"] * 2 + ["trivial"] * 2
+    for r in doc["rows"][2:]:  # each fraction's trivial row is its first run's
+        rep = json.loads((tmp_path / "sw" / r["run"] / "report.json").read_text())["trivial"]
+        assert (r["mean_ap"], r["calibrated_mean_f1"], r["mean_recall"]) == tuple(rep["headline"].values())
     # every row is its run's report.json, whose recalls are recomputed from that run's predictions
     subsets = []
-    for r in doc["rows"]:
+    for r in doc["rows"][:2]:
         run = tmp_path / "sw" / r["run"]
         rep = json.loads((run / "report.json").read_text())
         assert (r["mode"], r["fraction"], r["num_train_tiles"], r["mean_recall"], r["mean_iou"]) == (
@@ -223,13 +255,15 @@ def test_sweep_and_label_efficiency(city, tmp_path):
             rep["mean_recall"],
             rep["mean_iou"],
         )
+        assert (r["mean_ap"], r["calibrated_mean_f1"]) == (rep["mean_ap"], rep["calibrated"]["mean_f1"])
         again = recompute(run / "predictions")
         assert r["recall"] == {c: again[c]["recall"] for c in CLASSES}
         subsets.append(set(json.loads((run / "head.json").read_text())["train_tiles"]))
     # the labelled subsets are nested, of the sizes reported
     assert [len(t) for t in subsets] == [1, 2] and subsets[0] < subsets[1]
-    assert (tmp_path / "sw" / "figures" / "label_efficiency.png").is_file()
-    assert (tmp_path / "sw" / "sweep.md").is_file()
+    for fig in ("label_efficiency.png", "label_efficiency_ap.png", "label_efficiency_f1.png"):
+        assert (tmp_path / "sw" / "figures" / fig).is_file()
+    assert "| trivial | 0.5 |" in (tmp_path / "sw" / "sweep.md").read_text()
     assert main(["report", "--run", str(tmp_path / "sw")]) == 0
 
 

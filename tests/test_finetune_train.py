@@ -198,7 +198,7 @@ def test_a_constant_head_gets_exactly_the_trivial_row(tiles, tmp_path):
     head = SemanticHead(HeadConfig(in_dim=C, hidden=8))
     with torch.no_grad():
         head.out.weight.zero_()
-        head.out.bias.copy_(torch.tensor([0.0] * 5 + [1.5, 2.0, -0.5, 0.3, 2.5]))
+        head.out.bias.copy_(torch.tensor([0.0] * 5 + [1.5, 2.0, 0.5, 0.3, 2.5]))
         head.out.bias[majority] = 3.0
     thresholds = calibrate(head, val)
     report = build_report(write_predictions(head, test, tmp_path / "p", thresholds), trivial_row(test, majority))
