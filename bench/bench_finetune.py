@@ -1,5 +1,6 @@
 """Semantic fine-tuning costs on paper-sized tiles (80 x 320 cells): head training step, prediction,
-metric accumulation, and the two-thread vs one-thread ratio of the training step.
+metric accumulation (confusion counts and exact average precision, one tile and a 16-tile split),
+threshold calibration, and the two-thread vs one-thread ratio of the training step.
 
     python bench/bench_finetune.py [--channels 48] [--hidden 64] [--batch 4] [--repeats 5]
 
@@ -32,6 +33,7 @@ def main() -> None:
     from finetune.head import ClassWeights, HeadConfig, SemanticHead, semantic_losses
     from finetune.metrics import SemanticMetrics
     from finetune.pipeline import predict_tile
+    from finetune.thresholds import ObjectThresholds
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--channels", type=int, default=48)
@@ -71,16 +73,24 @@ def main() -> None:
     valid = v[0].numpy()
     t_pred = median_time(lambda: predict_tile(head, feats, valid), a.repeats, 10)
     print(f"predict one tile: {t_pred * 1e3:.1f} ms")
-    surf, obj = predict_tile(head, feats, valid)
+    surf, surf_probs, obj_probs = predict_tile(head, feats, valid)
     gt_o = o[0].permute(1, 2, 0).numpy() > 0.5
+    gt_s = s[0].numpy().astype(np.uint8)
 
-    def score():
+    def score(tiles: int) -> None:
         m = SemanticMetrics()
-        m.update(surf, s[0].numpy().astype(np.uint8), valid, obj, gt_o, valid)
+        for _ in range(tiles):
+            m.update(surf, surf_probs, gt_s, valid, obj_probs, gt_o, valid)
         m.compute()
 
-    t_m = median_time(score, a.repeats, 10)
-    print(f"metrics, one tile (25,600 cells, update + compute): {t_m * 1e3:.1f} ms")
+    t_m = median_time(lambda: score(1), a.repeats, 10)
+    print(f"metrics, one tile (25,600 cells, counts + exact AP, update + compute): {t_m * 1e3:.1f} ms")
+    t_split = median_time(lambda: score(16), a.repeats, 1)
+    print(f"metrics, a 16-tile split (409,600 cells): {t_split:.2f} s")
+    scores = torch.from_numpy(np.concatenate([obj_probs[valid]] * 16))
+    labels = torch.from_numpy(np.concatenate([gt_o[valid]] * 16))
+    t_cal = median_time(lambda: ObjectThresholds.fit(scores, labels), a.repeats, 1)
+    print(f"threshold calibration, 16 tiles x 5 object classes: {t_cal:.2f} s")
     print(f"5k steps (default --max-steps) projected: {5000 * min(results.values()) / 60:.1f} min")
 
 

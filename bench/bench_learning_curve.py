@@ -1,4 +1,5 @@
-"""What pretraining buys per CPU minute: localization recall and fine-tuning recall vs pretraining time.
+"""What pretraining buys per CPU minute: localization recall and fine-tuning (mean AP, calibrated mean F1, mean
+recall, beside the trivial constant row) vs pretraining time.
 
   python bench/bench_learning_curve.py --out OUT [--data CITY] [--minutes 2,5,10,20,40] [--seed 0]
 
@@ -26,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from snapseg.cli import main as snapseg  # noqa: E402
 
 VARIANTS = ("multi", "streetview", "aerial")
+FT_METRICS = (("mean_ap", "mean AP"), ("calibrated_mean_f1", "calibrated mean F1"), ("mean_recall", "mean recall"))
 
 
 def _run(argv: list[str]) -> None:
@@ -115,12 +117,16 @@ def budget(out: Path, data: Path, minutes: float, args) -> dict:
             k: {"recall": v["recall"], "auc": v["auc"], "queries": v["queries"]} for k, v in summary.items()
         },
         "finetune": {
-            m: {
-                "mean_recall": r["mean_recall"],
-                "steps": r["steps"],
-                "recall": {c: v["recall"] for c, v in r["classes"].items()},
-            }
-            for m, r in ft.items()
+            **{
+                m: {
+                    **r["headline"],
+                    "steps": r["steps"],
+                    "recall": {c: v["recall"] for c, v in r["classes"].items()},
+                    "ap": {c: v["ap"] for c, v in r["classes"].items()},
+                }
+                for m, r in ft.items()
+            },
+            "trivial": ft["pretrained"]["trivial"]["headline"],
         },
     }
 
@@ -141,13 +147,16 @@ def _training_log(run: Path) -> tuple[int | None, dict]:
 def table(rows: list[dict]) -> str:
     head = (
         "| minutes | steps (best) | best val loss (chance) | val point rank | R@2.5m/5° multi | streetview | aerial | random-init multi | chance | "
-        "fine-tune mean recall: pretrained | random-init | difference |"
+        + " | ".join(f"fine-tune {name}: pretrained | random-init | trivial" for _, name in FT_METRICS)
+        + " |"
     )
-    lines = [head, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [head, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * 3 * len(FT_METRICS)]
     for r in rows:
         loc = r["localization"]
         rec = lambda k, loc=loc: loc.get(k, {}).get("recall", {}).get("2.5m_5deg")  # noqa: E731
-        pre, rnd = r["finetune"]["pretrained"]["mean_recall"], r["finetune"]["random"]["mean_recall"]
+        ft = r["finetune"]
+        f = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+        ft_cells = [f(ft[m].get(k)) for k, _ in FT_METRICS for m in ("pretrained", "random", "trivial")]
         cells = [
             rec("ransac-multi"),
             rec("ransac-streetview"),
@@ -160,7 +169,9 @@ def table(rows: list[dict]) -> str:
             f"| {r['minutes']:g} | {r['steps']} ({r['best_step']}) | {v.get('loss')} ({v.get('loss_chance')}) | "
             f"{v.get('point_rank')} | "
             + " | ".join("n/a" if c is None else f"{c:.2f}%" for c in cells)
-            + f" | {pre:.3f} | {rnd:.3f} | {pre - rnd:+.3f} |"
+            + " | "
+            + " | ".join(ft_cells)
+            + " |"
         )
     return "\n".join(lines) + "\n"
 
@@ -168,8 +179,8 @@ def table(rows: list[dict]) -> str:
 def figure(rows: list[dict], path: Path) -> None:
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(10, 4), layout="constrained")
-    ax1, ax2 = fig.subplots(1, 2)
+    fig = Figure(figsize=(16, 4), layout="constrained")
+    ax1, *axes = fig.subplots(1, 1 + len(FT_METRICS))
     t = [r["minutes"] for r in rows]
     for key, label in (
         ("ransac-multi", "multi"),
@@ -188,16 +199,18 @@ def figure(rows: list[dict], path: Path) -> None:
         title="held-out single-image localization",
     )
     ax1.legend(fontsize=8)
-    for mode in ("pretrained", "random"):
-        ax2.plot(t, [r["finetune"][mode]["mean_recall"] for r in rows], "o-", label=f"frozen {mode} mapper")
-    ax2.set(
-        xscale="log",
-        xlabel="pretraining minutes (2 CPU cores)",
-        ylabel="mean per-class recall",
-        title="semantic fine-tuning (same head, same steps)",
-    )
-    ax2.legend(fontsize=8)
-    for ax in (ax1, ax2):
+    for ax, (key, name) in zip(axes, FT_METRICS):
+        for mode in ("pretrained", "random"):
+            ax.plot(t, [r["finetune"][mode].get(key) for r in rows], "o-", label=f"frozen {mode} mapper")
+        ax.plot(t, [r["finetune"]["trivial"].get(key) for r in rows], "o--", color="0.5", label="trivial constant")
+        ax.set(
+            xscale="log",
+            xlabel="pretraining minutes (2 CPU cores)",
+            ylabel=name,
+            title=f"semantic fine-tuning: {name}",
+        )
+        ax.legend(fontsize=8)
+    for ax in (ax1, *axes):
         ax.set_xticks(t, [f"{m:g}" for m in t])
         ax.minorticks_off()
     fig.savefig(path, dpi=110)

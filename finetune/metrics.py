@@ -59,11 +59,21 @@ class SemanticMetrics:
 
     def __init__(self, thresholds: ObjectThresholds | None = None):
         self.thresholds = thresholds or ObjectThresholds.default()
-        self.surface = MulticlassStatScores(num_classes=NUM_SURFACE, average=None)
-        self.objects = MultilabelStatScores(num_labels=NUM_OBJECT, average=None, threshold=PAPER_THRESHOLD)
-        self.objects_calibrated = MultilabelStatScores(num_labels=NUM_OBJECT, average=None, threshold=0.5)
-        self.surface_ap = MulticlassAveragePrecision(num_classes=NUM_SURFACE, average=None, thresholds=None)
-        self.object_ap = MultilabelAveragePrecision(num_labels=NUM_OBJECT, average=None, thresholds=None)
+        # validate_args=False: the inputs are our own checked arrays; torchmetrics' checks (unique values of every
+        # batch) took more than half of the update time
+        self.surface = MulticlassStatScores(num_classes=NUM_SURFACE, average=None, validate_args=False)
+        self.objects = MultilabelStatScores(
+            num_labels=NUM_OBJECT, average=None, threshold=PAPER_THRESHOLD, validate_args=False
+        )
+        self.objects_calibrated = MultilabelStatScores(
+            num_labels=NUM_OBJECT, average=None, threshold=0.5, validate_args=False
+        )
+        self.surface_ap = MulticlassAveragePrecision(
+            num_classes=NUM_SURFACE, average=None, thresholds=None, validate_args=False
+        )
+        self.object_ap = MultilabelAveragePrecision(
+            num_labels=NUM_OBJECT, average=None, thresholds=None, validate_args=False
+        )
 
     def update(
         self,
