@@ -1,6 +1,8 @@
 """Pretraining cost: seconds per training step and peak memory.
 
   python bench/bench_pretrain.py cpu [--data DIR] [--steps 5]    # cpu preset on the synthetic city
+  python bench/bench_pretrain.py cpu --data DIR --variants bit=backbone=bit_resnet,backbone_weights=none \
+      lite0=backbone=efficientnet_lite0 ...   # cpu preset with mapper overrides, steps interleaved, ratios
   python bench/bench_pretrain.py paper [--device cuda]           # one forward+backward at paper scale
 
 Paper scale: a 64 x 16 m tile at 0.2 m (80 x 320 cells), 20 map views at 684 x 456, 60 height
@@ -55,29 +57,53 @@ def step(
     return time.perf_counter() - t
 
 
+def _variant(spec: str) -> tuple[str, dict[str, str]]:
+    """ "name=key=value,key=value" -> (name, {key: value}) of MapperConfig overrides (values parsed as YAML)."""
+    import yaml
+
+    name, _, rest = spec.partition("=")
+    pairs = [kv.split("=", 1) for kv in rest.split(",") if kv]
+    return name, {k: yaml.safe_load(v) for k, v in pairs}
+
+
 def bench_cpu(args) -> None:
+    from dataclasses import replace
+
     data = args.data
     if data is None:
         from snapseg.synth import generate
 
         data = Path(tempfile.mkdtemp()) / "synth"
         generate(data, preset="tiny", segments=3, seed=0)
-    cfg = PretrainConfig.preset("cpu")
-    ds = MapDataset(data, "train", cfg, train=True)
-    module = PretrainModule(cfg)
-    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
+    base = PretrainConfig.preset("cpu")
+    variants = dict(_variant(v) for v in args.variants) or {"cpu": {}}
+    runs = {}
+    for name, overrides in variants.items():
+        cfg = replace(base, mapper=replace(base.mapper, **overrides))
+        module = PretrainModule(cfg)
+        runs[name] = (cfg, module, torch.optim.Adam([p for p in module.parameters() if p.requires_grad], lr=cfg.lr))
+    ds = MapDataset(data, "train", base, train=True)
     ex0 = ds[0]
     print(
         f"cpu preset: tile {ex0.tile.shape} cells, {len(ex0.views)} map views "
-        f"{tuple(ex0.views.images.shape[-2:])}, {len(ex0.queries)} queries, {cfg.num_poses} poses, "
+        f"{tuple(ex0.views.images.shape[-2:])}, {len(ex0.queries)} queries, {base.num_poses} poses, "
         f"threads {torch.get_num_threads()}"
     )
-    for name, ac in (("fp32", None), ("bf16 autocast", torch.bfloat16)):
-        times = [step(module, opt, ds[i % len(ds)], ac, "cpu") for i in range(args.steps + 1)][1:]
-        print(
-            f"  {name}: {statistics.median(times):.3f} s/step (median of {args.steps}), "
-            f"peak RSS so far {peak_rss_gb():.2f} GB"
-        )
+    precisions = (("fp32", None),) if args.variants else (("fp32", None), ("bf16 autocast", torch.bfloat16))
+    for pname, ac in precisions:
+        times: dict[str, list[float]] = {name: [] for name in runs}
+        for i in range(args.steps + 1):  # interleaved, so that a load change hits every variant alike
+            for name, (_, module, opt) in runs.items():
+                t = step(module, opt, ds[i % len(ds)], ac, "cpu")
+                if i:
+                    times[name].append(t)
+        first = statistics.median(next(iter(times.values())))
+        for name, ts in times.items():
+            med = statistics.median(ts)
+            print(
+                f"  {name} {pname}: {med:.3f} s/step (median of {args.steps}), {med / first:.2f}x the first, "
+                f"peak RSS so far {peak_rss_gb():.2f} GB"
+            )
 
 
 def paper_example(device: str) -> Example:
@@ -134,6 +160,7 @@ def main() -> None:
     p.add_argument("--data", type=Path, default=None)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--variants", nargs="*", default=[], help="cpu mode: NAME=key=value,... mapper overrides to compare")
     args = p.parse_args()
     if args.steps is None:
         args.steps = 5 if args.mode == "cpu" else 1

@@ -113,14 +113,15 @@ def train(
     plan = plan_resume(out, config, fallback)
     dm = MapDataModule(data, config)
     has_val = dm.has_val  # the dataset is checked before the folder is touched
+    L.seed_everything(config.seed, workers=True, verbose=False)
+    # built before the folder is touched: bad backbone weights stop the run with nothing written
+    model = PretrainModule(config, time_budget_s=None if max_minutes is None else max_minutes * 60)
     share = ShareErrors(out / ".rank-errors")
     if is_launching_rank():  # DDP ranks re-run this function: only the launcher changes the folder
         prepare(out, plan)
         shutil.rmtree(share.folder, ignore_errors=True)
         for note in plan.notes:
             log.info(f"note: {note}")
-    L.seed_everything(config.seed, workers=True, verbose=False)
-    model = PretrainModule(config, time_budget_s=None if max_minutes is None else max_minutes * 60)
     if strategy == "ddp":
         from lightning.pytorch.strategies import DDPStrategy
 

@@ -5,7 +5,9 @@ OUT/ (written whole, then swapped in; an existing OUT is replaced only with --ov
   errors.csv                    one row per (query, solver, modality, mapper) (columns: pretrain.localize.QueryRecord)
   summary.json                  {"<solver>-<modality>": summary, ...}, with --random-control also
                                 "random-<solver>-<modality>" (frozen random-init mapper, first solver and
-                                modality), and "chance" (poses
+                                modality), with --imagenet-control "imagenet-<solver>-<modality>" (the frozen
+                                mapper as pretraining started it: ImageNet backbone, the rest fresh from the
+                                run's seed), and "chance" (poses
                                 drawn uniformly on the tile: expected recall and AUC)
   <solver>-<modality>/summary.json   {"queries", "seconds_per_query", "recall", "auc", "splits"} (percent)
   <solver>-<modality>/errors.csv     that variant's rows

@@ -46,6 +46,9 @@ class LocalizeOptions:
     # also localize with a frozen mapper of the run's config and fresh weights (seed: seed), first solver and
     # first modality only: row random-<solver>-<modality>
     random_control: bool = False
+    # also localize, the same way, with the frozen mapper as pretraining started it (its backbone weights, e.g.
+    # ImageNet, the rest fresh from the run's seed): row imagenet-<solver>-<modality>
+    imagenet_control: bool = False
     chance_draws: int = 1000  # poses drawn uniformly on the tile per query for the row 'chance' (0: none)
     figures: int = 3  # maps drawn with their queries (0: none)
     accelerator: str = "auto"  # auto (a GPU when there is one), cpu, gpu or a torch device such as cuda:1
@@ -154,6 +157,22 @@ class LocalizeResult:
     records: list[QueryRecord]
 
 
+def _controls(mapper, run: RunSettings, opts: LocalizeOptions) -> list[tuple[str, object]]:
+    """The frozen control mappers asked for: ("random", every weight fresh from ``opts.seed``) and ("imagenet",
+    the pretraining start: the configured backbone weights, the rest fresh from the run's seed)."""
+    from snapseg.model import NeuralMapper
+
+    out = []
+    if opts.random_control:
+        out.append(("random", NeuralMapper.fresh(mapper.config, opts.seed, backbone_weights=False)))
+    if opts.imagenet_control:
+        if mapper.has_pretrained_backbones:
+            out.append(("imagenet", NeuralMapper.fresh(mapper.config, run.config.seed)))
+        else:
+            log.warning("note: the mapper's backbones start from no weights: no imagenet control")
+    return out
+
+
 def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeOptions, progress: bool = True) -> LocalizeResult:
     """Evaluate the split's queries and write ``out`` as a whole (replaced atomically)."""
     from tqdm.auto import tqdm
@@ -211,20 +230,18 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeOptions, pr
             records.extend(evaluate_sfm(reader, plan, SfmConfig(seed=opts.seed), progress=bar.update, on_map=keep_sfm))
     if not records:
         raise InputError(data, "no query could be evaluated (missing modalities for every variant)")
-    # the same solver on a frozen, freshly initialised mapper: what training added
-    if opts.random_control and plan.solvers:
-        fresh = NeuralMapper.fresh(mapper.config, opts.seed, backbone_weights=False).to(device).eval()
+    # the same solver on frozen controls: a freshly initialised mapper (what training added) and the mapper as
+    # pretraining started it, ImageNet backbone and the rest fresh from the run's seed (what SNAP added to it)
+    for name, control in _controls(mapper, run, opts) if plan.solvers else []:
         untrained = replace(plan.solvers[0], log_temperature=run.config.init_log_temperature)
-        with tqdm(
-            total=n, desc="localize (random-init control)", unit="query", disable=None if progress else True
-        ) as bar:
+        with tqdm(total=n, desc=f"localize ({name} control)", unit="query", disable=None if progress else True) as bar:
             records.extend(
                 evaluate(
                     reader,
-                    fresh,
+                    control.to(device).eval(),
                     replace(plan, solvers=[untrained], variants=opts.modalities[:1]),
                     progress=bar.update,
-                    mapper_name="random",
+                    mapper_name=name,
                 )
             )
     by_name = group_records(records)

@@ -41,8 +41,9 @@ class PretrainModule(L.LightningModule):
         super().__init__()
         self.config = config
         self.save_hyperparameters({"config": config.to_dict()})
-        self.mapper = NeuralMapper(config.mapper)  # drawn from the global RNG, which the trainer seeded
-        self.mapper.load_backbones()  # = NeuralMapper.fresh(config.mapper, config.seed): the ImageNet-init control
+        # drawn from the global RNG (seeded by the trainer), backbone weights loaded: the mapper that
+        # NeuralMapper.fresh(config.mapper, config.seed) rebuilds as the ImageNet-init control
+        self.mapper = NeuralMapper(config.mapper)
         self.objective = PoseObjective(config)
         self.time_budget_s = time_budget_s
         self._elapsed_before = 0.0  # training seconds of earlier attempts (from the checkpoint)

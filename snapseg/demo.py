@@ -8,6 +8,8 @@ writing its documented outputs under DIR; a stage whose outputs are complete is 
     DIR/localize              localization evaluation (summary.json per solver/modality)
     DIR/finetune-pretrained   semantic head on the frozen pretrained mapper
     DIR/finetune-random       the control: the same head on a frozen, freshly initialised mapper, same steps
+    DIR/finetune-imagenet     the control: the same head on the frozen mapper as pretraining started it (ImageNet
+                              backbone, the rest fresh from the pretraining seed), same steps
     DIR/finetune-scratch      the baseline: the same head + a fresh mapper trained end to end, at least as long
     DIR/report/index.html     one static page with tables and figures
     DIR/summary.json          stage wall times, pretraining curve, localization summary, fine-tuning reports
@@ -35,6 +37,7 @@ class Stage:
     share: float  # share of the budget left for training, once the fixed costs are set aside
     fixed_s: float  # expected wall time the stage spends outside its training budget (start-up, maps, predictions)
     at_least_as_long_as: str | None = None  # a stage whose wall time is this stage's minimum budget
+    skip: Callable[[Path], str | None] = lambda o: None  # why the stage does not apply to this run (None: it does)
 
 
 def _steps_of(run: Path) -> str:
@@ -71,6 +74,14 @@ def _finetune(
         ]
 
     return argv
+
+
+def _no_backbone_weights(o: Path) -> str | None:
+    """Why the ImageNet-init control does not apply: the pretrained mapper's backbones started from no weights."""
+    cfg = json.loads((o / "pretrain" / "mapper.json").read_text())["config"]
+    if cfg.get("backbone_weights", "none") == "none" and cfg.get("aerial_weights", "none") == "none":
+        return "the mapper's backbones started from no weights: it would equal finetune-random"
+    return None
 
 
 def _stages() -> list[Stage]:
@@ -115,7 +126,7 @@ def _stages() -> list[Stage]:
                 f"{m:.2f}",
                 *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else []),
             ],
-            0.58,
+            0.64,
             40.0,
         ),
         Stage(
@@ -135,6 +146,7 @@ def _stages() -> list[Stage]:
                 "--modalities",
                 "multi,streetview,aerial",
                 "--random-control",
+                "--imagenet-control",
                 # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
                 # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
                 "--num-poses",
@@ -151,21 +163,29 @@ def _stages() -> list[Stage]:
             "finetune-pretrained",
             lambda o: FinetuneRun(o / "finetune-pretrained").complete,
             _finetune("finetune-pretrained"),
-            0.14,
+            0.09,
             50.0,
         ),
         Stage(
             "finetune-random",
             lambda o: FinetuneRun(o / "finetune-random").complete,
             _finetune("finetune-random", "--random-init", same_steps_as="finetune-pretrained"),
-            0.14,
+            0.09,
             50.0,
+        ),
+        Stage(
+            "finetune-imagenet",
+            lambda o: FinetuneRun(o / "finetune-imagenet").complete,
+            _finetune("finetune-imagenet", "--imagenet-init", same_steps_as="finetune-pretrained"),
+            0.09,
+            50.0,
+            skip=_no_backbone_weights,
         ),
         Stage(
             "finetune-scratch",
             lambda o: FinetuneRun(o / "finetune-scratch").complete,
             _finetune("finetune-scratch", "--from-scratch"),
-            0.14,
+            0.09,
             25.0,
             at_least_as_long_as="finetune-pretrained",
         ),
@@ -190,10 +210,13 @@ def stage_minutes(stages: list[Stage], i: int, left_s: float, times: dict[str, f
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="demo-out", help="output folder (rerunning resumes where it stopped)")
     p.add_argument(
+        "--minutes",
         "--budget-minutes",
+        dest="budget_minutes",
         type=float,
         default=14.0,
-        help="wall-time budget shared by the stages (a fresh `make demo` adds ~1.5 min of set-up)",
+        help="wall-time budget from the demo's start: each training stage gets its share of the time left when it "
+        "starts (a fresh `make demo` adds ~1.5 min of set-up)",
     )
     p.add_argument("--preset", default="default", choices=["tiny", "default", "paper"], help="synthetic city preset")
     p.add_argument("--segments", type=int, default=None, help="number of city segments (default: the preset's)")
@@ -217,16 +240,25 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    times_path = out / "stage_times.json"
+    times_path, budgets_path = out / "stage_times.json", out / "stage_budgets.json"
     times: dict[str, float] = json.loads(times_path.read_text()) if times_path.is_file() else {}
+    budgets: dict[str, float] = json.loads(budgets_path.read_text()) if budgets_path.is_file() else {}
     stages = _stages()
+    planned = list(stages)  # the stages still counted in the time plan (a skipped one gives its time back)
     budget_s = args.budget_minutes * 60
     t_start = time.time()
     for i, st in enumerate(stages, 1):
         if st.done(out):
             print(f"[{i}/{len(stages) + 1}] {st.name}: done already, skipped", flush=True)
             continue
-        minutes = stage_minutes(stages, i - 1, budget_s - (time.time() - t_start), times)
+        if why := st.skip(out):
+            print(f"[{i}/{len(stages) + 1}] {st.name}: skipped ({why})", flush=True)
+            planned.remove(st)
+            continue
+        minutes = stage_minutes(planned, planned.index(st), budget_s - (time.time() - t_start), times)
+        if st.share:
+            budgets[st.name] = round(minutes, 2)
+            write_json(budgets_path, budgets)
         argv = st.argv(args, out, minutes)
         print(f"[{i}/{len(stages) + 1}] {st.name}: snapseg {' '.join(argv)}", flush=True)
         t0 = time.time()
@@ -240,6 +272,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.time()
     summary = _summary(out, times)  # `times` is the same dict, so the report's own time lands in it
+    summary["budget"] = {"minutes": args.budget_minutes, "stage_training_minutes": budgets}
     page = write_demo_report(out, summary)
     times["report"] = round(time.time() - t0, 1)
     write_json(times_path, times)
@@ -249,7 +282,12 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-FINETUNE_RUNS = {"pretrained": "finetune-pretrained", "random": "finetune-random", "scratch": "finetune-scratch"}
+FINETUNE_RUNS = {
+    "pretrained": "finetune-pretrained",
+    "random": "finetune-random",
+    "imagenet": "finetune-imagenet",
+    "scratch": "finetune-scratch",
+}
 
 
 def _pretrain_curve(run: Path) -> list[dict]:

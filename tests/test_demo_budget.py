@@ -31,8 +31,8 @@ def test_default_plan_fits_the_budget():
     stages, left, times = _stages(), 14 * 60.0, {}
     for i, st in enumerate(stages):
         train = stage_minutes(stages, i, left, times) * 60 if st.share else 0.0
-        if st.name == "finetune-random":  # as many steps as the pretrained head: about its training time
-            train = times["finetune-pretrained"] - stages[i - 1].fixed_s
+        if st.name in ("finetune-random", "finetune-imagenet"):  # the pretrained head's steps: about its time
+            train = times["finetune-pretrained"] - next(s for s in stages if s.name == "finetune-pretrained").fixed_s
         times[st.name] = st.fixed_s + train
         left -= times[st.name]
     assert sum(times.values()) == pytest.approx(14 * 60, abs=1.0)

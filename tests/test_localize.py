@@ -450,3 +450,25 @@ def test_real_mapper_on_tiny_synthetic_city(tmp_path_factory):
         assert s["queries"] == 2 and (k == "chance" or s["seconds_per_query"] > 0)
     rows = list(csv.DictReader((out / "errors.csv").open()))
     assert all(math.isfinite(float(r["err_m"])) and 0 <= float(r["err_deg"]) <= 180 for r in rows)
+
+
+def test_controls_are_the_random_init_and_the_pretraining_start():
+    """--random-control: every weight fresh from --seed; --imagenet-control: the mapper as pretraining started it
+    (the run's seed, the backbone weights loaded); no imagenet row for a mapper whose backbones had no weights."""
+    from pretrain.config import PretrainConfig
+    from pretrain.localize_run import LocalizeOptions, RunSettings, _controls
+    from snapseg.model import MapperConfig, NeuralMapper
+
+    cfg = MapperConfig.preset("tiny", backbone="efficientnet_lite0", backbone_weights="imagenet")
+    run = RunSettings(PretrainConfig.preset("tiny", seed=5, mapper=cfg), 2.0, "test")
+    opts = LocalizeOptions(random_control=True, imagenet_control=True, seed=1)
+    controls = dict(_controls(NeuralMapper(cfg, backbone_weights=False), run, opts))
+    assert list(controls) == ["random", "imagenet"]
+    for name, expected in (
+        ("random", NeuralMapper.fresh(cfg, 1, backbone_weights=False)),
+        ("imagenet", NeuralMapper.fresh(cfg, 5)),
+    ):
+        got = controls[name].state_dict()
+        assert all(torch.equal(v, got[k]) for k, v in expected.state_dict().items()), name
+    bare = MapperConfig.preset("tiny")
+    assert [n for n, _ in _controls(NeuralMapper(bare), run, opts)] == ["random"]

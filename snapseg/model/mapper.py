@@ -55,7 +55,9 @@ def _resize_camera(cam: Camera, sx: float, sy: float) -> Camera:
 
 
 class NeuralMapper(nn.Module):
-    def __init__(self, config: MapperConfig):
+    def __init__(self, config: MapperConfig, backbone_weights: bool = True):
+        """Weights drawn from the global torch RNG, then (``backbone_weights``) the backbones filled from
+        config.backbone_weights / aerial_weights (:meth:`load_backbones`)."""
         super().__init__()
         self.config = config
         c = config
@@ -66,6 +68,8 @@ class NeuralMapper(nn.Module):
         std = math.sqrt((1 / math.sqrt(c.matching_dim)) / c.feature_dim) / 0.87962566
         nn.init.trunc_normal_(self.matching_head.weight, std=std, a=-2 * std, b=2 * std)
         nn.init.zeros_(self.matching_head.bias)
+        if backbone_weights:
+            self.load_backbones()
 
     @classmethod
     def fresh(cls, config: MapperConfig, seed: int, backbone_weights: bool = True) -> NeuralMapper:
@@ -75,10 +79,7 @@ class NeuralMapper(nn.Module):
         random-init control). The global torch RNG is left as it was."""
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            mapper = cls(config)
-        if backbone_weights:
-            mapper.load_backbones()
-        return mapper
+            return cls(config, backbone_weights)
 
     def load_backbones(self) -> dict[str, str | None]:
         """Fill the backbones from config.backbone_weights and aerial_weights (strict; an InputError names the
@@ -223,7 +224,7 @@ class NeuralMapper(nn.Module):
             or not isinstance(meta.get("config"), dict)
         ):
             raise InputError(cfg_path, "not a snapseg mapper config (expected format 'snapseg.mapper')")
-        model = cls(MapperConfig.from_dict(meta["config"], str(cfg_path)))
+        model = cls(MapperConfig.from_dict(meta["config"], str(cfg_path)), backbone_weights=False)
         weights = cfg_path.parent / WEIGHTS
         if not weights.is_file():
             raise InputError(weights, "mapper weights file does not exist")
