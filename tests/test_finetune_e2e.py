@@ -150,9 +150,8 @@ def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, loade
     assert "| trivial (constant) |" in md.split("## Run")[0]
 
     head = json.loads((out / "head.json").read_text())
-    assert head["version"] == 2 and head["object_thresholds"]["values"] == list(
-        report["calibrated"]["thresholds"].values()
-    )
+    th = head["object_thresholds"]
+    assert head["version"] == 2 and dict(zip(th["classes"], th["values"])) == report["calibrated"]["thresholds"]
     # validation at steps 2 and 4; the kept head is the one of the lowest validation loss (the first on a tie)
     hist = head["val_history"]
     assert head["steps"] == 4 and [h["step"] for h in hist] == [2, 4]
@@ -236,7 +235,7 @@ def test_sweep_and_label_efficiency(city, tmp_path):
     data, mapper_dir = city
     opts = FinetuneOptions(max_steps=2, val_every=2, batch_size=1, hidden=8, progress=False)
     rows = sweep(data, mapper_dir, tmp_path / "sw", [0.5, 1.0], opts, modes=("pretrained",))
-    assert [(r.fraction, r.num_train_tiles) for r in rows] == [(0.5, 1), (1.0, 2)]
+    assert [(r.fraction, r.num_train_tiles) for r in rows] == [(0.5, 1), (1.0, 2)] * 2  # the runs, then trivial
     doc = json.loads((tmp_path / "sw" / "sweep.json").read_text())
     assert [r["run"] for r in doc["rows"]] == ["pretrained_f0.5", "pretrained_f1"] * 2
     assert [r["mode"] for r in doc["rows"]] == ["pretrained"] * 2 + ["trivial"] * 2
