@@ -2,11 +2,13 @@
 recall, beside the trivial constant row) vs pretraining time.
 
   python bench/bench_learning_curve.py --out OUT [--data CITY] [--minutes 2,5,10,20,40] [--seed 0]
+                                      [--backbones bit_resnet,efficientnet_lite0]
 
-For every budget M: `snapseg pretrain --preset cpu --max-minutes M` into OUT/pretrain-<M>min, then
-`snapseg localize` on the test split (RANSAC, multi/streetview/aerial, with the random-init control and
-the chance row), then `snapseg finetune` on the frozen pretrained mapper and on the frozen random-init
-control with the same number of head steps. Each budget is a separate run whose learning-rate schedule
+For every backbone B and budget M: `snapseg pretrain --preset cpu --max-minutes M` (ground-level backbone B;
+EfficientNet-Lite with its ImageNet weights) into OUT/pretrain-<B>-<M>min, then `snapseg localize` on the test
+split (RANSAC, multi/streetview/aerial, with the random-init control, the ImageNet-init control for a backbone
+with weights, and the chance row), then `snapseg finetune` on the frozen pretrained mapper and on the frozen
+controls with the same number of head steps. Each budget is a separate run whose learning-rate schedule
 ends with it (the `cpu` preset's step budget is sized from the measured step time). Without --data the
 demo city (`default` preset, --seed) is generated into OUT/data. A finished budget is skipped on rerun.
 
@@ -40,8 +42,9 @@ def _json(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def budget(out: Path, data: Path, minutes: float, args) -> dict:
-    tag = f"{minutes:g}min"
+def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
+    tag = f"{backbone}-{minutes:g}min"
+    imagenet = backbone != "bit_resnet"  # EfficientNet starts from its ImageNet weights: one more control
     run, loc = out / f"pretrain-{tag}", out / f"localize-{tag}"
     if not (run / "last" / "mapper.json").is_file():
         _run(
@@ -57,6 +60,10 @@ def budget(out: Path, data: Path, minutes: float, args) -> dict:
                 f"{minutes:g}",
                 "--max-steps",
                 str(args.max_steps),
+                "--set",
+                f"mapper.backbone={backbone}",
+                "--set",
+                f"mapper.backbone_weights={'imagenet' if imagenet else 'none'}",
             ]
         )
     if not (loc / "summary.json").is_file():
@@ -74,6 +81,7 @@ def budget(out: Path, data: Path, minutes: float, args) -> dict:
                 "--modalities",
                 ",".join(VARIANTS),
                 "--random-control",
+                *(["--imagenet-control"] if imagenet else []),
                 "--num-poses",
                 "5000",
                 "--coarse-to-fine",
@@ -84,7 +92,10 @@ def budget(out: Path, data: Path, minutes: float, args) -> dict:
             ]
         )
     ft = {}
-    for mode, flag in (("pretrained", []), ("random", ["--random-init"])):
+    modes = [("pretrained", []), ("random", ["--random-init"])] + (
+        [("imagenet", ["--imagenet-init"])] if imagenet else []
+    )
+    for mode, flag in modes:
         folder = out / f"finetune-{mode}-{tag}"
         if not (folder / "report.json").is_file():
             _run(
@@ -109,6 +120,7 @@ def budget(out: Path, data: Path, minutes: float, args) -> dict:
     best = max((int(p.stem.split("=")[1]) for p in (run / "checkpoints").glob("best-step=*.ckpt")), default=None)
     steps, val = _training_log(run)
     return {
+        "backbone": backbone,
         "minutes": minutes,
         "steps": steps,
         "best_step": best,
@@ -144,31 +156,37 @@ def _training_log(run: Path) -> tuple[int | None, dict]:
     }
 
 
+FT_MODES = ("pretrained", "random", "imagenet", "trivial")
+LOC_ROWS = (
+    ("ransac-multi", "multi"),
+    ("ransac-streetview", "streetview"),
+    ("ransac-aerial", "aerial"),
+    ("random-ransac-multi", "random-init multi"),
+    ("imagenet-ransac-multi", "ImageNet-init multi"),
+    ("chance", "chance"),
+)
+
+
 def table(rows: list[dict]) -> str:
+    """One line per (backbone, budget): validation, R@2.5m/5deg of every localization row, and each fine-tuning
+    metric for the pretrained mapper, its frozen controls and the trivial constant."""
     head = (
-        "| minutes | steps (best) | best val loss (chance) | val point rank | R@2.5m/5° multi | streetview | aerial | random-init multi | chance | "
-        + " | ".join(f"fine-tune {name}: pretrained | random-init | trivial" for _, name in FT_METRICS)
+        "| backbone | minutes | steps (best) | best val loss (chance) | val point rank | "
+        + " | ".join(f"R@2.5m/5° {label}" for _, label in LOC_ROWS)
+        + " | "
+        + " | ".join(f"fine-tune {name}: " + " / ".join(FT_MODES) for _, name in FT_METRICS)
         + " |"
     )
-    lines = [head, "|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + "---:|" * 3 * len(FT_METRICS)]
+    lines = [head, "|---|" + "---:|" * (4 + len(LOC_ROWS) + len(FT_METRICS))]
+    f = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
     for r in rows:
-        loc = r["localization"]
-        rec = lambda k, loc=loc: loc.get(k, {}).get("recall", {}).get("2.5m_5deg")  # noqa: E731
-        ft = r["finetune"]
-        f = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
-        ft_cells = [f(ft[m].get(k)) for k, _ in FT_METRICS for m in ("pretrained", "random", "trivial")]
-        cells = [
-            rec("ransac-multi"),
-            rec("ransac-streetview"),
-            rec("ransac-aerial"),
-            rec("random-ransac-multi"),
-            rec("chance"),
-        ]
-        v = r["val"]
+        loc, ft, v = r["localization"], r["finetune"], r["val"]
+        rec = [loc.get(k, {}).get("recall", {}).get("2.5m_5deg") for k, _ in LOC_ROWS]
+        ft_cells = [" / ".join(f(ft.get(m, {}).get(k)) for m in FT_MODES) for k, _ in FT_METRICS]
         lines.append(
-            f"| {r['minutes']:g} | {r['steps']} ({r['best_step']}) | {v.get('loss')} ({v.get('loss_chance')}) | "
-            f"{v.get('point_rank')} | "
-            + " | ".join("n/a" if c is None else f"{c:.2f}%" for c in cells)
+            f"| {r.get('backbone', 'bit_resnet')} | {r['minutes']:g} | {r['steps']} ({r['best_step']}) | "
+            f"{v.get('loss')} ({v.get('loss_chance')}) | {v.get('point_rank')} | "
+            + " | ".join("n/a" if c is None else f"{c:.2f}%" for c in rec)
             + " | "
             + " | ".join(ft_cells)
             + " |"
@@ -177,42 +195,49 @@ def table(rows: list[dict]) -> str:
 
 
 def figure(rows: list[dict], path: Path) -> None:
+    """Localization recall (multi) and each fine-tuning metric against pretraining minutes: one colour per
+    backbone, solid = pretrained, dashed = its frozen ImageNet-init control, dotted = random-init."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(16, 4), layout="constrained")
     ax1, *axes = fig.subplots(1, 1 + len(FT_METRICS))
-    t = [r["minutes"] for r in rows]
-    for key, label in (
-        ("ransac-multi", "multi"),
-        ("ransac-streetview", "streetview"),
-        ("ransac-aerial", "aerial"),
-        ("random-ransac-multi", "random-init mapper (multi)"),
-        ("chance", "chance"),
-    ):
-        ax1.plot(
-            t, [r["localization"].get(key, {}).get("recall", {}).get("2.5m_5deg") for r in rows], "o-", label=label
+    backbones = list(dict.fromkeys(r.get("backbone", "bit_resnet") for r in rows))
+    styles = (
+        ("pretrained", "o-", "ransac-multi"),
+        ("imagenet", "s--", "imagenet-ransac-multi"),
+        ("random", "x:", "random-ransac-multi"),
+    )
+    for color, b in zip(("C0", "C1", "C2", "C3"), backbones):
+        rs = [r for r in rows if r.get("backbone", "bit_resnet") == b]
+        t = [r["minutes"] for r in rs]
+        for mode, style, key in styles:
+            y = [r["localization"].get(key, {}).get("recall", {}).get("2.5m_5deg") for r in rs]
+            if any(v is not None for v in y):
+                ax1.plot(t, y, style, color=color, label=f"{b} {mode}")
+            for ax, (k, _) in zip(axes, FT_METRICS):
+                y = [r["finetune"].get(mode, {}).get(k) for r in rs]
+                if any(v is not None for v in y):
+                    ax.plot(t, y, style, color=color, label=f"{b} {mode}")
+    t_all = sorted({r["minutes"] for r in rows})
+    for ax, (k, name) in zip(axes, FT_METRICS):
+        ax.plot(
+            t_all,
+            [next(r["finetune"]["trivial"].get(k) for r in rows if r["minutes"] == m) for m in t_all],
+            "--",
+            color="0.5",
+            label="trivial constant",
         )
+        ax.set(xscale="log", xlabel="pretraining minutes (2 CPU cores)", ylabel=name, title=f"fine-tuning: {name}")
     ax1.set(
         xscale="log",
         xlabel="pretraining minutes (2 CPU cores)",
         ylabel="recall at 2.5 m / 5° (%)",
-        title="held-out single-image localization",
+        title="held-out localization (multi)",
     )
-    ax1.legend(fontsize=8)
-    for ax, (key, name) in zip(axes, FT_METRICS):
-        for mode in ("pretrained", "random"):
-            ax.plot(t, [r["finetune"][mode].get(key) for r in rows], "o-", label=f"frozen {mode} mapper")
-        ax.plot(t, [r["finetune"]["trivial"].get(key) for r in rows], "o--", color="0.5", label="trivial constant")
-        ax.set(
-            xscale="log",
-            xlabel="pretraining minutes (2 CPU cores)",
-            ylabel=name,
-            title=f"semantic fine-tuning: {name}",
-        )
-        ax.legend(fontsize=8)
     for ax in (ax1, *axes):
-        ax.set_xticks(t, [f"{m:g}" for m in t])
+        ax.set_xticks(t_all, [f"{m:g}" for m in t_all])
         ax.minorticks_off()
+        ax.legend(fontsize=7)
     fig.savefig(path, dpi=110)
 
 
@@ -226,7 +251,12 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0, help="city seed when --data is not given")
     p.add_argument("--max-steps", type=int, default=100_000, help="step cap (the time budget normally ends a run)")
     p.add_argument("--queries", type=int, default=64, help="test queries localized per budget")
-    p.add_argument("--head-steps", type=int, default=600, help="fine-tuning head steps (both mappers)")
+    p.add_argument("--head-steps", type=int, default=600, help="fine-tuning head steps (every mapper)")
+    p.add_argument(
+        "--backbones",
+        default="bit_resnet,efficientnet_lite0",
+        help="ground-level backbones run side by side (EfficientNet-Lite with its ImageNet weights)",
+    )
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     data = args.data
@@ -235,7 +265,8 @@ def main() -> None:
         if not (data / "dataset.json").is_file():
             _run(["synth", "--out", str(data), "--preset", "default", "--seed", str(args.seed)])
         _run(["rasterize", "--data", str(data)])
-    rows = [budget(args.out, data, float(m), args) for m in args.minutes.split(",") if m.strip()]
+    minutes = [float(m) for m in args.minutes.split(",") if m.strip()]
+    rows = [budget(args.out, data, b, m, args) for b in args.backbones.split(",") for m in minutes]
     (args.out / "curve.json").write_text(json.dumps({"data": str(data), "budgets": rows}, indent=2) + "\n")
     md = table(rows)
     (args.out / "curve.md").write_text(md)

@@ -58,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=_fractions,
         default=None,
         metavar="F1,F2,...",
-        help="label-efficiency sweep: train pretrained, random and scratch at each fraction into OUT/<mode>_f<F>/",
+        help="label-efficiency sweep: train pretrained, random, imagenet (a mapper with backbone weights) and scratch at each fraction into OUT/<mode>_f<F>/",
     )
     p.add_argument(
         "--fallback-checkpoint",

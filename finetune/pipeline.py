@@ -732,13 +732,19 @@ def sweep(
     out: Path,
     fractions: list[float],
     opts: FinetuneOptions,
-    modes: tuple[str, ...] = MODES,
+    modes: tuple[str, ...] | None = None,
 ) -> list[SweepRow]:
     """Run :func:`finetune` for every (mode, fraction) into ``out/<mode>_f<fraction>/`` (frozen features
-    shared in ``out/features``, ``out/features-random`` for the random control), then write
+    shared in ``out/features``, ``out/features-<mode>`` for the frozen controls; ``modes`` default: every mode,
+    less imagenet for a mapper whose backbones started from no weights), then write
     ``out/sweep.json``. Returns the rows: one per run, then a trivial row per fraction (of the fraction's first
     run: the trivial row depends on the train tiles only through their majority surface)."""
     out = Path(out)
+    if modes is None:
+        from snapseg.model import NeuralMapper
+
+        weights = NeuralMapper.load(check_mapper_run(mapper_run)).has_pretrained_backbones
+        modes = tuple(m for m in MODES if weights or m != "imagenet")
     rows, trivial = [], {}
     for mode in modes:
         for f in sorted(fractions):

@@ -76,6 +76,14 @@ def _finetune(
     return argv
 
 
+def _backbone_settings(backbone: str | None) -> list[str]:
+    """pretrain flags for ``--backbone``: EfficientNet-Lite with its ImageNet weights, BiT without weights."""
+    if backbone is None:
+        return []
+    weights = "none" if backbone == "bit_resnet" else "imagenet"
+    return ["--set", f"mapper.backbone={backbone}", "--set", f"mapper.backbone_weights={weights}"]
+
+
 def _no_backbone_weights(o: Path) -> str | None:
     """Why the ImageNet-init control does not apply: the pretrained mapper's backbones started from no weights."""
     cfg = json.loads((o / "pretrain" / "mapper.json").read_text())["config"]
@@ -125,6 +133,7 @@ def _stages() -> list[Stage]:
                 "--max-minutes",
                 f"{m:.2f}",
                 *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else []),
+                *_backbone_settings(a.backbone),
             ],
             0.64,
             40.0,
@@ -223,6 +232,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed of the city")
     p.add_argument("--workers", type=int, default=2, help="parallel workers for synth and rasterize")
     p.add_argument("--pretrain-preset", default="cpu", choices=["tiny", "cpu", "paper"], help="mapper/training preset")
+    p.add_argument(
+        "--backbone",
+        default=None,
+        help="ground-level image backbone: bit_resnet, or efficientnet_lite0/1/2 with its ImageNet weights "
+        "(default: the pretraining preset's)",
+    )
     p.add_argument("--pretrain-steps", type=int, default=None, help="cap on pretraining steps")
     p.add_argument("--finetune-steps", type=int, default=None, help="cap on fine-tuning steps")
     p.add_argument("--train-fraction", type=float, default=0.5, help="share of labelled train tiles for fine-tuning")

@@ -175,6 +175,7 @@ def write_demo_report(out: Path, summary: dict) -> Path:
             shutil.copyfile(sheet, target)
             data_figs.append((str(target.relative_to(report)), f"contact sheet of segment {sheet.parent.name}"))
         times = summary.get("stage_seconds", {})
+        budgets = summary.get("budget", {}).get("stage_training_minutes", {})
         figs_dir.mkdir(parents=True, exist_ok=True)
         rasters = out / "finetune-pretrained" / "figures" / "rasters.png"
         lead_figs = _ap_chart(summary, figs_dir)
@@ -191,7 +192,14 @@ def write_demo_report(out: Path, summary: dict) -> Path:
             Section(
                 "Pipeline",
                 "Synthetic city -> rasters -> pretraining -> localization -> fine-tuning.",
-                [Table(["stage", "seconds"], [[k, v] for k, v in times.items()], "Wall time per stage")],
+                [
+                    Table(
+                        ["stage", "seconds", "training budget (minutes)"],
+                        [[k, v, budgets.get(k, "")] for k, v in times.items()],
+                        f"Wall time per stage against a budget of {summary.get('budget', {}).get('minutes', '?')} "
+                        "minutes: each training stage got its share of the time left when it started",
+                    )
+                ],
                 data_figs,
             ),
             Section("Pretraining", tables=_pretrain_table(summary)),

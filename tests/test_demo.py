@@ -23,6 +23,8 @@ ARGS = [
     "3",
     "--pretrain-preset",
     "tiny",
+    "--backbone",  # ImageNet weights: the ImageNet-init controls run too
+    "efficientnet_lite0",
     "--budget-minutes",
     "4",
     "--pretrain-steps",
@@ -81,7 +83,8 @@ def test_summary_matches_stage_outputs(demo):
     assert summary["localization"] == json.loads((demo / "localize" / "summary.json").read_text())
     variants = ("multi", "streetview", "aerial")
     assert set(summary["localization"]) == (
-        {f"{s}-{m}" for s in ("ransac", "voting") for m in variants} | {"random-ransac-multi", "chance"}
+        {f"{s}-{m}" for s in ("ransac", "voting") for m in variants}
+        | {"random-ransac-multi", "imagenet-ransac-multi", "chance"}
     )
     curve = summary["pretrain"]["validation"]
     assert curve and all({"step", "loss", "loss_chance", "point_rank"} <= set(r) for r in curve)
@@ -105,8 +108,14 @@ def test_summary_matches_stage_outputs(demo):
     pre, rnd = summary["finetune"]["pretrained"], summary["finetune"]["random"]
     assert rnd["mapper_weights"].startswith("fresh") and pre["mapper_weights"] == "pretrained"
     assert rnd["mapper_digest"] != pre["mapper_digest"] and rnd["steps"] == pre["steps"]
+    # the ImageNet-init control: the mapper as pretraining started it (the pretraining seed), same head steps
+    img = summary["finetune"]["imagenet"]
+    assert img["mode"] == "imagenet" and img["steps"] == pre["steps"] and "(seed 0)" in img["mapper_weights"]
+    assert len({img["mapper_digest"], rnd["mapper_digest"], pre["mapper_digest"]}) == 3
+    assert summary["budget"]["minutes"] == 4 and set(summary["budget"]["stage_training_minutes"]) >= {"pretrain"}
     page = (demo / "report" / "index.html").read_text()
     assert "recall (random)" in page and "AP (trivial)" in page and "random-ransac-multi" in page and "chance" in page
+    assert "AP (imagenet)" in page and "imagenet-ransac-multi" in page
 
 
 class _Rows(HTMLParser):
@@ -191,7 +200,7 @@ def test_rerun_resumes_without_recomputing(demo, capsys):
     before = (demo / "pretrain" / "mapper.safetensors").stat().st_mtime_ns
     assert main(["demo", "--out", str(demo), *ARGS]) == 0
     printed = capsys.readouterr().out
-    assert printed.count("done already, skipped") == 6  # all but rasterize (which skips its tiles itself)
+    assert printed.count("done already, skipped") == 7  # all but rasterize (which skips its tiles itself)
     assert (demo / "pretrain" / "mapper.safetensors").stat().st_mtime_ns == before
 
 

@@ -174,9 +174,12 @@ class MapperConfig:
 PRESETS: dict[str, dict] = {
     "paper": {},
     "cpu": dict(
-        backbone_blocks=[1, 1, 1],
-        backbone_width=16,
-        image_scale=0.5,
+        # ImageNet EfficientNet-Lite0, frozen whole: its features already match across captures, and no backward
+        # through it (measured against BiT from scratch in docs/benchmarks.md, "Pretrained backbones")
+        backbone="efficientnet_lite0",
+        backbone_weights="imagenet",
+        backbone_frozen_stages=6,  # the stem and all 5 stages of the 3 FPN levels
+        image_scale=1.0,
         aerial_blocks=[1, 1, 1],
         aerial_width=8,
         feature_dim=48,
