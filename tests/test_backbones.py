@@ -215,3 +215,19 @@ def test_config_refuses_unknown_backbones():
         MapperConfig(backbone="efficientnet_lite0", backbone_frozen_stages=9)
     with pytest.raises(ValueError, match="norm must be one of"):
         MapperConfig(backbone_norm="group")
+
+
+def test_pretrain_with_a_wrong_weights_file_stops_in_one_line_and_writes_nothing(tmp_path, capfd):
+    from snapseg.cli import main
+    from snapseg.synth import generate
+
+    data = generate(tmp_path / "data", preset="tiny", segments=3, seed=0)
+    wrong = imagenet_file("efficientnet_lite1")
+    out = tmp_path / "run"
+    argv = ["pretrain", "--data", str(data), "--out", str(out), "--preset", "tiny", "--max-steps", "1"]
+    capfd.readouterr()
+    status = main([*argv, "--set", "mapper.backbone=efficientnet_lite0", "--set", f"mapper.backbone_weights={wrong}"])
+    err = capfd.readouterr().err
+    assert status == 2 and len(err.splitlines()) == 1, err
+    assert err.startswith("snapseg pretrain: error: ") and str(wrong) in err and "do not fit backbone" in err
+    assert not out.exists()
