@@ -247,7 +247,9 @@ class QueryRecord:
     gt_x: float
     gt_y: float
     gt_yaw_deg: float
-    mapper: str = "trained"  # "trained" (the run's mapper) or "random" (the frozen random-init control)
+    # "trained" (the run's mapper), "random" (the frozen random-init control) or "imagenet" (the frozen mapper as
+    # pretraining started it)
+    mapper: str = "trained"
     sequence: int = 1  # sequence length asked for (--sequence; 1: single images)
     frames: int = 1  # frames the sequence query had (fewer than ``sequence`` where fewer precede the query)
 
@@ -256,10 +258,11 @@ class QueryRecord:
 
     @property
     def name(self) -> str:
-        """Summary key: "<solver>-<modality>", prefixed "random-" for the random-init control and suffixed
-        "-seq<N>" for sequence queries of length N > 1."""
+        """Summary key: "<solver>-<modality>", prefixed "<mapper>-" for a control ("random-", "imagenet-") and
+        suffixed "-seq<N>" for sequence queries of length N > 1."""
         seq = f"-seq{self.sequence}" if self.sequence > 1 else ""
-        return f"{'random-' if self.mapper == 'random' else ''}{self.solver}-{self.modality}{seq}"
+        control = "" if self.mapper == "trained" else f"{self.mapper}-"
+        return f"{control}{self.solver}-{self.modality}{seq}"
 
 
 def closest_view(query_T_cam: Pose3, views_T_cam: Pose3) -> tuple[float, float]:

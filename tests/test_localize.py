@@ -376,6 +376,12 @@ def test_chance_row_is_the_expected_recall_of_uniform_poses():
     assert len(c["err_m"]) == 400_000 and bool((c["closest_view_m"] == 3.0).all())
     assert recall(c["err_m"], c["err_deg"], 1.0, 36.0) == pytest.approx(100 * math.pi / 100 * 0.2, rel=0.05)
     assert float(c["err_deg"].max()) <= 180.0
+    # each mapper's rows have their own summary key
+    from dataclasses import replace
+
+    names = [replace(rec, mapper=m).name for m in ("trained", "random", "imagenet")]
+    assert names == ["ransac-multi", "random-ransac-multi", "imagenet-ransac-multi"]
+    assert replace(rec, mapper="imagenet", sequence=3).name == "imagenet-ransac-multi-seq3"
 
 
 def test_cli_rejects_unknown_solver(dataset, tmp_path, capsys):

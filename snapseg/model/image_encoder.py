@@ -27,7 +27,7 @@ class _Encoder(nn.Module):
         self.spec, self.setting = spec, setting
         self.backbone = spec.build(checkpoint)
         self._frozen = spec.freeze(self.backbone)
-        self.decoder = FPNDecoder(self.backbone.channels, feature_dim)
+        self.decoder = FPNDecoder(self.backbone.channels, feature_dim, activate_inputs=spec.arch == "bit_resnet")
         self.stride = self.backbone.strides[0]
         self.multiple = self.backbone.strides[-1]
 
