@@ -162,8 +162,9 @@ def test_report_page_leads_with_the_headline_table_of_summary(demo):
     page = (demo / "report" / "index.html").read_text()
     first = _tables(page)[0]
     assert first[0] == ["run", "mean AP", "calibrated mean F1", "mean recall (paper)"]
-    runs = {m: r for m, r in summary["finetune"].items() if r}
-    assert [r[0] for r in first[1:]] == list(runs) and list(runs)[-1] == "trivial"
+    runs = {m: r for m, r in summary["finetune"].items() if r}  # summary.json's keys are sorted
+    labels = [r[0] for r in first[1:]]
+    assert sorted(labels) == sorted(runs) and labels[0] == "pretrained" and labels[-1] == "trivial"
     for row in first[1:]:
         h = runs[row[0]]["headline"]
         assert row[1:] == [FMT(h["mean_ap"]), FMT(h["calibrated_mean_f1"]), FMT(h["mean_recall"])], row[0]
@@ -178,22 +179,25 @@ def test_report_page_leads_with_the_headline_table_of_summary(demo):
 def test_report_page_numbers_equal_summary(demo):
     """Every per-class AP/recall cell and every localization recall on the page is summary.json's value."""
     summary = json.loads((demo / "summary.json").read_text())
+    page = (demo / "report" / "index.html").read_text()
     parser = _Rows()
-    parser.feed((demo / "report" / "index.html").read_text())
+    parser.feed(page)
     rows: dict[str, list[str]] = {}
     for r in parser.rows:  # the first row of each name: the class table, then the main localization table
         if r:
             rows.setdefault(r[0], r[1:])
-    modes = [m for m, r in summary["finetune"].items() if r]
-    fmt = FMT
+    (header,) = [t[0] for t in _tables(page) if t[0][0] == "class"]
+    columns = [(h.split(" (")[0], h.split("(")[1].rstrip(")")) for h in header[1:-1]]  # (metric, run)
+    assert {m for _, m in columns} == {m for m, r in summary["finetune"].items() if r}
     for name in CLASSES:
-        runs = [summary["finetune"][m]["classes"][name] for m in modes]
-        assert rows[name][: 2 * len(modes)] == [fmt(r["ap"]) for r in runs] + [fmt(r["recall"]) for r in runs], name
-    assert rows["mean"][: len(modes)] == [fmt(summary["finetune"][m]["mean_ap"]) for m in modes]
+        want = [FMT(summary["finetune"][m]["classes"][name][k.lower()]) for k, m in columns]
+        assert rows[name][: len(columns)] == want, name
+    means = [FMT(summary["finetune"][m][f"mean_{k.lower()}"]) for k, m in columns]
+    assert rows["mean"][: len(columns)] == means
     for variant, s in summary["localization"].items():
         cells = rows[variant]
         for key in ("1m_2deg", "2.5m_5deg", "5m_10deg"):
-            assert fmt(s["recall"][key]) in cells, (variant, key)
+            assert FMT(s["recall"][key]) in cells, (variant, key)
 
 
 def test_rerun_resumes_without_recomputing(demo, capsys):
