@@ -50,8 +50,9 @@ class FinetuneOptions:
     batch_size: int = 4  # tiles per step
     lr: float = 1e-3  # Adam learning rate (head, and mapper in scratch mode)
     hidden: int = 64  # channels of the head's 3x3 convs
-    # loss weighting from the train labels: paper (official inverse frequency), sqrt, capped, posweight, focal, none
-    class_weights: str = "paper"
+    # loss weighting from the train labels: sqrt (inverse square-root frequency: the best val mean AP measured,
+    # docs/benchmarks.md), paper (official inverse frequency), capped, posweight, focal, none
+    class_weights: str = "sqrt"
     flips: bool = True  # random x/y flips of maps and labels at train time
     val_every: int = 250  # steps between validations (best val loss is kept)
     patience: int | None = None  # stop after this many validations without a lower val loss (None: never)
