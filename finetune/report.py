@@ -115,7 +115,7 @@ def headline_markdown(report: dict, baselines: list[dict] = ()) -> str:
         + (f" against {', '.join(others)}" if others else "")
         + f", a calibrated mean F1 of {_fmt(h.get('calibrated_mean_f1'))} (trivial "
         f"{_fmt(trivial.get('calibrated_mean_f1'))}) and the paper's mean recall of {_fmt(h.get('mean_recall'))} "
-        f"(trivial {_fmt(trivial.get('mean_recall'))}: a recall a constant reaches).\n\n"
+        f"(trivial {_fmt(trivial.get('mean_recall'))}: recall alone rewards painting). All in %.\n\n"
     )
     lines = ["| run | " + " | ".join(c for _, c in HEADLINE) + " |", "|---|" + "---:|" * len(HEADLINE)]
     for label, r in runs.items():
