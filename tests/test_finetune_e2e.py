@@ -241,7 +241,12 @@ def test_sweep_and_label_efficiency(city, tmp_path):
     assert [r["mode"] for r in doc["rows"]] == ["pretrained"] * 2 + ["trivial"] * 2
     for r in doc["rows"][2:]:  # each fraction's trivial row is its first run's
         rep = json.loads((tmp_path / "sw" / r["run"] / "report.json").read_text())["trivial"]
-        assert (r["mean_ap"], r["calibrated_mean_f1"], r["mean_recall"]) == tuple(rep["headline"].values())
+        h = rep["headline"]
+        assert (r["mean_ap"], r["calibrated_mean_f1"], r["mean_recall"]) == (
+            h["mean_ap"],
+            h["calibrated_mean_f1"],
+            h["mean_recall"],
+        )
     # every row is its run's report.json, whose recalls are recomputed from that run's predictions
     subsets = []
     for r in doc["rows"][:2]:
