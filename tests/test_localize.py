@@ -296,7 +296,9 @@ def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_pat
     (run / "objective.json").write_text(json.dumps({"log_temperature": 3.5, "clip_negative_scores": False}))
     monkeypatch.setattr(snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: TextureMapper()))
     monkeypatch.setattr(
-        snapseg.model.NeuralMapper, "fresh", classmethod(lambda cls, config, seed: TextureMapper(seed=9))
+        snapseg.model.NeuralMapper,
+        "fresh",
+        classmethod(lambda cls, config, seed, backbone_weights=True: TextureMapper(seed=9)),
     )
     seen: list[tuple[str, float, bool]] = []
     real_align = loc.align
