@@ -28,31 +28,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mapper", required=True, type=Path, help="mapper run folder (mapper.json + mapper.safetensors)")
     p.add_argument("--out", required=True, type=Path, help="output run folder (an existing one is resumed)")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument(
-        "--from-scratch",
-        dest="settings.mode",
-        action="store_const",
-        const="scratch",
-        default=argparse.SUPPRESS,
-        help="baseline (= --mode scratch): the same head on a fresh mapper of the same config, trained end to end",
-    )
-    mode.add_argument(
-        "--random-init",
-        dest="settings.mode",
-        action="store_const",
-        const="random",
-        default=argparse.SUPPRESS,
-        help="control (= --mode random): the same head on a FROZEN fresh mapper of the same config",
-    )
-    mode.add_argument(
-        "--imagenet-init",
-        dest="settings.mode",
-        action="store_const",
-        const="imagenet",
-        default=argparse.SUPPRESS,
-        help="control (= --mode imagenet): the same head on the FROZEN mapper as pretraining started it "
-        "(ImageNet backbone, the rest fresh from the pretraining seed)",
-    )
+    for flag, const, text in (
+        (
+            "--from-scratch",
+            "scratch",
+            "baseline: the same head on a mapper of the same config from its backbone weights (the rest "
+            "fresh), trained end to end",
+        ),
+        ("--random-init", "random", "control: the same head on a FROZEN mapper of the same config, every weight fresh"),
+        (
+            "--imagenet-init",
+            "imagenet",
+            "control: the same head on the FROZEN mapper as pretraining started it (ImageNet backbone, the rest "
+            "fresh from the pretraining seed)",
+        ),
+    ):
+        mode.add_argument(
+            flag,
+            dest="settings.mode",
+            action="store_const",
+            const=const,
+            default=argparse.SUPPRESS,
+            help=f"{text} (= --mode {const})",
+        )
     p.add_argument(
         "--sweep",
         type=_fractions,
