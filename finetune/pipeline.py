@@ -102,7 +102,7 @@ def _load_mapper(cfg: Path, mode: str, seed: int):
     mapper = NeuralMapper.load(cfg)
     if mode == "pretrained":
         return mapper
-    if mode == "imagenet" and not mapper.has_pretrained_backbones:
+    if mode == "imagenet" and not mapper.config.has_backbone_weights:
         raise InputError(cfg, "the mapper's backbones start from no weights (backbone_weights none): use --random-init")
     return NeuralMapper.fresh(mapper.config, seed, backbone_weights=mode != "random")
 
@@ -744,7 +744,7 @@ def sweep(
     if modes is None:
         from snapseg.model import NeuralMapper
 
-        weights = NeuralMapper.load(check_mapper_run(mapper_run)).has_pretrained_backbones
+        weights = NeuralMapper.read_config(check_mapper_run(mapper_run)).has_backbone_weights
         modes = tuple(m for m in MODES if weights or m != "imagenet")
     rows, trivial = [], {}
     for mode in modes:

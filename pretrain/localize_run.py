@@ -166,7 +166,7 @@ def _controls(mapper, run: RunSettings, opts: LocalizeOptions) -> list[tuple[str
     if opts.random_control:
         out.append(("random", NeuralMapper.fresh(mapper.config, opts.seed, backbone_weights=False)))
     if opts.imagenet_control:
-        if mapper.has_pretrained_backbones:
+        if mapper.config.has_backbone_weights:
             out.append(("imagenet", NeuralMapper.fresh(mapper.config, run.config.seed)))
         else:
             log.warning("note: the mapper's backbones start from no weights: no imagenet control")

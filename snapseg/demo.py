@@ -86,8 +86,9 @@ def _backbone_settings(backbone: str | None) -> list[str]:
 
 def _no_backbone_weights(o: Path) -> str | None:
     """Why the ImageNet-init control does not apply: the pretrained mapper's backbones started from no weights."""
-    cfg = json.loads((o / "pretrain" / "mapper.json").read_text())["config"]
-    if cfg.get("backbone_weights", "none") == "none" and cfg.get("aerial_weights", "none") == "none":
+    from .model import NeuralMapper  # torch: already imported by the pretraining stage before this is asked
+
+    if not NeuralMapper.read_config(PretrainRun(o / "pretrain").mapper).has_backbone_weights:
         return "the mapper's backbones started from no weights: it would equal finetune-random"
     return None
 

@@ -138,6 +138,12 @@ class MapperConfig:
         )
 
     @property
+    def has_backbone_weights(self) -> bool:
+        """Whether a backbone the mapper uses starts from weights (else the ImageNet-init control would equal the
+        random-init one)."""
+        return self.backbone_weights != "none" or ("aerial" in self.modalities and self.aerial_weights != "none")
+
+    @property
     def plane_spacing(self) -> float:
         return self.z_height / self.height_planes
 

@@ -90,12 +90,6 @@ class NeuralMapper(nn.Module):
         return out
 
     @property
-    def has_pretrained_backbones(self) -> bool:
-        """Whether the config names backbone weights (so ``fresh(..., backbone_weights=False)`` differs)."""
-        c = self.config
-        return c.backbone_weights != "none" or (self.aerial is not None and c.aerial_weights != "none")
-
-    @property
     def device(self) -> torch.device:
         return self.matching_head.weight.device
 
@@ -207,12 +201,9 @@ class NeuralMapper(nn.Module):
         )
         return run_dir / CONFIG
 
-    @classmethod
-    def load(cls, path: str | Path) -> NeuralMapper:
-        """Load from a run folder or its mapper.json (the weights file sits beside it)."""
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
+    @staticmethod
+    def read_config(path: str | Path) -> MapperConfig:
+        """The MapperConfig of a run folder's mapper.json (or of that file), checked; no weights read."""
         path = Path(path)
         cfg_path = path / CONFIG if path.is_dir() else path
         if not cfg_path.is_file():
@@ -224,7 +215,17 @@ class NeuralMapper(nn.Module):
             or not isinstance(meta.get("config"), dict)
         ):
             raise InputError(cfg_path, "not a snapseg mapper config (expected format 'snapseg.mapper')")
-        model = cls(MapperConfig.from_dict(meta["config"], str(cfg_path)), backbone_weights=False)
+        return MapperConfig.from_dict(meta["config"], str(cfg_path))
+
+    @classmethod
+    def load(cls, path: str | Path) -> NeuralMapper:
+        """Load from a run folder or its mapper.json (the weights file sits beside it)."""
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        path = Path(path)
+        cfg_path = path / CONFIG if path.is_dir() else path
+        model = cls(cls.read_config(cfg_path), backbone_weights=False)
         weights = cfg_path.parent / WEIGHTS
         if not weights.is_file():
             raise InputError(weights, "mapper weights file does not exist")
