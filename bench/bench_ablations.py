@@ -11,7 +11,7 @@ schedule, validation every --val-every steps, export of the best-validated mappe
 --steps N identical optimizer steps (the paper's protocol; the schedule ends at N), or --minutes M of wall time
 each (`--max-minutes M`; on a machine shared with other jobs this measures the load as much as the variant).
 The process CPU seconds of each training are recorded either way. Then it localizes an evenly spread subset of the
-test split's queries with `snapseg localize` (pretrain.localize_run.localize: RANSAC 5k + coarse-to-fine
+test split's queries with `snapseg localize` (localize.run.localize: RANSAC 5k + coarse-to-fine
 refinement, streetview maps). The SNAP row also runs the frozen random-init control; the chance row is the
 expected recall of poses drawn uniformly on the tile. Printed: a markdown table of steps, CPU s/step (the
 training's process CPU seconds over its steps: start-up and validations included), best val
@@ -66,8 +66,8 @@ def best_val_loss(run: Path) -> tuple[float, int, float]:
 
 
 def run_variant(name: str, args) -> list[dict]:
+    from localize.run import LocalizeOptions, localize
     from pretrain.cli import train
-    from pretrain.localize_run import LocalizeOptions, localize
 
     run = args.out / name
     cfg = config_of(name, args.val_every, args.seed, args.preset, None if args.minutes else args.steps)

@@ -1,6 +1,6 @@
 """RANSAC + grid refinement vs exhaustive FFT voting at the same pose resolution, on the same maps.
 
-Maps: synthetic matching maps of a random smooth texture (pretrain.localize.synthetic_pair) on the paper's
+Maps: synthetic matching maps of a random smooth texture (localize.evaluate.synthetic_pair) on the paper's
 64 x 16 m tile at 0.2 m, a query frustum of SNAP's shape, a known pose per trial, query feature noise.
 Resolution: voting uses 0.2 m (the map cell) x 360/R deg with R = 1440 (0.25 deg, the refinement's step)
 by default; RANSAC uses N hypotheses + the paper's +-4 m / +-5 deg refinement at 0.2 m / 0.25 deg.
@@ -19,11 +19,11 @@ import time
 import numpy as np
 import torch
 
-from pretrain.localize import SolverConfig, align, synthetic_pair
-from pretrain.metrics import recall
-from snapseg.geometry import Pose2
+from localize.evaluate import SolverConfig, align, synthetic_pair
+from localize.metrics import recall
+from snapseg.geo.geometry import Pose2
+from snapseg.geo.tiles import Tile
 from snapseg.model import query_grid
-from snapseg.tiles import Tile
 
 
 def main() -> None:

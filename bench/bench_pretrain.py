@@ -27,12 +27,16 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pretrain.config import PretrainConfig  # noqa: E402
-from pretrain.data import Example, MapDataset, QueryItem, gt_pose  # noqa: E402
+from pretrain.datamodule import Example, MapDataset, QueryItem  # noqa: E402
 from pretrain.module import PretrainModule  # noqa: E402
-from snapseg.camera import Camera  # noqa: E402
-from snapseg.data import AerialTensor, ViewTensors  # noqa: E402
-from snapseg.geometry import Pose3, rotation_z  # noqa: E402
-from snapseg.tiles import Tile  # noqa: E402
+from snapseg.data.tensors import (  # noqa: E402
+    AerialTensor,
+    ViewTensors,
+    gt_pose,  # noqa: E402
+)
+from snapseg.geo.cameras import Camera  # noqa: E402
+from snapseg.geo.geometry import Pose3, rotation_z  # noqa: E402
+from snapseg.geo.tiles import Tile  # noqa: E402
 
 
 def peak_rss_gb() -> float:

@@ -26,7 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pretrain.config import PretrainConfig  # noqa: E402
-from pretrain.data import MapDataset, evenly  # noqa: E402
+from pretrain.datamodule import MapDataset, evenly  # noqa: E402
 from pretrain.module import PretrainModule  # noqa: E402
 
 # name -> (PretrainConfig overrides, MapperConfig overrides); "cpu" is the preset as it is

@@ -22,7 +22,7 @@ TILE = dict(cx=12.0, cy=-3.0, yaw=0.35, length=64.0, width=16.0, cell=0.2)
 
 
 def make_ply(path: Path, n: int) -> Path:
-    from snapseg.pointio import write_labelled_ply
+    from snapseg.data.pointio import write_labelled_ply
 
     if path.exists():
         return path
@@ -75,9 +75,9 @@ def main() -> None:
     from rasterize import bin_points
     from rasterize.cli import run
     from rasterize.readers import read_points
-    from snapseg.classes import get_class_map
     from snapseg.cli import build_parser
-    from snapseg.tiles import Tile
+    from snapseg.data.classes import get_class_map
+    from snapseg.geo.tiles import Tile
 
     a.cache.mkdir(parents=True, exist_ok=True)
     ply = make_ply(a.cache / f"rasterize_{a.points}.ply", a.points)

@@ -265,7 +265,7 @@ def exact_sample(files: list[Path], tiles_csv: Path, out: Path, k: int = 5) -> b
     from rasterize import RasterResult, bin_points
     from rasterize.sources import PointSource, load_sources
     from rasterize.tiles_list import read_tiles
-    from snapseg.classes import get_class_map
+    from snapseg.data.classes import get_class_map
 
     tiles, _ = read_tiles(tiles_csv)
     index = json.loads((out / "index.geojson").read_text())["features"]

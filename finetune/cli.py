@@ -20,7 +20,7 @@ def _fractions(text: str) -> list[float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.config import add_settings_arguments
+    from snapseg.infra.settings import add_settings_arguments
 
     from .pipeline import FinetuneOptions
 
@@ -70,8 +70,8 @@ def settings(args: argparse.Namespace):
     """FinetuneOptions: defaults < --config (YAML/JSON, or a run's head.json) < flags < --set."""
     from dataclasses import replace
 
-    from snapseg import config as settings_io
-    from snapseg.errors import InputError
+    from snapseg.infra import settings as settings_io
+    from snapseg.infra.errors import InputError
 
     from .head import WEIGHT_SCHEMES
     from .pipeline import MODES, FinetuneOptions

@@ -25,11 +25,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from snapseg.atomic import read_json, save_npz
-from snapseg.classes import NO_SURFACE, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
-from snapseg.dataset import DatasetReader
-from snapseg.errors import InputError
-from snapseg.tiles import Tile
+from snapseg.data.classes import NO_SURFACE, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.data.dataset import DatasetReader
+from snapseg.geo.tiles import Tile
+from snapseg.infra.atomic import read_json, save_npz
+from snapseg.infra.digests import file_digest, module_digest
+from snapseg.infra.errors import InputError
 
 RASTER_KEYS = ("surface", "objects", "observed", "tile")
 
@@ -96,20 +97,6 @@ def labelled_tiles(reader: DatasetReader, split: str) -> list[tuple[str, str]]:
                 raise InputError(path, "ground-truth raster does not exist (run `snapseg rasterize --data` first)")
             out.append((seg.id, t.id))
     return out
-
-
-def file_digest(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def module_digest(module: torch.nn.Module) -> str:
-    """sha256 over a module's state dict (names, dtypes, shapes and values)."""
-    h = hashlib.sha256()
-    for name, t in sorted(module.state_dict().items()):
-        t = t.detach().cpu().contiguous()
-        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")  # 0-dim too (BN counters)
-    return h.hexdigest()
 
 
 @dataclass
@@ -182,7 +169,7 @@ def _cache_is_fresh(path: Path, mapper_digest: str, raster_digest: str) -> bool:
 
 @dataclass(frozen=True)
 class ViewChoice:
-    """Which of a segment's views map a tile (``snapseg.views.views_for_tile``): cameras within ``margin``
+    """Which of a segment's views map a tile (``snapseg.data.views.views_for_tile``): cameras within ``margin``
     metres of the tile whose ground frustum has at least ``min_overlap`` of its area on it. The default
     takes every view; :meth:`of_run` takes the pretraining run's own choice, so the frozen mapper sees the
     kind of maps it was trained on. ``modalities``: the inputs the mapper reads (its config's)."""
@@ -208,8 +195,8 @@ class ViewChoice:
 def tile_inputs(reader: DatasetReader, segment: str, tile_id: str, choice: ViewChoice = ViewChoice()):
     """The mapper inputs of one tile: (ViewTensors of its map views or None, AerialTensor or None), of the
     modalities in ``choice``; InputError naming the segment if the tile has none of them."""
-    from snapseg.data import load_aerial, load_views
-    from snapseg.views import views_for_tile
+    from snapseg.data.tensors import load_aerial, load_views
+    from snapseg.data.views import views_for_tile
 
     seg = reader.segment(segment)
     use_views, use_aerial = "streetview" in choice.modalities, "aerial" in choice.modalities
@@ -238,7 +225,7 @@ def extract_split(
     The mapper runs in eval mode under ``torch.no_grad``; its training flag is restored afterwards.
     Entries whose mapper and raster digests match are reused. Returns the cache files in tile order.
     """
-    from snapseg.progress import bar
+    from snapseg.infra.progress import bar
 
     items = labelled_tiles(reader, split) if items is None else items
     digest = module_digest(mapper) + "+" + views.tag  # a cached map depends on the mapper and its inputs

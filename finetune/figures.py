@@ -1,7 +1,7 @@
 """Report figures. Each function returns a matplotlib Figure (no pyplot state); the caller saves it.
 
 Rasters are drawn in the tile raster layout: row 0 (tile y = -W/2) at the top, col 0 (tile x = -L/2) at
-the left. Class colours come from snapseg.classes.CLASS_COLORS; cells not scored are NO_LABEL_COLOR.
+the left. Class colours come from snapseg.data.classes.CLASS_COLORS; cells not scored are NO_LABEL_COLOR.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
-from snapseg.classes import CLASS_COLORS, CLASSES, NO_LABEL_COLOR, NO_SURFACE, NUM_SURFACE
+from snapseg.data.classes import CLASS_COLORS, CLASSES, NO_LABEL_COLOR, NO_SURFACE, NUM_SURFACE
 
 _RGB = np.array([CLASS_COLORS[c] for c in CLASSES], np.uint8)
 METRIC_NAMES = {"ap": "average precision", "mean_ap": "mean AP", "calibrated_mean_f1": "calibrated mean F1"}

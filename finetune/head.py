@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from snapseg.classes import NO_SURFACE, NUM_OBJECT, NUM_SURFACE
+from snapseg.data.classes import NO_SURFACE, NUM_OBJECT, NUM_SURFACE
 
 EPS_FREQUENCY = 1e-3  # frequencies are clipped to at least this before inversion (official code)
 

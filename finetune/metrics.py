@@ -37,7 +37,7 @@ from torchmetrics.classification import (
     MultilabelStatScores,
 )
 
-from snapseg.classes import CLASSES, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.data.classes import CLASSES, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
 
 from .thresholds import ObjectThresholds
 

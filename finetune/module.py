@@ -1,6 +1,6 @@
 """The semantic Lightning module: the head (+ a trainable mapper in from-scratch mode) and its losses.
 
-Its batches come from :mod:`finetune.data` (cached neural maps, or raw tiles for the mapper); the best
+Its batches come from :mod:`finetune.datamodule` (cached neural maps, or raw tiles for the mapper); the best
 state is kept by :class:`finetune.callbacks.KeepBest`.
 """
 
@@ -10,8 +10,8 @@ import lightning as L
 import torch
 from torch import Tensor
 
-from snapseg.checkpoints import rng_states, set_rng_states
-from snapseg.classes import NO_SURFACE
+from snapseg.data.classes import NO_SURFACE
+from snapseg.infra.checkpoints import rng_states, set_rng_states
 
 from .head import ClassWeights, SemanticHead, flip_maps, random_flips, semantic_losses
 

@@ -13,15 +13,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from snapseg.atomic import atomic_dir, read_json, save_npz, write_json
-from snapseg.classes import NO_SURFACE
-from snapseg.dataset import DatasetReader
-from snapseg.errors import InputError
-from snapseg.outputs import PretrainRun
+from snapseg.data.classes import NO_SURFACE
+from snapseg.data.dataset import DatasetReader
+from snapseg.data.outputs import PretrainRun
+from snapseg.infra.atomic import atomic_dir, read_json, save_npz, write_json
+from snapseg.infra.digests import file_digest, module_digest
+from snapseg.infra.errors import InputError
 
 from .callbacks import KeepBest
-from .data import CachedTileDataset, RawTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
-from .features import ViewChoice, extract_split, file_digest, labelled_tiles, load_raster, module_digest, tile_key
+from .datamodule import CachedTileDataset, RawTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
+from .features import ViewChoice, extract_split, labelled_tiles, load_raster, tile_key
 from .head import WEIGHT_SCHEMES, ClassWeights, HeadConfig, SemanticHead
 from .metrics import AGGREGATION, SemanticMetrics, headline, trivial_metrics
 from .module import SemanticModule
@@ -281,7 +282,7 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Pat
     import lightning as L
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
-    from snapseg.checkpoints import AtomicCheckpointIO, LastCheckpoint, quiet_lightning_logs
+    from snapseg.infra.checkpoints import AtomicCheckpointIO, LastCheckpoint, quiet_lightning_logs
 
     quiet_lightning_logs()
     max_time = timedelta(minutes=opts.max_minutes) if opts.max_minutes else None
@@ -290,7 +291,7 @@ def _trainer(opts: FinetuneOptions, keep: KeepBest, has_val: bool, ckpt_dir: Pat
         from lightning.pytorch.callbacks import EarlyStopping
 
         callbacks.append(EarlyStopping("val/loss", patience=opts.patience, mode="min", check_finite=True))
-    from snapseg.progress import trainer_progress
+    from snapseg.infra.progress import trainer_progress
 
     show_bar, lines = trainer_progress(opts.progress)
     callbacks += lines
@@ -348,7 +349,7 @@ def resume_point(ckpt_dir: Path, identity: dict, fallback: bool = False) -> Path
     InputError naming it, unless ``fallback`` (then: train afresh)."""
     import shutil
 
-    from snapseg.checkpoints import read_checkpoint
+    from snapseg.infra.checkpoints import read_checkpoint
 
     last = ckpt_dir / "last.ckpt"
     resume = None
@@ -591,7 +592,7 @@ def _write_run(
     the report (report.json last); returns the report dict."""
     from safetensors.torch import save_file
 
-    from snapseg.atomic import atomic_path
+    from snapseg.infra.atomic import atomic_path
 
     from .report import write_report
 

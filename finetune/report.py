@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.atomic import atomic_path, read_json, write_json, write_text
-from snapseg.classes import CLASSES, OBJECT_CLASSES, SURFACE_CLASSES
-from snapseg.errors import InputError
+from snapseg.data.classes import CLASSES, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.infra.atomic import atomic_path, read_json, write_json, write_text
+from snapseg.infra.errors import InputError
 
 HEADLINE = (  # (report.json "headline" key, column name)
     ("mean_ap", "mean AP"),

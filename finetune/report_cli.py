@@ -20,7 +20,7 @@ class ReportOptions:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.config import add_settings_arguments
+    from snapseg.infra.settings import add_settings_arguments
 
     p.add_argument("--run", required=True, type=Path, help="run folder of `snapseg finetune` (or a --sweep folder)")
     p.add_argument(
@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def settings(args: argparse.Namespace) -> ReportOptions:
-    from snapseg import config as settings_io
+    from snapseg.infra import settings as settings_io
 
     return settings_io.resolve(ReportOptions, args, ReportOptions())
 

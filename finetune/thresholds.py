@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from snapseg.classes import NUM_OBJECT, OBJECT_CLASSES
-from snapseg.errors import InputError
+from snapseg.data.classes import NUM_OBJECT, OBJECT_CLASSES
+from snapseg.infra.errors import InputError
 
 DEFAULT_THRESHOLD = 0.5  # classes without val support, and heads saved without thresholds
 THRESHOLDS_FORMAT = "snapseg.finetune.thresholds"

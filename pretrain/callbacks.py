@@ -10,8 +10,8 @@ from pathlib import Path
 
 import lightning as L
 
-from snapseg.atomic import write_json
-from snapseg.errors import InputError, OutputError, SnapsegError
+from snapseg.infra.atomic import write_json
+from snapseg.infra.errors import InputError, OutputError, SnapsegError
 
 
 def export(pl_module: L.LightningModule, folder: Path) -> None:

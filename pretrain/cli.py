@@ -13,8 +13,8 @@ import argparse
 import shutil
 from pathlib import Path
 
-from snapseg.errors import InputError
-from snapseg.progress import log
+from snapseg.infra.errors import InputError
+from snapseg.infra.progress import log
 
 MONITOR = "val/loss"  # the smoothest read-out of held-out alignment (recall moves in steps of 1 query)
 
@@ -24,7 +24,7 @@ FLAG_NAMES = {"num_workers": "workers", "val_every_steps": "val_every", "log_eve
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.config import add_settings_arguments
+    from snapseg.infra.settings import add_settings_arguments
 
     from .config import PRESETS, PretrainConfig
 
@@ -61,7 +61,7 @@ def settings(args: argparse.Namespace):
     """The run's PretrainConfig: --preset < --config (e.g. a run's pretrain.json) < flags < --set."""
     from dataclasses import replace
 
-    from snapseg import config as settings_io
+    from snapseg.infra import settings as settings_io
 
     from .config import PretrainConfig
 
@@ -96,12 +96,12 @@ def train(
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
-    from snapseg.atomic import write_text
-    from snapseg.checkpoints import AtomicCheckpointIO, LastCheckpoint, quiet_lightning_logs
-    from snapseg.runlock import is_launching_rank
+    from snapseg.infra.atomic import write_text
+    from snapseg.infra.checkpoints import AtomicCheckpointIO, LastCheckpoint, quiet_lightning_logs
+    from snapseg.infra.runlock import is_launching_rank
 
     from .callbacks import ExportMapper, ShareErrors
-    from .data import MapDataModule
+    from .datamodule import MapDataModule
     from .module import PretrainModule
     from .run_folder import discard_if_not_started, plan_resume, prepare
 
@@ -136,7 +136,7 @@ def train(
         every_n_train_steps=None if has_val else config.val_every_steps,
         enable_version_counter=False,
     )  # last.ckpt is rewritten, never last-v1.ckpt
-    from snapseg.progress import trainer_progress
+    from snapseg.infra.progress import trainer_progress
 
     show_bar, lines = trainer_progress(progress)
     trainer = L.Trainer(

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field, fields, replace
 
-from snapseg.errors import InputError
+from snapseg.infra.errors import InputError
 from snapseg.model import MapperConfig
 
 SCHEDULES = ("half-cosine", "cosine")

@@ -8,11 +8,11 @@ import time
 import lightning as L
 import torch
 
-from snapseg.checkpoints import rng_states, set_rng_states
+from snapseg.infra.checkpoints import rng_states, set_rng_states
 from snapseg.model import NeuralMapper
 
 from .config import PretrainConfig
-from .data import Example
+from .datamodule import Example
 from .objective import PoseObjective
 
 VAL_PREFIXES = ("val", "trainval")  # validation dataloader 0: the val split; 1: train maps scored the same way

@@ -14,13 +14,13 @@ import math
 import torch
 from torch import Tensor, nn
 
-from snapseg.geometry import Pose2
+from snapseg.geo.geometry import Pose2
+from snapseg.geo.tiles import Tile
 from snapseg.model import NeuralMap, NeuralMapper, QueryBEV
-from snapseg.tiles import Tile
+from snapseg.model.pose_search import footprint_valid, info_nce, sample_poses_ransac, score_poses, similarity_maps
 
 from .config import PretrainConfig
-from .data import Example
-from .poses import footprint_valid, info_nce, sample_poses_ransac, score_poses, similarity_maps
+from .datamodule import Example
 
 THRESHOLDS = ((1.0, 2.0), (2.0, 5.0), (5.0, 10.0))  # (metres, degrees)
 MASKED_LOGIT = -1e4  # added to the logits of unobserved cells: exp() underflows to exactly 0

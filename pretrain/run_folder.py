@@ -14,9 +14,9 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from snapseg.atomic import read_json, remove_temporaries
-from snapseg.checkpoints import read_checkpoint
-from snapseg.errors import InputError
+from snapseg.infra.atomic import read_json, remove_temporaries
+from snapseg.infra.checkpoints import read_checkpoint
+from snapseg.infra.errors import InputError
 
 # settings that shape how long and how observably a run trains, not what it learns per step
 RUNTIME_KEYS = frozenset({"max_steps", "num_workers", "val_every_steps", "log_every_steps"})

@@ -2,7 +2,7 @@
 
 Python API::
 
-    from rasterize import rasterize, read_points, RasterResult
+    from . import rasterize, read_points, RasterResult
     xyz, labels = read_points("scan.las")                      # (N, 3) float64, (N,) integer
     result = rasterize(xyz, labels, Tile(cx, cy, yaw), "asprs")  # RasterResult
     result.save("tile.npz")

@@ -15,7 +15,7 @@ import math
 import sys
 from pathlib import Path
 
-from snapseg.errors import InputError
+from snapseg.infra.errors import InputError
 
 from .readers import FORMATS
 
@@ -67,7 +67,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--chunk-points", type=int, default=500_000, help="points read and binned at a time")
     m.add_argument("--scheduler", help="dask: 'local' (a LocalCluster of --workers processes) or a scheduler address")
     m.add_argument("--geotiff", action="store_true", help="also write OUT/<id>.tif (surface + object bands)")
-    from snapseg.config import add_settings_arguments
+    from snapseg.infra.settings import add_settings_arguments
 
     from .core import RasterParams
 
@@ -76,7 +76,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings(args: argparse.Namespace):
     """RasterParams: defaults < --config < flags < --set."""
-    from snapseg import config as settings_io
+    from snapseg.infra import settings as settings_io
 
     from .core import RasterParams
 
@@ -124,7 +124,7 @@ def _run_dataset(args: argparse.Namespace) -> int:
 
 
 def _run_tiles(args: argparse.Namespace) -> int:
-    from snapseg.classes import get_class_map
+    from snapseg.data.classes import get_class_map
 
     from .stream import default_workers, rasterize_tiles
     from .tiles_list import TileDefaults, read_tiles, tiles_along_lines, tiles_along_trajectory, write_tiles_csv
@@ -193,9 +193,9 @@ def _params(args: argparse.Namespace):
 
 
 def _run_files(args: argparse.Namespace) -> int:
-    from snapseg.classes import get_class_map
-    from snapseg.kitti import read_calib, read_poses, world_T_scans
-    from snapseg.tiles import Tile
+    from snapseg.data.classes import get_class_map
+    from snapseg.data.kitti_calib import read_calib, read_poses, world_T_scans
+    from snapseg.geo.tiles import Tile
 
     from .core import bin_points, result_warnings
     from .sources import PointSource, load_sources

@@ -1,7 +1,7 @@
 """Binning labelled points into the surface / object rasters of one tile.
 
 A world point (x, y, z) lands in the tile's cell (row, col) by exactly the formula of
-:meth:`snapseg.tiles.Tile.world_to_cell`, evaluated here in float64 with the same operations in the
+:meth:`snapseg.geo.tiles.Tile.world_to_cell`, evaluated here in float64 with the same operations in the
 same order (so both agree bit for bit, also on cell boundaries)::
 
     x_t = cos(yaw)(x - cx) + sin(yaw)(y - cy)      col = floor((x_t + L/2) / cell)
@@ -26,8 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.atomic import write_bytes
-from snapseg.classes import (
+from snapseg.data.classes import (
     CLASSES,
     IGNORED,
     NO_SURFACE,
@@ -37,9 +36,10 @@ from snapseg.classes import (
     ClassMap,
     get_class_map,
 )
-from snapseg.errors import InputError
-from snapseg.npz import npz_bytes
-from snapseg.tiles import Tile
+from snapseg.geo.tiles import Tile
+from snapseg.infra.atomic import write_bytes
+from snapseg.infra.errors import InputError
+from snapseg.infra.npz import npz_bytes
 
 SLOTS = len(CLASSES) + 1  # slot 0 = ignored label, slot 1 + c = class c
 
@@ -99,7 +99,7 @@ class RasterResult:
         )
 
     def save(self, path: str | Path) -> Path:
-        """Write the raster NPZ atomically (:mod:`snapseg.npz`: deflated with ``Z_RLE``, ~18 KB and ~1 ms
+        """Write the raster NPZ atomically (:mod:`snapseg.infra.npz`: deflated with ``Z_RLE``, ~18 KB and ~1 ms
         for an 80 x 320 tile; loadable by np.load without pickle)."""
         write_bytes(path, npz_bytes(self.arrays()))
         return Path(path)
@@ -292,7 +292,7 @@ def rasterize(
 ) -> RasterResult:
     """Points (N, 3) world xyz + source labels (N,) integer + tile + class map -> RasterResult.
 
-    ``class_map``: a :class:`ClassMap` or a registered name / JSON path (see snapseg.classes). Warns
+    ``class_map``: a :class:`ClassMap` or a registered name / JSON path (see snapseg.data.classes). Warns
     (:class:`RasterizeWarning`) when points with non-finite coordinates were dropped or the tile is empty.
     """
     cmap = class_map if isinstance(class_map, ClassMap) else get_class_map(class_map)

@@ -12,9 +12,9 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from snapseg.classes import get_class_map
-from snapseg.dataset import POINT_KINDS, DatasetReader
-from snapseg.errors import InputError
+from snapseg.data.classes import get_class_map
+from snapseg.data.dataset import POINT_KINDS, DatasetReader
+from snapseg.infra.errors import InputError
 
 from .core import RasterParams, bin_points, result_warnings
 from .sources import PointSource, load_sources
@@ -73,7 +73,7 @@ def _las_origin(path: Path, reader: DatasetReader) -> tuple[float, float, float]
 
     crs, georef = inspect_file(path).crs, reader.georef
     if crs is not None and georef.crs is not None:
-        from snapseg.georef import same_crs
+        from snapseg.geo.georef import same_crs
 
         want = georef.pyproj_crs()
         if not same_crs(crs, want):
@@ -98,7 +98,7 @@ def rasterize_dataset(
     ``workers`` > 1 runs segments in that many processes. Segments without point files of ``kind``
     are skipped with a warning. Returns the paths written and skipped and the warnings.
     """
-    from snapseg.progress import bar as progress_bar
+    from snapseg.infra.progress import bar as progress_bar
 
     if kind not in POINT_KINDS:
         raise InputError(root, f"unknown point kind {kind!r}; expected one of {POINT_KINDS}")

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.atomic import atomic_path, write_json
-from snapseg.classes import OBJECT_CLASSES
+from snapseg.data.classes import OBJECT_CLASSES
+from snapseg.infra.atomic import atomic_path, write_json
 
 from .core import RasterResult
 from .tiles_list import footprint

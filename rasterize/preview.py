@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.atomic import atomic_path
-from snapseg.classes import CLASS_COLORS, NO_LABEL_COLOR, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.data.classes import CLASS_COLORS, NO_LABEL_COLOR, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.infra.atomic import atomic_path
 
 from .core import RasterResult
 

@@ -1,8 +1,8 @@
-"""Readers for labelled point files: PLY / PCD / NPZ (snapseg.pointio, open3d), LAS / LAZ (laspy),
+"""Readers for labelled point files: PLY / PCD / NPZ (snapseg.data.pointio, open3d), LAS / LAZ (laspy),
 SemanticKITTI ``.bin`` + ``.label``.
 
 Every reader returns ``(xyz, labels)``: xyz (N, 3) float64 in the file's own frame, labels (N,) integer
-source ids (to be mapped by a :class:`snapseg.classes.ClassMap`). Bad files raise InputError naming the file.
+source ids (to be mapped by a :class:`snapseg.data.classes.ClassMap`). Bad files raise InputError naming the file.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.errors import InputError
-from snapseg.pointio import read_labelled_points
+from snapseg.data.pointio import read_labelled_points
+from snapseg.infra.errors import InputError
 
 FORMATS = ("auto", "ply", "pcd", "las", "laz", "semantickitti", "npz")
 _SUFFIX_FORMAT = {".ply": "ply", ".pcd": "pcd", ".las": "las", ".laz": "laz", ".bin": "semantickitti", ".npz": "npz"}

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.classes import ClassMap
-from snapseg.errors import InputError
-from snapseg.kitti import scan_index, transform_points
+from snapseg.data.classes import ClassMap
+from snapseg.data.kitti_calib import scan_index, transform_points
+from snapseg.infra.errors import InputError
 
 from .core import count_nonfinite
 from .readers import read_points

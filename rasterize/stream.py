@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.classes import ClassMap
-from snapseg.errors import InputError
-from snapseg.tiles import Tile
+from snapseg.data.classes import ClassMap
+from snapseg.geo.tiles import Tile
+from snapseg.infra.errors import InputError
 
 from .core import SLOTS, RasterParams, RasterResult, count_nonfinite, finalize, slot_keys
 from .readers import detect_format, read_points
@@ -629,7 +629,7 @@ class TileWriter:
     """Finalises and writes finished tiles on ``threads`` threads of the parent while it goes on merging
     (zlib, numpy's reductions and GDAL release the GIL). At most ``2 * threads`` tiles wait, each holding its
     counts; :meth:`submit` blocks beyond that, which bounds the parent's memory when writing is the
-    slower side. Per tile: finalize, GeoTIFF (optional), then the NPZ last, atomically (snapseg.atomic): an
+    slower side. Per tile: finalize, GeoTIFF (optional), then the NPZ last, atomically (snapseg.infra.atomic): an
     existing NPZ is a complete tile, which is what resume relies on."""
 
     def __init__(self, out: Path, params: RasterParams, geotiff: bool, crs, threads: int):

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from snapseg.errors import InputError
-from snapseg.tiles import Tile
+from snapseg.geo.tiles import Tile
+from snapseg.infra.errors import InputError
 
 _ID = re.compile(r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]*$")
 CSV_REQUIRED = ("id", "cx", "cy", "yaw")
@@ -301,7 +301,7 @@ def tiles_along_trajectory(
     digits and ``._-`` in the sequence name become ``_``). A sequence with fewer than two distinct
     positions gives no tile.
     """
-    from snapseg.dataset import DatasetReader
+    from snapseg.data.dataset import DatasetReader
 
     if not (spacing > 0 and math.isfinite(spacing)):
         raise InputError("--spacing", f"must be a positive number of metres, got {spacing}")
@@ -349,14 +349,14 @@ def tiles_along_trajectory(
 
 def _stations(xy: np.ndarray, spacing: float) -> list[tuple[float, float, float]]:
     """(x, y, yaw) every ``spacing`` m along the polyline xy (V, 2), from its first vertex."""
-    from snapseg.layout import stations_along
+    from snapseg.importers.layout import stations_along
 
     return [(float(x), float(y), float(a)) for x, y, a in stations_along(xy, spacing)]
 
 
 def write_tiles_csv(path: str | Path, tiles: list[NamedTile]) -> None:
     """Write a tile list CSV (all columns; floats with repr precision, so it reads back exactly)."""
-    from snapseg.atomic import write_text
+    from snapseg.infra.atomic import write_text
 
     lines = [",".join(CSV_REQUIRED + CSV_OPTIONAL)]
     for t in tiles:

@@ -22,15 +22,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .outputs import DatasetFolder, FinetuneRun, LocalizeRun, PretrainRun
+from snapseg.data.outputs import DatasetFolder, FinetuneRun, LocalizeRun, PretrainRun
 
 _SETTINGS = {
     "PretrainConfig": "pretrain.config",
-    "LocalizeOptions": "pretrain.localize_run",
+    "LocalizeOptions": "localize.run",
     "FinetuneOptions": "finetune.pipeline",
     "RasterParams": "rasterize.core",
     "MapperConfig": "snapseg.model",
-    "LayoutOptions": "snapseg.layout",
+    "LayoutOptions": "snapseg.importers.layout",
 }
 
 __all__ = [
@@ -62,7 +62,7 @@ def _root(x: Any) -> Path:
 
 def load_settings(cls: type, path: str | Path, key: str | None = None) -> Any:
     """A settings object from a YAML/JSON file (e.g. a run's pretrain.json), checked like ``--config``."""
-    from .config import from_dict, load_file
+    from snapseg.infra.settings import from_dict, load_file
 
     d = load_file(Path(path))
     return from_dict(cls, d[key] if key and key in d else d, path)
@@ -77,13 +77,13 @@ def synth(
     progress: bool = False,
 ) -> DatasetFolder:
     """Generate (or complete) the synthetic city in ``out``."""
-    from .synth import generate
+    from snapseg.synth import generate
 
     return DatasetFolder(Path(generate(out, preset, segments, seed, workers, progress=progress)))
 
 
 def load_dataset(data: str | Path | DatasetFolder):
-    """A validating :class:`snapseg.dataset.DatasetReader` of the folder."""
+    """A validating :class:`snapseg.data.dataset.DatasetReader` of the folder."""
     return DatasetFolder(_root(data)).load()
 
 
@@ -158,8 +158,8 @@ def localize(
 ):
     """Localization of the split's queries (``options``: a ``LocalizeOptions``); returns a LocalizeResult
     (``summaries``: recall and AUC per solver/modality and controls, ``records``: one per query)."""
-    from pretrain.localize_run import LocalizeOptions
-    from pretrain.localize_run import localize as run_localize
+    from localize.run import LocalizeOptions
+    from localize.run import localize as run_localize
 
     return run_localize(_root(data), _root(mapper), Path(out), options or LocalizeOptions(), progress=progress)
 

@@ -2,12 +2,12 @@
 runs (or when its --help is asked for), so `snapseg --help` never imports torch or Lightning.
 
 Each command module exposes ``add_arguments(parser)`` and ``run(args) -> int``, and may expose
-``settings(args)``: the stage's resolved settings dataclass (:mod:`snapseg.config`), printed as YAML by
+``settings(args)``: the stage's resolved settings dataclass (:mod:`snapseg.infra.settings`), printed as YAML by
 ``--print-config`` (which needs none of the required flags), and ``output_folder(args) -> Path | None``
 (default: ``args.out``): the folder the run holds a lock on
-(:mod:`snapseg.runlock`), so that a second process writing there is refused. Bad input raises
-:class:`snapseg.errors.InputError`, printed as one line with exit status 2; an output that cannot be written
-(disk full, folder locked) raises :class:`snapseg.errors.OutputError`, one line with exit status 1.
+(:mod:`snapseg.infra.runlock`), so that a second process writing there is refused. Bad input raises
+:class:`snapseg.infra.errors.InputError`, printed as one line with exit status 2; an output that cannot be written
+(disk full, folder locked) raises :class:`snapseg.infra.errors.OutputError`, one line with exit status 1.
 """
 
 from __future__ import annotations
@@ -22,15 +22,15 @@ import warnings
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("snapseg.synth.cli", "generate the built-in synthetic city dataset"),
     "import": ("snapseg.importers.cli", "import a COLMAP, OpenSfM or KITTI capture, or an orthophoto"),
-    "layout": ("snapseg.layout_cli", "lay tiles, splits and queries out along an imported capture"),
-    "validate": ("snapseg.validate_cli", "check a dataset folder and report the first problem"),
+    "layout": ("snapseg.app.layout_cli", "lay tiles, splits and queries out along an imported capture"),
+    "validate": ("snapseg.app.validate_cli", "check a dataset folder and report the first problem"),
     "rasterize": ("rasterize.cli", "bin labelled points into surface and object rasters"),
     "pretrain": ("pretrain.cli", "contrastive pretraining of the neural mapper"),
-    "localize": ("pretrain.localize_cli", "evaluate single-image localization with a mapper"),
-    "map": ("pretrain.map_cli", "stitch the neural maps of many tiles into one large map"),
+    "localize": ("localize.cli", "evaluate single-image localization with a mapper"),
+    "map": ("localize.map_cli", "stitch the neural maps of many tiles into one large map"),
     "finetune": ("finetune.cli", "train the semantic head on frozen neural maps"),
     "report": ("finetune.report_cli", "rebuild figures and tables from saved fine-tuning outputs"),
-    "demo": ("snapseg.demo", "run the whole pipeline end to end on the synthetic city"),
+    "demo": ("snapseg.app.demo", "run the whole pipeline end to end on the synthetic city"),
 }
 
 
@@ -82,9 +82,9 @@ def _relax_required(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .atomic import DISK_ERRNOS, remove_temporaries
-    from .errors import SnapsegError
-    from .runlock import is_launching_rank, locked
+    from snapseg.infra.atomic import DISK_ERRNOS, remove_temporaries
+    from snapseg.infra.errors import SnapsegError
+    from snapseg.infra.runlock import is_launching_rank, locked
 
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
@@ -97,12 +97,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     # torch's pytree deprecation, triggered inside Lightning at every fit: not the user's concern
     warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
-    from .progress import configure
+    from snapseg.infra.progress import configure
 
     configure(-1 if args.quiet else args.verbose)
     module = importlib.import_module(COMMANDS[args.command][0])
     if getattr(args, "print_config", False):
-        from .config import dump
+        from snapseg.infra.settings import dump
 
         try:
             print(dump(module.settings(args)), end="")

@@ -38,8 +38,7 @@ def _pose(R: np.ndarray, t: list[float]) -> np.ndarray:
 def write_tiny_dataset(root: Path) -> Path:
     """A valid dataset: split train = [seg0]; seg0 has 2 views (car, backpack), 1 tile, 1 aerial, 1 NPZ
     point file; 2 queries. Images are seeded random RGB PNGs. Returns ``root``."""
-    from snapseg.data import write_image
-    from snapseg.dataset import (
+    from snapseg.data.dataset import (
         Aerial,
         CameraSpec,
         DatasetWriter,
@@ -49,8 +48,9 @@ def write_tiny_dataset(root: Path) -> Path:
         TileRecord,
         View,
     )
-    from snapseg.pointio import write_points_npz
-    from snapseg.tiles import Tile
+    from snapseg.data.pointio import write_points_npz
+    from snapseg.data.tensors import write_image
+    from snapseg.geo.tiles import Tile
 
     rng = np.random.default_rng(0)
     w, h = TINY_IMAGE_SIZE

@@ -2,7 +2,7 @@
 
 A capture import builds the whole dataset in a temporary folder beside ``--out`` and swaps it in only when
 it is complete and valid (an existing non-empty ``--out`` is refused unless ``--overwrite``). It then lays
-the capture out into tiles and splits (:mod:`snapseg.layout`, the same options as ``snapseg layout``),
+the capture out into tiles and splits (:mod:`snapseg.importers.layout`, the same options as ``snapseg layout``),
 validates the result and prints a summary. ``import orthophoto`` adds an orthophoto to an existing dataset.
 """
 
@@ -22,8 +22,9 @@ IMPORTERS: dict[str, tuple[str, str]] = {
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ..cli import HelpFormatter
-    from ..layout import add_layout_arguments
+    from snapseg.cli import HelpFormatter
+
+    from .layout import add_layout_arguments
 
     sub = p.add_subparsers(dest="importer", metavar="SOURCE", required=True)
     for name, (module, help_) in IMPORTERS.items():  # importer modules keep heavy imports inside functions
@@ -37,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings(args: argparse.Namespace):
     """The layout settings of a capture import (an orthophoto import has none)."""
-    from ..layout import LayoutOptions, layout_settings
+    from .layout import LayoutOptions, layout_settings
 
     return LayoutOptions() if args.importer == "orthophoto" else layout_settings(args)
 
@@ -47,7 +48,7 @@ def output_folder(args: argparse.Namespace) -> Path | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import InputError
+    from snapseg.infra.errors import InputError
 
     module = importlib.import_module(IMPORTERS[args.importer][0])
     if args.importer == "orthophoto":
@@ -55,9 +56,10 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
         raise InputError(out, "exists and is not empty; pass --overwrite to replace it")
-    from ..atomic import atomic_dir
-    from ..capture import write_capture
-    from ..layout import lay_out, summary
+    from snapseg.data.capture import write_capture
+    from snapseg.infra.atomic import atomic_dir
+
+    from .layout import lay_out, summary
 
     with atomic_dir(out) as tmp:
         capture = module.read(args, tmp)

@@ -23,10 +23,11 @@ from pathlib import Path, PurePosixPath
 
 import numpy as np
 
-from ..capture import Capture, place_file
-from ..dataset import CameraSpec, View
-from ..errors import InputError
-from ..georef import Georef
+from snapseg.data.capture import Capture, place_file
+from snapseg.data.dataset import CameraSpec, View
+from snapseg.geo.georef import Georef
+from snapseg.infra.errors import InputError
+
 from .sfm_labels import Observations, add_label_arguments, label_points, write_sfm_points
 
 # COLMAP model -> (snapseg model, function of params -> (fx, fy, cx, cy, dist)); params as COLMAP's models.h.
@@ -243,7 +244,7 @@ def _call(x):
 
 def read(args: argparse.Namespace, root: Path) -> Capture:
     """Read the model, place its images under ``root/images/`` and write ``root/points/sfm.npz``."""
-    from ..georef import crs_string, parse_crs
+    from snapseg.geo.georef import crs_string, parse_crs
 
     path, rec = read_model(args.sparse)
     images = sorted((rec.images[i] for i in rec.reg_image_ids()), key=lambda im: im.name)

@@ -7,7 +7,7 @@ Layout read (the KITTI odometry downloads, SemanticKITTI labels optional)::
     ROOT/poses/NN.txt  or  ROOT/sequences/NN/poses.txt    cam0_first_T_cam0_i, one 3x4 row per frame
 
 Frames. World = the velodyne frame of frame 0 (x forward, y left, z up, metres; KITTI has no CRS, so the
-capture's Georef is empty). With Tr = cam0_T_velo and pose_i = cam0_0_T_cam0_i (:mod:`snapseg.kitti`):
+capture's Georef is empty). With Tr = cam0_T_velo and pose_i = cam0_0_T_cam0_i (:mod:`snapseg.data.kitti_calib`):
 
     world_T_velo_i  = Tr^-1 @ pose_i @ Tr
     world_T_camk_i  = Tr^-1 @ pose_i @ cam0_T_camk,   cam0_T_camk = [I | -K^-1 Pk[:, 3]]
@@ -36,11 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..capture import Capture, place_file
-from ..dataset import CameraSpec, PointCloud, View
-from ..errors import InputError
-from ..georef import Georef
-from ..kitti import (
+from snapseg.data.capture import Capture, place_file
+from snapseg.data.dataset import CameraSpec, PointCloud, View
+from snapseg.data.kitti_calib import (
     read_calib_file,
     read_labels,
     read_poses,
@@ -50,7 +48,9 @@ from ..kitti import (
     transform_points,
     world_T_scans,
 )
-from ..progress import log
+from snapseg.geo.georef import Georef
+from snapseg.infra.errors import InputError
+from snapseg.infra.progress import log
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -203,7 +203,7 @@ def _write_points(
     args: argparse.Namespace, seq_dir: Path, root: Path, poses: np.ndarray, Tr: np.ndarray, frames: list[int]
 ) -> list[PointCloud]:
     """Accumulate the kept frames' scans into world (first velodyne frame) point files; their records."""
-    from ..pointio import write_points_npz
+    from snapseg.data.pointio import write_points_npz
 
     velo_dir, label_dir = seq_dir / "velodyne", seq_dir / "labels"
     if not velo_dir.is_dir():

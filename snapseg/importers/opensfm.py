@@ -26,11 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import read_json
-from ..capture import Capture
-from ..dataset import CameraSpec, View
-from ..errors import InputError
-from ..georef import Georef
+from snapseg.data.capture import Capture
+from snapseg.data.dataset import CameraSpec, View
+from snapseg.geo.georef import Georef
+from snapseg.infra.atomic import read_json
+from snapseg.infra.errors import InputError
+
 from .colmap import place_image, pose_matrix, sequence_of
 from .sfm_labels import Observations, add_label_arguments, label_points, write_sfm_points
 

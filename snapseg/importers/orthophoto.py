@@ -10,7 +10,7 @@ Sources (read with rasterio, only the window around each segment):
 
 Placement: each segment gets the north-up crop of the bounding box of its tiles' footprints plus
 ``--margin`` metres, as ``aerial/<segment>/<id>.png`` and an Aerial record whose ``origin`` (top-left
-corner) is in the dataset's local metres (``local = crs coords - dataset origin``, :mod:`snapseg.georef`).
+corner) is in the dataset's local metres (``local = crs coords - dataset origin``, :mod:`snapseg.geo.georef`).
 A source that is north-up with square pixels in the dataset's CRS is cut on its own pixel grid (no
 resampling); any other one (rotated or sheared geotransform, non-square pixels, another CRS, geographic or
 non-metre units) is resampled bilinearly by ``rasterio.warp.reproject`` onto a north-up grid in the
@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..progress import log
+from snapseg.infra.errors import InputError
+from snapseg.infra.progress import log
 
 KINDS = ("geotiff", "worldfile")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -360,13 +360,13 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
     """Crop the orthophoto ``spec`` around each segment, write ``root/aerial/<segment>/<id>.png`` and put an
     Aerial record with id ``spec["id"]`` into ``segment.aerial`` (in place, replacing one of the same id).
 
-    ``georef``: the dataset's :class:`snapseg.georef.Georef`; ``segments``: :class:`snapseg.dataset.Segment`
+    ``georef``: the dataset's :class:`snapseg.geo.georef.Georef`; ``segments``: :class:`snapseg.data.dataset.Segment`
     list, tiles in local metres; ``spec``: ``{"file", "kind", "crs", "time", "id", "margin"}`` as recorded
     in capture.json. Returns notes (segments skipped or partly covered). The caller writes the segments.
     InputError when the file cannot be read or placed in the dataset's CRS.
     """
-    from ..data import write_image
-    from ..dataset import Aerial
+    from snapseg.data.dataset import Aerial
+    from snapseg.data.tensors import write_image
 
     _check_spec(spec)
     root = Path(root)
@@ -410,9 +410,9 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Attach FILE to every segment of --data, rewrite their segment.json and record it in capture.json."""
-    from ..atomic import read_json, write_json
-    from ..capture import FILE as CAPTURE
-    from ..dataset import DatasetReader, DatasetWriter
+    from snapseg.data.capture import FILE as CAPTURE
+    from snapseg.data.dataset import DatasetReader, DatasetWriter
+    from snapseg.infra.atomic import read_json, write_json
 
     root: Path = args.data
     reader = DatasetReader(root)

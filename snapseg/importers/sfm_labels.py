@@ -1,7 +1,7 @@
 """Labels of SfM points from per-image 2D label masks, and the ``points/sfm.npz`` point file.
 
 Each observation of a point (point index, image, pixel) looks up the class id of the image's mask at that
-pixel; the ids go through a class map (snapseg.classes) to snapseg classes and the point takes the majority
+pixel; the ids go through a class map (snapseg.data.classes) to snapseg classes and the point takes the majority
 class. Rule (docs/import.md): a point is labelled when it has at least ``min_votes`` votes for snapseg classes
 (mask ids the class map ignores cast no vote) and one class has strictly more votes than every other; else it
 is 255 (no label). A pixel (u, v) in the corner convention (docs/conventions.md) is looked up in the pixel
@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..classes import CLASSES, IGNORED, ClassMap
-from ..dataset import PointCloud
-from ..errors import InputError
+from snapseg.data.classes import CLASSES, IGNORED, ClassMap
+from snapseg.data.dataset import PointCloud
+from snapseg.infra.errors import InputError
 
 NO_LABEL = 255
 POINTS_FILE = "points/sfm.npz"
@@ -136,7 +136,7 @@ def label_points(
 ) -> np.ndarray:
     """Labels (num_points,) int32 from ``args.labels`` (all 255 without it). ``images``: per image index its
     (name, width, height); ``obs`` index into it. InputError if no image has a mask."""
-    from ..classes import get_class_map
+    from snapseg.data.classes import get_class_map
 
     labels_dir: Path | None = getattr(args, "labels", None)
     if labels_dir is None:
@@ -171,7 +171,7 @@ def write_sfm_points(
     """Write ``root/points/sfm.npz``: xyz (N, 3) float64 local metres, labels (N,) int32 snapseg ids (255 none),
     colors (N, 3) uint8, track_length (N,) int32, reprojection_error (N,) float32 pixels (0 = unknown).
     Returns its Points record (kind "sfm", class map "snapseg": the labels are already snapseg ids)."""
-    from ..atomic import save_npz
+    from snapseg.infra.atomic import save_npz
 
     n = len(xyz)
     save_npz(

@@ -9,8 +9,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..data import AerialTensor
-from ..tiles import Tile
+from snapseg.data.tensors import AerialTensor
+from snapseg.geo.tiles import Tile
+
 from .config import MapperConfig
 from .image_encoder import AerialEncoder
 

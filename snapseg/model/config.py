@@ -10,7 +10,8 @@ import json
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
-from ..errors import InputError
+from snapseg.infra.errors import InputError
+
 from .backbones import BackboneSpec
 
 MODALITIES = ("streetview", "aerial")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .backbones.resnet import group_norm
+from snapseg.model.backbones.resnet import group_norm
 
 
 class FPNDecoder(nn.Module):

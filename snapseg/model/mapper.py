@@ -12,12 +12,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from ..atomic import atomic_path, read_json, write_text
-from ..camera import Camera
-from ..data import AerialTensor, ViewTensors
-from ..errors import InputError
-from ..geometry import gravity_frame
-from ..tiles import Tile
+from snapseg.data.tensors import AerialTensor, ViewTensors
+from snapseg.geo.cameras import Camera
+from snapseg.geo.geometry import gravity_frame
+from snapseg.geo.tiles import Tile
+from snapseg.infra.atomic import atomic_path, read_json, write_text
+from snapseg.infra.errors import InputError
+
 from .aerial import AerialBranch
 from .config import MapperConfig
 from .image_encoder import ImageEncoder

@@ -21,8 +21,9 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from ..camera import Camera
-from ..geometry import Pose3
+from snapseg.geo.cameras import Camera
+from snapseg.geo.geometry import Pose3
+
 from .config import MapperConfig
 
 

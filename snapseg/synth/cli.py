@@ -23,20 +23,21 @@ class SynthOptions:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from ..config import add_settings_arguments
+    from snapseg.infra.settings import add_settings_arguments
 
     p.add_argument("--out", required=True, help="output dataset folder (a rerun completes it)")
     add_settings_arguments(p, SynthOptions, SynthOptions())
 
 
 def settings(args: argparse.Namespace) -> SynthOptions:
-    from .. import config as settings_io
+    from snapseg.infra import settings as settings_io
 
     return settings_io.resolve(SynthOptions, args, SynthOptions())
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..progress import bars_enabled
+    from snapseg.infra.progress import bars_enabled
+
     from .generate import generate
 
     o = settings(args)

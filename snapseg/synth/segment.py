@@ -8,11 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import write_json
-from ..data import write_image
-from ..dataset import Aerial, CameraSpec, PointCloud, Query, Segment, TileRecord, View
-from ..pointio import write_labelled_ply
-from ..tiles import Tile
+from snapseg.data.dataset import Aerial, CameraSpec, PointCloud, Query, Segment, TileRecord, View
+from snapseg.data.pointio import write_labelled_ply
+from snapseg.data.tensors import write_image
+from snapseg.geo.tiles import Tile
+from snapseg.infra.atomic import write_json
+
 from .captures import Capture, make_captures
 from .contact_sheet import contact_sheet, write_contact_sheet
 from .lidar import bev_top_labels, lidar_centres, lidar_sweeps, sfm_points

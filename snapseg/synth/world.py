@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..classes import CLASS_IDS
+from snapseg.data.classes import CLASS_IDS
+
 from . import textures as T
 from .meshes import Material, Mesh, MeshBuilder
 

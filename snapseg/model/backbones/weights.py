@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ...errors import InputError
+from snapseg.infra.errors import InputError
 
 WEIGHT_SOURCES = ("none", "imagenet")  # or a path
 # architecture -> (package, class with get_model_file_path()) of its ImageNet weights

@@ -1,0 +1,1 @@
+"""Localization with neural maps: solvers, the evaluation loop, metrics, sequences, stitched maps, the SfM baseline."""

@@ -1,0 +1,1 @@
+"""The application layer's modules: the demo and its report, the layout and validate commands."""

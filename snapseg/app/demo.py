@@ -1,0 +1,365 @@
+"""`snapseg demo`: the whole pipeline on the built-in synthetic city, resumable, with one report page.
+
+Stages run through the same subcommands a user would call (dispatched lazily via snapseg.cli), each
+writing its documented outputs under DIR; a stage whose outputs are complete is skipped on rerun.
+
+    DIR/data                  dataset (synth) + rasters/ (rasterize)
+    DIR/pretrain              mapper run (mapper.safetensors + mapper.json, checkpoints, metrics)
+    DIR/localize              localization evaluation (summary.json per solver/modality)
+    DIR/finetune-pretrained   semantic head on the frozen pretrained mapper
+    DIR/finetune-random       the control: the same head on a frozen, freshly initialised mapper, same steps
+    DIR/finetune-imagenet     the control: the same head on the frozen mapper as pretraining started it (ImageNet
+                              backbone, the rest fresh from the pretraining seed), same steps
+    DIR/finetune-scratch      the baseline: the same head + a fresh mapper trained end to end, at least as long
+    DIR/report/index.html     one static page with tables and figures
+    DIR/summary.json          stage wall times, pretraining curve, localization summary, fine-tuning reports
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from snapseg.data.outputs import DatasetFolder, FinetuneRun, LocalizeRun, PretrainRun
+from snapseg.infra.atomic import write_json
+
+
+@dataclass
+class Stage:
+    name: str
+    done: Callable[[Path], bool]  # are the stage's outputs complete?
+    argv: Callable[[argparse.Namespace, Path, float], list[str]]  # (args, out, minutes) -> snapseg argv
+    share: float  # share of the budget left for training, once the fixed costs are set aside
+    fixed_s: float  # expected wall time the stage spends outside its training budget (start-up, maps, predictions)
+    at_least_as_long_as: str | None = None  # a stage whose wall time is this stage's minimum budget
+    skip: Callable[[Path], str | None] = lambda o: None  # why the stage does not apply to this run (None: it does)
+
+
+def _steps_of(run: Path) -> str:
+    """The optimizer steps a finished fine-tuning run trained for (its report.json)."""
+    return str(FinetuneRun(run).steps)
+
+
+def _finetune(
+    name: str, *extra: str, same_steps_as: str | None = None
+) -> Callable[[argparse.Namespace, Path, float], list[str]]:
+    """argv of a fine-tuning stage: time-budgeted, or exactly as many head steps as ``same_steps_as``."""
+
+    def argv(a: argparse.Namespace, o: Path, m: float) -> list[str]:
+        if same_steps_as:
+            budget = ["--max-steps", _steps_of(o / same_steps_as)]
+        else:
+            budget = [
+                "--max-minutes",
+                f"{m:.2f}",
+                *(["--max-steps", str(a.finetune_steps)] if a.finetune_steps else []),
+            ]
+        return [
+            "finetune",
+            "--data",
+            str(o / "data"),
+            "--mapper",
+            str(o / "pretrain"),
+            "--out",
+            str(o / name),
+            "--train-fraction",
+            str(a.train_fraction),
+            *extra,
+            *budget,
+        ]
+
+    return argv
+
+
+def _backbone_settings(backbone: str | None) -> list[str]:
+    """pretrain flags for ``--backbone``: EfficientNet-Lite with its ImageNet weights, BiT without weights."""
+    if backbone is None:
+        return []
+    weights = "none" if backbone == "bit_resnet" else "imagenet"
+    return ["--set", f"mapper.backbone={backbone}", "--set", f"mapper.backbone_weights={weights}"]
+
+
+def _no_backbone_weights(o: Path) -> str | None:
+    """Why the ImageNet-init control does not apply: the pretrained mapper's backbones started from no weights."""
+    from snapseg.model import NeuralMapper  # torch: already imported by the pretraining stage before this is asked
+
+    if not NeuralMapper.read_config(PretrainRun(o / "pretrain").mapper).has_backbone_weights:
+        return "the mapper's backbones started from no weights: it would equal finetune-random"
+    return None
+
+
+def _stages() -> list[Stage]:
+    return [
+        Stage(
+            "synth",
+            lambda o: DatasetFolder(o / "data").complete,
+            lambda a, o, m: [
+                "synth",
+                "--out",
+                str(o / "data"),
+                "--preset",
+                a.preset,
+                "--seed",
+                str(a.seed),
+                *(["--segments", str(a.segments)] if a.segments else []),
+                "--workers",
+                str(a.workers),
+            ],
+            0.0,
+            30.0,
+        ),
+        Stage(
+            "rasterize",
+            lambda o: False,  # cheap, and skips the tiles already done
+            lambda a, o, m: ["rasterize", "--data", str(o / "data"), "--workers", str(a.workers)],
+            0.0,
+            2.0,
+        ),
+        Stage(
+            "pretrain",
+            lambda o: PretrainRun(o / "pretrain").complete,
+            lambda a, o, m: [
+                "pretrain",
+                "--data",
+                str(o / "data"),
+                "--out",
+                str(o / "pretrain"),
+                "--preset",
+                a.pretrain_preset,
+                "--max-minutes",
+                f"{m:.2f}",
+                *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else []),
+                *_backbone_settings(a.backbone),
+            ],
+            0.64,
+            40.0,
+        ),
+        Stage(
+            "localize",
+            lambda o: LocalizeRun(o / "localize").complete,
+            lambda a, o, m: [
+                "localize",
+                "--data",
+                str(o / "data"),
+                "--mapper",
+                str(o / "pretrain"),
+                "--out",
+                str(o / "localize"),
+                "--overwrite",
+                "--solvers",
+                a.solvers,
+                "--modalities",
+                "multi,streetview,aerial",
+                "--random-control",
+                "--imagenet-control",
+                # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
+                # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
+                "--num-poses",
+                "5000",
+                "--coarse-to-fine",
+                "--num-rotations",
+                "36",
+                *(["--max-queries", str(a.max_queries)] if a.max_queries else []),
+            ],
+            0.0,
+            70.0,
+        ),
+        Stage(
+            "finetune-pretrained",
+            lambda o: FinetuneRun(o / "finetune-pretrained").complete,
+            _finetune("finetune-pretrained"),
+            0.09,
+            50.0,
+        ),
+        Stage(
+            "finetune-random",
+            lambda o: FinetuneRun(o / "finetune-random").complete,
+            _finetune("finetune-random", "--random-init", same_steps_as="finetune-pretrained"),
+            0.09,
+            50.0,
+        ),
+        Stage(
+            "finetune-imagenet",
+            lambda o: FinetuneRun(o / "finetune-imagenet").complete,
+            _finetune("finetune-imagenet", "--imagenet-init", same_steps_as="finetune-pretrained"),
+            0.09,
+            50.0,
+            skip=_no_backbone_weights,
+        ),
+        Stage(
+            "finetune-scratch",
+            lambda o: FinetuneRun(o / "finetune-scratch").complete,
+            _finetune("finetune-scratch", "--from-scratch"),
+            0.09,
+            25.0,
+            at_least_as_long_as="finetune-pretrained",
+        ),
+    ]
+
+
+def stage_minutes(stages: list[Stage], i: int, left_s: float, times: dict[str, float]) -> float:
+    """Training minutes of ``stages[i]``: its share of the ``left_s`` seconds left once the fixed costs of
+    ``stages[i:]`` are set aside (so a stage that ran over its plan shrinks the later ones), at least 0.5,
+    and at least the wall time of the stage it is compared with (``at_least_as_long_as``, from ``times``).
+    A stage held to another's wall time trains that stage's fixed cost longer, so it counts as fixed too."""
+    fixed = {s.name: s.fixed_s for s in stages}
+    rest = stages[i:]
+    trainable = left_s - sum(s.fixed_s + fixed.get(s.at_least_as_long_as or "", 0.0) for s in rest)
+    st = rest[0]
+    minutes = max(0.5, trainable * st.share / max(sum(s.share for s in rest), 1e-9) / 60)
+    if st.at_least_as_long_as:
+        minutes = max(minutes, times.get(st.at_least_as_long_as, 0.0) / 60)
+    return minutes
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="demo-out", help="output folder (rerunning resumes where it stopped)")
+    p.add_argument(
+        "--minutes",
+        "--budget-minutes",
+        dest="budget_minutes",
+        type=float,
+        default=14.0,
+        help="wall-time budget from the demo's start: each training stage gets its share of the time left when it "
+        "starts (a fresh `make demo` adds ~1.5 min of set-up)",
+    )
+    p.add_argument("--preset", default="default", choices=["tiny", "default", "paper"], help="synthetic city preset")
+    p.add_argument("--segments", type=int, default=None, help="number of city segments (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the city")
+    p.add_argument("--workers", type=int, default=2, help="parallel workers for synth and rasterize")
+    p.add_argument("--pretrain-preset", default="cpu", choices=["tiny", "cpu", "paper"], help="mapper/training preset")
+    p.add_argument(
+        "--backbone",
+        default=None,
+        help="ground-level image backbone: bit_resnet, or efficientnet_lite0/1/2 with its ImageNet weights "
+        "(default: the pretraining preset's)",
+    )
+    p.add_argument("--pretrain-steps", type=int, default=None, help="cap on pretraining steps")
+    p.add_argument("--finetune-steps", type=int, default=None, help="cap on fine-tuning steps")
+    p.add_argument("--train-fraction", type=float, default=0.5, help="share of labelled train tiles for fine-tuning")
+    p.add_argument("--max-queries", type=int, default=48, help="cap on localization queries (evenly spread)")
+    p.add_argument(
+        "--solvers",
+        default="ransac",
+        help="localization solvers (comma-separated; 'ransac,voting' adds the FFT voting baseline, ~1.3 s/query)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from snapseg.cli import main as snapseg_main
+    from snapseg.infra.errors import InputError
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    times_path, budgets_path = out / "stage_times.json", out / "stage_budgets.json"
+    times: dict[str, float] = json.loads(times_path.read_text()) if times_path.is_file() else {}
+    budgets: dict[str, float] = json.loads(budgets_path.read_text()) if budgets_path.is_file() else {}
+    stages = _stages()
+    planned = list(stages)  # the stages still counted in the time plan (a skipped one gives its time back)
+    budget_s = args.budget_minutes * 60
+    t_start = time.time()
+    for i, st in enumerate(stages, 1):
+        if st.done(out):
+            print(f"[{i}/{len(stages) + 1}] {st.name}: done already, skipped", flush=True)
+            continue
+        if why := st.skip(out):
+            print(f"[{i}/{len(stages) + 1}] {st.name}: skipped ({why})", flush=True)
+            planned.remove(st)
+            continue
+        minutes = stage_minutes(planned, planned.index(st), budget_s - (time.time() - t_start), times)
+        if st.share:
+            budgets[st.name] = round(minutes, 2)
+            write_json(budgets_path, budgets)
+        argv = st.argv(args, out, minutes)
+        print(f"[{i}/{len(stages) + 1}] {st.name}: snapseg {' '.join(argv)}", flush=True)
+        t0 = time.time()
+        rc = snapseg_main(argv)
+        if rc != 0:
+            raise InputError(out, f"stage {st.name} failed with exit status {rc}")
+        times[st.name] = round(time.time() - t0, 1)
+        write_json(times_path, times)
+        print(f"    {st.name}: {times[st.name]:.0f} s", flush=True)
+    from .demo_report import write_demo_report
+
+    t0 = time.time()
+    summary = _summary(out, times)  # `times` is the same dict, so the report's own time lands in it
+    summary["budget"] = {"minutes": args.budget_minutes, "stage_training_minutes": budgets}
+    page = write_demo_report(out, summary)
+    times["report"] = round(time.time() - t0, 1)
+    write_json(times_path, times)
+    write_json(out / "summary.json", summary)
+    print(f"[{len(stages) + 1}/{len(stages) + 1}] report: {page}", flush=True)
+    _print_summary(summary)
+    return 0
+
+
+FINETUNE_RUNS = {
+    "pretrained": "finetune-pretrained",
+    "random": "finetune-random",
+    "imagenet": "finetune-imagenet",
+    "scratch": "finetune-scratch",
+}
+
+
+def _pretrain_curve(run: Path) -> list[dict]:
+    """The validation rows of a pretraining run's metrics.csv files (one per attempt): step, loss, chance
+    level, recall, rank. A step logged by several attempts (a killed one trained past its last checkpoint)
+    keeps the later attempt's row; a row cut short by a kill is skipped."""
+    rows: dict[int, dict] = {}
+    for r in PretrainRun(run).metrics():
+        if r.get("val/loss") and None not in r.values():
+            rows[int(r["step"])] = {
+                k.split("/", 1)[1]: round(float(r[k]), 4) for k in r if k.startswith("val/") and r[k]
+            } | {"step": int(r["step"])}
+    return [rows[k] for k in sorted(rows)]
+
+
+HEADLINE = (("mean_ap", "mean AP"), ("calibrated_mean_f1", "calibrated mean F1"), ("mean_recall", "mean recall"))
+
+
+def _summary(out: Path, times: dict[str, float]) -> dict:
+    """summary.json: stage times, the pretraining curve, localization, and ``finetune``: the report.json of
+    every fine-tuning mode (None if not run) plus ``trivial``, the pretrained run's trivial row (the best
+    constant prediction, from the train labels; the runs share the test split and the train fraction)."""
+    finetune = {
+        mode: FinetuneRun(out / run).report() if FinetuneRun(out / run).complete else None
+        for mode, run in FINETUNE_RUNS.items()
+    }
+    first = next((r for r in finetune.values() if r and "trivial" in r), None)
+    finetune["trivial"] = {"mode": "trivial", **first["trivial"]} if first else None
+    return {
+        "stage_seconds": times,
+        "pretrain": {"validation": _pretrain_curve(out / "pretrain")},
+        "localization": LocalizeRun(out / "localize").summary() if LocalizeRun(out / "localize").complete else None,
+        "finetune": finetune,
+    }
+
+
+def _print_summary(summary: dict) -> None:
+    from snapseg.data.classes import CLASSES
+
+    runs = summary["finetune"]
+    fmt = lambda v: "   -  " if v is None else f"{v:6.3f}"  # noqa: E731
+    print("\nsemantic maps        " + "".join(f"{m:>12}" for m in runs))
+    for key, name in HEADLINE:
+        print(f"  {name:<18} " + "".join(f"      {fmt((r or {}).get('headline', {}).get(key))}" for r in runs.values()))
+    print("\nper-class AP         " + "".join(f"{m:>12}" for m in runs) + "   support")
+    for c in CLASSES:
+        vals = [(r or {}).get("classes", {}).get(c, {}) for r in runs.values()]
+        print(f"  {c:<18} " + "".join(f"      {fmt(v.get('ap'))}" for v in vals) + f"   {vals[0].get('support', '-')}")
+    curve = summary.get("pretrain", {}).get("validation") or []
+    if curve:
+        last = curve[-1]
+        print(f"\npretraining: val loss {last.get('loss')} (chance {last.get('loss_chance')}) at step {last['step']}")
+    print("\nlocalization recall in % (1m/2deg, 2.5m/5deg, 5m/10deg) and AUC 2.5m/5deg:")
+    for name, s in sorted((summary.get("localization") or {}).items()):
+        r = s["recall"]
+        print(
+            f"  {name:<27} {fmt(r['1m_2deg'])} {fmt(r['2.5m_5deg'])} {fmt(r['5m_10deg'])}   {fmt(s['auc']['2.5m_5deg'])}"
+        )
+    sys.stdout.flush()

@@ -1,0 +1,1 @@
+"""The dataset format (records, captures, tensors, classes, point files) and the stages' output contracts."""

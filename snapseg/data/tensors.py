@@ -1,0 +1,203 @@
+"""Dataset records -> typed tensors: images, cameras and poses of views, aerial tiles.
+
+Images are float32 in [0, 1], channels first (3, H, W), RGB.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from snapseg.geo.cameras import Camera
+from snapseg.geo.geometry import Pose2, Pose3, gravity_frame
+from snapseg.geo.tiles import Tile
+from snapseg.infra.errors import InputError
+
+from .dataset import Aerial, DatasetReader, Query, Segment, View
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_problem(data: bytes) -> str | None:
+    """Why a PNG file is incomplete or corrupt (its chunks walked, CRCs checked), or None."""
+    pos = len(PNG_SIGNATURE)
+    while pos + 12 <= len(data):
+        n = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        end = pos + 12 + n
+        if end > len(data):
+            break
+        if zlib.crc32(data[pos + 4 : end - 4]) != int.from_bytes(data[end - 4 : end], "big"):
+            return f"corrupt PNG (CRC mismatch in its {kind.decode('latin-1')!r} chunk at byte {pos})"
+        if kind == b"IEND":
+            return None
+        pos = end
+    return f"truncated PNG ({len(data)} bytes end before its IEND chunk)"
+
+
+def _jpeg_problem(data: bytes) -> str | None:
+    """Why a JPEG file is incomplete (no end-of-image marker after its first scan), or None."""
+    pos = 2
+    while pos + 4 <= len(data) and data[pos] == 0xFF:
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+        elif 0xD0 <= marker <= 0xD8 or marker == 0x01:  # markers without a length
+            pos += 2
+        elif marker == 0xDA:  # start of scan: entropy-coded data never holds FF D9 (FF is stuffed as FF 00)
+            return (
+                None
+                if data.find(b"\xff\xd9", pos) >= 0
+                else f"truncated JPEG ({len(data)} bytes end before its end-of-image marker)"
+            )
+        else:
+            pos += 2 + int.from_bytes(data[pos + 2 : pos + 4], "big")
+    if pos + 4 <= len(data):
+        return f"corrupt JPEG (no marker at byte {pos})"
+    return f"truncated JPEG ({len(data)} bytes end before its image data)"
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """(H, W, 3) uint8 RGB image; InputError if missing, truncated or unreadable. PNG and JPEG files are
+    checked to be complete before decoding: the decoders would write a warning of their own to stderr and
+    a truncated JPEG would decode as a grey-padded image."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "image file does not exist")
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise InputError(path, f"cannot read: {e.strerror or e}") from None
+    problem = (
+        "empty file (0 bytes)"
+        if not data
+        else _png_problem(data)
+        if data.startswith(PNG_SIGNATURE)
+        else _jpeg_problem(data)
+        if data.startswith(b"\xff\xd8")
+        else None
+    )
+    if problem is not None:
+        raise InputError(path, f"not a readable image: {problem}")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)  # EXIF orientation applied as imread
+    if img is None:
+        raise InputError(path, "not a readable image (corrupt or unknown format)")
+    return img[..., ::-1].copy()
+
+
+def write_image(path: str | Path, rgb: np.ndarray, quality: int = 92) -> None:
+    """Write an (H, W, 3) uint8 RGB (or (H, W) gray/label) image atomically; format from the suffix."""
+    import cv2
+
+    from snapseg.infra.atomic import atomic_path
+
+    arr = rgb[..., ::-1] if rgb.ndim == 3 else rgb
+    params = [cv2.IMWRITE_JPEG_QUALITY, quality] if str(path).lower().endswith((".jpg", ".jpeg")) else []
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(arr), params):
+            raise OSError(f"cannot write image {path}")
+
+
+def image_tensor(rgb: np.ndarray) -> Tensor:
+    """(H, W, 3) uint8 -> (3, H, W) float32 in [0, 1]."""
+    return torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255)
+
+
+@dataclass
+class ViewTensors:
+    """V views: images (V, 3, H, W), cameras (V,), world_T_cam (V,), times (V,) seconds."""
+
+    images: Tensor
+    cameras: Camera
+    world_T_cam: Pose3
+    times: Tensor
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+
+def load_views(reader: DatasetReader, views: list[View], where: str = "") -> ViewTensors:
+    """Load and stack views (all of one camera model and image size)."""
+    if not views:
+        raise InputError(where or reader.root, "no views to load")
+    imgs = []
+    for v in views:
+        rgb = read_image(reader.path(v.image))
+        if rgb.shape[:2] != (v.camera.height, v.camera.width):
+            raise InputError(
+                reader.path(v.image),
+                f"image is {rgb.shape[1]}x{rgb.shape[0]} but its camera says {v.camera.width}x{v.camera.height}",
+            )
+        imgs.append(image_tensor(rgb))
+    if len({i.shape for i in imgs}) != 1:
+        raise InputError(where or reader.root, "views of one batch must share the image size")
+    if len({v.camera.model for v in views}) != 1:
+        raise InputError(
+            where or reader.root,
+            "views of one batch must share the camera model, got " + ", ".join(sorted({v.camera.model for v in views})),
+        )
+    return ViewTensors(
+        torch.stack(imgs),
+        Camera.stack([v.camera.to_camera() for v in views]),
+        Pose3.from_matrix(torch.as_tensor(np.stack([v.world_T_cam for v in views]), dtype=torch.float32)),
+        torch.tensor([v.time for v in views], dtype=torch.float64),
+    )
+
+
+@dataclass
+class AerialTensor:
+    """A north-up orthophoto (3, H, W) with its top-left world corner and ground sample distance."""
+
+    image: Tensor
+    origin: tuple[float, float]
+    gsd: float
+
+
+def load_aerial(reader: DatasetReader, aerial: Aerial) -> AerialTensor:
+    return AerialTensor(image_tensor(read_image(reader.path(aerial.image))), aerial.origin, aerial.gsd)
+
+
+class SegmentDataset(torch.utils.data.Dataset):
+    """Segments of one split as (Segment record, ViewTensors, AerialTensor | None)."""
+
+    def __init__(self, reader: DatasetReader, split: str | None = None):
+        self.reader = reader
+        self.ids = reader.segment_ids if split is None else reader.splits.get(split, [])
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __getitem__(self, i: int) -> tuple[Segment, ViewTensors, AerialTensor | None]:
+        seg = self.reader.segment(self.ids[i])
+        views = load_views(self.reader, seg.views, f"segment {seg.id}")
+        aerial = load_aerial(self.reader, seg.aerial[0]) if seg.aerial else None
+        return seg, views, aerial
+
+
+class QueryDataset(torch.utils.data.Dataset):
+    """Queries (optionally of one split's segments) as (Query record, ViewTensors of 1 view)."""
+
+    def __init__(self, reader: DatasetReader, split: str | None = None):
+        self.reader = reader
+        ids = set(reader.segment_ids if split is None else reader.splits.get(split, []))
+        self.queries: list[Query] = [q for q in reader.queries() if q.segment in ids]
+
+    def __len__(self) -> int:
+        return len(self.queries)
+
+    def __getitem__(self, i: int) -> tuple[Query, ViewTensors]:
+        q = self.queries[i]
+        return q, load_views(self.reader, [q.view], f"query {q.id}")
+
+
+def gt_pose(tile: Tile, query: ViewTensors) -> Pose2:
+    """Ground-truth tile_T_q of a single query view."""
+    world_T_cam = query.world_T_cam.to(torch.float64)[0]
+    return (tile.world_T_tile(torch.float64).inverse() @ gravity_frame(world_T_cam).to_pose2()).to(torch.float32)

@@ -1,0 +1,1 @@
+"""Pure math and conventions: poses and frames, cameras, tiles, georeferencing."""

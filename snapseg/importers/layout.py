@@ -1,0 +1,327 @@
+"""Tile layout: an imported capture -> tiles along the camera trajectory, area-disjoint splits, queries.
+
+1. **Trajectories.** The views of each (capture, sequence), ordered by time then id; camera centres closer
+   than ``min_step`` m to the previous kept one are dropped (a stationary vehicle).
+2. **Tiles.** Every ``spacing`` m of arc length along each trajectory, a ``length`` x ``width`` m tile centred
+   on it, its +x along the direction of travel. A station within ``spacing / 2`` m of an existing tile
+   centre with a parallel or opposite heading (within 30 degrees) is the same street seen again: skipped.
+3. **Area blocks and splits.** Each trajectory is cut into blocks of ``block`` m of arc length; a seeded
+   draw gives whole blocks to train / val / test in the ``fractions``. A train or val tile whose footprint
+   intersects a tile of a later split (val, test) is dropped, so no test tile overlaps a training tile.
+4. **Segments.** One segment per block, holding its tiles, every view whose camera centre lies within
+   ``view_margin`` m of one of its tiles, and all point files (the rasterizer keeps only points inside tiles).
+5. **Queries.** Where a segment's views come from several captures, the views of the captures other than
+   the one with most views (on a tie, the earliest), whose camera centre lies inside a tile, are its queries. With one capture,
+   every ``query_every``-th such frame is held out as a query. A query view is never a map view anywhere.
+   Each query is paired with the tile containing its camera centre whose centre is nearest.
+
+Orthophotos recorded in the capture are re-attached to the new segments; old rasters are removed, since
+they belong to the old tiles. Frames: local metres of the dataset (snapseg.geo.georef), z up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from snapseg.data.capture import Capture
+from snapseg.data.dataset import SPLITS, DatasetReader, DatasetWriter, Query, Segment, TileRecord, View
+from snapseg.geo.tiles import Tile
+from snapseg.infra.errors import InputError
+from snapseg.infra.progress import log
+
+
+@dataclass(frozen=True)
+class LayoutOptions:
+    length: float = 64.0  # tile extent along travel, m
+    width: float = 16.0  # tile extent across travel, m
+    cell: float = 0.2  # cell size, m
+    spacing: float = 32.0  # distance between tile centres along travel, m (or --overlap)
+    block: float = 256.0  # length of trajectory given whole to one split, m
+    fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train,val,test shares of the blocks
+    view_margin: float = 8.0  # a segment holds the views within this distance of its tiles, m
+    query_every: int = 5  # with one capture, hold out every N-th frame inside a tile as a query
+    min_step: float = 0.5  # camera positions closer than this to the previous kept one are dropped, m
+    seed: int = 0  # seed of the block-to-split draw
+
+    def __post_init__(self):
+        for name in ("length", "width", "cell", "spacing", "block", "min_step"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise InputError(f"--{name.replace('_', '-')}", f"must be a positive number, got {v}")
+        for name in ("length", "width"):
+            n = getattr(self, name) / self.cell
+            if abs(n - round(n)) > 1e-6:
+                raise InputError(f"--{name}", f"{getattr(self, name)} m is not a whole number of {self.cell} m cells")
+        f = self.fractions
+        if len(f) != 3 or any(not (math.isfinite(x) and x >= 0) for x in f) or sum(f) <= 0:
+            raise InputError("--fractions", f"expected three non-negative numbers train,val,test, got {f}")
+        if not (math.isfinite(self.view_margin) and self.view_margin >= 0):
+            raise InputError("--view-margin", f"must be >= 0, got {self.view_margin}")
+        if self.query_every < 2:
+            raise InputError("--query-every", f"must be at least 2, got {self.query_every}")
+
+
+def add_layout_arguments(p: argparse.ArgumentParser) -> None:
+    from snapseg.infra.settings import add_settings_arguments
+
+    add_settings_arguments(
+        p, LayoutOptions, LayoutOptions(), {"length": "tile_length", "width": "tile_width"}, title="layout"
+    )
+    p.add_argument(
+        "--overlap",
+        type=float,
+        default=None,
+        help="overlap of consecutive tiles, m (sets spacing = tile length - overlap)",
+    )
+
+
+def layout_settings(args: argparse.Namespace) -> LayoutOptions:
+    """LayoutOptions: defaults < --config (YAML/JSON, or a dataset.json's "layout") < flags < --set."""
+    from dataclasses import replace
+
+    from snapseg.infra.settings import resolve
+
+    opt = resolve(LayoutOptions, args, LayoutOptions(), file_key="layout")
+    return opt if args.overlap is None else replace(opt, spacing=opt.length - args.overlap)
+
+
+# --- geometry ----------------------------------------------------------------------------------------
+def stations_along(xy: np.ndarray, spacing: float) -> np.ndarray:
+    """(x, y, yaw) every ``spacing`` m of arc length along the polyline xy (V, 2), from its first vertex;
+    yaw of the segment each station lies on. Returns (S, 3) float64 (S = 0 for a line of no length)."""
+    xy = np.asarray(xy, np.float64)
+    seg = np.diff(xy, axis=0)
+    seglen = np.hypot(seg[:, 0], seg[:, 1])
+    keep = seglen > 0
+    seg, seglen, starts = seg[keep], seglen[keep], xy[:-1][keep]
+    if not len(seg):
+        return np.zeros((0, 3))
+    cum = np.concatenate([[0.0], np.cumsum(seglen)])
+    s = np.arange(0.0, cum[-1] + 1e-9, spacing)
+    k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+    pos = starts[k] + seg[k] * ((s - cum[k]) / seglen[k])[:, None]
+    return np.column_stack([pos, np.arctan2(seg[k, 1], seg[k, 0])])
+
+
+def _corners(t: Tile) -> np.ndarray:
+    hl, hw = t.length / 2, t.width / 2
+    return t.tile_to_world(np.array([[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]], np.float64))
+
+
+def rectangles_intersect(a: Tile, b: Tile) -> bool:
+    """Whether two tile footprints share interior area (separating axis test; touching edges do not)."""
+    ca, cb = _corners(a), _corners(b)
+    for yaw in (a.yaw, b.yaw):
+        for axis in (np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])):
+            pa, pb = ca @ axis, cb @ axis
+            if pa.max() <= pb.min() + 1e-9 or pb.max() <= pa.min() + 1e-9:
+                return False
+    return True
+
+
+def distance_to_tile(t: Tile, xy: np.ndarray) -> np.ndarray:
+    """Distance (N,) of world points xy (N, 2) to the tile's footprint (0 inside)."""
+    local = t.world_to_tile(np.asarray(xy, np.float64))
+    dx = np.maximum(np.abs(local[:, 0]) - t.length / 2, 0)
+    dy = np.maximum(np.abs(local[:, 1]) - t.width / 2, 0)
+    return np.hypot(dx, dy)
+
+
+# --- layout ------------------------------------------------------------------------------------------
+def trajectories(views: list[View], min_step: float = 0.5) -> list[tuple[str, list[int], np.ndarray]]:
+    """Per (capture, sequence): (key, view indices in time order, camera centres xy (P, 2) of the kept
+    positions, consecutive ones at least ``min_step`` m apart)."""
+    groups: dict[tuple[str, str], list[int]] = {}
+    for i, v in enumerate(views):
+        groups.setdefault((v.capture, v.sequence), []).append(i)
+    out = []
+    for (capture, sequence), idx in sorted(groups.items()):
+        idx.sort(key=lambda i: (views[i].time, views[i].id))
+        kept = []
+        for i in idx:
+            c = np.asarray(views[i].world_T_cam, np.float64)[:2, 3]
+            if not kept or np.hypot(*(c - kept[-1])) >= min_step:
+                kept.append(c)
+        out.append((f"{capture}/{sequence}" if capture else sequence, idx, np.array(kept).reshape(-1, 2)))
+    return out
+
+
+def _heading(view: View) -> float:
+    """Yaw of the camera's optical axis projected on the ground plane (for a trajectory of one position)."""
+    z = np.asarray(view.world_T_cam, np.float64)[:3, 2]
+    return math.atan2(z[1], z[0]) if np.hypot(z[0], z[1]) > 1e-6 else 0.0
+
+
+def _same_street(a: tuple[float, float, float], b: tuple[float, float, float], spacing: float) -> bool:
+    if math.hypot(a[0] - b[0], a[1] - b[1]) >= spacing / 2:
+        return False
+    d = abs((a[2] - b[2] + math.pi / 2) % math.pi - math.pi / 2)  # heading difference modulo 180 degrees
+    return d < math.radians(30)
+
+
+@dataclass
+class _Block:
+    key: str
+    tiles: list[Tile]
+    split: str = "train"
+
+
+def plan_blocks(views: list[View], opt: LayoutOptions) -> tuple[list[_Block], list[str]]:
+    """Tiles along every trajectory, grouped into area blocks with their split; plus notes."""
+    notes: list[str] = []
+    trajs = sorted(trajectories(views, opt.min_step), key=lambda t: -len(t[2]))  # longest first
+    placed: list[tuple[float, float, float]] = []
+    blocks: list[_Block] = []
+    for n, (_key, idx, xy) in enumerate(trajs):
+        st = stations_along(xy, opt.spacing) if len(xy) > 1 else np.zeros((0, 3))
+        if not len(st):  # one position: one tile along the camera's heading
+            st = np.array([[xy[0, 0], xy[0, 1], _heading(views[idx[0]])]])
+        for k, (x, y, yaw) in enumerate(st):
+            if any(_same_street((x, y, yaw), p, opt.spacing) for p in placed):
+                continue
+            placed.append((x, y, yaw))
+            b = int(k * opt.spacing // opt.block)
+            bkey = f"s{n:02d}b{b:03d}"
+            if not blocks or blocks[-1].key != bkey:
+                blocks.append(_Block(bkey, []))
+            blocks[-1].tiles.append(Tile(float(x), float(y), float(yaw), opt.length, opt.width, opt.cell))
+    if not blocks:
+        raise InputError("layout", "the capture has no views to lay tiles along")
+    _assign_splits(blocks, opt, notes)
+    _drop_overlaps(blocks, notes)
+    return [b for b in blocks if b.tiles], notes
+
+
+def _assign_splits(blocks: list[_Block], opt: LayoutOptions, notes: list[str]) -> None:
+    n = len(blocks)
+    share = np.asarray(opt.fractions, np.float64) / sum(opt.fractions)
+    counts = np.floor(share * n).astype(int)
+    for i in np.argsort(-(share * n - counts))[: n - counts.sum()]:  # largest remainders
+        counts[i] += 1
+    if n >= 3:  # every split asked for gets at least one block, taken from train
+        for i in (2, 1):
+            if share[i] > 0 and counts[i] == 0 and counts[0] > 1:
+                counts[i], counts[0] = 1, counts[0] - 1
+    order = np.random.default_rng(opt.seed).permutation(n)
+    splits = [s for s, c in zip(SPLITS, counts) for _ in range(c)]
+    for b, s in zip((blocks[i] for i in order), splits):
+        b.split = s
+    missing = [s for s, c, f in zip(SPLITS, counts, share) if c == 0 and f > 0]
+    if missing:
+        notes.append(
+            f"only {n} area block(s) of {opt.block:g} m: no {' or '.join(missing)} split (lower --block for more)"
+        )
+
+
+def _drop_overlaps(blocks: list[_Block], notes: list[str]) -> None:
+    """Drop train (then val) tiles that intersect a tile of a later split."""
+    rank = {s: i for i, s in enumerate(SPLITS)}
+    dropped = 0
+    for b in blocks:
+        later = [t for o in blocks if rank[o.split] > rank[b.split] for t in o.tiles]
+        keep = [t for t in b.tiles if not any(rectangles_intersect(t, o) for o in later)]
+        dropped += len(b.tiles) - len(keep)
+        b.tiles = keep
+    if dropped:
+        notes.append(f"{dropped} tile(s) dropped where they overlapped a tile of a later split")
+
+
+def build_segments(capture: Capture, blocks: list[_Block], opt: LayoutOptions) -> tuple[list[Segment], list[Query]]:
+    """Segments with their views (minus queries) and all point files, and the queries."""
+    views = capture.views
+    centres = np.array([np.asarray(v.world_T_cam, np.float64)[:2, 3] for v in views]).reshape(-1, 2)
+    order = {i: k for _, idx, _ in trajectories(views, 0.0) for k, i in enumerate(idx)}  # frame index in sequence
+    near, inside = [], []
+    for b in blocks:
+        dist = np.stack([distance_to_tile(t, centres) for t in b.tiles])  # (T, V)
+        near.append(np.flatnonzero(dist.min(0) <= opt.view_margin))
+        inside.append(dist)
+    query_of: dict[int, int] = {}  # view index -> block index
+    for bi in range(len(blocks)):
+        ids = near[bi]
+        caps = {views[i].capture for i in ids}
+        if len(caps) > 1:
+            first = {c: min(views[i].time for i in ids if views[i].capture == c) for c in caps}
+            main = max(caps, key=lambda c: (sum(views[i].capture == c for i in ids), -first[c]))
+            cand = [i for i in ids if views[i].capture != main]
+        else:
+            cand = [i for i in ids if order[i] % opt.query_every == opt.query_every - 1]
+        for i in cand:
+            if inside[bi][:, i].min() == 0 and i not in query_of:
+                query_of[i] = bi
+    segments, queries = [], []
+    for bi, b in enumerate(blocks):
+        sid = b.key
+        tiles = [TileRecord(f"t{k:04d}", t) for k, t in enumerate(b.tiles)]
+        seg_views = [views[i] for i in near[bi] if i not in query_of]
+        segments.append(Segment(sid, b.split, seg_views, tiles, [], list(capture.points), {"layout": {"block": b.key}}))
+        for i in (i for i, qb in query_of.items() if qb == bi):
+            ins = [k for k in range(len(b.tiles)) if inside[bi][k, i] == 0]
+            k = min(ins, key=lambda k: math.hypot(b.tiles[k].cx - centres[i, 0], b.tiles[k].cy - centres[i, 1]))
+            queries.append(Query(f"{sid}-{views[i].id}".replace("/", "_"), sid, tiles[k].id, views[i]))
+    return segments, queries
+
+
+def lay_out(root: str | Path, capture: Capture, opt: LayoutOptions) -> DatasetReader:
+    """(Re)write ``segments/``, ``queries.jsonl`` and ``dataset.json`` of ``root`` from the capture; stale
+    rasters are removed. Returns the validated reader."""
+    from snapseg.infra.atomic import atomic_dir, write_json
+
+    root = Path(root)
+    blocks, notes = plan_blocks(capture.views, opt)
+    segments, queries = build_segments(capture, blocks, opt)
+    if capture.orthophotos:
+        from .orthophoto import attach
+
+        for spec in capture.orthophotos:
+            notes += attach(root, capture.georef, segments, spec)
+    writer = DatasetWriter(root, capture.name)
+    with atomic_dir(root / "segments") as tmp:
+        for seg in segments:
+            (tmp / seg.id).mkdir()
+            write_json(tmp / seg.id / "segment.json", seg.to_dict())
+    if (root / "rasters").exists():
+        shutil.rmtree(root / "rasters")
+        notes.append("old rasters removed (they belonged to the previous tiles)")
+    writer.write_queries(queries)
+    splits = {s: [g.id for g in segments if g.split == s] for s in SPLITS}
+    writer.write_index(
+        {s: ids for s, ids in splits.items() if ids},
+        {"source": capture.source, "layout": asdict(opt)},
+        georef=capture.georef,
+    )
+    for n in notes:
+        log.info(f"note: {n}")
+    reader = DatasetReader(root)
+    reader.validate()
+    return reader
+
+
+def summary(reader: DatasetReader, capture: Capture) -> str:
+    """What a dataset holds, in a few lines: views, points, tiles and queries per split, CRS, extent."""
+    segs = reader.segments()
+    tiles = [t.tile for s in segs for t in s.tiles]
+    corners = np.concatenate([_corners(t) for t in tiles])
+    lo, hi = corners.min(0), corners.max(0)
+    per = ", ".join(
+        f"{s} {sum(len(g.tiles) for g in segs if g.split == s)} tiles / "
+        f"{sum(1 for q in reader.queries() if reader.split_of(q.segment) == s)} queries"
+        for s in SPLITS
+        if reader.splits.get(s)
+    )
+    g = capture.georef
+    crs = "none (local frame)" if g.crs is None else (g.crs if len(g.crs) < 40 else g.pyproj_crs().name)
+    lines = [
+        f"{reader.root}: ok: {len(capture.views)} views, {len(capture.points)} point file(s), "
+        f"{len(segs)} segments ({per})",
+        f"  CRS {crs}, origin ({g.origin[0]:.3f}, {g.origin[1]:.3f}, {g.origin[2]:.3f})",
+        f"  extent local x [{lo[0]:.1f}, {hi[0]:.1f}] y [{lo[1]:.1f}, {hi[1]:.1f}] m "
+        f"({hi[0] - lo[0]:.0f} x {hi[1] - lo[1]:.0f} m)",
+    ]
+    return "\n".join(lines)

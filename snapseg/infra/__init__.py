@@ -1,0 +1,1 @@
+"""Infrastructure: errors, atomic writes, locks, progress, settings, checkpoints, the run lifecycle."""
