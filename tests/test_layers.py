@@ -156,9 +156,10 @@ def test_imports_follow_the_layers():
 
 def test_a_planted_upward_import_fails():
     sources = project_sources(ROOT)
+    before = set(violations(sources))
     geometry, is_package = sources["snapseg.geo.geometry"]
     sources["snapseg.geo.geometry"] = (geometry + "\nfrom snapseg.app import demo\n", is_package)
-    planted = violations(sources)
+    planted = [v for v in violations(sources) if v not in before]
     assert len(planted) == 1 and "snapseg.geo.geometry" in planted[0] and "higher layer app" in planted[0]
 
 
