@@ -88,8 +88,8 @@ def imports_of(source: str, module: str, is_package: bool) -> list[tuple[str, in
                 if child.level:
                     base = package.split(".")[: len(package.split(".")) - child.level + 1]
                     target = ".".join(base + ([child.module] if child.module else []))
-                out.append((target, child.lineno, inner, False))
                 out.extend((f"{target}.{a.name}", child.lineno, inner, False) for a in child.names)
+                out.append((target, child.lineno, inner, False))
             elif isinstance(child, ast.Constant) and isinstance(child.value, str):
                 out.append((child.value, child.lineno, inner, True))
             visit(child, inner)
@@ -110,7 +110,7 @@ def first_party(name: str, known: set[str]) -> str | None:
 def violations(sources: dict[str, tuple[str, bool]]) -> list[str]:
     """Each broken rule as ``module:line: message``; ``sources`` maps module -> (source, is_package)."""
     known = set(sources)
-    found: dict[str, None] = {}
+    found: dict[tuple[str, int, str], str] = {}  # one message per rule and line: the most specific name
     for module, (source, is_package) in sorted(sources.items()):
         here = layer_of(module)
         for name, line, nested, as_string in imports_of(source, module, is_package):
@@ -118,23 +118,35 @@ def violations(sources: dict[str, tuple[str, bool]]) -> list[str]:
             if target is None:
                 top = name.split(".")[0]
                 if nested and not as_string and top not in LAZY_THIRD_PARTY and top not in PACKAGES:
-                    found[f"{module}:{line}: imports {name} inside a function (not a documented lazy import)"] = None
+                    found.setdefault(
+                        (module, line, "lazy"),
+                        f"{module}:{line}: imports {name} inside a function (not a documented lazy import)",
+                    )
                 continue
             if target in (module, "snapseg"):
                 continue
             there = layer_of(target)
             kind_here, kind_there = LAYERS[here][0], LAYERS[there][0]
             if there > here:
-                found[f"{module}:{line}: {kind_here} imports {target} of the higher layer {kind_there}"] = None
+                found.setdefault(
+                    (module, line, "up"),
+                    f"{module}:{line}: {kind_here} imports {target} of the higher layer {kind_there}",
+                )
             elif frozenset({kind_here, kind_there}) in PEERS:
-                found[f"{module}:{line}: {kind_here} imports its peer {target}"] = None
+                found.setdefault((module, line, "peer"), f"{module}:{line}: {kind_here} imports its peer {target}")
             elif kind_here == kind_there == "stages":
                 stage, other = module.split(".")[0], target.split(".")[0]
                 if stage != other and (stage, target) not in STAGE_CONTRACTS:
-                    found[f"{module}:{line}: stage {stage} imports {target} (not a declared contract)"] = None
+                    found.setdefault(
+                        (module, line, "stage"),
+                        f"{module}:{line}: stage {stage} imports {target} (not a declared contract)",
+                    )
             if nested and not as_string and not is_entry(module):
-                found[f"{module}:{line}: imports {target} inside a function (hoist it to the top)"] = None
-    return list(found)
+                found.setdefault(
+                    (module, line, "hoist"),
+                    f"{module}:{line}: imports {target} inside a function (hoist it to the top)",
+                )
+    return list(found.values())
 
 
 def project_sources(root: Path) -> dict[str, tuple[str, bool]]:
