@@ -268,7 +268,7 @@ def save_stitched(out: Path, st: Stitched, preview: bool = True) -> None:
     )
     (out / META_FILE).write_text(json.dumps(st.meta, indent=2, sort_keys=True) + "\n")
     if preview:
-        from snapseg.data.tensors import write_image
+        from snapseg.data.images import write_image
 
         from .figures import pca_rgb
 

@@ -49,7 +49,7 @@ def write_tiny_dataset(root: Path) -> Path:
         View,
     )
     from snapseg.data.pointio import write_points_npz
-    from snapseg.data.tensors import write_image
+    from snapseg.data.images import write_image
     from snapseg.geo.tiles import Tile
 
     rng = np.random.default_rng(0)

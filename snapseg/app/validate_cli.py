@@ -16,7 +16,7 @@ def run(args: argparse.Namespace) -> int:
     reader = DatasetReader(args.data)
     reader.validate()
     if args.images:
-        from snapseg.data.tensors import read_image
+        from snapseg.data.images import read_image
         from snapseg.infra.errors import InputError
 
         views = [v for s in reader.segments() for v in s.views] + [q.view for q in reader.queries()]

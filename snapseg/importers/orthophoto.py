@@ -366,7 +366,7 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
     InputError when the file cannot be read or placed in the dataset's CRS.
     """
     from snapseg.data.dataset import Aerial
-    from snapseg.data.tensors import write_image
+    from snapseg.data.images import write_image
 
     _check_spec(spec)
     root = Path(root)

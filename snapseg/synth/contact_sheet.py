@@ -103,6 +103,6 @@ def contact_sheet(
 
 
 def write_contact_sheet(path: str | Path, sheet: np.ndarray) -> None:
-    from snapseg.data.tensors import write_image
+    from snapseg.data.images import write_image
 
     write_image(path, sheet)

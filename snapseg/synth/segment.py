@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from snapseg.data.dataset import Aerial, CameraSpec, PointCloud, Query, Segment, TileRecord, View
+from snapseg.data.images import write_image
 from snapseg.data.pointio import write_labelled_ply
-from snapseg.data.tensors import write_image
 from snapseg.geo.tiles import Tile
 from snapseg.infra.atomic import write_json
 

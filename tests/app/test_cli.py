@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from snapseg.cli import COMMANDS, main
-from snapseg.data.tensors import write_image
+from snapseg.data.images import write_image
 
 
 def test_help_lists_every_subcommand(capsys):

@@ -10,7 +10,7 @@ import numpy as np
 
 from helpers.model_scene import look_pose
 from snapseg.data.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
-from snapseg.data.tensors import write_image
+from snapseg.data.images import write_image
 from snapseg.geo.tiles import Tile
 
 W, H, F = 64, 48, 40.0

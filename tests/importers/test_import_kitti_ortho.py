@@ -316,7 +316,7 @@ def ortho_args(file: Path, data: Path, *extra: str) -> argparse.Namespace:
 
 def bright_spot(reader: DatasetReader, seg: str) -> tuple[np.ndarray, float]:
     """Local xy of the intensity-weighted centre of the non-black pixels of a segment's aerial crop."""
-    from snapseg.data.tensors import read_image
+    from snapseg.data.images import read_image
 
     a = reader.segment(seg).aerial[0]
     img = read_image(reader.path(a.image)).astype(float).sum(-1)
@@ -418,7 +418,7 @@ def test_orthophoto_coverage_notes_and_refusals(tmp_path, capsys):
     assert "segment far: not covered" in cap.err and "segment edge:" in cap.err and "% of its tiles" in cap.err
     reader = DatasetReader(data)
     assert reader.segment("far").aerial == [] and reader.segment("edge").aerial[0].id == "aer"
-    from snapseg.data.tensors import read_image
+    from snapseg.data.images import read_image
 
     a = reader.segment("edge").aerial[0]
     img = read_image(reader.path(a.image))
@@ -472,7 +472,7 @@ def _rotated_value(xy_file: np.ndarray) -> np.ndarray:
 def test_rotated_geotiff_is_resampled_north_up(tmp_path):
     import rasterio
 
-    from snapseg.data.tensors import read_image
+    from snapseg.data.images import read_image
     from snapseg.importers import orthophoto
 
     src = REAL / "geotiff" / "rotated.tif"
@@ -522,7 +522,7 @@ def test_real_geotiff_rgb_byte(tmp_path):
     """RGB.byte.tif (EPSG:32618, 300 m pixels): same CRS, cut on its grid; pixels equal the file's."""
     import rasterio
 
-    from snapseg.data.tensors import read_image
+    from snapseg.data.images import read_image
     from snapseg.importers import orthophoto
 
     src = REAL / "geotiff" / "RGB.byte.tif"
@@ -544,7 +544,7 @@ def test_world_file_orthophoto_in_feet(tmp_path):
     (the same projection and datum in metres): metres = feet x 0.3048, pixel centres from the world file."""
     import cv2
 
-    from snapseg.data.tensors import read_image
+    from snapseg.data.images import read_image
     from snapseg.importers import orthophoto
 
     A, D, B, E, C, F = (float(v) for v in (REAL / "aerial" / "autzen.wld").read_text().split())

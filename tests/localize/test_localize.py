@@ -20,7 +20,7 @@ from helpers.figure_check import colours, has_colour, legend_pixels, panel_pixel
 from helpers.score_ref import reference_score
 from localize.evaluate import EvalPlan, SolverConfig, align, closest_view, evaluate, map_as_query, map_to_map_gt
 from snapseg.data.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
-from snapseg.data.tensors import write_image
+from snapseg.data.images import write_image
 from snapseg.geo.geometry import Pose3, gravity_frame
 from snapseg.geo.tiles import Tile
 from snapseg.model import NeuralMap, QueryBEV, query_grid

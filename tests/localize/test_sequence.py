@@ -16,7 +16,7 @@ from torch import nn
 from localize.evaluate import SolverConfig, align
 from localize.sequences import fuse_queries, relative_poses, sequence_frames
 from snapseg.data.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
-from snapseg.data.tensors import write_image
+from snapseg.data.images import write_image
 from snapseg.geo.geometry import Pose2, Pose3, gravity_frame
 from snapseg.geo.tiles import Tile
 from snapseg.model import NeuralMap, QueryBEV, query_grid

@@ -147,7 +147,7 @@ def city(tmp_path_factory):
     96 x 64 px and 12 m between map frames, give SIFT too little to register) and one constant grey image."""
     from snapseg import synth
     from snapseg.data.dataset import DatasetReader, DatasetWriter, Query
-    from snapseg.data.tensors import write_image
+    from snapseg.data.images import write_image
     from snapseg.data.views import views_for_tile
 
     data = synth.generate(tmp_path_factory.mktemp("city"), preset="tiny", segments=3, seed=0)

@@ -213,7 +213,7 @@ def test_map_files_round_trip(tmp_path):
     raw = load_file(str(tmp_path / "map.safetensors"))
     assert raw["features"].dtype == torch.float16 and raw["valid"].dtype == torch.bool
     assert raw["features"].shape == (C, st.grid.rows, st.grid.cols)
-    from snapseg.data.tensors import read_image
+    from snapseg.data.images import read_image
 
     png = read_image(tmp_path / "preview.png")
     assert png.shape == (st.grid.rows, st.grid.cols, 3)

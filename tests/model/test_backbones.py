@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from helpers.model_scene import aerial_for, make_views, scene
-from snapseg.data.tensors import read_image
+from snapseg.data.images import read_image
 from snapseg.infra.errors import InputError
 from snapseg.model import MapperConfig, NeuralMapper
 from snapseg.model.backbones import BackboneSpec, EfficientNetLite, ResNetV2

@@ -410,7 +410,7 @@ def test_read_image_checks_png_and_jpeg_files_are_whole(tmp_path, capfd):
     import cv2
     import numpy as np
 
-    from snapseg.data.tensors import read_image
+    from snapseg.data.images import read_image
 
     rgb = np.random.default_rng(0).integers(0, 256, (24, 32, 3), np.uint8)
     files = {"a.png": [], "a.jpg": [], "p.jpg": [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]}

@@ -255,7 +255,7 @@ def test_bad_tile_size_and_unknown_class_map(tmp_path, capsys):
 def make_dataset(root: Path, segments: int = 1) -> dict:
     """Hand-made dataset: per segment one view (small PNG), two tiles, one lidar PLY (snapseg ids)."""
     from snapseg.data.dataset import CameraSpec, DatasetWriter, PointCloud, Segment, TileRecord, View
-    from snapseg.data.tensors import write_image
+    from snapseg.data.images import write_image
 
     writer = DatasetWriter(root, "tiny")
     clouds = {}

@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from snapseg.data.dataset import DatasetReader
+from snapseg.data.images import read_image
 from snapseg.data.pointio import read_labelled_points
-from snapseg.data.tensors import QueryDataset, SegmentDataset, read_image
+from snapseg.data.tensors import QueryDataset, SegmentDataset
 from snapseg.geo.geometry import Pose3
 from snapseg.infra.errors import InputError
 from snapseg.synth import generate
