@@ -17,6 +17,13 @@ import contextlib
 import importlib
 import sys
 import warnings
+from importlib.metadata import PackageNotFoundError, version
+
+from snapseg.infra.atomic import DISK_ERRNOS, remove_temporaries
+from snapseg.infra.errors import SnapsegError
+from snapseg.infra.progress import configure
+from snapseg.infra.runlock import is_launching_rank, locked
+from snapseg.infra.settings import HelpFormatter, dump
 
 # name -> (module, one-line help). Stage packages are dispatched to lazily, never imported here.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -34,16 +41,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows a default only where there is one to show and the help does not state it already."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        help_ = action.help or ""
-        if "(default" in help_ or action.default in (None, False, [], argparse.SUPPRESS) or action.required:
-            return help_
-        return super()._get_help_string(action)
-
-
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="snapseg", description="SNAP neural maps: pretrain, rasterize, fine-tune.")
     parser.add_argument("--version", action="version", version=f"snapseg {_version()}")
@@ -59,8 +56,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version("snapseg")
     except PackageNotFoundError:
@@ -82,9 +77,6 @@ def _relax_required(parser: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from snapseg.infra.atomic import DISK_ERRNOS, remove_temporaries
-    from snapseg.infra.errors import SnapsegError
-    from snapseg.infra.runlock import is_launching_rank, locked
 
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
@@ -97,13 +89,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     # torch's pytree deprecation, triggered inside Lightning at every fit: not the user's concern
     warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
-    from snapseg.infra.progress import configure
 
     configure(-1 if args.quiet else args.verbose)
     module = importlib.import_module(COMMANDS[args.command][0])
     if getattr(args, "print_config", False):
-        from snapseg.infra.settings import dump
-
         try:
             print(dump(module.settings(args)), end="")
         except SnapsegError as e:

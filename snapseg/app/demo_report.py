@@ -12,6 +12,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from finetune.figures import class_bars
+from finetune.report import save_figure
 from snapseg.data.classes import CLASSES
 from snapseg.infra.atomic import atomic_dir
 
@@ -85,8 +87,6 @@ def headline_sentence(summary: dict) -> str:
 
 def _ap_chart(summary: dict, dest: Path) -> list[tuple[str, str]]:
     """The per-class AP bars of every run and the trivial row, drawn into ``dest`` (the report's figures/)."""
-    from finetune.figures import class_bars
-    from finetune.report import save_figure
 
     runs = _runs(summary)
     if not runs:

@@ -14,6 +14,8 @@ from typing import Any
 
 from snapseg.infra.atomic import read_json
 
+from .dataset import DatasetReader
+
 
 @dataclass(frozen=True)
 class DatasetFolder:
@@ -34,21 +36,81 @@ class DatasetFolder:
         return sorted((self.root / "rasters").glob("*/*.npz"))
 
     def load(self):
-        from .dataset import DatasetReader
 
         return DatasetReader(self.root)
 
 
 @dataclass(frozen=True)
-class PretrainRun:
-    """``snapseg pretrain``: pretrain.json (settings), mapper.* (best validated), last/mapper.* (final, written
-    when training ends: the completeness mark), logs/version_<N>/metrics.csv, checkpoints/."""
+class TrainingRun:
+    """What every training stage's run folder holds (:class:`snapseg.infra.run_lifecycle.RunLifecycle` runs
+    it): checkpoints/ (last.ckpt and the stage's others, written atomically), logs/version_<N>/metrics.csv (one
+    per attempt: a resume starts version N+1) and tensorboard/."""
 
     root: Path
 
     @property
+    def checkpoints(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def last_checkpoint(self) -> Path:
+        return self.checkpoints / "last.ckpt"
+
+    @property
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.root / "tensorboard"
+
+    def metrics(self) -> list[dict[str, str]]:
+        """Rows of every attempt's metrics.csv, attempt after attempt."""
+        logs = sorted(self.logs.glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1]))
+        rows: list[dict[str, str]] = []
+        for path in logs:
+            with path.open(newline="") as f:
+                rows += list(csv.DictReader(f))
+        return rows
+
+
+@dataclass(frozen=True)
+class PretrainRun(TrainingRun):
+    """``snapseg pretrain``: pretrain.json (settings), mapper.* (best validated) + objective.json, last/ (the
+    same, final, written when training ends: the completeness mark), logs/version_<N>/metrics.csv,
+    tensorboard/, checkpoints/ (best-<step>.ckpt, last.ckpt)."""
+
+    @property
     def settings(self) -> Path:
         return self.root / "pretrain.json"
+
+    @property
+    def resume_identity(self) -> Path:
+        """The settings a resume must match (:class:`snapseg.infra.run_lifecycle.RunLifecycle`)."""
+        return self.settings
+
+    @property
+    def mapper_weights(self) -> Path:
+        return self.root / "mapper.safetensors"
+
+    @property
+    def last(self) -> Path:
+        """The folder of the final mapper (mapper.*, objective.json)."""
+        return self.root / "last"
+
+    @property
+    def by_products(self) -> tuple[Path, ...]:
+        """What an attempt writes: removed when the folder turns out not started (docs/pretrain.md)."""
+        return (
+            self.settings,
+            self.logs,
+            self.tensorboard,
+            self.checkpoints,
+            self.last,
+            self.mapper,
+            self.mapper_weights,
+            self.objective,
+        )
 
     @property
     def mapper(self) -> Path:
@@ -56,22 +118,16 @@ class PretrainRun:
 
     @property
     def last_mapper(self) -> Path:
-        return self.root / "last" / "mapper.json"
+        return self.last / "mapper.json"
+
+    @property
+    def objective(self) -> Path:
+        """objective.json: the trained objective's scalars (``log_temperature``), read by localization."""
+        return self.root / "objective.json"
 
     @property
     def complete(self) -> bool:
         return self.last_mapper.is_file()
-
-    def metrics(self) -> list[dict[str, str]]:
-        """Rows of every attempt's metrics.csv, attempt after attempt."""
-        logs = sorted(
-            (self.root / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1])
-        )
-        rows: list[dict[str, str]] = []
-        for path in logs:
-            with path.open(newline="") as f:
-                rows += list(csv.DictReader(f))
-        return rows
 
 
 @dataclass(frozen=True)
@@ -86,6 +142,26 @@ class LocalizeRun:
         return self.root / "summary.json"
 
     @property
+    def errors_file(self) -> Path:
+        return self.root / "errors.csv"
+
+    @property
+    def settings_file(self) -> Path:
+        return self.root / "localize.yaml"
+
+    @property
+    def poses_crs_file(self) -> Path:
+        return self.root / "poses_crs.csv"
+
+    @property
+    def figures(self) -> Path:
+        return self.root / "figures"
+
+    def variant(self, name: str) -> LocalizeRun:
+        """The folder of one summary key ("<solver>-<modality>"): its summary.json and errors.csv."""
+        return LocalizeRun(self.root / name)
+
+    @property
     def complete(self) -> bool:
         return self.summary_file.is_file()
 
@@ -94,10 +170,50 @@ class LocalizeRun:
 
 
 @dataclass(frozen=True)
-class FinetuneRun:
-    """``snapseg finetune``: report.json is written last; head.*, predictions/, features/, checkpoints/."""
+class FinetuneRun(TrainingRun):
+    """``snapseg finetune``: report.json is written last; head.*, mapper/ (scratch mode), predictions/,
+    features/, figures/, report.md, checkpoints/ (last.ckpt, run.json), logs/, tensorboard/."""
 
-    root: Path
+    @property
+    def resume_identity(self) -> Path:
+        """What last.ckpt must match to be resumed: the options but the runtime ones, the mapper's and the
+        train/val rasters' digests (:class:`snapseg.infra.run_lifecycle.RunLifecycle`)."""
+        return self.checkpoints / "run.json"
+
+    @property
+    def by_products(self) -> tuple[Path, ...]:
+        """What training writes: removed when the folder turns out not started."""
+        return (self.checkpoints, self.logs, self.tensorboard)
+
+    @property
+    def head_file(self) -> Path:
+        return self.root / "head.json"
+
+    @property
+    def head_weights(self) -> Path:
+        return self.root / "head.safetensors"
+
+    @property
+    def mapper(self) -> Path:
+        """The trained mapper's folder (scratch mode)."""
+        return self.root / "mapper"
+
+    @property
+    def predictions(self) -> Path:
+        return self.root / "predictions"
+
+    @property
+    def features(self) -> Path:
+        """The default cache of neural maps (features/<split>/<tile>.npz)."""
+        return self.root / "features"
+
+    @property
+    def figures(self) -> Path:
+        return self.root / "figures"
+
+    @property
+    def report_markdown(self) -> Path:
+        return self.root / "report.md"
 
     @property
     def report_file(self) -> Path:

@@ -22,7 +22,7 @@ IMPORTERS: dict[str, tuple[str, str]] = {
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.cli import HelpFormatter
+    from snapseg.infra.settings import HelpFormatter
 
     from .layout import add_layout_arguments
 

@@ -22,10 +22,11 @@ import argparse
 from pathlib import Path, PurePosixPath
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from snapseg.data.capture import Capture, place_file
 from snapseg.data.dataset import CameraSpec, View
-from snapseg.geo.georef import Georef
+from snapseg.geo.georef import Georef, crs_string, parse_crs
 from snapseg.infra.errors import InputError
 
 from .sfm_labels import Observations, add_label_arguments, label_points, write_sfm_points
@@ -96,7 +97,6 @@ def sequence_of(name: str, default: str) -> str:
 def place_image(src: Path, root: Path, name: str, width: int, height: int, what: str) -> str:
     """Check the image ``src`` (exists, readable header of size width x height, no EXIF rotation) and place it
     at ``root/images/<name>``; returns that dataset-relative path. ``what`` names it in errors."""
-    from PIL import Image, UnidentifiedImageError
 
     pure = PurePosixPath(name.replace("\\", "/"))
     if pure.is_absolute() or ".." in pure.parts or not pure.parts:
@@ -244,7 +244,6 @@ def _call(x):
 
 def read(args: argparse.Namespace, root: Path) -> Capture:
     """Read the model, place its images under ``root/images/`` and write ``root/points/sfm.npz``."""
-    from snapseg.geo.georef import crs_string, parse_crs
 
     path, rec = read_model(args.sparse)
     images = sorted((rec.images[i] for i in rec.reg_image_ids()), key=lambda im: im.name)

@@ -35,6 +35,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from snapseg.data.capture import Capture, place_file
 from snapseg.data.dataset import CameraSpec, PointCloud, View
@@ -48,6 +49,7 @@ from snapseg.data.kitti_calib import (
     transform_points,
     world_T_scans,
 )
+from snapseg.data.pointio import write_points_npz
 from snapseg.geo.georef import Georef
 from snapseg.infra.errors import InputError
 from snapseg.infra.progress import log
@@ -96,7 +98,6 @@ def _project_rotation(T: np.ndarray) -> np.ndarray:
 
 def _image_size(path: Path) -> tuple[int, int]:
     """(width, height) from the image file's header (PIL reads only the header)."""
-    from PIL import Image, UnidentifiedImageError
 
     if not path.is_file():
         raise InputError(path, "image file does not exist")
@@ -203,7 +204,6 @@ def _write_points(
     args: argparse.Namespace, seq_dir: Path, root: Path, poses: np.ndarray, Tr: np.ndarray, frames: list[int]
 ) -> list[PointCloud]:
     """Accumulate the kept frames' scans into world (first velodyne frame) point files; their records."""
-    from snapseg.data.pointio import write_points_npz
 
     velo_dir, label_dir = seq_dir / "velodyne", seq_dir / "labels"
     if not velo_dir.is_dir():

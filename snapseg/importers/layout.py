@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 import math
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +32,12 @@ import numpy as np
 from snapseg.data.capture import Capture
 from snapseg.data.dataset import SPLITS, DatasetReader, DatasetWriter, Query, Segment, TileRecord, View
 from snapseg.geo.tiles import Tile
+from snapseg.infra.atomic import atomic_dir, write_json
 from snapseg.infra.errors import InputError
 from snapseg.infra.progress import log
+from snapseg.infra.settings import add_settings_arguments, resolve
+
+from .orthophoto import attach
 
 
 @dataclass(frozen=True)
@@ -68,7 +72,6 @@ class LayoutOptions:
 
 
 def add_layout_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import add_settings_arguments
 
     add_settings_arguments(
         p, LayoutOptions, LayoutOptions(), {"length": "tile_length", "width": "tile_width"}, title="layout"
@@ -83,9 +86,6 @@ def add_layout_arguments(p: argparse.ArgumentParser) -> None:
 
 def layout_settings(args: argparse.Namespace) -> LayoutOptions:
     """LayoutOptions: defaults < --config (YAML/JSON, or a dataset.json's "layout") < flags < --set."""
-    from dataclasses import replace
-
-    from snapseg.infra.settings import resolve
 
     opt = resolve(LayoutOptions, args, LayoutOptions(), file_key="layout")
     return opt if args.overlap is None else replace(opt, spacing=opt.length - args.overlap)
@@ -271,14 +271,11 @@ def build_segments(capture: Capture, blocks: list[_Block], opt: LayoutOptions) -
 def lay_out(root: str | Path, capture: Capture, opt: LayoutOptions) -> DatasetReader:
     """(Re)write ``segments/``, ``queries.jsonl`` and ``dataset.json`` of ``root`` from the capture; stale
     rasters are removed. Returns the validated reader."""
-    from snapseg.infra.atomic import atomic_dir, write_json
 
     root = Path(root)
     blocks, notes = plan_blocks(capture.views, opt)
     segments, queries = build_segments(capture, blocks, opt)
     if capture.orthophotos:
-        from .orthophoto import attach
-
         for spec in capture.orthophotos:
             notes += attach(root, capture.georef, segments, spec)
     writer = DatasetWriter(root, capture.name)

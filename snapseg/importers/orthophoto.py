@@ -34,6 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
+from snapseg.data.capture import FILE as CAPTURE
+from snapseg.data.dataset import Aerial, DatasetReader, DatasetWriter
+from snapseg.data.images import write_image
+from snapseg.infra.atomic import read_json, write_json
 from snapseg.infra.errors import InputError
 from snapseg.infra.progress import log
 
@@ -365,8 +369,6 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
     in capture.json. Returns notes (segments skipped or partly covered). The caller writes the segments.
     InputError when the file cannot be read or placed in the dataset's CRS.
     """
-    from snapseg.data.dataset import Aerial
-    from snapseg.data.images import write_image
 
     _check_spec(spec)
     root = Path(root)
@@ -410,9 +412,6 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Attach FILE to every segment of --data, rewrite their segment.json and record it in capture.json."""
-    from snapseg.data.capture import FILE as CAPTURE
-    from snapseg.data.dataset import DatasetReader, DatasetWriter
-    from snapseg.infra.atomic import read_json, write_json
 
     root: Path = args.data
     reader = DatasetReader(root)

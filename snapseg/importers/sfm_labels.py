@@ -20,9 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
-from snapseg.data.classes import CLASSES, IGNORED, ClassMap
+from snapseg.data.classes import CLASSES, IGNORED, ClassMap, get_class_map
 from snapseg.data.dataset import PointCloud
+from snapseg.infra.atomic import save_npz
 from snapseg.infra.errors import InputError
 
 NO_LABEL = 255
@@ -117,7 +119,6 @@ def find_mask(labels_dir: Path, image_name: str) -> Path | None:
 
 def read_mask(path: Path, width: int, height: int) -> np.ndarray:
     """(height, width) integer class ids of a single-channel PNG; InputError if unreadable, RGB or mis-sized."""
-    from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(path) as im:
@@ -136,7 +137,6 @@ def label_points(
 ) -> np.ndarray:
     """Labels (num_points,) int32 from ``args.labels`` (all 255 without it). ``images``: per image index its
     (name, width, height); ``obs`` index into it. InputError if no image has a mask."""
-    from snapseg.data.classes import get_class_map
 
     labels_dir: Path | None = getattr(args, "labels", None)
     if labels_dir is None:
@@ -171,7 +171,6 @@ def write_sfm_points(
     """Write ``root/points/sfm.npz``: xyz (N, 3) float64 local metres, labels (N,) int32 snapseg ids (255 none),
     colors (N, 3) uint8, track_length (N,) int32, reprojection_error (N,) float32 pixels (0 = unknown).
     Returns its Points record (kind "sfm", class map "snapseg": the labels are already snapseg ids)."""
-    from snapseg.infra.atomic import save_npz
 
     n = len(xyz)
     save_npz(

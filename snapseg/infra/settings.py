@@ -34,6 +34,16 @@ from .errors import InputError
 CONFIG_FLAGS = ("config", "set", "print_config")
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a default only where there is one to show and the help does not state it already."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        help_ = action.help or ""
+        if "(default" in help_ or action.default in (None, False, [], argparse.SUPPRESS) or action.required:
+            return help_
+        return super()._get_help_string(action)
+
+
 # --- dict <-> dataclass --------------------------------------------------------------------------------
 def to_dict(obj: Any) -> Any:
     """A settings dataclass as plain JSON types (tuples become lists), recursively."""

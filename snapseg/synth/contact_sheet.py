@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from snapseg.data.classes import CLASS_COLORS, CLASSES, NO_LABEL_COLOR, SYNTH_EXTRA_IDS
+from snapseg.data.images import write_image
 
 # figure colours of the synthetic ids >= 10 (car, terrain, curb, clutter, other_structure)
 EXTRA_COLORS: dict[int, tuple[int, int, int]] = {
@@ -103,6 +104,5 @@ def contact_sheet(
 
 
 def write_contact_sheet(path: str | Path, sheet: np.ndarray) -> None:
-    from snapseg.data.images import write_image
 
     write_image(path, sheet)

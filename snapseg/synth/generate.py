@@ -13,6 +13,7 @@ from snapseg.data.classes import SYNTH_EXTRA_IDS
 from snapseg.data.dataset import SPLITS, CameraSpec, DatasetReader, DatasetWriter, Query, View
 from snapseg.infra.atomic import atomic_dir, remove_temporaries
 from snapseg.infra.errors import InputError
+from snapseg.infra.progress import bar as progress_bar
 
 from .presets import get_preset
 from .segment import GENERATOR_VERSION, SegmentBuilder, segment_id, split_of
@@ -72,7 +73,6 @@ def generate(
     todo = [i for i in range(n) if not _segment_done(out, i, seed, preset)]
     nthreads = max(1, (os.cpu_count() or 1) // workers)
     jobs = [(str(out), i, seed, preset, nthreads) for i in todo]
-    from snapseg.infra.progress import bar as progress_bar
 
     bar = progress_bar(total=n, initial=n - len(todo), desc=f"synth {preset}", unit="segment", enabled=progress)
     if workers == 1 or len(jobs) <= 1:
