@@ -6,7 +6,7 @@ the orthophotos to attach, with the dataset's georeferencing. ``snapseg layout``
 importing again. Paths are dataset-relative, like every record (docs/format.md); orthophoto sources may be
 absolute, since they can be too large to copy.
 
-    {"format": "snapseg.data.capture", "version": 1, "name": str, "source": str,
+    {"format": "snapseg.capture", "version": 1, "name": str, "source": str,
      "crs": str | null, "origin": [e0, n0, u0],
      "views": [View, ...], "points": [Points, ...], "orthophotos": [Orthophoto, ...]}
 
@@ -26,7 +26,7 @@ from snapseg.infra.errors import InputError
 
 from .dataset import PointCloud, View, _Ctx, _parse_points, _parse_view, _unique
 
-FORMAT = "snapseg.data.capture"
+FORMAT = "snapseg.capture"
 VERSION = 1
 FILE = "capture.json"
 

@@ -3,7 +3,7 @@
 Layout (all paths inside records are relative to the dataset root and may not leave it)::
 
     DATASET/
-      dataset.json                 {"format": "snapseg.data.dataset", "version": 1, "name", "splits": {...}}
+      dataset.json                 {"format": "snapseg.dataset", "version": 1, "name", "splits": {...}}
       segments/<segment>/segment.json   one mapping segment: views, tiles, aerial, points
       queries.jsonl                one query record per line (image + GT pose + its segment/tile)
       rasters/<segment>/<tile>.npz ground-truth rasters (written by `snapseg rasterize --data`)
@@ -32,7 +32,7 @@ from snapseg.infra.errors import InputError
 
 from .classes import class_map_names
 
-FORMAT = "snapseg.data.dataset"
+FORMAT = "snapseg.dataset"
 VERSION = 1
 PLATFORMS = ("car", "backpack")
 SPLITS = ("train", "val", "test")

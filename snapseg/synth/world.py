@@ -316,8 +316,9 @@ def _add_tree(st: Street, rng: np.random.Generator, x: float, y: float, z: float
 
 
 def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, float]]) -> None:
-    """Street lights, poles, signs, traffic lights, sidewalk trees, parking and clutter slots."""
-    b, hw, z = st.static, st.half_width, st.curb_height
+    """Street lights, poles, signs, traffic lights, sidewalk trees, parking and clutter slots, placed in this
+    order (each kind keeps clear of the x ranges the earlier ones took, listed in ``blocked``)."""
+    hw = st.half_width
     crossings = list(cws)
     if st.cross_half_width:
         crossings.append(
@@ -327,13 +328,28 @@ def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, floa
             )
         )
     blocked = list(crossings)
-    metal = lambda c=(0.45, 0.46, 0.48): Material(T.METAL, _grey(rng, c, 0.08))  # noqa: E731
     y_furn = hw + 0.5
-    # traffic lights at every crosswalk, both sides, facing the approaching traffic
+    _traffic_lights(st, rng, cws, y_furn, blocked)
+    _street_lights(st, rng, y_furn, blocked)
+    _signs(st, rng, y_furn, blocked)
+    _poles(st, rng, y_furn, blocked)
+    _sidewalk_trees(st, rng, blocked)
+    _parking_and_clutter(st, rng, crossings, blocked)
+
+
+def _metal(rng: np.random.Generator, c=(0.45, 0.46, 0.48)) -> Material:
+    return Material(T.METAL, _grey(rng, c, 0.08))
+
+
+def _traffic_lights(
+    st: Street, rng: np.random.Generator, cws: list[tuple[float, float]], y_furn: float, blocked: list
+) -> None:
+    """Traffic lights at every crosswalk, both sides, facing the approaching traffic."""
+    b, z = st.static, st.curb_height
     for x0, x1 in cws:
         for s in (1, -1):
             xl = x0 - 0.6 if s < 0 else x1 + 0.6
-            pole = b.new_object(POLE, metal((0.3, 0.32, 0.3)))
+            pole = b.new_object(POLE, _metal(rng, (0.3, 0.32, 0.3)))
             hl = float(rng.uniform(3.2, 4.2))
             b.cylinder(pole, 0.08, z, z + hl, xl, s * y_furn, 8)
             facing = math.pi if s < 0 else 0.0
@@ -353,7 +369,11 @@ def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, floa
             )
             b.box(box2, (0.36, 0.3, 1.0), (xl, s * (y_furn - 0.35), z + hl - 1.8), yaw=(-s * math.pi / 2) - math.pi / 2)
         blocked.append((x0 - 1.5, x1 + 1.5))
-    # street lights with arms over the road
+
+
+def _street_lights(st: Street, rng: np.random.Generator, y_furn: float, blocked: list) -> None:
+    """Street lights with arms over the road."""
+    b, z = st.static, st.curb_height
     light_step = float(rng.uniform(18, 28))
     offset = float(rng.uniform(0, light_step))
     for k, xl in enumerate(np.arange(-HALF_LENGTH + offset, HALF_LENGTH, light_step)):
@@ -362,7 +382,7 @@ def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, floa
         for s in (1, -1) if rng.random() < 0.4 else ((1,) if k % 2 else (-1,)):
             h = float(rng.uniform(6.5, 9.0))
             arm = float(rng.uniform(1.5, 3.0))
-            pole = b.new_object(STREET_LIGHT, metal((0.35, 0.37, 0.38)))
+            pole = b.new_object(STREET_LIGHT, _metal(rng, (0.35, 0.37, 0.38)))
             b.cylinder(pole, 0.12, z, z + h, xl, s * y_furn, 10)
             b.slab(pole, xl - 0.06, xl + 0.06, *sorted((s * y_furn, s * (y_furn - arm))), z + h - 0.12, z + h)
             head = b.new_object(STREET_LIGHT, Material(T.LAMP, _col(rng, (0.4, 0.4, 0.42), 0.05), (0.95, 0.93, 0.8)))
@@ -375,7 +395,11 @@ def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, floa
                 z + h - 0.05,
             )
         blocked.append((xl - 1.0, xl + 1.0))
-    # signs (some changeable) and plain poles (bollards, utility poles)
+
+
+def _signs(st: Street, rng: np.random.Generator, y_furn: float, blocked: list) -> None:
+    """Signs (some changeable between captures), drawn per capture from ``st.signs``."""
+    z = st.curb_height
     n_signs = int(rng.integers(3, 7))
     for i in range(n_signs):
         for _ in range(20):
@@ -398,26 +422,39 @@ def _furniture(st: Street, rng: np.random.Generator, cws: list[tuple[float, floa
             )
         )
         blocked.append((xs - 0.8, xs + 0.8))
+
+
+def _poles(st: Street, rng: np.random.Generator, y_furn: float, blocked: list) -> None:
+    """Plain poles: bollards in a row and utility poles."""
+    b, hw, z = st.static, st.half_width, st.curb_height
     for i in range(int(rng.integers(3, 8))):
         xs = float(rng.uniform(-HALF_LENGTH + 3, HALF_LENGTH - 3))
         if not _x_free(xs, blocked, 0.5):
             continue
         s = 1 if rng.random() < 0.5 else -1
-        pole = b.new_object(POLE, metal([(0.45, 0.46, 0.48), (0.4, 0.28, 0.18), (0.15, 0.15, 0.15)][i % 3]))
+        pole = b.new_object(POLE, _metal(rng, [(0.45, 0.46, 0.48), (0.4, 0.28, 0.18), (0.15, 0.15, 0.15)][i % 3]))
         if i % 3 == 1:  # utility pole
             b.cylinder(pole, 0.15, z, z + float(rng.uniform(6, 9)), xs, s * y_furn, 10)
         else:  # bollards in a row
             for k in range(int(rng.integers(1, 4))):
                 b.cylinder(pole, 0.09, z, z + float(rng.uniform(0.9, 1.2)), xs + 1.2 * k, s * (hw + 0.35), 8)
         blocked.append((xs - 0.5, xs + 3.0))
-    # sidewalk trees
+
+
+def _sidewalk_trees(st: Street, rng: np.random.Generator, blocked: list) -> None:
+    """Trees along both sidewalks."""
+    hw, z = st.half_width, st.curb_height
     for s in (1, -1):
         x = -HALF_LENGTH + float(rng.uniform(2, 8))
         while x < HALF_LENGTH - 2:
             if _x_free(x, blocked, 1.5) and rng.random() < 0.8:
                 _add_tree(st, rng, x, s * (hw + 1.1), z)
             x += float(rng.uniform(7, 14))
-    # parking slots along both curbs, clutter spots near the lot edge
+
+
+def _parking_and_clutter(st: Street, rng: np.random.Generator, crossings: list, blocked: list) -> None:
+    """Parking slots along both curbs, clutter spots near the lot edge."""
+    hw = st.half_width
     if st.parking_lane:
         for s in (1, -1):
             for x in np.arange(-HALF_LENGTH + 3, HALF_LENGTH - 3, 6.0):
