@@ -230,33 +230,60 @@ def _pick(recs, path: Path, index: int | None) -> dict:
 def read(args: argparse.Namespace, root: Path) -> Capture:
     """Read one reconstruction, place its images under ``root/images/`` and write ``root/points/sfm.npz``."""
     path: Path = args.reconstruction
-    doc = read_json(path)
-    rec = _pick(doc, path, args.index)
+    rec = _pick(read_json(path), path, args.index)
+    conv = _reference_frame(rec, path)
+    names = sorted(rec["shots"])
+    views, shot_R, shot_t = _read_shots(args, rec, path, root, conv)
+    pids, xyz_enu, colors = _read_points(rec, path)
+    track, tracked_obs = _read_track_observations(args, path, pids, names, views)
+    obs = Observations.empty()
+    if getattr(args, "labels", None) is not None:
+        obs = tracked_obs if tracked_obs is not None else reprojected_observations(xyz_enu, shot_R, shot_t, views)
+    labels = label_points(args, len(pids), obs, [(n, v.camera.width, v.camera.height) for n, v in zip(names, views)])
+
+    if conv is not None:
+        xyz = conv.utm(xyz_enu) - np.array(conv.origin) if len(xyz_enu) else xyz_enu
+        georef = Georef(f"EPSG:{conv.epsg}", conv.origin)
+    else:
+        xyz, georef = xyz_enu, Georef()
+    cloud = write_sfm_points(root, xyz, labels, colors, track, np.zeros(len(pids), np.float32))
+    name = args.out.name if getattr(args, "out", None) else "opensfm"
+    return Capture(name=name, source="opensfm", georef=georef, views=views, points=[cloud])
+
+
+def _reference_frame(rec: dict, path: Path) -> EnuToUtm | None:
+    """The reconstruction's ENU -> UTM conversion from its ``reference_lla``, or None (a local frame); also
+    checks that it has cameras and shots."""
     cams_json, shots_json = rec.get("cameras"), rec.get("shots")
     if not isinstance(cams_json, dict) or not isinstance(shots_json, dict) or not shots_json:
         raise InputError(path, "the reconstruction has no cameras or no shots")
-    cams: dict[str, CameraSpec] = {}  # converted when a shot uses them: an unused camera is not refused
-
     lla = rec.get("reference_lla")
-    conv = None
-    if lla is not None:
-        try:
-            lat, lon, alt = float(lla["latitude"]), float(lla["longitude"]), float(lla.get("altitude", 0.0))
-        except (KeyError, TypeError, ValueError):
-            raise InputError(path, "reference_lla: expected latitude, longitude (and altitude) numbers") from None
-        if not (-80.0 <= lat <= 84.0 and all(map(math.isfinite, (lon, alt)))):
-            raise InputError(
-                path,
-                f"reference_lla: needs finite numbers and a latitude within the UTM zones "
-                f"(80S to 84N), got ({lat}, {lon}, {alt})",
-            )
-        conv = EnuToUtm(lat, lon, alt)
+    if lla is None:
+        return None
+    try:
+        lat, lon, alt = float(lla["latitude"]), float(lla["longitude"]), float(lla.get("altitude", 0.0))
+    except (KeyError, TypeError, ValueError):
+        raise InputError(path, "reference_lla: expected latitude, longitude (and altitude) numbers") from None
+    if not (-80.0 <= lat <= 84.0 and all(map(math.isfinite, (lon, alt)))):
+        raise InputError(
+            path,
+            f"reference_lla: needs finite numbers and a latitude within the UTM zones "
+            f"(80S to 84N), got ({lat}, {lon}, {alt})",
+        )
+    return EnuToUtm(lat, lon, alt)
 
+
+def _read_shots(
+    args: argparse.Namespace, rec: dict, path: Path, root: Path, conv: EnuToUtm | None
+) -> tuple[list[View], list[np.ndarray], list[np.ndarray]]:
+    """The shots as views in name order (images placed under ``root``), with OpenSfM's cam_R_world and
+    cam_t_world of each."""
+    cams_json, shots_json = rec["cameras"], rec["shots"]
+    cams: dict[str, CameraSpec] = {}  # converted when a shot uses them: an unused camera is not refused
     local_R_enu = conv.local_R_enu() if conv is not None else np.eye(3)
-    names = sorted(shots_json)
     images_dir: Path = args.images or path.parent / "images"
     views, shot_R, shot_t = [], [], []
-    for k, name in enumerate(names):
+    for k, name in enumerate(sorted(shots_json)):
         s = shots_json[name]
         where = f"shot {name!r}"
         try:
@@ -294,7 +321,11 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
         )
         shot_R.append(R)
         shot_t.append(t)
+    return views, shot_R, shot_t
 
+
+def _read_points(rec: dict, path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Point ids, coordinates (N, 3) in the reconstruction's frame and colours (N, 3)."""
     pts_json = rec.get("points") or {}
     pids = sorted(pts_json)
     try:
@@ -302,8 +333,13 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
         colors = np.array([pts_json[p].get("color", [0, 0, 0]) for p in pids], np.float64).reshape(-1, 3)
     except (KeyError, TypeError, ValueError):
         raise InputError(path, "points: each point needs coordinates (3 numbers) and color (3 numbers)") from None
+    return pids, xyz_enu, colors
 
-    # tracks: observation counts and observed pixels
+
+def _read_track_observations(
+    args: argparse.Namespace, path: Path, pids: list[str], names: list[str], views: list[View]
+) -> tuple[np.ndarray, Observations | None]:
+    """Per-point observation counts (N,) and the observed pixels from tracks.csv (None without the file)."""
     tracks_path = args.tracks or (path.parent / "tracks.csv")
     if args.tracks is not None and not tracks_path.is_file():
         raise InputError(tracks_path, "tracks file does not exist")
@@ -321,20 +357,7 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
             c = views[i].camera
             uv[ii == i] = uv[ii == i] * max(c.width, c.height) + np.array([c.width / 2, c.height / 2])
         tracked_obs = Observations(pi, ii, uv)
-
-    obs = Observations.empty()
-    if getattr(args, "labels", None) is not None:
-        obs = tracked_obs if tracked_obs is not None else reprojected_observations(xyz_enu, shot_R, shot_t, views)
-    labels = label_points(args, len(pids), obs, [(n, v.camera.width, v.camera.height) for n, v in zip(names, views)])
-
-    if conv is not None:
-        xyz = conv.utm(xyz_enu) - np.array(conv.origin) if len(xyz_enu) else xyz_enu
-        georef = Georef(f"EPSG:{conv.epsg}", conv.origin)
-    else:
-        xyz, georef = xyz_enu, Georef()
-    cloud = write_sfm_points(root, xyz, labels, colors, track, np.zeros(len(pids), np.float32))
-    name = args.out.name if getattr(args, "out", None) else "opensfm"
-    return Capture(name=name, source="opensfm", georef=georef, views=views, points=[cloud])
+    return track, tracked_obs
 
 
 def reprojected_observations(
