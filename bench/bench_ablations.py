@@ -6,7 +6,7 @@
 Every variant of snapseg.model.config.ABLATIONS (SNAP itself, (a) fixed-height plane 2.5 m below the
 camera, (b) no monocular occupancy, (c) no multi-view variance (nor occupancy), (d) ray MLP, and mean
 instead of max vertical pooling) trains the `cpu` preset with ground-level inputs only (as the paper's
-ablation: StreetView-only) through the code of `snapseg pretrain` (pretrain.cli.train: the preset's
+ablation: StreetView-only) through the code of `snapseg pretrain` (pretrain.train.train: the preset's
 schedule, validation every --val-every steps, export of the best-validated mapper) for the same budget:
 --steps N identical optimizer steps (the paper's protocol; the schedule ends at N), or --minutes M of wall time
 each (`--max-minutes M`; on a machine shared with other jobs this measures the load as much as the variant).
@@ -67,12 +67,12 @@ def best_val_loss(run: Path) -> tuple[float, int, float]:
 
 def run_variant(name: str, args) -> list[dict]:
     from localize.run import LocalizeOptions, localize
-    from pretrain.cli import train
+    from pretrain.train import train
 
     run = args.out / name
     cfg = config_of(name, args.val_every, args.seed, args.preset, None if args.minutes else args.steps)
     t0, c0 = time.perf_counter(), time.process_time()
-    trainer = train(args.data, run, cfg, max_minutes=args.minutes, progress=False)
+    trainer = train(args.data, run, cfg, max_minutes=args.minutes, progress=False).trainer
     train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
     steps = int(trainer.global_step)
     loss, loss_step, rank = best_val_loss(run)

@@ -10,16 +10,18 @@ from pathlib import Path
 
 import lightning as L
 
+from snapseg.data.outputs import PretrainRun
 from snapseg.infra.atomic import write_json
 from snapseg.infra.errors import InputError, OutputError, SnapsegError
 
 
 def export(pl_module: L.LightningModule, folder: Path) -> None:
     """folder/mapper.safetensors + mapper.json, and folder/objective.json with the learned
-    ``log_temperature`` and ``clip_negative_scores`` (localization scores poses the same way)."""
+    ``log_temperature`` and ``clip_negative_scores`` (localization scores poses the same way). ``folder``: a
+    run folder or its last/ (the same names, :class:`PretrainRun`)."""
     pl_module.mapper.save(folder)
     write_json(
-        folder / "objective.json",
+        PretrainRun(Path(folder)).objective,
         {
             "log_temperature": float(pl_module.objective.log_temperature.detach()),
             "clip_negative_scores": pl_module.objective.config.clip_negative_scores,
@@ -32,7 +34,7 @@ class ExportMapper(L.Callback):
     the end when there is no monitor), and RUN/last/ the same at the end of training. Rank zero only."""
 
     def __init__(self, run_dir: str | Path, monitor: str | None):
-        self.run_dir, self.monitor = Path(run_dir), monitor
+        self.run, self.monitor = PretrainRun(Path(run_dir)), monitor
         self.best = math.inf
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -42,14 +44,14 @@ class ExportMapper(L.Callback):
         if value is not None and float(value) <= self.best:  # ties go to the later, longer-trained mapper
             self.best = float(value)
             if trainer.is_global_zero:
-                export(pl_module, self.run_dir)
+                export(pl_module, self.run.root)
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not trainer.is_global_zero:
             return
-        export(pl_module, self.run_dir / "last")
-        if self.monitor is None or not (self.run_dir / "mapper.json").exists():
-            export(pl_module, self.run_dir)
+        export(pl_module, self.run.last)
+        if self.monitor is None or not self.run.mapper.exists():
+            export(pl_module, self.run.root)
 
     def state_dict(self) -> dict:
         return {"best": self.best}

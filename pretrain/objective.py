@@ -119,7 +119,7 @@ class PoseObjective(nn.Module):
         for q in ex.queries:
             qb = mapper.build_query(q.view, z_offset=q.z_offset)
             with torch.autocast(qb.matching.device.type, enabled=False):  # similarity and scores in fp32
-                loss, m = self.align(nm, qb, q.tile_T_q, train, generator, step)
+                loss, m = self.query_loss(nm, qb, q.tile_T_q, train, generator, step)
             losses.append(loss)
             m["loss"] = loss.detach()
             per_source.setdefault(q.source, []).append(m)
@@ -157,7 +157,23 @@ class PoseObjective(nn.Module):
 
         return (nll(ms, ma, va) + nll(ma, ms, vs)) / 2
 
-    def align(
+    def sampling_logits(
+        self, sim: Tensor, nm: NeuralMap, qb: QueryBEV, gt: Pose2, map_valid: Tensor | None, train: bool, step: int
+    ) -> Tensor:
+        """The detached similarity the RANSAC poses are drawn from: unobserved map cells (``map_valid``) masked
+        and, while training under the curriculum, cells beyond its radius of the GT position (kept only if some
+        valid query point still has a candidate)."""
+        logits = sim.detach()
+        if map_valid is not None:
+            logits = logits.masked_fill(~map_valid[None], -math.inf)
+        radius = self.curriculum_radius(step, nm.tile) if train else None
+        if radius is not None:
+            local = logits.masked_fill(far_from_gt(qb.points, gt, nm.tile, radius), -math.inf)
+            if bool((local.reshape(len(local), -1).amax(1) > -math.inf)[qb.valid].any()):
+                logits = local
+        return logits
+
+    def query_loss(
         self,
         nm: NeuralMap,
         qb: QueryBEV,
@@ -166,7 +182,8 @@ class PoseObjective(nn.Module):
         generator: torch.Generator | None = None,
         step: int = 0,
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """(loss, metrics) of one query BEV against one neural map with GT tile_T_q ``gt``."""
+        """(loss, metrics) of one query BEV against one neural map with GT tile_T_q ``gt``: InfoNCE of the GT
+        pose against RANSAC-sampled poses (plus the point loss when weighted), the pose metrics of the best."""
         cfg = self.config
         map_valid = nm.valid if cfg.mask_invalid_cells else None
         sim = similarity_maps(qb.matching, nm.matching, cfg.clip_negative_scores, map_valid)
@@ -176,14 +193,7 @@ class PoseObjective(nn.Module):
             return sim.sum() * 0, {"valid_query": torch.tensor(0.0)}
         if map_valid is not None and not bool(map_valid.any()):  # a map with no observed cell (no view sees it)
             return sim.sum() * 0, {"valid_query": qb.valid.float().mean(), "valid_map": torch.tensor(0.0)}
-        logits = sim.detach()
-        if map_valid is not None:
-            logits = logits.masked_fill(~map_valid[None], -math.inf)
-        radius = self.curriculum_radius(step, nm.tile) if train else None
-        if radius is not None:
-            local = logits.masked_fill(far_from_gt(qb.points, gt, nm.tile, radius), -math.inf)
-            if bool((local.reshape(len(local), -1).amax(1) > -math.inf)[qb.valid].any()):
-                logits = local
+        logits = self.sampling_logits(sim, nm, qb, gt, map_valid, train, step)
         n = cfg.num_poses if train else cfg.val_num_poses
         samples = sample_poses_ransac(logits, qb.points, qb.valid, nm.tile, n, cfg.retries, generator)
         cands = Pose2(torch.cat([gt.angle[None], samples.angle]), torch.cat([gt.t[None], samples.t]))

@@ -133,7 +133,7 @@ def pretrain(
     progress: bool = False,
 ) -> PretrainResult:
     """Contrastive pretraining (``config``: a ``PretrainConfig``); an existing run folder is resumed."""
-    from pretrain.cli import train
+    from pretrain.train import train
 
     trainer = train(
         _root(data),
@@ -144,7 +144,7 @@ def pretrain(
         accelerator=accelerator,
         progress=progress,
         max_minutes=max_minutes,
-    )
+    ).trainer
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
     return PretrainResult(PretrainRun(Path(out)), int(trainer.global_step), metrics)
 

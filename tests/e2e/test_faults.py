@@ -85,8 +85,9 @@ class _Steps(L.Callback):
 def test_kill_9_during_pretraining_resumes_from_the_checkpoint(one_map, tmp_path, capsys):
     """SIGKILL once the first checkpoint (step 2) is on disk; rerunning resumes from it (its weights,
     optimizer and RNG states are in it), trains steps 2-5 only and ends with the step count and config of
-    an uninterrupted run. The rerun is the command's own function, `pretrain.cli.train`, with a step probe."""
-    from pretrain.cli import settings, train
+    an uninterrupted run. The rerun is the command's own function, `pretrain.train.train`, with a step probe."""
+    from pretrain.cli import settings
+    from pretrain.train import train
     from snapseg.cli import build_parser
 
     full, cut = tmp_path / "full", tmp_path / "cut"

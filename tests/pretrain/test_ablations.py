@@ -249,7 +249,7 @@ def test_training_on_a_map_without_observed_cells_is_a_zero_loss():
         torch.ones(5, dtype=torch.bool),
         torch.nn.functional.normalize(torch.randn(5, 8), dim=-1),
     )
-    loss, metrics = PoseObjective(cfg).align(nm, qb, Pose2.from_xy_angle(0.0, 0.0, 0.0), train=True)
+    loss, metrics = PoseObjective(cfg).query_loss(nm, qb, Pose2.from_xy_angle(0.0, 0.0, 0.0), train=True)
     assert float(loss.detach()) == 0.0 and float(metrics["valid_map"]) == 0.0
     loss.backward()
     assert m.grad is not None

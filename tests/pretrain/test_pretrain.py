@@ -254,12 +254,12 @@ def test_curriculum_draws_correspondences_near_the_gt_then_widens(monkeypatch):
     import pretrain.objective as objective_module
 
     monkeypatch.setattr(objective_module, "sample_poses_ransac", lambda logits, *a: spy(logits))
-    obj.align(nm, qb, gt, train=True, step=0)
+    obj.query_loss(nm, qb, gt, train=True, step=0)
     allowed = torch.isfinite(seen["logits"])
     centres = torch.as_tensor(nm.tile.cell_centers("tile", dtype="float32"))
     dist = (centres[None] - gt.transform(qb.points)[:, None, None]).norm(dim=-1)
     assert bool((dist[allowed] <= 0.5 + 1e-5).all()) and bool(allowed.any())
-    obj.align(nm, qb, gt, train=False, step=0)  # never at validation
+    obj.query_loss(nm, qb, gt, train=False, step=0)  # never at validation
     assert bool(torch.isfinite(seen["logits"]).all())
 
 
@@ -275,7 +275,7 @@ def test_negatives_near_the_gt_are_left_out_of_the_infonce(monkeypatch):
 
     monkeypatch.setattr(objective_module, "sample_poses_ransac", lambda *a, **k: samples)
     obj = PoseObjective(cfg)
-    loss, metrics = obj.align(nm, qb, gt, train=True)
+    loss, metrics = obj.query_loss(nm, qb, gt, train=True)
     sim = similarity_maps(qb.matching, nm.matching, cfg.clip_negative_scores, nm.valid) * math.exp(2.0)
     cands = Pose2(torch.cat([gt.angle[None], samples.angle]), torch.cat([gt.t[None], samples.t]))
     scores = score_poses(sim, qb.points, qb.valid, cands, nm.tile)

@@ -149,21 +149,21 @@ def test_resume_after_an_interruption_matches_an_uninterrupted_run(one_map_datas
     mapper export and its state. Random draws are made a function of (example, step) (pretrain_scene), so
     the two runs are comparable number for number; the resumed attempt must train steps 3-5 only."""
     from pretrain.callbacks import ExportMapper
-    from pretrain.cli import train
     from pretrain.objective import PoseObjective
+    from pretrain.train import train
 
     monkeypatch.setattr(PoseObjective, "forward", seeded_per_example(PoseObjective.forward))
     cfg = PretrainConfig.preset("tiny", max_steps=6, val_every_steps=3, **DETERMINISTIC_DATA)
     assert len(MapDataset(one_map_dataset, "train", cfg, train=True)) == 1
 
-    full = train(one_map_dataset, tmp_path / "full", cfg, progress=False)
+    full = train(one_map_dataset, tmp_path / "full", cfg, progress=False).trainer
     assert full.global_step == 6
     with pytest.raises(RuntimeError, match="simulated crash"):
         train(one_map_dataset, tmp_path / "cut", cfg, callbacks=[_Crash(3)], progress=False)
     at3 = torch.load(tmp_path / "cut" / "checkpoints" / "last.ckpt", weights_only=True)
     assert at3["global_step"] == 3
     steps = _Steps()
-    resumed = train(one_map_dataset, tmp_path / "cut", cfg, callbacks=[steps], progress=False)
+    resumed = train(one_map_dataset, tmp_path / "cut", cfg, callbacks=[steps], progress=False).trainer
     assert resumed.global_step == 6 and steps.steps == [3, 4, 5]
 
     a, b = full.lightning_module.state_dict(), resumed.lightning_module.state_dict()
@@ -190,9 +190,9 @@ import json, sys
 from pathlib import Path
 import lightning as L
 import torch
-from pretrain.cli import train
 from pretrain.config import PretrainConfig
 from pretrain.objective import PoseObjective
+from pretrain.train import train
 from helpers.pretrain_scene import DETERMINISTIC_DATA, seeded_per_example
 
 PoseObjective.forward = seeded_per_example(PoseObjective.forward)
