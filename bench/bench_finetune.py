@@ -32,7 +32,7 @@ def median_time(fn, repeats: int, inner: int) -> float:
 def main() -> None:
     from finetune.head import ClassWeights, HeadConfig, SemanticHead, semantic_losses
     from finetune.metrics import SemanticMetrics
-    from finetune.pipeline import predict_tile
+    from finetune.prediction import predict_tile
     from finetune.thresholds import ObjectThresholds
 
     ap = argparse.ArgumentParser()

@@ -6,6 +6,7 @@ Heavy imports (torch, Lightning) happen inside :func:`run`.
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 
@@ -22,7 +23,7 @@ def _fractions(text: str) -> list[float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from snapseg.infra.settings import add_settings_arguments
 
-    from .pipeline import FinetuneOptions
+    from .options import FinetuneConfig
 
     p.add_argument("--data", required=True, type=Path, help="dataset folder with rasters/ (snapseg rasterize --data)")
     p.add_argument("--mapper", required=True, type=Path, help="mapper run folder (mapper.json + mapper.safetensors)")
@@ -63,20 +64,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="if OUT/checkpoints/last.ckpt is unreadable, train afresh instead of stopping",
     )
-    add_settings_arguments(p, FinetuneOptions, FinetuneOptions(), exclude=("progress",))
+    add_settings_arguments(p, FinetuneConfig, FinetuneConfig(), exclude=("progress",))
 
 
 def settings(args: argparse.Namespace):
-    """FinetuneOptions: defaults < --config (YAML/JSON, or a run's head.json) < flags < --set."""
-    from dataclasses import replace
-
+    """FinetuneConfig: defaults < --config (YAML/JSON, or a run's head.json) < flags < --set."""
     from snapseg.infra import settings as settings_io
     from snapseg.infra.errors import InputError
 
     from .head import WEIGHT_SCHEMES
-    from .pipeline import MODES, FinetuneOptions
+    from .options import MODES, FinetuneConfig
 
-    opts = settings_io.resolve(FinetuneOptions, args, FinetuneOptions(), file_key="options")
+    opts = settings_io.resolve(FinetuneConfig, args, FinetuneConfig(), file_key="options")
     opts = replace(opts, progress=opts.progress and not getattr(args, "quiet", False))
     if opts.mode not in MODES:
         raise InputError("--mode", f"must be one of {', '.join(MODES)}, got {opts.mode!r}")
@@ -94,8 +93,11 @@ def settings(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from .pipeline import finetune, sweep
+    from snapseg.data.outputs import FinetuneSweep
+
+    from .pipeline import finetune
     from .report import headline_text
+    from .sweep import sweep
 
     opts = settings(args)
     if args.sweep:
@@ -106,13 +108,14 @@ def run(args: argparse.Namespace) -> int:
                 f"{r.mode:10s} fraction {r.fraction:<5g} tiles {r.num_train_tiles:4d} mean AP {f(r.mean_ap)} "
                 f"calibrated mean F1 {f(r.calibrated_mean_f1)} mean recall {f(r.mean_recall)}"
             )
-        print(f"sweep written to {args.out}/sweep.json")
+        print(f"sweep written to {FinetuneSweep(args.out).sweep_file}")
         return 0
-    report = finetune(args.data, args.mapper, args.out, opts, fallback=args.fallback_checkpoint)
+    result = finetune(args.data, args.mapper, args.out, opts, fallback=args.fallback_checkpoint)
+    report = result.report
     if not report:  # a DDP rank other than 0
         return 0
     print(
         f"{opts.mode}: {headline_text(report)} over {report['num_test_tiles']} test tiles; "
-        f"report in {args.out}/report.md"
+        f"report in {result.run.report_markdown}"
     )
     return 0

@@ -27,10 +27,13 @@ import torch
 
 from snapseg.data.classes import NO_SURFACE, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
 from snapseg.data.dataset import DatasetReader
+from snapseg.data.tensors import load_aerial, load_views
+from snapseg.data.views import views_for_tile
 from snapseg.geo.tiles import Tile
 from snapseg.infra.atomic import read_json, save_npz
 from snapseg.infra.digests import file_digest, module_digest
 from snapseg.infra.errors import InputError
+from snapseg.infra.progress import bar
 
 RASTER_KEYS = ("surface", "objects", "observed", "tile")
 
@@ -195,9 +198,6 @@ class ViewChoice:
 def tile_inputs(reader: DatasetReader, segment: str, tile_id: str, choice: ViewChoice = ViewChoice()):
     """The mapper inputs of one tile: (ViewTensors of its map views or None, AerialTensor or None), of the
     modalities in ``choice``; InputError naming the segment if the tile has none of them."""
-    from snapseg.data.tensors import load_aerial, load_views
-    from snapseg.data.views import views_for_tile
-
     seg = reader.segment(segment)
     use_views, use_aerial = "streetview" in choice.modalities, "aerial" in choice.modalities
     picks = views_for_tile(seg, seg.tile(tile_id).tile, choice.margin, choice.min_overlap) if use_views else []
@@ -225,8 +225,6 @@ def extract_split(
     The mapper runs in eval mode under ``torch.no_grad``; its training flag is restored afterwards.
     Entries whose mapper and raster digests match are reused. Returns the cache files in tile order.
     """
-    from snapseg.infra.progress import bar
-
     items = labelled_tiles(reader, split) if items is None else items
     digest = module_digest(mapper) + "+" + views.tag  # a cached map depends on the mapper and its inputs
     was_training = mapper.training

@@ -9,13 +9,20 @@ rasters of four test tiles (objects at the calibrated thresholds); the detailed 
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from snapseg.data.classes import CLASSES, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.data.outputs import FinetuneRun, FinetuneSweep
 from snapseg.infra.atomic import atomic_path, read_json, write_json, write_text
 from snapseg.infra.errors import InputError
+
+from . import figures
+from .features import load_cached
+from .scoring import REPORT_FORMAT, build_report, metrics_from_predictions, sweep_row
+from .thresholds import read_thresholds
 
 HEADLINE = (  # (report.json "headline" key, column name)
     ("mean_ap", "mean AP"),
@@ -209,11 +216,8 @@ def render_figures(
     run: Path, report: dict, baselines: list[dict] = (), tiles: int = 4, tsne_per_class: int = 150, seed: int = 0
 ) -> list[Path]:
     """Write figures/*.png of a run from its predictions/ and cached test features."""
-    from . import figures
-    from .features import load_cached
-
-    run = Path(run)
-    fig_dir = run / "figures"
+    files = FinetuneRun(Path(run))
+    fig_dir = files.figures
     written = []
 
     def save(fig, name):
@@ -222,7 +226,7 @@ def render_figures(
 
     save(figures.class_bars(headline_runs(report, list(baselines)), "ap"), "ap.png")
     save(figures.class_bars(_labelled(report, list(baselines))), "recall.png")
-    preds = load_predictions(run / "predictions")
+    preds = load_predictions(files.predictions)
     shown = preds[:tiles]
     save(
         figures.raster_comparison(
@@ -231,7 +235,7 @@ def render_figures(
         "rasters.png",
     )
 
-    feat_dir = run / report.get("features", f"features/{report['split']}")
+    feat_dir = files.root / report.get("features", f"{files.features.name}/{report['split']}")
     cached = [load_cached(feat_dir / f"{k}.npz") for k, _ in preds if (feat_dir / f"{k}.npz").is_file()]
     if cached:
         maps = [(c.features.astype(np.float32), c.valid) for c in cached[:tiles]]
@@ -249,10 +253,10 @@ def render_figures(
 def write_report(run: Path, report: dict, baselines: list[dict] = (), **figure_kw) -> None:
     """Figures, then report.md, then report.json (atomic files). ``baselines``: other runs' reports shown
     beside this one (e.g. the random-init control and the scratch baseline)."""
-    run = Path(run)
-    render_figures(run, report, list(baselines), **figure_kw)
-    write_text(run / "report.md", report_markdown(report, list(baselines)))
-    write_json(run / "report.json", report)
+    files = FinetuneRun(Path(run))
+    render_figures(files.root, report, list(baselines), **figure_kw)
+    write_text(files.report_markdown, report_markdown(report, list(baselines)))
+    write_json(files.report_file, report)
 
 
 def sweep_markdown(rows: list[dict]) -> str:
@@ -271,29 +275,23 @@ def sweep_markdown(rows: list[dict]) -> str:
 
 
 def write_sweep_report(out: Path, rows: list[dict]) -> None:
-    from .figures import label_efficiency
-
-    out = Path(out)
-    save_figure(label_efficiency(rows, "mean_recall"), out / "figures" / "label_efficiency.png")
-    save_figure(label_efficiency(rows, "mean_ap"), out / "figures" / "label_efficiency_ap.png")
-    save_figure(label_efficiency(rows, "calibrated_mean_f1"), out / "figures" / "label_efficiency_f1.png")
-    write_text(out / "sweep.md", sweep_markdown(rows))
+    """A sweep folder's label-efficiency figures (mean recall, mean AP, calibrated mean F1) and sweep.md."""
+    folder = FinetuneSweep(Path(out))
+    for metric, suffix in (("mean_recall", ""), ("mean_ap", "_ap"), ("calibrated_mean_f1", "_f1")):
+        save_figure(figures.label_efficiency(rows, metric), folder.figures / f"label_efficiency{suffix}.png")
+    write_text(folder.sweep_markdown, sweep_markdown(rows))
 
 
 def rebuild_sweep(run_dir: Path) -> list[dict]:
     """Rebuild a sweep folder's sweep.md and label-efficiency figure from its sub-runs' report.json files;
     returns the rows (sweep.json's, with the sub-runs' current numbers)."""
-    run_dir = Path(run_dir)
-    sweep = read_json(run_dir / "sweep.json")
-    from dataclasses import asdict
-
-    from .pipeline import sweep_row
-
+    folder = FinetuneSweep(Path(run_dir))
+    sweep = read_json(folder.sweep_file)
     rows = []
     for r in sweep.get("rows", []):
-        rep = read_json(run_dir / r["run"] / "report.json")
+        rep = folder.run(r["run"]).report()
         rows.append(asdict(sweep_row(rep, r["run"], trivial=r["mode"] == "trivial")))
-    write_sweep_report(run_dir, rows)
+    write_sweep_report(folder.root, rows)
     return rows
 
 
@@ -308,23 +306,20 @@ def rebuild(
     this one. A sweep folder (sweep.json, no report.json) gets its table and figure rebuilt instead
     (:func:`rebuild_sweep`), and the result is ``{"sweep": rows}``.
     """
-    from .pipeline import build_report, metrics_from_predictions
-    from .thresholds import read_thresholds
-
-    run_dir = Path(run_dir)
-    if (run_dir / "sweep.json").is_file() and not (run_dir / "report.json").is_file():
-        return {"sweep": rebuild_sweep(run_dir)}
-    old = read_json(run_dir / "report.json")
-    if old.get("format") != "snapseg.finetune.report":
-        raise InputError(run_dir / "report.json", "not a snapseg fine-tuning report")
-    thresholds = read_thresholds(read_json(run_dir / "head.json"), run_dir / "head.json")
+    run = FinetuneRun(Path(run_dir))
+    if FinetuneSweep(run.root).complete and not run.complete:
+        return {"sweep": rebuild_sweep(run.root)}
+    old = run.report()
+    if old.get("format") != REPORT_FORMAT:
+        raise InputError(run.report_file, "not a snapseg fine-tuning report")
+    thresholds = read_thresholds(read_json(run.head_file), run.head_file)
     majority = old.get("trivial", {}).get("majority_surface")
     metrics, n, trivial = metrics_from_predictions(
-        run_dir / "predictions", thresholds, None if majority is None else SURFACE_CLASSES.index(majority)
+        run.predictions, thresholds, None if majority is None else SURFACE_CLASSES.index(majority)
     )
     report = {**old, **build_report(metrics, trivial, num_test_tiles=n)}
     if any(old.get(k) != report.get(k) for k in ("classes", "calibrated", "trivial", "mean_recall", "num_test_tiles")):
         print("note: report.json differed from its predictions; rewritten from predictions/")
-    reports = [read_json(Path(b) / "report.json") for b in baselines]
-    write_report(run_dir, report, reports, tiles=tiles, tsne_per_class=tsne_per_class, seed=seed)
+    reports = [FinetuneRun(Path(b)).report() for b in baselines]
+    write_report(run.root, report, reports, tiles=tiles, tsne_per_class=tsne_per_class, seed=seed)
     return report

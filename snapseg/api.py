@@ -6,10 +6,10 @@
     api.rasterize(data)                                                  # RasterizeResult
     run = api.pretrain(data, "run", api.PretrainConfig.preset("tiny"))   # PretrainResult
     loc = api.localize(data, run, "loc", api.LocalizeOptions(max_queries=4))
-    ft = api.finetune(data, run, "ft", api.FinetuneOptions(max_steps=20))
+    ft = api.finetune(data, run, "ft", api.FinetuneConfig(max_steps=20))
     api.report(ft)
 
-The settings classes are the stages' own (``PretrainConfig``, ``LocalizeOptions``, ``FinetuneOptions``,
+The settings classes are the stages' own (``PretrainConfig``, ``LocalizeOptions``, ``FinetuneConfig``,
 ``RasterParams``), reachable here; the CLI subcommands are thin layers over the same functions, and
 ``snapseg <stage> --print-config`` prints a settings object the way :func:`load_settings` reads it back.
 Stage packages are imported only when a call needs them. docs/api.md walks through it.
@@ -27,7 +27,7 @@ from snapseg.data.outputs import DatasetFolder, FinetuneRun, LocalizeRun, Pretra
 _SETTINGS = {
     "PretrainConfig": "pretrain.config",
     "LocalizeOptions": "localize.run",
-    "FinetuneOptions": "finetune.pipeline",
+    "FinetuneConfig": "finetune.options",
     "RasterParams": "rasterize.core",
     "MapperConfig": "snapseg.model",
     "LayoutOptions": "snapseg.importers.layout",
@@ -180,14 +180,14 @@ def finetune(
     out: str | Path,
     options: Any = None,
 ) -> FinetuneResult:
-    """The semantic head on frozen neural maps (``options``: a ``FinetuneOptions``; ``mode`` "random" is the
+    """The semantic head on frozen neural maps (``options``: a ``FinetuneConfig``; ``mode`` "random" is the
     random-init control, "scratch" the end-to-end baseline); an existing run folder is resumed."""
-    from finetune.pipeline import FinetuneOptions
+    from finetune.options import FinetuneConfig
     from finetune.pipeline import finetune as run_finetune
 
-    opts = options or FinetuneOptions(progress=False)
-    report = run_finetune(_root(data), _root(mapper), Path(out), opts)
-    return FinetuneResult(FinetuneRun(Path(out)), report)
+    opts = options or FinetuneConfig(progress=False)
+    result = run_finetune(_root(data), _root(mapper), Path(out), opts)
+    return FinetuneResult(result.run, result.report)
 
 
 def report(

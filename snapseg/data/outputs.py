@@ -230,3 +230,34 @@ class FinetuneRun(TrainingRun):
     def steps(self) -> int:
         """Optimizer steps the finished run trained for."""
         return int(self.report()["steps"])
+
+
+@dataclass(frozen=True)
+class FinetuneSweep:
+    """``snapseg finetune --sweep``: one :class:`FinetuneRun` per (mode, fraction) in <mode>_f<fraction>/,
+    the shared frozen-map caches features/ (pretrained) and features-<mode>/, sweep.md, figures/ and sweep.json
+    (written last)."""
+
+    root: Path
+
+    def run(self, name: str) -> FinetuneRun:
+        return FinetuneRun(self.root / name)
+
+    def features(self, mode: str) -> Path:
+        return self.root / ("features" if mode == "pretrained" else f"features-{mode}")
+
+    @property
+    def figures(self) -> Path:
+        return self.root / "figures"
+
+    @property
+    def sweep_markdown(self) -> Path:
+        return self.root / "sweep.md"
+
+    @property
+    def sweep_file(self) -> Path:
+        return self.root / "sweep.json"
+
+    @property
+    def complete(self) -> bool:
+        return self.sweep_file.is_file()

@@ -1,6 +1,6 @@
 """Stage settings: one typed dataclass per stage -> command-line flags, config files and dotted overrides.
 
-Every stage keeps its settings in a dataclass (``PretrainConfig``, ``FinetuneOptions``, ...). This module
+Every stage keeps its settings in a dataclass (``PretrainConfig``, ``FinetuneConfig``, ...). This module
 derives from it, generically:
 
 - **flags**: one ``--field-name`` per scalar, list or tuple field (lists and tuples comma-separated,

@@ -44,7 +44,7 @@ def test_notebook_walkthrough(tmp_path):
     assert json.loads((tmp_path / "loc" / "summary.json").read_text()) == loc.summaries
     assert api.LocalizeRun(tmp_path / "loc").complete
 
-    opts = api.FinetuneOptions(max_steps=4, val_every=2, batch_size=2, hidden=8, progress=False, accelerator="cpu")
+    opts = api.FinetuneConfig(max_steps=4, val_every=2, batch_size=2, hidden=8, progress=False, accelerator="cpu")
     ft = api.finetune(data, run, tmp_path / "ft", opts)
     control = api.finetune(data, run, tmp_path / "ft-random", replace(opts, mode="random"))
     assert ft.run.complete and ft.report["steps"] == 4 and control.report["mode"] == "random"

@@ -1,16 +1,33 @@
-"""How a pretraining run folder is reused: fresh, resumed, refused, or resumed from a fallback checkpoint."""
+"""How a run folder is reused (:mod:`snapseg.infra.run_lifecycle`), through the pretraining run's policy
+(fresh, resumed, refused, or resumed from a fallback checkpoint) and the fine-tuning run's (another identity
+trains afresh)."""
 
 from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
 
+from finetune.training import FinetuneLifecycle
 from pretrain.config import PretrainConfig
-from pretrain.run_folder import BY_PRODUCTS, plan_resume, prepare
+from pretrain.train import PretrainLifecycle
+from snapseg.data.outputs import FinetuneRun, PretrainRun
 from snapseg.infra.checkpoints import AtomicCheckpointIO, read_checkpoint
 from snapseg.infra.errors import InputError
 
 CFG = PretrainConfig.preset("tiny")
+BY_PRODUCTS = [p.name for p in PretrainRun(Path("run")).by_products]
+
+
+def plan_resume(run, cfg, fallback: bool = False):
+    return PretrainLifecycle(PretrainRun(run), cfg, fallback).plan()
+
+
+def prepare(run, plan) -> None:
+    PretrainLifecycle(PretrainRun(run), CFG).prepare(plan)
 
 
 def _ckpt(path, step: int) -> None:
@@ -70,8 +87,6 @@ def test_a_changed_model_or_objective_key_is_refused_and_named(tmp_path, change,
 
 
 def test_a_changed_mapper_key_is_named_with_its_dotted_path(tmp_path):
-    from dataclasses import replace
-
     run = _started(tmp_path / "run")
     cfg = replace(CFG, mapper=replace(CFG.mapper, modalities=["aerial"]))
     with pytest.raises(InputError, match=r"mapper\.modalities"):
@@ -129,3 +144,62 @@ def test_a_started_folder_without_its_config_is_refused(tmp_path):
     (run / "pretrain.json").write_text("{not json")
     with pytest.raises(InputError, match="not valid JSON"):
         plan_resume(run, CFG)
+
+
+# ---------------------------------------------------------------- the fine-tuning policy
+IDENTITY = {"options": {"lr": 0.001}, "mapper_digest": "abc"}
+
+
+def _finetune(run, identity=IDENTITY, fallback: bool = False) -> FinetuneLifecycle:
+    lifecycle = FinetuneLifecycle(FinetuneRun(run), fallback)
+    lifecycle.identity = identity
+    return lifecycle
+
+
+def _finetune_started(run):
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "run.json").write_text(json.dumps(IDENTITY))
+    _ckpt(run / "checkpoints" / "last.ckpt", 3)
+    (run / "logs").mkdir()
+    (run / "features").mkdir()
+    return run
+
+
+def test_a_finetune_run_of_the_same_identity_resumes(tmp_path):
+    run = _finetune_started(tmp_path / "ft")
+    plan = _finetune(run).plan()
+    assert plan.checkpoint == run / "checkpoints" / "last.ckpt" and plan.notes == []
+
+
+def test_a_finetune_run_of_another_identity_trains_afresh_keeping_its_features(tmp_path, capsys):
+    run = _finetune_started(tmp_path / "ft")
+    lifecycle = _finetune(run, {**IDENTITY, "mapper_digest": "other"})
+    plan = lifecycle.plan()
+    assert plan.checkpoint is None
+    assert plan.notes == [
+        f"{run / 'checkpoints' / 'last.ckpt'} is of other options, mapper or rasters: training afresh"
+    ]
+    lifecycle.prepare(plan)
+    assert capsys.readouterr().out.startswith("note: ")
+    assert sorted(p.name for p in run.iterdir()) == ["features"]
+
+
+def test_an_unreadable_finetune_checkpoint_is_named_or_trained_afresh(tmp_path):
+    run = _finetune_started(tmp_path / "ft")
+    last = run / "checkpoints" / "last.ckpt"
+    last.write_bytes(b"")
+    with pytest.raises(InputError, match="rerun with --fallback-checkpoint to train afresh") as err:
+        _finetune(run).plan()
+    assert err.value.path == str(last)
+    plan = _finetune(run, fallback=True).plan()
+    assert plan.checkpoint is None and plan.notes == [f"{last} is unreadable: training afresh"]
+
+
+def test_a_failed_attempt_before_its_first_checkpoint_leaves_no_folder(tmp_path):
+    run = tmp_path / "ft"
+    lifecycle = _finetune(run)
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "run.json").write_text("{}")
+    (run / "logs" / "version_0").mkdir(parents=True)
+    lifecycle.discard_if_not_started()
+    assert not run.exists()

@@ -40,14 +40,14 @@ def loaded_mapper(monkeypatch):
     from snapseg.infra.digests import module_digest
 
     seen = {}
-    load = pipeline._load_mapper
+    load = pipeline.load_mapper
 
     def spy(*a, **kw):
         seen["mapper"] = m = load(*a, **kw)
         seen["digest"] = module_digest(m)
         return m
 
-    monkeypatch.setattr(pipeline, "_load_mapper", spy)
+    monkeypatch.setattr(pipeline, "load_mapper", spy)
     return seen
 
 
@@ -230,10 +230,11 @@ def test_scratch_run_trains_a_fresh_mapper(city, tmp_path):
 
 
 def test_sweep_and_label_efficiency(city, tmp_path):
-    from finetune.pipeline import FinetuneOptions, sweep
+    from finetune.options import FinetuneConfig
+    from finetune.sweep import sweep
 
     data, mapper_dir = city
-    opts = FinetuneOptions(max_steps=2, val_every=2, batch_size=1, hidden=8, progress=False)
+    opts = FinetuneConfig(max_steps=2, val_every=2, batch_size=1, hidden=8, progress=False)
     rows = sweep(data, mapper_dir, tmp_path / "sw", [0.5, 1.0], opts, modes=("pretrained",))
     assert [(r.fraction, r.num_train_tiles) for r in rows] == [(0.5, 1), (1.0, 2)] * 2  # the runs, then trivial
     doc = json.loads((tmp_path / "sw" / "sweep.json").read_text())

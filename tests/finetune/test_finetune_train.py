@@ -12,20 +12,16 @@ from finetune.datamodule import CachedTileDataset, SemanticDataModule, dataset_f
 from finetune.features import CachedTile
 from finetune.head import ClassWeights, HeadConfig, SemanticHead
 from finetune.module import SemanticModule
-from finetune.pipeline import (
-    FinetuneOptions,
-    _trainer,
-    build_report,
-    calibrate,
-    load_head,
-    metrics_from_predictions,
-    trivial_row,
-    write_predictions,
-)
+from finetune.options import FinetuneConfig
+from finetune.prediction import calibrate, load_head, write_predictions
 from finetune.report import write_report
+from finetune.scoring import build_report, metrics_from_predictions, trivial_row
 from finetune.thresholds import ObjectThresholds
+from finetune.training import FinetuneLifecycle
+from finetune.training import trainer as make_trainer
 from helpers.figure_check import FigureSpy, check_report_figures
 from snapseg.data.classes import CLASSES, OBJECT_CLASSES
+from snapseg.data.outputs import FinetuneRun
 from snapseg.geo.tiles import Tile
 from snapseg.infra.errors import InputError
 
@@ -81,9 +77,9 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     head = SemanticHead(HeadConfig(in_dim=C, hidden=32))
     w = ClassWeights.from_frequencies(*dataset_frequencies(train))
     module = SemanticModule(head, w, lr=1e-2)
-    opts = FinetuneOptions(max_steps=200, val_every=50, progress=False)
+    opts = FinetuneConfig(max_steps=200, val_every=50, progress=False)
     keep = KeepBest()
-    trainer = _trainer(opts, keep, True, tmp_path / "checkpoints")
+    trainer = make_trainer(FinetuneLifecycle(FinetuneRun(tmp_path)), opts, keep, True)
     trainer.fit(
         module,
         datamodule=SemanticDataModule(train, val, batch_size=2, steps=opts.max_steps, epoch_steps=opts.val_every),
@@ -258,7 +254,9 @@ from finetune.callbacks import KeepBest
 from finetune.datamodule import CachedTileDataset, SemanticDataModule
 from finetune.head import ClassWeights, HeadConfig, SemanticHead
 from finetune.module import SemanticModule
-from finetune.pipeline import FinetuneOptions, _trainer
+from finetune.options import FinetuneConfig
+from finetune.training import FinetuneLifecycle, trainer as make_trainer
+from snapseg.data.outputs import FinetuneRun
 import lightning as L
 
 class Seen(L.Callback):
@@ -271,10 +269,11 @@ tiles = [synthetic_tile(i, rng) for i in range(6)]
 torch.manual_seed(0)
 module = SemanticModule(SemanticHead(HeadConfig(in_dim=C, hidden=8)), ClassWeights.uniform(), lr=1e-3,
                         flips=False)
-opts = FinetuneOptions(max_steps=6, val_every=3, progress=False, accelerator="cpu", devices=devices)
+opts = FinetuneConfig(max_steps=6, val_every=3, progress=False, accelerator="cpu", devices=devices)
 init = {{k: v.tolist() for k, v in module.head.state_dict().items()}}
 seen = Seen()
-trainer = _trainer(opts, KeepBest(), True, __import__("pathlib").Path({out!r}) / f"d{{devices}}" / "checkpoints")
+run = FinetuneRun(__import__("pathlib").Path({out!r}) / f"d{{devices}}")
+trainer = make_trainer(FinetuneLifecycle(run), opts, KeepBest(), True)
 trainer.callbacks.append(seen)
 trainer.fit(module, datamodule=SemanticDataModule(CachedTileDataset(tiles[:4]), CachedTileDataset(tiles[4:]),
             batch_size=2, steps=6, epoch_steps=3, ranks=devices))
