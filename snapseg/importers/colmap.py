@@ -244,25 +244,12 @@ def _call(x):
 
 def read(args: argparse.Namespace, root: Path) -> Capture:
     """Read the model, place its images under ``root/images/`` and write ``root/points/sfm.npz``."""
-
     path, rec = read_model(args.sparse)
     images = sorted((rec.images[i] for i in rec.reg_image_ids()), key=lambda im: im.name)
     if not images:
         raise InputError(path, "the model has no registered images")
-    cameras: dict[int, CameraSpec] = {}  # those of registered images only: an unused camera is not refused
-    for cid in sorted({im.camera_id for im in images}):
-        cam = rec.cameras[cid]
-        model = getattr(cam, "model_name", None) or cam.model.name
-        cameras[cid] = camera_spec(str(model), cam.width, cam.height, list(cam.params), path, cid)
-
-    crs = None
-    if args.crs is not None:
-        crs = crs_string(parse_crs(args.crs, "--crs"))
-        if args.up not in (None, "z"):
-            raise InputError(
-                None, "--crs declares the model's frame as it is: it cannot be combined with --up auto or -y"
-            )
-    up = args.up or ("z" if crs else "auto")
+    cameras = _camera_specs(rec, images, path)
+    crs, up = _frame(args)
 
     poses, specs = [], []
     for im in images:
@@ -272,7 +259,6 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
         specs.append(cameras[im.camera_id])
 
     pids = np.array(sorted(rec.points3D), np.int64)
-    index = {int(p): i for i, p in enumerate(pids)}
     pts = [rec.points3D[int(p)] for p in pids]
     xyz = np.array([p.xyz for p in pts], np.float64).reshape(-1, 3)
     colors = np.array([p.color for p in pts], np.uint8).reshape(-1, 3)
@@ -296,16 +282,43 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
             )
         )
 
-    obs = Observations.empty()
-    if getattr(args, "labels", None) is not None:
-        parts = []
-        for k, im in enumerate(images):
-            rows = [(index[int(p.point3D_id)], p.xy[0], p.xy[1]) for p in im.points2D if p.has_point3D()]
-            if rows:
-                a = np.array(rows, np.float64)
-                parts.append(Observations(a[:, 0].astype(np.int64), np.full(len(a), k, np.int64), a[:, 1:3]))
-        obs = Observations.concat(parts)
+    obs = _observations(images, pids) if getattr(args, "labels", None) is not None else Observations.empty()
     labels = label_points(args, len(pids), obs, [(im.name, s.width, s.height) for im, s in zip(images, specs)])
     cloud = write_sfm_points(root, xyz, labels, colors, track, err)
     name = args.out.name if getattr(args, "out", None) else "colmap"
     return Capture(name=name, source="colmap", georef=Georef(crs, origin), views=views, points=[cloud])
+
+
+def _camera_specs(rec, images: list, path: Path) -> dict[int, CameraSpec]:
+    """The cameras of the registered images (an unused camera is not refused), by camera id."""
+    cameras: dict[int, CameraSpec] = {}  # those of registered images only: an unused camera is not refused
+    for cid in sorted({im.camera_id for im in images}):
+        cam = rec.cameras[cid]
+        model = getattr(cam, "model_name", None) or cam.model.name
+        cameras[cid] = camera_spec(str(model), cam.width, cam.height, list(cam.params), path, cid)
+    return cameras
+
+
+def _frame(args: argparse.Namespace) -> tuple[str | None, str]:
+    """The model frame's CRS (``--crs``, or None) and its up axis (``--up``; ``z`` with a CRS)."""
+    crs = None
+    if args.crs is not None:
+        crs = crs_string(parse_crs(args.crs, "--crs"))
+        if args.up not in (None, "z"):
+            raise InputError(
+                None, "--crs declares the model's frame as it is: it cannot be combined with --up auto or -y"
+            )
+    up = args.up or ("z" if crs else "auto")
+    return crs, up
+
+
+def _observations(images: list, pids: np.ndarray) -> Observations:
+    """Every registered image's observed pixels of the model's 3D points (rows of ``pids`` order)."""
+    index = {int(p): i for i, p in enumerate(pids)}
+    parts = []
+    for k, im in enumerate(images):
+        rows = [(index[int(p.point3D_id)], p.xy[0], p.xy[1]) for p in im.points2D if p.has_point3D()]
+        if rows:
+            a = np.array(rows, np.float64)
+            parts.append(Observations(a[:, 0].astype(np.int64), np.full(len(a), k, np.int64), a[:, 1:3]))
+    return Observations.concat(parts)
