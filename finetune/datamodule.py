@@ -24,8 +24,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from snapseg.data.classes import NO_SURFACE
 from snapseg.data.dataset import DatasetReader
+from snapseg.data.rasters import load_raster
 
-from .features import CachedTile, ViewChoice, load_cached, load_raster, tile_inputs, tile_key
+from .features import CachedTile, ViewChoice, load_cached, tile_inputs, tile_key
 from .head import label_frequencies
 
 

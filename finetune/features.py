@@ -25,8 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from snapseg.data.classes import NO_SURFACE, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.data.classes import NO_SURFACE
 from snapseg.data.dataset import DatasetReader
+from snapseg.data.rasters import load_raster
 from snapseg.data.tensors import load_aerial, load_views
 from snapseg.data.views import views_for_tile
 from snapseg.geo.tiles import Tile
@@ -35,59 +36,9 @@ from snapseg.infra.digests import file_digest, module_digest
 from snapseg.infra.errors import InputError
 from snapseg.infra.progress import bar
 
-RASTER_KEYS = ("surface", "objects", "observed", "tile")
-
 
 def tile_key(segment: str, tile_id: str) -> str:
     return f"{segment}__{tile_id}"
-
-
-@dataclass
-class Labels:
-    """GT of one tile in raster layout: surface (R, W) uint8, objects (R, W, 5) bool, observed (R, W) bool."""
-
-    surface: np.ndarray
-    objects: np.ndarray
-    observed: np.ndarray
-    tile: Tile
-
-
-def load_raster(path: Path, expected: Tile | None = None) -> Labels:
-    """Read and check a GT raster file; InputError names the file and the problem."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "ground-truth raster does not exist (run `snapseg rasterize --data` first)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in RASTER_KEYS if k not in z.files]
-            if missing:
-                raise InputError(path, f"raster lacks array(s) {', '.join(missing)}")
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise InputError(path, f"not a readable raster NPZ: {e}") from None
-    surface, objects, observed = arrays["surface"], arrays["objects"], arrays["observed"]
-    if surface.ndim != 2 or surface.dtype != np.uint8:
-        raise InputError(path, f"surface must be (rows, cols) uint8, got {surface.shape} {surface.dtype}")
-    rows, cols = surface.shape
-    if objects.shape != (rows, cols, NUM_OBJECT) or observed.shape != (rows, cols):
-        raise InputError(
-            path, f"objects {objects.shape} / observed {observed.shape} do not match surface {surface.shape}"
-        )
-    bad = (surface != NO_SURFACE) & (surface >= NUM_SURFACE)
-    if bad.any():
-        raise InputError(path, f"surface holds ids outside 0-{NUM_SURFACE - 1} and {NO_SURFACE}")
-    for key, names in (("surface_classes", SURFACE_CLASSES), ("object_classes", OBJECT_CLASSES)):
-        if key in arrays and tuple(str(s) for s in arrays[key]) != names:
-            raise InputError(path, f"{key} {list(arrays[key])} differ from the taxonomy {list(names)}")
-    try:
-        tile = Tile.from_array(arrays["tile"])
-    except (ValueError, TypeError) as e:
-        raise InputError(path, f"bad tile array: {e}") from None
-    if tile.shape != (rows, cols):
-        raise InputError(path, f"raster shape {(rows, cols)} differs from its tile grid {tile.shape}")
-    if expected is not None and not np.allclose(tile.to_array(), expected.to_array(), atol=1e-6):
-        raise InputError(path, "raster tile differs from the dataset's tile record (stale raster?)")
-    return Labels(surface, objects.astype(bool), observed.astype(bool), tile)
 
 
 def labelled_tiles(reader: DatasetReader, split: str) -> list[tuple[str, str]]:
