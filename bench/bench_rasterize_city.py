@@ -60,7 +60,8 @@ def street_lines() -> list[np.ndarray]:
 
 
 def write_tiles(path: Path, n: int) -> None:
-    from rasterize.tiles_list import tiles_along_lines, write_tiles_csv
+    from rasterize.tiles_along import tiles_along_lines
+    from rasterize.tiles_list import write_tiles_csv
 
     lines = street_lines()
     total = sum(float(np.hypot(*(ln[1] - ln[0]))) for ln in lines)

@@ -10,7 +10,7 @@ Python API::
 See docs/rasterize.md for the exact semantics, the file format and the CLI.
 """
 
-from .core import RasterizeWarning, RasterParams, RasterResult, bin_points, cell_keys, rasterize
+from .core import RasterConfig, RasterizeWarning, RasterResult, bin_points, cell_keys, rasterize
 from .readers import read_points
 
-__all__ = ["RasterParams", "RasterResult", "RasterizeWarning", "bin_points", "cell_keys", "rasterize", "read_points"]
+__all__ = ["RasterConfig", "RasterResult", "RasterizeWarning", "bin_points", "cell_keys", "rasterize", "read_points"]

@@ -69,18 +69,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--geotiff", action="store_true", help="also write OUT/<id>.tif (surface + object bands)")
     from snapseg.infra.settings import add_settings_arguments
 
-    from .core import RasterParams
+    from .core import RasterConfig
 
-    add_settings_arguments(p, RasterParams, RasterParams(), title="raster semantics")
+    add_settings_arguments(p, RasterConfig, RasterConfig(), title="raster semantics")
 
 
 def settings(args: argparse.Namespace):
-    """RasterParams: defaults < --config < flags < --set."""
+    """RasterConfig: defaults < --config < flags < --set."""
     from snapseg.infra import settings as settings_io
 
-    from .core import RasterParams
+    from .core import RasterConfig
 
-    return settings_io.resolve(RasterParams, args, RasterParams())
+    return settings_io.resolve(RasterConfig, args, RasterConfig())
 
 
 def _numbers(text: str | None, n: int, flag: str, names: str) -> list[float]:
@@ -126,9 +126,43 @@ def _run_dataset(args: argparse.Namespace) -> int:
 def _run_tiles(args: argparse.Namespace) -> int:
     from snapseg.data.classes import get_class_map
 
-    from .stream import default_workers, rasterize_tiles
-    from .tiles_list import TileDefaults, read_tiles, tiles_along_lines, tiles_along_trajectory, write_tiles_csv
+    from .stream import StreamConfig, default_workers, rasterize_tiles
+    from .tiles_list import TileListConfig, write_tiles_csv
 
+    _check_tiles_args(args)
+    z_min, z_max = _numbers(args.z_range, 2, "--z-range", "ZMIN,ZMAX") if args.z_range else (None, None)
+    defaults = TileListConfig(args.length, args.width, args.cell, z_min, z_max)
+    params = _params(args)
+    tiles, tiles_crs = _tile_list(args, defaults)
+    if args.tiles is None:
+        write_tiles_csv(args.out / "tiles.csv", tiles)
+        if not args.inputs:
+            along = args.tiles_from_line or args.tiles_from_trajectory
+            print(f"{args.out / 'tiles.csv'}: {len(tiles)} tiles along {along}")
+            return 0
+    if not args.inputs:
+        raise InputError(None, "no INPUT files")
+    config = StreamConfig(
+        fmt=args.format,
+        label_attribute=args.label_attribute,
+        workers=args.workers or default_workers(),
+        scheduler=args.scheduler,
+        chunk_points=args.chunk_points,
+        geotiff=args.geotiff,
+    )
+    summary = rasterize_tiles(
+        args.inputs, tiles, get_class_map(args.classes), args.out, config, params=params, tiles_crs=tiles_crs
+    )
+    _warn(summary.warnings)
+    print(
+        f"{args.out}: wrote {len(summary.written)} tiles from {summary.points} points, "
+        f"{len(summary.skipped)} already done"
+    )
+    return 0
+
+
+def _check_tiles_args(args: argparse.Namespace) -> None:
+    """InputError for flags that do not go together in tiles mode."""
     lists = [
         f
         for f, v in (
@@ -149,43 +183,19 @@ def _run_tiles(args: argparse.Namespace) -> int:
         raise InputError(args.out, "with --tiles, --out is a folder (one <id>.npz per tile)")
     if args.inputs and args.classes is None:
         raise InputError("--classes", "required with INPUT files")
-    z_min, z_max = _numbers(args.z_range, 2, "--z-range", "ZMIN,ZMAX") if args.z_range else (None, None)
-    defaults = TileDefaults(args.length, args.width, args.cell, z_min, z_max)
-    params = _params(args)
+
+
+def _tile_list(args: argparse.Namespace, defaults):
+    """(tiles, CRS text of the tile list or None) of --tiles, --tiles-from-line or --tiles-from-trajectory."""
     if args.tiles is not None:
-        tiles, tiles_crs = read_tiles(args.tiles, defaults)
-    else:
-        if args.tiles_from_line is not None:
-            tiles, tiles_crs = tiles_along_lines(args.tiles_from_line, args.spacing, defaults), None
-        else:
-            tiles, tiles_crs = tiles_along_trajectory(args.tiles_from_trajectory, args.spacing, defaults)
-        write_tiles_csv(args.out / "tiles.csv", tiles)
-        if not args.inputs:
-            along = args.tiles_from_line or args.tiles_from_trajectory
-            print(f"{args.out / 'tiles.csv'}: {len(tiles)} tiles along {along}")
-            return 0
-    if not args.inputs:
-        raise InputError(None, "no INPUT files")
-    summary = rasterize_tiles(
-        args.inputs,
-        tiles,
-        get_class_map(args.classes),
-        args.out,
-        params=params,
-        fmt=args.format,
-        label_attribute=args.label_attribute,
-        workers=args.workers or default_workers(),
-        scheduler=args.scheduler,
-        chunk_points=args.chunk_points,
-        geotiff=args.geotiff,
-        tiles_crs=tiles_crs,
-    )
-    _warn(summary.warnings)
-    print(
-        f"{args.out}: wrote {len(summary.written)} tiles from {summary.points} points, "
-        f"{len(summary.skipped)} already done"
-    )
-    return 0
+        from .tiles_list import read_tiles
+
+        return read_tiles(args.tiles, defaults)
+    from .tiles_along import tiles_along_lines, tiles_along_trajectory
+
+    if args.tiles_from_line is not None:
+        return tiles_along_lines(args.tiles_from_line, args.spacing, defaults), None
+    return tiles_along_trajectory(args.tiles_from_trajectory, args.spacing, defaults)
 
 
 def _params(args: argparse.Namespace):

@@ -26,20 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from snapseg.data.classes import (
-    CLASSES,
-    IGNORED,
-    NO_SURFACE,
-    NUM_SURFACE,
-    OBJECT_CLASSES,
-    SURFACE_CLASSES,
-    ClassMap,
-    get_class_map,
-)
+from snapseg.data.classes import CLASSES, IGNORED, NO_SURFACE, NUM_SURFACE, ClassMap, get_class_map
+from snapseg.data.rasters import load_raster, raster_arrays, write_raster
 from snapseg.geo.tiles import Tile
-from snapseg.infra.atomic import write_bytes
-from snapseg.infra.errors import InputError
-from snapseg.infra.npz import npz_bytes
 
 SLOTS = len(CLASSES) + 1  # slot 0 = ignored label, slot 1 + c = class c
 
@@ -49,7 +38,7 @@ class RasterizeWarning(UserWarning):
 
 
 @dataclass(frozen=True)
-class RasterParams:
+class RasterConfig:
     """Thresholds of the raster semantics (both >= 1)."""
 
     min_surface_points: int = 1  # a cell gets a surface label only with at least this many surface points
@@ -77,64 +66,40 @@ class RasterResult:
     counts: np.ndarray
     observed: np.ndarray
     tile: Tile
-    params: RasterParams = RasterParams()
+    params: RasterConfig = RasterConfig()
     num_points: int = 0  # points handed in
     num_in_tile: int = 0  # points binned (inside the tile and z-range, finite)
     num_nonfinite: int = 0  # points dropped for a NaN/inf coordinate
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The named arrays of the raster NPZ (format in docs/format.md; no copies where dtypes are right)."""
-        t = self.tile
-        z_range = [np.nan if t.z_min is None else t.z_min, np.nan if t.z_max is None else t.z_max]
-        return dict(
-            surface=np.asarray(self.surface, np.uint8),
-            objects=np.asarray(self.objects, bool),
-            counts=np.asarray(self.counts, np.uint32),
-            observed=np.asarray(self.observed, bool),
-            surface_classes=np.array(SURFACE_CLASSES),
-            object_classes=np.array(OBJECT_CLASSES),
-            tile=t.to_array(),
-            z_range=np.array(z_range, np.float64),
-            min_points=np.array([self.params.min_surface_points, self.params.object_min_points], np.int64),
+        """The named arrays of the raster NPZ (:func:`snapseg.data.rasters.raster_arrays`, docs/format.md)."""
+        p = self.params
+        return raster_arrays(
+            self.surface,
+            self.objects,
+            self.counts,
+            self.observed,
+            self.tile,
+            (p.min_surface_points, p.object_min_points),
         )
 
     def save(self, path: str | Path) -> Path:
-        """Write the raster NPZ atomically (:mod:`snapseg.infra.npz`: deflated with ``Z_RLE``, ~18 KB and ~1 ms
-        for an 80 x 320 tile; loadable by np.load without pickle)."""
-        write_bytes(path, npz_bytes(self.arrays()))
-        return Path(path)
+        """Write the raster NPZ atomically (:func:`snapseg.data.rasters.write_raster`)."""
+        return write_raster(path, self.arrays())
 
     @classmethod
     def load(cls, path: str | Path) -> RasterResult:
-        """Read a raster NPZ written by :meth:`save` (InputError naming the file if it is not one)."""
-        path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise InputError(path, "file does not exist") from None
-        except Exception as e:  # zipfile, zlib and format errors of a damaged file
-            raise InputError(path, f"not a readable raster NPZ ({type(e).__name__}: {e})") from None
-        need = ("surface", "objects", "counts", "observed", "surface_classes", "object_classes", "tile")
-        missing = [k for k in need if k not in arrays]
-        if missing:
-            raise InputError(path, f"raster NPZ lacks arrays {missing}")
-        if tuple(arrays["surface_classes"]) != SURFACE_CLASSES or tuple(arrays["object_classes"]) != OBJECT_CLASSES:
-            raise InputError(path, "raster classes differ from this snapseg's taxonomy")
-        z = arrays.get("z_range", np.array([np.nan, np.nan]))
-        tile = Tile(*[float(v) for v in arrays["tile"]], *[None if math.isnan(v) else float(v) for v in z])
-        if arrays["surface"].shape != tile.shape:
-            raise InputError(path, f"surface shape {arrays['surface'].shape} does not match the tile {tile.shape}")
-        mp = arrays.get("min_points", np.array([1, 2]))
-        counts = arrays["counts"]
+        """Read a raster NPZ written by :meth:`save` (:func:`snapseg.data.rasters.load_raster`: InputError
+        naming the file if it is not one)."""
+        f = load_raster(path)
         return cls(
-            arrays["surface"],
-            arrays["objects"],
-            counts,
-            arrays["observed"],
-            tile,
-            RasterParams(int(mp[0]), int(mp[1])),
-            num_in_tile=int(counts.sum()),
+            f.surface,
+            f.objects,
+            f.counts,
+            f.observed,
+            f.tile,
+            RasterConfig(*f.min_points),
+            num_in_tile=int(f.counts.sum()),
         )
 
 
@@ -207,7 +172,7 @@ def count_nonfinite(xyz: np.ndarray) -> int:
     return int(len(zero) - np.count_nonzero(zero == 0))
 
 
-def bin_points(xyz: np.ndarray, ids: np.ndarray, tile: Tile, params: RasterParams = RasterParams()) -> RasterResult:
+def bin_points(xyz: np.ndarray, ids: np.ndarray, tile: Tile, params: RasterConfig = RasterConfig()) -> RasterResult:
     """Bin points with snapseg class ids into the rasters of ``tile``.
 
     xyz: (N, 3) world coordinates; ids: (N,) integer snapseg ids 0-9, -1 (IGNORED) for labels outside
@@ -251,7 +216,7 @@ def slot_keys(xyz: np.ndarray, ids: np.ndarray, tile: Tile) -> tuple[np.ndarray,
 def finalize(
     hist: np.ndarray,
     tile: Tile,
-    params: RasterParams = RasterParams(),
+    params: RasterConfig = RasterConfig(),
     num_points: int = 0,
     num_in_tile: int | None = None,
     num_nonfinite: int = 0,
@@ -296,7 +261,7 @@ def rasterize(
     (:class:`RasterizeWarning`) when points with non-finite coordinates were dropped or the tile is empty.
     """
     cmap = class_map if isinstance(class_map, ClassMap) else get_class_map(class_map)
-    result = bin_points(xyz, cmap.apply(labels), tile, RasterParams(min_surface_points, object_min_points))
+    result = bin_points(xyz, cmap.apply(labels), tile, RasterConfig(min_surface_points, object_min_points))
     for message in result_warnings(result):
         warnings.warn(message, RasterizeWarning, stacklevel=2)
     return result

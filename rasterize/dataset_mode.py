@@ -14,9 +14,12 @@ from pathlib import Path
 
 from snapseg.data.classes import get_class_map
 from snapseg.data.dataset import POINT_KINDS, DatasetReader
+from snapseg.geo.georef import same_crs
 from snapseg.infra.errors import InputError
+from snapseg.infra.progress import bar as progress_bar
 
-from .core import RasterParams, bin_points, result_warnings
+from .core import RasterConfig, bin_points, result_warnings
+from .plan import inspect_file
 from .sources import PointSource, load_sources
 
 
@@ -33,7 +36,7 @@ class _Job:
     segment: str
     kind: str
     tiles: list[str]  # tile ids still to do
-    params: RasterParams
+    params: RasterConfig
 
 
 def _run_job(job: _Job) -> tuple[list[Path], list[str]]:
@@ -69,12 +72,8 @@ def _run_job(job: _Job) -> tuple[list[Path], list[str]]:
 def _las_origin(path: Path, reader: DatasetReader) -> tuple[float, float, float]:
     """LAS/LAZ files of a dataset hold CRS coordinates: check the header's CRS against the dataset's and
     return the dataset origin to subtract (docs/format.md, Points)."""
-    from .stream import inspect_file
-
     crs, georef = inspect_file(path).crs, reader.georef
     if crs is not None and georef.crs is not None:
-        from snapseg.geo.georef import same_crs
-
         want = georef.pyproj_crs()
         if not same_crs(crs, want):
             raise InputError(
@@ -89,7 +88,7 @@ def rasterize_dataset(
     root: str | Path,
     kind: str = "lidar",
     workers: int = 1,
-    params: RasterParams = RasterParams(),
+    params: RasterConfig = RasterConfig(),
     overwrite: bool = False,
     progress: bool = True,
 ) -> DatasetSummary:
@@ -98,8 +97,6 @@ def rasterize_dataset(
     ``workers`` > 1 runs segments in that many processes. Segments without point files of ``kind``
     are skipped with a warning. Returns the paths written and skipped and the warnings.
     """
-    from snapseg.infra.progress import bar as progress_bar
-
     if kind not in POINT_KINDS:
         raise InputError(root, f"unknown point kind {kind!r}; expected one of {POINT_KINDS}")
     if workers < 1:

@@ -1,5 +1,5 @@
-"""Tile lists for many-tile rasterization: a CSV, GeoJSON rectangles, or tiles placed along lines (GeoJSON
-LineStrings or a dataset's camera trajectories).
+"""Tile lists for many-tile rasterization: a CSV or GeoJSON rectangles (tiles placed along lines or camera
+trajectories: :mod:`rasterize.tiles_along`).
 
 CSV: header ``id,cx,cy,yaw`` plus optional ``length,width,cell`` columns (world metres, yaw in radians
 CCW from world +x, as ``--tile``); a missing optional value takes the CLI default. GeoJSON: a
@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from snapseg.geo.tiles import Tile
+from snapseg.infra.atomic import write_text
 from snapseg.infra.errors import InputError
 
 _ID = re.compile(r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]*$")
@@ -30,14 +31,14 @@ _RECT_TOL = 1e-6  # relative tolerance of the rectangle test and of snapping ext
 
 
 @dataclass(frozen=True)
-class TileDefaults:
+class TileListConfig:
     """What a tile list does not say: extents (m), cell (m) and the world z-range of every tile."""
 
-    length: float = 64.0
-    width: float = 16.0
-    cell: float = 0.2
-    z_min: float | None = None
-    z_max: float | None = None
+    length: float = 64.0  # tile length L along its own +x (m), where the list gives none
+    width: float = 16.0  # tile width W along its own +y (m), where the list gives none
+    cell: float = 0.2  # cell size (m), where the list gives none
+    z_min: float | None = None  # keep points with world z >= z_min (None: unbounded)
+    z_max: float | None = None  # keep points with world z <= z_max (None: unbounded)
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,7 @@ class NamedTile:
     tile: Tile
 
 
-def read_tiles(path: str | Path, defaults: TileDefaults = TileDefaults()) -> tuple[list[NamedTile], str | None]:
+def read_tiles(path: str | Path, defaults: TileListConfig = TileListConfig()) -> tuple[list[NamedTile], str | None]:
     """Read a ``.csv`` or ``.geojson``/``.json`` tile list -> (tiles, CRS text of a GeoJSON ``crs`` member or None).
 
     Every problem is an InputError naming the file and the row (CSV line number) or feature index.
@@ -77,7 +78,7 @@ def read_tiles(path: str | Path, defaults: TileDefaults = TileDefaults()) -> tup
     return [t for _, t in tiles], crs
 
 
-def _tile(
+def make_tile(
     path: Path,
     where: str,
     tid: Any,
@@ -87,7 +88,7 @@ def _tile(
     length: float,
     width: float,
     cell: float,
-    defaults: TileDefaults,
+    defaults: TileListConfig,
 ) -> NamedTile:
     tid = str(tid).strip()
     if not _ID.match(tid):
@@ -99,7 +100,7 @@ def _tile(
     return NamedTile(tid, tile)
 
 
-def _read_csv(path: Path, text: str, defaults: TileDefaults) -> list[tuple[str, NamedTile]]:
+def _read_csv(path: Path, text: str, defaults: TileListConfig) -> list[tuple[str, NamedTile]]:
     rows = csv.reader(text.splitlines())
     header = [h.strip() for h in next(rows, [])]
     missing = [c for c in CSV_REQUIRED if c not in header]
@@ -135,7 +136,7 @@ def _read_csv(path: Path, text: str, defaults: TileDefaults) -> list[tuple[str, 
         out.append(
             (
                 where,
-                _tile(
+                make_tile(
                     path,
                     where,
                     rec["id"],
@@ -152,8 +153,8 @@ def _read_csv(path: Path, text: str, defaults: TileDefaults) -> list[tuple[str, 
     return out
 
 
-def _read_geojson(path: Path, text: str, defaults: TileDefaults) -> tuple[list[tuple[str, NamedTile]], str | None]:
-    doc = _geojson(path, text)
+def _read_geojson(path: Path, text: str, defaults: TileListConfig) -> tuple[list[tuple[str, NamedTile]], str | None]:
+    doc = read_geojson(path, text)
     out = []
     for i, feat in enumerate(doc.get("features", [])):
         where = f"feature {i}"
@@ -167,14 +168,14 @@ def _read_geojson(path: Path, text: str, defaults: TileDefaults) -> tuple[list[t
         if isinstance(cell, bool) or not isinstance(cell, (int, float)):
             raise InputError(path, f"{where}: cell {cell!r} is not a number")
         cx, cy, yaw, length, width = _rectangle(path, where, geom.get("coordinates"), float(cell))
-        out.append((where, _tile(path, where, props["id"], cx, cy, yaw, length, width, float(cell), defaults)))
+        out.append((where, make_tile(path, where, props["id"], cx, cy, yaw, length, width, float(cell), defaults)))
     return out, _crs_name(path, doc)
 
 
 _GEOMETRIES = ("Point", "MultiPoint", "LineString", "MultiLineString", "Polygon", "MultiPolygon", "GeometryCollection")
 
 
-def _geojson(path: Path, text: str) -> dict:
+def read_geojson(path: Path, text: str) -> dict:
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
@@ -236,128 +237,8 @@ def _snap(extent: float, cell: float) -> float:
     return n * cell if n and abs(extent / cell - n) <= _RECT_TOL * max(1.0, n) else extent
 
 
-# --- tiles along lines -----------------------------------------------------------------------------------
-def tiles_along_lines(path: str | Path, spacing: float, defaults: TileDefaults = TileDefaults()) -> list[NamedTile]:
-    """Tiles every ``spacing`` m of arc length along each GeoJSON LineString / MultiLineString, from 0 m
-    at the first vertex, centred on the line with +x along the local direction of the segment they lie on.
-
-    Ids are ``l<feature>-<part>-<k>`` (``<k>``: index along the part, 5 digits).
-    """
-    path = Path(path)
-    if not (spacing > 0 and math.isfinite(spacing)):
-        raise InputError("--spacing", f"must be a positive number of metres, got {spacing}")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read line file: {e}") from None
-    doc = _geojson(path, text)
-    tiles = []
-    for i, feat in enumerate(doc["features"]):
-        geom = feat.get("geometry") if isinstance(feat, dict) else None
-        kind = geom.get("type") if isinstance(geom, dict) else None
-        if kind not in ("LineString", "MultiLineString"):
-            raise InputError(path, f"feature {i}: geometry must be a LineString or MultiLineString")
-        parts = [geom.get("coordinates")] if kind == "LineString" else geom.get("coordinates")
-        for j, part in enumerate(parts or []):
-            try:
-                xy = np.asarray(part, np.float64)[:, :2]
-            except (TypeError, IndexError, ValueError):
-                raise InputError(path, f"feature {i}: coordinates are not a list of [x, y]") from None
-            if len(xy) < 2 or not np.isfinite(xy).all():
-                raise InputError(path, f"feature {i}: a line needs at least 2 finite vertices")
-            for k, (cx, cy, yaw) in enumerate(_stations(xy, spacing)):
-                where = f"feature {i}"
-                tiles.append(
-                    _tile(
-                        path,
-                        where,
-                        f"l{i}-{j}-{k:05d}",
-                        cx,
-                        cy,
-                        yaw,
-                        defaults.length,
-                        defaults.width,
-                        defaults.cell,
-                        defaults,
-                    )
-                )
-    if not tiles:
-        raise InputError(path, "no line to place tiles on")
-    return tiles
-
-
-def tiles_along_trajectory(
-    dataset: str | Path, spacing: float, defaults: TileDefaults = TileDefaults()
-) -> tuple[list[NamedTile], str | None]:
-    """Tiles every ``spacing`` m along the camera trajectories of a snapseg dataset -> (tiles, CRS or None).
-
-    A trajectory is one ``sequence``: the camera centres (translation of ``world_T_cam``) of its views in
-    all segments, in order of ``time`` (then view id). Views taken at the same time (the cameras of a rig,
-    or one view listed by two segments) are one position, the mean of their centres; a position equal to
-    the one before (a stopped vehicle) is dropped. Tiles follow :func:`tiles_along_lines` on that polyline:
-    from its first position, centred on it, yaw along the travel. Centres are in the points' frame: local
-    dataset metres plus the dataset's georeferencing origin (its CRS is returned, for the CRS check).
-    Ids are ``<sequence>-<k>`` (``<k>``: index along the sequence, 5 digits; characters other than letters,
-    digits and ``._-`` in the sequence name become ``_``). A sequence with fewer than two distinct
-    positions gives no tile.
-    """
-    from snapseg.data.dataset import DatasetReader
-
-    if not (spacing > 0 and math.isfinite(spacing)):
-        raise InputError("--spacing", f"must be a positive number of metres, got {spacing}")
-    reader = DatasetReader(dataset, check_files=False)  # poses only: images need not be there
-    path = Path(dataset)
-    seqs: dict[str, list[tuple[float, str, float, float]]] = {}
-    for seg in reader.segments():
-        for v in seg.views:
-            centre = np.asarray(v.world_T_cam, np.float64)[:3, 3]
-            seqs.setdefault(v.sequence, []).append((v.time, v.id, float(centre[0]), float(centre[1])))
-    georef = getattr(reader, "georef", None)
-    origin = np.zeros(2) if georef is None else np.asarray(georef.origin[:2], np.float64)
-    names: dict[str, str] = {}
-    tiles = []
-    for seq in sorted(seqs):
-        name = re.sub(r"[^A-Za-z0-9_.\-]", "_", seq).lstrip(".") or "_"
-        if name in names.values():  # two sequence names that differ only in replaced characters
-            name = f"{name}_{len(names)}"
-        names[seq] = name
-        recs = sorted(seqs[seq])
-        times = np.array([r[0] for r in recs], np.float64)
-        xy = np.array([r[2:] for r in recs], np.float64)
-        first = np.flatnonzero(np.concatenate([[True], times[1:] != times[:-1]]))
-        xy = np.add.reduceat(xy, first, axis=0) / np.diff(np.append(first, len(xy)))[:, None]  # mean per time
-        xy = xy[np.concatenate([[True], np.any(xy[1:] != xy[:-1], axis=1)])]
-        for k, (cx, cy, yaw) in enumerate(_stations(xy, spacing) if len(xy) >= 2 else []):
-            tiles.append(
-                _tile(
-                    path,
-                    f"sequence {seq!r}",
-                    f"{name}-{k:05d}",
-                    cx + origin[0],
-                    cy + origin[1],
-                    yaw,
-                    defaults.length,
-                    defaults.width,
-                    defaults.cell,
-                    defaults,
-                )
-            )
-    if not tiles:
-        raise InputError(path, "no camera trajectory to place tiles on (no sequence with two distinct positions)")
-    return tiles, None if georef is None else georef.crs
-
-
-def _stations(xy: np.ndarray, spacing: float) -> list[tuple[float, float, float]]:
-    """(x, y, yaw) every ``spacing`` m along the polyline xy (V, 2), from its first vertex."""
-    from snapseg.importers.layout import stations_along
-
-    return [(float(x), float(y), float(a)) for x, y, a in stations_along(xy, spacing)]
-
-
 def write_tiles_csv(path: str | Path, tiles: list[NamedTile]) -> None:
     """Write a tile list CSV (all columns; floats with repr precision, so it reads back exactly)."""
-    from snapseg.infra.atomic import write_text
-
     lines = [",".join(CSV_REQUIRED + CSV_OPTIONAL)]
     for t in tiles:
         g = t.tile

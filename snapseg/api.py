@@ -10,7 +10,7 @@
     api.report(ft)
 
 The settings classes are the stages' own (``PretrainConfig``, ``LocalizeOptions``, ``FinetuneConfig``,
-``RasterParams``), reachable here; the CLI subcommands are thin layers over the same functions, and
+``RasterConfig``), reachable here; the CLI subcommands are thin layers over the same functions, and
 ``snapseg <stage> --print-config`` prints a settings object the way :func:`load_settings` reads it back.
 Stage packages are imported only when a call needs them. docs/api.md walks through it.
 """
@@ -28,7 +28,7 @@ _SETTINGS = {
     "PretrainConfig": "pretrain.config",
     "LocalizeOptions": "localize.run",
     "FinetuneConfig": "finetune.options",
-    "RasterParams": "rasterize.core",
+    "RasterConfig": "rasterize.core",
     "MapperConfig": "snapseg.model",
     "LayoutOptions": "snapseg.importers.layout",
 }
@@ -103,11 +103,11 @@ def rasterize(
     overwrite: bool = False,
     progress: bool = False,
 ) -> RasterizeResult:
-    """Ground-truth rasters of every tile of the dataset (``params``: a ``RasterParams``)."""
-    from rasterize.core import RasterParams
+    """Ground-truth rasters of every tile of the dataset (``params``: a ``RasterConfig``)."""
+    from rasterize.core import RasterConfig
     from rasterize.dataset_mode import rasterize_dataset
 
-    s = rasterize_dataset(_root(data), kind, workers, params or RasterParams(), overwrite, progress)
+    s = rasterize_dataset(_root(data), kind, workers, params or RasterConfig(), overwrite, progress)
     return RasterizeResult(DatasetFolder(_root(data)), s.written, s.skipped, s.warnings)
 
 

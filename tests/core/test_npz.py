@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rasterize import RasterResult, bin_points
-from rasterize.core import RasterParams
+from rasterize.core import RasterConfig
 from snapseg.geo.tiles import Tile
 from snapseg.infra.npz import npz_bytes
 
@@ -16,7 +16,7 @@ from snapseg.infra.npz import npz_bytes
 def test_raster_save_holds_what_savez_compressed_holds(tmp_path):
     rng = np.random.default_rng(2)
     xyz = np.column_stack([rng.uniform(-5, 5, 500), rng.uniform(-3, 3, 500), rng.uniform(0, 3, 500)])
-    r = bin_points(xyz, rng.integers(-1, 10, 500), Tile(0.0, 0.0, 0.2, 8.0, 4.0, 0.5, z_min=0.5), RasterParams(1, 2))
+    r = bin_points(xyz, rng.integers(-1, 10, 500), Tile(0.0, 0.0, 0.2, 8.0, 4.0, 0.5, z_min=0.5), RasterConfig(1, 2))
     np.savez_compressed(tmp_path / "ref.npz", **r.arrays())
     r.save(tmp_path / "fast.npz")
     with np.load(tmp_path / "ref.npz") as a, np.load(tmp_path / "fast.npz") as b:

@@ -17,10 +17,11 @@ import pytest
 
 from helpers.fault_run import kill_when
 from rasterize import RasterResult, bin_points
-from rasterize.core import RasterParams
+from rasterize.core import RasterConfig
 from rasterize.sources import PointSource, load_sources
-from rasterize.stream import rasterize_tiles
-from rasterize.tiles_list import NamedTile, TileDefaults, read_tiles, tiles_along_lines
+from rasterize.stream import StreamConfig, rasterize_tiles
+from rasterize.tiles_along import tiles_along_lines
+from rasterize.tiles_list import NamedTile, TileListConfig, read_tiles
 from snapseg.cli import main
 from snapseg.data.classes import get_class_map
 from snapseg.geo.tiles import Tile
@@ -66,7 +67,7 @@ def tiles_csv(folder: Path) -> Path:
     return p
 
 
-def expected(files: list[Path], tile: Tile, params: RasterParams = RasterParams()) -> RasterResult:
+def expected(files: list[Path], tile: Tile, params: RasterConfig = RasterConfig()) -> RasterResult:
     """The single-tile path on all points of all files."""
     pts = load_sources([PointSource(p, ASPRS) for p in files])
     return bin_points(pts.xyz, pts.ids, tile, params)
@@ -110,11 +111,11 @@ def test_tiles_across_chunks_and_files_equal_single_tile_path(tmp_path, capsys):
     )
     assert code == 0, err
     assert "1 of 4 tiles have no point inside (empty rasters: d;" in err
-    tiles, _ = read_tiles(tmp_path / "tiles.csv", TileDefaults(z_min=0.5, z_max=4.5))
+    tiles, _ = read_tiles(tmp_path / "tiles.csv", TileListConfig(z_min=0.5, z_max=4.5))
     got = load_dir(out)
     assert sorted(got) == ["a", "b", "c", "d"]
     for t in tiles:
-        exp = expected(files, t.tile, RasterParams(1, 1))
+        exp = expected(files, t.tile, RasterConfig(1, 1))
         assert_same(got[t.id], exp)
     a = expected(files[:1], tiles[0].tile).num_in_tile
     assert 0 < a < got["a"].num_in_tile  # a really straddles the two files
@@ -125,7 +126,7 @@ def test_tiles_across_chunks_and_files_equal_single_tile_path(tmp_path, capsys):
     assert props["a"]["points"] == int(got["a"].counts.sum())
     assert props["a"]["observed_share"] == pytest.approx(got["a"].observed.mean(), abs=1e-6)
     # the index is itself a tile list (rectangle footprints) giving the same tiles back
-    again, crs = read_tiles(out / "index.geojson", TileDefaults(z_min=0.5, z_max=4.5))
+    again, crs = read_tiles(out / "index.geojson", TileListConfig(z_min=0.5, z_max=4.5))
     assert crs == "urn:ogc:def:crs:EPSG::28992"
     for t, u in zip(tiles, again):
         assert t.id == u.id and u.tile.shape == t.tile.shape
@@ -163,7 +164,8 @@ def test_shuffled_tasks_and_workers_give_identical_output(tmp_path):
     tiles, _ = read_tiles(tiles_csv(tmp_path))
     runs = {}
     for name, kw in {"w1": dict(workers=1), "w2": dict(workers=2), "shuffled": dict(workers=1, shuffle_seed=3)}.items():
-        rasterize_tiles(files, tiles, ASPRS, tmp_path / name, chunk_points=500, task_chunks=2, progress=False, **kw)
+        config = StreamConfig(chunk_points=500, task_chunks=2, progress=False, **kw)
+        rasterize_tiles(files, tiles, ASPRS, tmp_path / name, config)
         runs[name] = load_dir(tmp_path / name)
     for name in ("w2", "shuffled"):
         assert sorted(runs[name]) == sorted(runs["w1"])
@@ -177,17 +179,10 @@ def test_dask_cluster_equals_process_pool(tmp_path):
 
     files = collection(tmp_path, n=3000)
     tiles, _ = read_tiles(tiles_csv(tmp_path))
-    rasterize_tiles(files, tiles, ASPRS, tmp_path / "pool", workers=2, chunk_points=500, progress=False)
+    rasterize_tiles(files, tiles, ASPRS, tmp_path / "pool", StreamConfig(workers=2, chunk_points=500, progress=False))
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
-        rasterize_tiles(
-            files,
-            tiles,
-            ASPRS,
-            tmp_path / "dask",
-            scheduler=cluster.scheduler_address,
-            chunk_points=500,
-            progress=False,
-        )
+        config = StreamConfig(scheduler=cluster.scheduler_address, chunk_points=500, progress=False)
+        rasterize_tiles(files, tiles, ASPRS, tmp_path / "dask", config)
     pool, dask = load_dir(tmp_path / "pool"), load_dir(tmp_path / "dask")
     assert sorted(pool) == sorted(dask) == ["a", "b", "c", "d"]
     for tid in pool:
@@ -275,7 +270,7 @@ def test_kill_then_rerun_completes_identically(tmp_path, capsys):
     assert main([*argv, "--out", str(clean)]) == 0
     # slowed after every task, killed once a (done after part0 and part1) is written; c waits for part2
     kill_when(
-        [*argv, "--out", str(killed)], lambda: (killed / "a.npz").exists(), slow=[("rasterize.stream", "run_task", 0.4)]
+        [*argv, "--out", str(killed)], lambda: (killed / "a.npz").exists(), slow=[("rasterize.runner", "run_task", 0.4)]
     )
     assert not (killed / "c.npz").exists() and not (killed / "index.geojson").exists()
     capsys.readouterr()
@@ -400,7 +395,7 @@ def _view(vid: str, seq: str, time: float, x: float, y: float):
 
 
 def test_tiles_from_trajectory(tmp_path, capsys):
-    from rasterize.tiles_list import tiles_along_trajectory
+    from rasterize.tiles_along import tiles_along_trajectory
     from snapseg.data.dataset import DatasetWriter, Segment, TileRecord
     from snapseg.geo.georef import Georef
 
@@ -449,13 +444,13 @@ def test_tiles_from_trajectory(tmp_path, capsys):
 
 def test_finalize_sparse_equals_finalize():
     from rasterize.core import SLOTS, finalize
-    from rasterize.stream import finalize_sparse
+    from rasterize.merge import finalize_sparse
 
     rng = np.random.default_rng(5)
     tile = Tile(3.0, -2.0, 0.4, 8.0, 4.0, 0.5)
     rows, cols = tile.shape
     for trial in range(30):
-        params = RasterParams(int(rng.integers(1, 4)), int(rng.integers(1, 4)))
+        params = RasterConfig(int(rng.integers(1, 4)), int(rng.integers(1, 4)))
         hist = np.zeros(rows * cols * SLOTS, np.uint32)
         k = int(rng.integers(0, 300)) if trial else 0  # trial 0: an empty tile
         idx = rng.integers(0, rows * cols, k) * SLOTS + rng.integers(0, SLOTS, k)
@@ -486,7 +481,7 @@ def test_rasterizer_does_not_import_torch():
 
 def test_grid_candidates_hold_every_kept_point():
     from rasterize.core import cell_keys
-    from rasterize.stream import TileGrid
+    from rasterize.index import TileGrid
 
     rng = np.random.default_rng(9)
     tiles = [

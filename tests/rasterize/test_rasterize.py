@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from rasterize import RasterizeWarning, RasterParams, RasterResult, bin_points, cell_keys, rasterize
+from rasterize import RasterConfig, RasterizeWarning, RasterResult, bin_points, cell_keys, rasterize
 from snapseg.data.classes import ClassMap
 from snapseg.geo.tiles import Tile
 
@@ -61,14 +61,14 @@ def test_majority_ties_thresholds_and_ignored():
 
 def test_min_surface_points_and_object_min_points():
     xyz, ids = points_in(SMALL, [(0, 0, ROAD, 2), (0, 1, CROSSWALK, 1), (0, 1, ROAD, 1), (0, 2, LIGHT, 3)])
-    r = bin_points(xyz, ids, SMALL, RasterParams(min_surface_points=3, object_min_points=3))
+    r = bin_points(xyz, ids, SMALL, RasterConfig(min_surface_points=3, object_min_points=3))
     assert r.surface[0, :3].tolist() == [255, 255, 255]  # 2 points < 3
     assert r.objects[0, 2, LIGHT - 5]
-    r = bin_points(xyz, ids, SMALL, RasterParams(min_surface_points=2, object_min_points=4))
+    r = bin_points(xyz, ids, SMALL, RasterConfig(min_surface_points=2, object_min_points=4))
     assert r.surface[0, :3].tolist() == [ROAD, ROAD, 255]  # tie crosswalk/road -> road (earlier)
     assert not r.objects.any()
     with pytest.raises(ValueError):
-        RasterParams(min_surface_points=0)
+        RasterConfig(min_surface_points=0)
 
 
 def test_cell_boundaries_are_half_open():
@@ -190,7 +190,7 @@ def test_matches_brute_force_and_tile_world_to_cell(seed):
     world[: n // 3] = corner
     xyz = np.column_stack([world, rng.uniform(-1, 3, n)])
     ids = rng.integers(-1, 10, n).astype(np.int16)
-    params = RasterParams(int(rng.integers(1, 3)), int(rng.integers(1, 4)))
+    params = RasterConfig(int(rng.integers(1, 3)), int(rng.integers(1, 4)))
     r = bin_points(xyz, ids, tile, params)
     counts, surface, objects, observed = brute_force(
         xyz, ids, tile, params.min_surface_points, params.object_min_points
@@ -210,7 +210,7 @@ def test_matches_brute_force_and_tile_world_to_cell(seed):
 def test_save_load_roundtrip(tmp_path):
     tile = Tile(1.0, 2.0, 0.5, 4.0, 2.0, 0.5, z_min=-1.0, z_max=3.0)
     xyz, ids = points_in(tile, [(0, 0, ROAD, 3), (1, 2, POLE, 2), (3, 7, -1, 1)])
-    r = bin_points(xyz, ids, tile, RasterParams(1, 2))
+    r = bin_points(xyz, ids, tile, RasterConfig(1, 2))
     path = r.save(tmp_path / "r.npz")
     with np.load(path, allow_pickle=False) as z:
         assert z["surface"].dtype == np.uint8 and z["objects"].dtype == bool and z["counts"].dtype == np.uint32
