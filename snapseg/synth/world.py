@@ -175,36 +175,42 @@ def generate_street(rng: np.random.Generator) -> Street:
                 y0 += strip
             ya, yb = sorted((s * y0, s * (hw + sw)))
             b.slab(walk, x0, x1, ya, yb, -0.3, curb_h)
-        if opening:
-            # the cross street continues away from the main road, with a zebra and sidewalks
-            croad = b.new_object(
-                ROAD, Material(T.ASPHALT, asphalt, params=(chw, lane_w, 1, 0.0)), yaw=math.pi / 2, origin=(xi, 0.0, 0.0)
-            )
-            z0, z1 = hw + 0.6, hw + 3.6
-            for ya, yb in ((hw, z0), (z1, DEPTH)):
-                ya, yb = sorted((s * ya, s * yb))
-                b.slab(croad, xi - chw, xi + chw, ya, yb, -0.3, 0.0)
-            ya, yb = sorted((s * z0, s * z1))
-            b.slab(
-                b.new_object(CROSSWALK, zebra, yaw=math.pi / 2, origin=(xi, 0.0, 0.0)),
-                xi - chw,
-                xi + chw,
-                ya,
-                yb,
-                -0.3,
-                0.0,
-            )
-            for sx in (-1, 1):
-                xa, xb = sorted((xi + sx * chw, xi + sx * (chw + 0.15)))
-                xc, xd = sorted((xi + sx * (chw + 0.15), xi + sx * (chw + sw)))
-                c2 = b.new_object(CURB, curb_mat)
-                ya2, yb2 = sorted((s * hw, s * DEPTH))
-                b.slab(c2, xa, xb, ya2, yb2, -0.3, curb_h)
-                ya3, yb3 = sorted((s * (hw + 0.15), s * DEPTH))
-                b.slab(b.new_object(SIDEWALK, pave_mat), xc, xd, ya3, yb3, -0.3, curb_h)
+        if opening:  # the cross street continues away from the main road, with a zebra and sidewalks
+            _cross_street(st, s, asphalt, zebra, curb_mat, pave_mat)
         _lots(st, rng, s)
     _furniture(st, rng, cws)
     return st
+
+
+def _cross_street(st: Street, s: int, asphalt, zebra: Material, curb_mat: Material, pave_mat: Material) -> None:
+    """The cross street of an intersection on side ``s`` (+1 left, -1 right): road, zebra, curbs, sidewalks."""
+    b, hw, lane_w, curb_h, sw = st.static, st.half_width, st.lane_width, st.curb_height, st.sidewalk_width
+    xi, chw = st.crossing_x, st.cross_half_width
+    croad = b.new_object(
+        ROAD, Material(T.ASPHALT, asphalt, params=(chw, lane_w, 1, 0.0)), yaw=math.pi / 2, origin=(xi, 0.0, 0.0)
+    )
+    z0, z1 = hw + 0.6, hw + 3.6
+    for ya, yb in ((hw, z0), (z1, DEPTH)):
+        ya, yb = sorted((s * ya, s * yb))
+        b.slab(croad, xi - chw, xi + chw, ya, yb, -0.3, 0.0)
+    ya, yb = sorted((s * z0, s * z1))
+    b.slab(
+        b.new_object(CROSSWALK, zebra, yaw=math.pi / 2, origin=(xi, 0.0, 0.0)),
+        xi - chw,
+        xi + chw,
+        ya,
+        yb,
+        -0.3,
+        0.0,
+    )
+    for sx in (-1, 1):
+        xa, xb = sorted((xi + sx * chw, xi + sx * (chw + 0.15)))
+        xc, xd = sorted((xi + sx * (chw + 0.15), xi + sx * (chw + sw)))
+        c2 = b.new_object(CURB, curb_mat)
+        ya2, yb2 = sorted((s * hw, s * DEPTH))
+        b.slab(c2, xa, xb, ya2, yb2, -0.3, curb_h)
+        ya3, yb3 = sorted((s * (hw + 0.15), s * DEPTH))
+        b.slab(b.new_object(SIDEWALK, pave_mat), xc, xd, ya3, yb3, -0.3, curb_h)
 
 
 def _lots(st: Street, rng: np.random.Generator, s: int) -> None:
@@ -398,7 +404,7 @@ def _street_lights(st: Street, rng: np.random.Generator, y_furn: float, blocked:
 
 
 def _signs(st: Street, rng: np.random.Generator, y_furn: float, blocked: list) -> None:
-    """Signs (some changeable between captures), drawn per capture from ``st.signs``."""
+    """Traffic signs along both sidewalks, into ``st.signs`` (each capture draws which ones it shows)."""
     z = st.curb_height
     n_signs = int(rng.integers(3, 7))
     for i in range(n_signs):
@@ -497,55 +503,65 @@ def capture_mesh(st: Street, rng: np.random.Generator, season: str, is_map: bool
             zt,
         )
     for tr in st.trees:
-        c1, c2 = SPECIES[tr.species]
-        if tr.species != "conifer":
-            if season == "autumn":
-                c1 = tuple(0.5 * a + 0.5 * bb for a, bb in zip(c1, tr.autumn))
-                c2 = tr.autumn
-            elif season == "winter":
-                c1, c2 = (0.33, 0.3, 0.22), (0.25, 0.22, 0.16)
-            elif season == "spring":
-                c1 = tuple(min(1.0, v * 1.3) for v in c1)
-        trunk = b.new_object(TREE, Material(T.BARK, _col(rng, (0.3, 0.22, 0.15), 0.03)))
-        r = tr.crown_r
-        top = tr.z + tr.trunk_h
-        b.cylinder(trunk, 0.12 + 0.04 * r, tr.z - 0.05, top + r * 0.5, tr.x, tr.y, 8)
-        crown = b.new_object(
-            TREE, Material(T.FOLIAGE, _col(rng, c1, 0.03), _col(rng, c2, 0.03)), origin=(tr.x, tr.y, top)
-        )
-        if tr.species == "round":
-            b.sphere(crown, (r, r, r * 0.9), (tr.x, tr.y, top + r * 0.8))
-        elif tr.species == "conifer":
-            b.cone(crown, r * 0.8, r * 3.0, (tr.x, tr.y, top - 0.8 + r * 1.5))
-        elif tr.species == "column":
-            b.sphere(crown, (r * 0.6, r * 0.6, r * 1.8), (tr.x, tr.y, top + r * 1.5))
-        else:
-            for dx, dy, dz, k in ((0.4, 0.0, 0.7, 0.75), (-0.35, 0.3, 0.9, 0.7), (0.0, -0.35, 1.4, 0.65)):
-                b.sphere(crown, (r * k,) * 3, (tr.x + dx * r, tr.y + dy * r, top + dz * r))
+        _tree(b, rng, tr, season)
     for x, y, yaw in st.parking:
         if rng.random() < 0.55:
             _car(b, rng, x + float(rng.uniform(-0.8, 0.8)), y, yaw)
     for x, y in st.clutter:
         if rng.random() < 0.6:
             _clutter(b, rng, x + float(rng.uniform(-1, 1)), y, st.curb_height)
-    for x, y, z, facing, style, size, bar, pole_c in st.signs:
+    for sign in st.signs:
         if is_map or rng.random() < 0.8:
-            face, border, res = SIGN_STYLES[style]
-            pole = b.new_object(POLE, Material(T.METAL, pole_c))
-            h = 2.2 + size
-            b.cylinder(pole, 0.05, z, z + h + size, x, y, 8)
-            plate_obj = b.new_object(
-                TRAFFIC_SIGN,
-                Material(T.SIGN, face, border, (size, float(bar), 0, 0)),
-                yaw=facing - math.pi / 2,
-                origin=(x + 0.08 * math.cos(facing), y + 0.08 * math.sin(facing), z + h),
-            )
-            centre = (x + 0.08 * math.cos(facing), y + 0.08 * math.sin(facing), z + h)
-            if res == 4 and style == 5:  # rectangular information sign
-                b.box(plate_obj, (size * 1.8, 0.04, size * 1.2), centre, yaw=facing - math.pi / 2)
-            else:
-                b.plate(plate_obj, size, 0.04, centre, facing, res)
+            _sign(b, *sign)
     return st.static.extend(b).finish()
+
+
+def _tree(b: MeshBuilder, rng: np.random.Generator, tr: Tree, season: str) -> None:
+    """One tree in ``season``: its trunk and its crown (deciduous crowns change colour)."""
+    c1, c2 = SPECIES[tr.species]
+    if tr.species != "conifer":
+        if season == "autumn":
+            c1 = tuple(0.5 * a + 0.5 * bb for a, bb in zip(c1, tr.autumn))
+            c2 = tr.autumn
+        elif season == "winter":
+            c1, c2 = (0.33, 0.3, 0.22), (0.25, 0.22, 0.16)
+        elif season == "spring":
+            c1 = tuple(min(1.0, v * 1.3) for v in c1)
+    trunk = b.new_object(TREE, Material(T.BARK, _col(rng, (0.3, 0.22, 0.15), 0.03)))
+    r = tr.crown_r
+    top = tr.z + tr.trunk_h
+    b.cylinder(trunk, 0.12 + 0.04 * r, tr.z - 0.05, top + r * 0.5, tr.x, tr.y, 8)
+    crown = b.new_object(TREE, Material(T.FOLIAGE, _col(rng, c1, 0.03), _col(rng, c2, 0.03)), origin=(tr.x, tr.y, top))
+    if tr.species == "round":
+        b.sphere(crown, (r, r, r * 0.9), (tr.x, tr.y, top + r * 0.8))
+    elif tr.species == "conifer":
+        b.cone(crown, r * 0.8, r * 3.0, (tr.x, tr.y, top - 0.8 + r * 1.5))
+    elif tr.species == "column":
+        b.sphere(crown, (r * 0.6, r * 0.6, r * 1.8), (tr.x, tr.y, top + r * 1.5))
+    else:
+        for dx, dy, dz, k in ((0.4, 0.0, 0.7, 0.75), (-0.35, 0.3, 0.9, 0.7), (0.0, -0.35, 1.4, 0.65)):
+            b.sphere(crown, (r * k,) * 3, (tr.x + dx * r, tr.y + dy * r, top + dz * r))
+
+
+def _sign(
+    b: MeshBuilder, x: float, y: float, z: float, facing: float, style: int, size: float, bar: bool, pole_c
+) -> None:
+    """One traffic sign on its pole (an entry of ``Street.signs``)."""
+    face, border, res = SIGN_STYLES[style]
+    pole = b.new_object(POLE, Material(T.METAL, pole_c))
+    h = 2.2 + size
+    b.cylinder(pole, 0.05, z, z + h + size, x, y, 8)
+    plate_obj = b.new_object(
+        TRAFFIC_SIGN,
+        Material(T.SIGN, face, border, (size, float(bar), 0, 0)),
+        yaw=facing - math.pi / 2,
+        origin=(x + 0.08 * math.cos(facing), y + 0.08 * math.sin(facing), z + h),
+    )
+    centre = (x + 0.08 * math.cos(facing), y + 0.08 * math.sin(facing), z + h)
+    if res == 4 and style == 5:  # rectangular information sign
+        b.box(plate_obj, (size * 1.8, 0.04, size * 1.2), centre, yaw=facing - math.pi / 2)
+    else:
+        b.plate(plate_obj, size, 0.04, centre, facing, res)
 
 
 def _car(b: MeshBuilder, rng: np.random.Generator, x: float, y: float, yaw: float) -> None:
