@@ -292,13 +292,8 @@ class SegmentBuilder:
         return out
 
     # --- all ---------------------------------------------------------------------------------
-    def build(self) -> tuple[Segment, list[Query]]:
-        shots = self.map_views()
-        tiles = self.tiles()
-        aerial, a_rgb, a_cls, origin = self.aerial(tiles)
-        xyz, lab = self.lidar()
-        self.sfm(shots)
-        queries = self.queries(tiles)
+    def write_contact_sheet(self, shots, tiles, a_rgb, a_cls, origin, xyz, lab) -> None:
+        """contact_sheet.png: some map views, the aerial image and classes, the LiDAR's top labels, the tiles."""
         bev = bev_top_labels(xyz, lab, origin, AERIAL_GSD, a_cls.shape)
         polys = [
             (
@@ -319,6 +314,9 @@ class SegmentBuilder:
             f"{self.id} ({self.preset.name}, seed {self.seed}, split {split_of(self.index)})",
         )
         write_contact_sheet(self.folder / "contact_sheet.png", sheet)
+
+    def metadata(self) -> dict:
+        """segment.json's ``meta``: how the segment was generated (seed, street layout, captures, files)."""
         st = self.street
         meta = {
             "generator": "snapseg.synth",
@@ -342,6 +340,17 @@ class SegmentBuilder:
             "depth_scale": DEPTH_SCALE,
             "contact_sheet": f"{self.rel}/contact_sheet.png",
         }
+        return meta
+
+    def build(self) -> tuple[Segment, list[Query]]:
+        shots = self.map_views()
+        tiles = self.tiles()
+        aerial, a_rgb, a_cls, origin = self.aerial(tiles)
+        xyz, lab = self.lidar()
+        self.sfm(shots)
+        queries = self.queries(tiles)
+        self.write_contact_sheet(shots, tiles, a_rgb, a_cls, origin, xyz, lab)
+        meta = self.metadata()
         seg = Segment(
             self.id,
             split_of(self.index),
