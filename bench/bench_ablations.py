@@ -66,7 +66,7 @@ def best_val_loss(run: Path) -> tuple[float, int, float]:
 
 
 def run_variant(name: str, args) -> list[dict]:
-    from localize.run import LocalizeOptions, localize
+    from localize.run import LocalizeConfig, localize
     from pretrain.train import train
 
     run = args.out / name
@@ -76,7 +76,7 @@ def run_variant(name: str, args) -> list[dict]:
     train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
     steps = int(trainer.global_step)
     loss, loss_step, rank = best_val_loss(run)
-    opts = LocalizeOptions(
+    opts = LocalizeConfig(
         solvers=["ransac"],
         modalities=["streetview"],
         num_poses=args.num_poses,

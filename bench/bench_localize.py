@@ -1,6 +1,6 @@
 """RANSAC + grid refinement vs exhaustive FFT voting at the same pose resolution, on the same maps.
 
-Maps: synthetic matching maps of a random smooth texture (localize.evaluate.synthetic_pair) on the paper's
+Maps: synthetic matching maps of a random smooth texture (localize.synthetic.synthetic_pair) on the paper's
 64 x 16 m tile at 0.2 m, a query frustum of SNAP's shape, a known pose per trial, query feature noise.
 Resolution: voting uses 0.2 m (the map cell) x 360/R deg with R = 1440 (0.25 deg, the refinement's step)
 by default; RANSAC uses N hypotheses + the paper's +-4 m / +-5 deg refinement at 0.2 m / 0.25 deg.
@@ -19,8 +19,9 @@ import time
 import numpy as np
 import torch
 
-from localize.evaluate import SolverConfig, align, synthetic_pair
 from localize.metrics import recall
+from localize.solvers import SolverConfig, estimate_pose
+from localize.synthetic import synthetic_pair
 from snapseg.geo.geometry import Pose2
 from snapseg.geo.tiles import Tile
 from snapseg.model import query_grid
@@ -61,7 +62,7 @@ def main() -> None:
         )
         for name, cfg in solvers.items():
             t0 = time.perf_counter()
-            res = align(pair.query, pair.nmap, cfg, torch.Generator().manual_seed(trial))
+            res = estimate_pose(pair.query, pair.nmap, cfg, torch.Generator().manual_seed(trial))
             times[name].append(time.perf_counter() - t0)
             dt, dr = res.pose.error(T)
             errs[name][0].append(float(dt))

@@ -1,8 +1,8 @@
 """`snapseg localize`: evaluate single-image localization of a split's queries with a trained mapper.
 
 OUT/ (written whole, then swapped in; an existing OUT is replaced only with --overwrite):
-  localize.yaml                 the resolved settings (LocalizeOptions; accepted back by --config)
-  errors.csv                    one row per (query, solver, modality, mapper) (columns: localize.evaluate.QueryRecord)
+  localize.yaml                 the resolved settings (LocalizeConfig; accepted back by --config)
+  errors.csv                    one row per (query, solver, modality, mapper) (columns: localize.records.QueryRecord)
   summary.json                  {"<solver>-<modality>": summary, ...}, with --random-control also
                                 "random-<solver>-<modality>" (frozen random-init mapper, first solver and
                                 modality), with --imagenet-control "imagenet-<solver>-<modality>" (the frozen
@@ -23,28 +23,28 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-# LocalizeOptions field -> flag(s): the first name is the one every subcommand shares
+# LocalizeConfig field -> flag(s): the first name is the one every subcommand shares
 FLAG_NAMES = {"solvers": ("solvers", "solver")}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from snapseg.infra.settings import add_settings_arguments
 
-    from .run import LocalizeOptions
+    from .run import LocalizeConfig
 
     p.add_argument("--data", type=Path, required=True, help="dataset folder")
     p.add_argument("--mapper", type=Path, required=True, help="pretraining run folder (or its mapper.json)")
     p.add_argument("--out", type=Path, required=True, help="output folder (written whole)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    add_settings_arguments(p, LocalizeOptions, LocalizeOptions(), FLAG_NAMES)
+    add_settings_arguments(p, LocalizeConfig, LocalizeConfig(), FLAG_NAMES)
 
 
 def settings(args: argparse.Namespace):
     from snapseg.infra import settings as settings_io
 
-    from .run import LocalizeOptions
+    from .run import LocalizeConfig
 
-    return settings_io.resolve(LocalizeOptions, args, LocalizeOptions())
+    return settings_io.resolve(LocalizeConfig, args, LocalizeConfig())
 
 
 def run(args: argparse.Namespace) -> int:

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from .evaluate import QueryRecord
 from .metrics import recall_curve
+from .records import QueryRecord
 
 
 def recall_figure(errors: dict[str, tuple[np.ndarray, np.ndarray]], max_m: float, max_deg: float):

@@ -10,7 +10,7 @@ OUT/ (written whole, then swapped in; an existing OUT is replaced only with --ov
                     origin_crs (the same in the dataset's CRS), crs, cell, shape, channels, modality, tiles
                     used, mapper digest and config, resampling conventions
   preview.png       PCA-to-RGB of the valid cells (north up; invalid cells black)
-  map.yaml          the resolved settings (MapOptions; accepted back by --config)
+  map.yaml          the resolved settings (MapConfig; accepted back by --config)
 """
 
 from __future__ import annotations
@@ -22,21 +22,21 @@ from pathlib import Path
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from snapseg.infra.settings import add_settings_arguments
 
-    from .stitch import MapOptions
+    from .stitch_build import MapConfig
 
     p.add_argument("--data", type=Path, required=True, help="dataset folder")
     p.add_argument("--mapper", type=Path, required=True, help="pretraining run folder (or its mapper.json)")
     p.add_argument("--out", type=Path, required=True, help="output folder (written whole)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    add_settings_arguments(p, MapOptions, MapOptions())
+    add_settings_arguments(p, MapConfig, MapConfig())
 
 
 def settings(args: argparse.Namespace):
     from snapseg.infra import settings as settings_io
 
-    from .stitch import MapOptions
+    from .stitch_build import MapConfig
 
-    return settings_io.resolve(MapOptions, args, MapOptions())
+    return settings_io.resolve(MapConfig, args, MapConfig())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
 
     from .evaluate import VARIANTS
     from .run import read_run, torch_device
-    from .stitch import build_stitched, save_stitched
+    from .stitch_build import build_stitched
+    from .stitch_files import save_stitched
 
     opts = settings(args)
     if args.out.exists() and not args.overwrite:

@@ -101,6 +101,37 @@ def _pool(values: list[Tensor], valid: Tensor, fallback: Tensor) -> Tensor:
     return torch.where(valid.any(0)[:, None], pooled, fallback)
 
 
+def extension_cells(bevs: Sequence[QueryBEV], rel: Pose2, k_last: Tensor, cell: float) -> Tensor:
+    """Lattice cells (M, 2) int64 outside the last frame's grid ``k_last`` that an earlier frame sees validly
+    (the cell containing each of its moved valid points, and their neighbours: no rotation holes), row-major
+    (y, then x)."""
+    near = torch.stack(torch.meshgrid(torch.arange(-1, 2), torch.arange(-1, 2), indexing="xy"), -1).reshape(-1, 2)
+    cand = []
+    for i, b in enumerate(bevs[:-1]):
+        seen = b.points.cpu()[b.valid.cpu()].double()
+        base = torch.floor(rel[i].transform(seen) / cell).long()  # the cell containing each moved point
+        cand.append((base[:, None] + near[None]).reshape(-1, 2))  # and its neighbours: no rotation holes
+    cand = torch.unique(torch.cat(cand), dim=0)
+    own = _Lookup(k_last)(cand) >= 0
+    cand = cand[~own]
+    return cand[torch.as_tensor(np.lexsort((cand[:, 0].numpy(), cand[:, 1].numpy())), dtype=torch.long)]
+
+
+def frame_reads(
+    bevs: Sequence[QueryBEV], rel: Pose2, frame_k: list[Tensor], target: Tensor, cell: float
+) -> tuple[list[Tensor], Tensor]:
+    """Where each frame reads each target cell: per frame the point index (clamped to 0 where it has none),
+    and (F, M) whether that point exists and is valid."""
+    centres = (target.double() + 0.5) * cell  # in the last frame's gravity frame
+    idx, ok = [], []
+    for i, b in enumerate(bevs):
+        k_i = torch.floor(rel[i].inverse().transform(centres) / cell).long()
+        j = _Lookup(frame_k[i])(k_i)
+        idx.append(j.clamp_min(0))
+        ok.append((j >= 0) & b.valid.cpu()[j.clamp_min(0)])
+    return idx, torch.stack(ok)
+
+
 def fuse_queries(
     bevs: Sequence[QueryBEV],
     last_T_frame: Pose2,
@@ -132,25 +163,8 @@ def fuse_queries(
     k_last = frame_k[-1]
     target = k_last
     if extend and len(bevs) > 1:
-        near = torch.stack(torch.meshgrid(torch.arange(-1, 2), torch.arange(-1, 2), indexing="xy"), -1).reshape(-1, 2)
-        cand = []
-        for i, b in enumerate(bevs[:-1]):
-            seen = b.points.cpu()[b.valid.cpu()].double()
-            base = torch.floor(rel[i].transform(seen) / cell).long()  # the cell containing each moved point
-            cand.append((base[:, None] + near[None]).reshape(-1, 2))  # and its neighbours: no rotation holes
-        cand = torch.unique(torch.cat(cand), dim=0)
-        own = _Lookup(k_last)(cand) >= 0
-        cand = cand[~own]
-        cand = cand[torch.as_tensor(np.lexsort((cand[:, 0].numpy(), cand[:, 1].numpy())), dtype=torch.long)]
-        target = torch.cat([k_last, cand])
-    centres = (target.double() + 0.5) * cell  # in the last frame's gravity frame
-    idx, ok = [], []
-    for i, b in enumerate(bevs):
-        k_i = torch.floor(rel[i].inverse().transform(centres) / cell).long()
-        j = _Lookup(frame_k[i])(k_i)
-        idx.append(j.clamp_min(0))
-        ok.append((j >= 0) & b.valid.cpu()[j.clamp_min(0)])
-    ok = torch.stack(ok)
+        target = torch.cat([k_last, extension_cells(bevs, rel, k_last, cell)])
+    idx, ok = frame_reads(bevs, rel, frame_k, target, cell)
     valid = ok.any(0)
     keep = torch.ones(len(target), dtype=torch.bool)
     keep[len(k_last) :] = valid[len(k_last) :]  # extension cells: only where some frame sees them

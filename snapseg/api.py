@@ -5,11 +5,11 @@
     data = api.synth("city", preset="tiny", segments=4)                  # DatasetFolder
     api.rasterize(data)                                                  # RasterizeResult
     run = api.pretrain(data, "run", api.PretrainConfig.preset("tiny"))   # PretrainResult
-    loc = api.localize(data, run, "loc", api.LocalizeOptions(max_queries=4))
+    loc = api.localize(data, run, "loc", api.LocalizeConfig(max_queries=4))
     ft = api.finetune(data, run, "ft", api.FinetuneConfig(max_steps=20))
     api.report(ft)
 
-The settings classes are the stages' own (``PretrainConfig``, ``LocalizeOptions``, ``FinetuneConfig``,
+The settings classes are the stages' own (``PretrainConfig``, ``LocalizeConfig``, ``FinetuneConfig``,
 ``RasterConfig``), reachable here; the CLI subcommands are thin layers over the same functions, and
 ``snapseg <stage> --print-config`` prints a settings object the way :func:`load_settings` reads it back.
 Stage packages are imported only when a call needs them. docs/api.md walks through it.
@@ -26,7 +26,7 @@ from snapseg.data.outputs import DatasetFolder, FinetuneRun, LocalizeRun, Pretra
 
 _SETTINGS = {
     "PretrainConfig": "pretrain.config",
-    "LocalizeOptions": "localize.run",
+    "LocalizeConfig": "localize.run",
     "FinetuneConfig": "finetune.options",
     "RasterConfig": "rasterize.core",
     "MapperConfig": "snapseg.model",
@@ -156,12 +156,13 @@ def localize(
     options: Any = None,
     progress: bool = False,
 ):
-    """Localization of the split's queries (``options``: a ``LocalizeOptions``); returns a LocalizeResult
-    (``summaries``: recall and AUC per solver/modality and controls, ``records``: one per query)."""
-    from localize.run import LocalizeOptions
+    """Localization of the split's queries (``options``: a ``LocalizeConfig``); returns a LocalizeResult
+    (``run``: the LocalizeRun it wrote, ``summaries``: recall and AUC per solver/modality and controls,
+    ``records``: one per query)."""
+    from localize.run import LocalizeConfig
     from localize.run import localize as run_localize
 
-    return run_localize(_root(data), _root(mapper), Path(out), options or LocalizeOptions(), progress=progress)
+    return run_localize(_root(data), _root(mapper), Path(out), options or LocalizeConfig(), progress=progress)
 
 
 @dataclass

@@ -30,7 +30,7 @@ def test_notebook_walkthrough(tmp_path):
         data,
         run,
         tmp_path / "loc",
-        api.LocalizeOptions(
+        api.LocalizeConfig(
             split="test",
             num_poses=100,
             max_queries=2,

@@ -88,7 +88,7 @@ def test_dataset_las_in_another_crs_is_refused(tmp_path, capsys):
 
 
 def test_localization_poses_written_in_crs(tmp_path):
-    from localize.run import poses_crs_csv
+    from localize.report import poses_crs_csv
 
     _dataset(tmp_path, [])
     reader = DatasetReader(tmp_path)

@@ -1,4 +1,4 @@
-"""An independent reference of the localization pose score E, for tests of localize.evaluate.align.
+"""An independent reference of the localization pose score E, for tests of localize.solvers.estimate_pose.
 
 E(T) = mean over valid query points n of the similarity map of n, read bilinearly (border clamp) at the
 map grid position of T p_n. It is computed here from its definition with F.grid_sample and the Tile's

@@ -18,7 +18,9 @@ from torch import nn
 
 from helpers.figure_check import colours, has_colour, legend_pixels, panel_pixels, tab_colour
 from helpers.score_ref import reference_score
-from localize.evaluate import EvalPlan, SolverConfig, align, closest_view, evaluate, map_as_query, map_to_map_gt
+from localize.evaluate import EvalPlan, evaluate
+from localize.records import closest_view
+from localize.solvers import SolverConfig, estimate_pose, map_as_query, map_to_map_gt
 from snapseg.data.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
 from snapseg.data.images import write_image
 from snapseg.geo.geometry import Pose3, gravity_frame
@@ -146,7 +148,7 @@ def test_map_to_map_alignment_recovers_relative_tile_pose():
     )
     assert query.points.shape == (300, 2)  # 16 x 24 cells at stride 2, capped at 300
     nmap = mapper.build_map(TILE, None, None)
-    res = align(
+    res = estimate_pose(
         query,
         nmap,
         SolverConfig(num_poses=1000, log_temperature=3.0, xy_range=1.0, deg_range=2.0),
@@ -170,7 +172,7 @@ def test_map_to_map_alignment_recovers_relative_tile_pose():
 def test_align_returns_the_score_of_its_pose_and_refinement_does_not_lower_it(cfg):
     """res.score is E(res.pose), recomputed from its definition (tests/score_ref.py) with the config's clip
     and masking settings; refinement never lowers E of the coarse pose; without refinement pose = coarse."""
-    from localize.evaluate import synthetic_pair
+    from localize.synthetic import synthetic_pair
     from snapseg.geo.geometry import Pose2
 
     pair = synthetic_pair(
@@ -182,7 +184,7 @@ def test_align_returns_the_score_of_its_pose_and_refinement_does_not_lower_it(cf
         query_points=query_grid(8.0, 72.0, 0.2),
         generator=torch.Generator().manual_seed(0),
     )
-    res = align(pair.query, pair.nmap, cfg, torch.Generator().manual_seed(1))
+    res = estimate_pose(pair.query, pair.nmap, cfg, torch.Generator().manual_seed(1))
     kw = dict(clip_negative=cfg.clip_negative_scores, mask_invalid_cells=cfg.mask_invalid_cells)
     assert res.score == pytest.approx(reference_score(pair.query, pair.nmap, res.pose, **kw), abs=2e-6)
     coarse = reference_score(pair.query, pair.nmap, res.coarse, **kw)
@@ -301,17 +303,17 @@ def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_pat
         classmethod(lambda cls, config, seed, backbone_weights=True: TextureMapper(seed=9)),
     )
     seen: list[tuple[str, float, bool]] = []
-    real_align = loc.align
+    real_estimate = loc.estimate_pose
 
     def spy(query, nmap, config, generator=None):
         seen.append((config.solver, config.log_temperature, config.clip_negative_scores))
-        res = real_align(query, nmap, config, generator)
+        res = real_estimate(query, nmap, config, generator)
         # and the score it reports is E of its pose under that setting
         ref = reference_score(query, nmap, res.pose, clip_negative=config.clip_negative_scores)
         assert res.score == pytest.approx(ref, abs=2e-6)
         return res
 
-    monkeypatch.setattr(loc, "align", spy)
+    monkeypatch.setattr(loc, "estimate_pose", spy)
     base = [
         "localize",
         "--data",
@@ -348,8 +350,8 @@ def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_pat
 
 def test_chance_row_is_the_expected_recall_of_uniform_poses():
     """GT at the centre of a 10 x 10 m tile: P(error < 1 m and < 36 deg) = (pi 1^2 / 100) * (72 / 360)."""
-    from localize.evaluate import QueryRecord, chance_errors
     from localize.metrics import recall
+    from localize.records import QueryRecord, chance_errors
 
     rec = QueryRecord(
         query="q",
@@ -463,20 +465,20 @@ def test_real_mapper_on_tiny_synthetic_city(tmp_path_factory):
 def test_controls_are_the_random_init_and_the_pretraining_start():
     """--random-control: every weight fresh from --seed; --imagenet-control: the mapper as pretraining started it
     (the run's seed, the backbone weights loaded); no imagenet row for a mapper whose backbones had no weights."""
-    from localize.run import LocalizeOptions, RunSettings, _controls
+    from localize.run import LocalizeConfig, RunSettings, controls
     from pretrain.config import PretrainConfig
     from snapseg.model import MapperConfig, NeuralMapper
 
     cfg = MapperConfig.preset("tiny", backbone="efficientnet_lite0", backbone_weights="imagenet")
     run = RunSettings(PretrainConfig.preset("tiny", seed=5, mapper=cfg), 2.0, "test")
-    opts = LocalizeOptions(random_control=True, imagenet_control=True, seed=1)
-    controls = dict(_controls(NeuralMapper(cfg, backbone_weights=False), run, opts))
-    assert list(controls) == ["random", "imagenet"]
+    opts = LocalizeConfig(random_control=True, imagenet_control=True, seed=1)
+    made = dict(controls(NeuralMapper(cfg, backbone_weights=False), run, opts))
+    assert list(made) == ["random", "imagenet"]
     for name, expected in (
         ("random", NeuralMapper.fresh(cfg, 1, backbone_weights=False)),
         ("imagenet", NeuralMapper.fresh(cfg, 5)),
     ):
-        got = controls[name].state_dict()
+        got = made[name].state_dict()
         assert all(torch.equal(v, got[k]) for k, v in expected.state_dict().items()), name
     bare = MapperConfig.preset("tiny")
-    assert [n for n, _ in _controls(NeuralMapper(bare), run, opts)] == ["random"]
+    assert [n for n, _ in controls(NeuralMapper(bare), run, opts)] == ["random"]

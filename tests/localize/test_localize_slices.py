@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from localize.evaluate import QueryRecord
 from localize.metrics import gap_slice, slices, summarize
-from localize.run import variant_summary
+from localize.records import QueryRecord
+from localize.summaries import variant_summary
 
 # six queries: errors, platform, gap (days), closest map view (m, deg)
 ERR_M = [0.5, 3.0, 0.2, 10.0, 2.0, 0.9]

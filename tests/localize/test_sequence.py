@@ -13,8 +13,8 @@ import torch.nn.functional as F
 from test_localize import _cam
 from torch import nn
 
-from localize.evaluate import SolverConfig, align
 from localize.sequences import fuse_queries, relative_poses, sequence_frames
+from localize.solvers import SolverConfig, estimate_pose
 from snapseg.data.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
 from snapseg.data.images import write_image
 from snapseg.geo.geometry import Pose2, Pose3, gravity_frame
@@ -78,8 +78,8 @@ def test_copies_of_one_frame_fuse_to_exactly_that_frame(with_head):
     f = field(torch.from_numpy(tile.cell_centers("world"))).permute(2, 0, 1)
     nmap = NeuralMap(f, torch.ones(tile.shape, dtype=torch.bool), f, tile)
     cfg = SolverConfig(num_poses=300, log_temperature=3.0, xy_range=0.4, deg_range=1.0)
-    a = align(single, nmap, cfg, torch.Generator().manual_seed(5))
-    b = align(fused, nmap, cfg, torch.Generator().manual_seed(5))
+    a = estimate_pose(single, nmap, cfg, torch.Generator().manual_seed(5))
+    b = estimate_pose(fused, nmap, cfg, torch.Generator().manual_seed(5))
     assert torch.equal(a.pose.t, b.pose.t) and torch.equal(a.pose.angle, b.pose.angle) and a.score == b.score
 
 
@@ -172,7 +172,7 @@ def test_rotated_frames_fuse_at_the_nearest_cell_and_localize_as_one_body():
     f = field(torch.from_numpy(tile.cell_centers("world"))).permute(2, 0, 1)
     nmap = NeuralMap(f, torch.ones(tile.shape, dtype=torch.bool), f, tile)
     gt = (tile.world_T_tile(torch.float64).inverse() @ world_last).to(torch.float32)
-    res = align(
+    res = estimate_pose(
         fused,
         nmap,
         SolverConfig(num_poses=1000, log_temperature=3.0, xy_range=0.6, deg_range=2.0),

@@ -11,19 +11,10 @@ import pycolmap  # a dependency (pyproject): a missing one must fail, not skip
 import pytest
 import torch
 
-from localize.sfm_baseline import (
-    MapImage,
-    QueryLocalizer,
-    SfmConfig,
-    SfmMap,
-    colmap_camera,
-    colmap_model,
-    localize_query,
-    neural_map_bytes,
-    spatial_pairs,
-    tile_T_query,
-    uint8_image,
-)
+from localize.sfm_baseline import QueryLocalizer, localize_query, tile_T_query
+from localize.sfm_colmap import SfmConfig, colmap_camera, colmap_model, uint8_image
+from localize.sfm_map import MapImage, SfmMap, spatial_pairs
+from localize.summaries import neural_map_bytes
 from snapseg.geo.cameras import Camera  # noqa: E402
 
 # --------------------------------------------------------------------------------------------
@@ -126,15 +117,15 @@ def test_config_validation():
 
 
 def test_localize_options_accept_sfm_sift():
-    from localize.run import LocalizeOptions, RunSettings, solver_configs
+    from localize.run import LocalizeConfig, RunSettings, solver_configs
     from pretrain.config import PretrainConfig
 
-    opts = LocalizeOptions(solvers=["sfm-sift", "ransac"])
+    opts = LocalizeConfig(solvers=["sfm-sift", "ransac"])
     assert opts.solvers == ["sfm-sift", "ransac"]
     cfgs = solver_configs(opts, RunSettings(PretrainConfig(), 2.0, "default"))
     assert [c.solver for c in cfgs] == ["ransac"]  # sfm-sift runs outside the neural-map solvers
     with pytest.raises(ValueError, match="sfm-orb"):
-        LocalizeOptions(solvers=["sfm-orb"])
+        LocalizeConfig(solvers=["sfm-orb"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -264,19 +255,20 @@ def test_mb_per_tile_of_every_entry(localized, city):
 def test_map_building_and_blank_query(city):
     """Every matching path builds a map of the tile's views; (b) at the function level: a constant image has no
     SIFT keypoints -> a failure with a reason."""
-    from localize.evaluate import EvalPlan, tile_maps
-    from localize.sfm_baseline import _ViewCollector, build_sfm_map
+    from localize.evaluate import EvalPlan, view_selection
+    from localize.sfm_map import build_sfm_map
     from snapseg.data.dataset import DatasetReader
+    from snapseg.data.tile_inputs import tile_inputs
 
     reader = DatasetReader(city)
     seg_id = reader.splits["test"][0]
     tile_id = reader.segment(seg_id).tiles[0].id
-    maps = tile_maps(reader, _ViewCollector(), EvalPlan(variants=["streetview"]), seg_id, tile_id, torch.device("cpu"))
-    views = maps.maps["streetview"][0]
+    inputs = tile_inputs(reader, seg_id, tile_id, view_selection(EvalPlan()), ("streetview",))
+    views = inputs.views
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        smap = build_sfm_map(views, maps.view_poses, tmp, SfmConfig())
+        smap = build_sfm_map(views, inputs.view_poses, tmp, SfmConfig())
         db = pycolmap.Database.open(f"{tmp}/database.db")
         im = next(i for i in db.read_all_images() if i.name == "map_0000.png")
         stored = np.asarray(db.read_keypoints(im.image_id))[:, :2], np.asarray(db.read_descriptors(im.image_id).data)
@@ -295,7 +287,7 @@ def test_map_building_and_blank_query(city):
         SfmConfig(guided=False, exhaustive_max_images=4),
     ):  # COLMAP's matcher on the spatial pairs
         with tempfile.TemporaryDirectory() as tmp:
-            other = build_sfm_map(views, maps.view_poses, tmp, cfg)
+            other = build_sfm_map(views, inputs.view_poses, tmp, cfg)
         assert other.views == len(views) and other.storage_bytes() >= 0
         if cfg.guided:
             assert len(other.points) > 0

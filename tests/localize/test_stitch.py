@@ -11,17 +11,10 @@ import pytest
 import torch
 from scipy.ndimage import map_coordinates
 
-from localize.stitch import (
-    MapOptions,
-    StitchedMapper,
-    WorldGrid,
-    crop_tile,
-    load_stitched,
-    map_meta,
-    sample_cells,
-    save_stitched,
-    stitch,
-)
+from localize.stitch import WorldGrid, crop_tile, sample_cells, stitch
+from localize.stitch_build import MapConfig
+from localize.stitch_files import load_stitched, map_meta, save_stitched
+from localize.stitch_localize import StitchedMapper
 from snapseg.geo.georef import Georef
 from snapseg.geo.tiles import Tile
 from snapseg.infra.errors import InputError
@@ -238,9 +231,9 @@ def test_unreadable_map_folders_are_refused(tmp_path):
 
 def test_map_options_are_checked():
     with pytest.raises(ValueError):
-        MapOptions(modality="lidar")
+        MapConfig(modality="lidar")
     with pytest.raises(ValueError):
-        MapOptions(cell=0.0)
+        MapConfig(cell=0.0)
 
 
 # --- with a real mapper, through the command line ----------------------------------------------------------
@@ -290,7 +283,7 @@ def test_snapseg_map_writes_the_stitched_map_of_the_splits_tiles(city, tmp_path)
     want = [(s.id, t.id) for s in reader.segments(split) for t in s.tiles]
     assert [(t["segment"], t["tile"]) for t in meta["tiles"]] == want
     mapper = NeuralMapper.load(run).eval()
-    from localize.stitch import mapper_digest
+    from localize.stitch_build import mapper_digest
 
     assert meta["mapper"]["digest"] == mapper_digest(mapper) and meta["modality"] == "aerial"
     assert meta["cell"] == reader.segment(want[0][0]).tile(want[0][1]).tile.cell
@@ -347,9 +340,9 @@ def test_stitched_mapper_crops_instead_of_building(city, tmp_path):
     data, run, split = city
     reader = DatasetReader(data)
     mapper = NeuralMapper.load(run).eval()
-    from localize.stitch import build_stitched
+    from localize.stitch_build import build_stitched
 
-    st = build_stitched(reader, mapper, MapOptions(split=split, modality="multi", map_views=2))
+    st = build_stitched(reader, mapper, MapConfig(split=split, modality="multi", map_views=2))
     wrapped = StitchedMapper(mapper, st)
     seg = reader.segments(split)[0]
     tile = seg.tiles[0].tile
@@ -372,10 +365,6 @@ def test_stitched_mapper_crops_instead_of_building(city, tmp_path):
     assert wrapped.config is mapper.config
     with pytest.raises(InputError, match="another mapper"):
         StitchedMapper(NeuralMapper.fresh(MapperConfig.preset("tiny"), 1), st)
-    from localize.evaluate import VARIANTS
-    from localize.stitch import MODALITY_VARIANTS
-
-    assert MODALITY_VARIANTS == tuple(VARIANTS)
 
 
 def test_localize_against_a_stitched_map(city, tmp_path, capsys):
@@ -467,7 +456,7 @@ def test_localize_stitched_evaluates_only_the_segments_on_the_map(tmp_path):
     """A map of one of a split's two segments: only that segment's queries are localized (the others' tiles
     are not on it), and every query of the dataset is still checked."""
     from helpers.pretrain_scene import write_dataset
-    from localize.run import LocalizeOptions, localize
+    from localize.run import LocalizeConfig, localize
     from snapseg.cli import main
     from snapseg.model import MapperConfig, NeuralMapper
 
@@ -495,7 +484,7 @@ def test_localize_stitched_evaluates_only_the_segments_on_the_map(tmp_path):
         data,
         run,
         tmp_path / "loc",
-        LocalizeOptions(stitched=str(tmp_path / "map"), num_poses=100, coarse_to_fine=True, figures=0, chance_draws=0),
+        LocalizeConfig(stitched=str(tmp_path / "map"), num_poses=100, coarse_to_fine=True, figures=0, chance_draws=0),
         progress=False,
     )
     assert {r.segment for r in res.records} == {"s1"} and len(res.records) == 2

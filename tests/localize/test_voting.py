@@ -13,7 +13,8 @@ from torch import Tensor
 
 from helpers.score_ref import reference_score
 from localize import voting
-from localize.evaluate import SolverConfig, align, synthetic_pair
+from localize.solvers import SolverConfig, estimate_pose
+from localize.synthetic import synthetic_pair
 from localize.voting import Template, exhaustive_voting, query_template, rotate_template, rotated_templates
 from snapseg.geo.geometry import Pose2
 from snapseg.geo.tiles import Tile
@@ -95,8 +96,8 @@ def test_voting_and_ransac_agree_on_an_easy_pair():
     T = Pose2.from_xy_angle(5.13, -0.71, -2.3)  # off both grids
     pair = synthetic_pair(TILE, T, dim=8, noise=0.2, query_points=POINTS, map_invalid=0.1, generator=g)
     steps = dict(xy_range=1.0, deg_range=3.0, xy_step=XY_STEP, deg_step=DEG_STEP)
-    vote = align(pair.query, pair.nmap, SolverConfig("voting", num_rotations=72, refine=True, **steps))
-    ransac = align(
+    vote = estimate_pose(pair.query, pair.nmap, SolverConfig("voting", num_rotations=72, refine=True, **steps))
+    ransac = estimate_pose(
         pair.query,
         pair.nmap,
         SolverConfig("ransac", num_poses=2000, log_temperature=3.0, **steps),
