@@ -118,19 +118,7 @@ class ColumnLifter(nn.Module):
         uv, vis = cameras.project(p_cam)
         uv, vis, depth = uv.transpose(0, 1), vis.transpose(0, 1), p_cam[..., 2].transpose(0, 1)  # (P, V, ...)
         ray = p_cam.transpose(0, 1) if cfg.monocular_prior == "ray_mlp" else None  # (P, V, 3) camera frame
-        ok = torch.ones_like(vis[:, 0])  # optional distance filter
-        if v > cfg.views_per_point:
-            dist = torch.cdist(p, centers).masked_fill(~vis, math.inf)  # (P, V)
-            dist, idx = dist.topk(cfg.views_per_point, dim=1, largest=False)
-            uv = uv.gather(1, idx[..., None].expand(-1, -1, 2))
-            depth = depth.gather(1, idx)
-            if ray is not None:
-                ray = ray.gather(1, idx[..., None].expand(-1, -1, 3))
-            vis = torch.isfinite(dist)
-            if cfg.max_view_distance is not None:
-                ok = dist[:, 0] <= cfg.max_view_distance
-        else:
-            idx = torch.arange(v, device=p.device).expand(p.shape[0], v)
+        uv, vis, depth, ray, idx, ok = self._closest_views(p, centers, uv, vis, depth, ray)
         valid = vis.any(1) & ok
         sel = torch.nonzero(valid, as_tuple=True)[0]  # only points seen by a kept view are sampled
         uv, idx, vis, depth = uv[sel], idx[sel], vis[sel], depth[sel]
@@ -156,6 +144,37 @@ class ColumnLifter(nn.Module):
             parts.append(smax[:, None].to(mean.dtype))
         x = torch.cat(parts, -1)
         y = self.mlp(x).float()
+        return self._pool_columns(y, valid, sel, m, k, smax if cfg.monocular_prior == "occupancy" else None)
+
+    def _closest_views(
+        self, p: Tensor, centers: Tensor, uv: Tensor, vis: Tensor, depth: Tensor, ray: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor, Tensor]:
+        """Keep each point's ``views_per_point`` closest seeing views: (uv, vis, depth, ray, view index, ok),
+        per point (P, Kv, ...); ``ok`` (P,) drops points farther than ``max_view_distance`` from every view."""
+        cfg = self.config
+        v = centers.shape[0]
+        ok = torch.ones_like(vis[:, 0])  # optional distance filter
+        if v > cfg.views_per_point:
+            dist = torch.cdist(p, centers).masked_fill(~vis, math.inf)  # (P, V)
+            dist, idx = dist.topk(cfg.views_per_point, dim=1, largest=False)
+            uv = uv.gather(1, idx[..., None].expand(-1, -1, 2))
+            depth = depth.gather(1, idx)
+            if ray is not None:
+                ray = ray.gather(1, idx[..., None].expand(-1, -1, 3))
+            vis = torch.isfinite(dist)
+            if cfg.max_view_distance is not None:
+                ok = dist[:, 0] <= cfg.max_view_distance
+        else:
+            idx = torch.arange(v, device=p.device).expand(p.shape[0], v)
+        return uv, vis, depth, ray, idx, ok
+
+    def _pool_columns(
+        self, y: Tensor, valid: Tensor, sel: Tensor, m: int, k: int, smax: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        """Features (S, C) of the sampled points ``sel`` of M columns of K points -> (M, C) column features and
+        (M,) validity, by the configured column pooling (max; mean; or depth-score softmax, from ``smax``)."""
+        cfg = self.config
+        c = cfg.feature_dim
         any_valid = valid.reshape(m, k).any(1)
         if cfg.column_pooling == "mean":  # the vertical-pooling ablation: mean over the column's valid points
             y = torch.zeros(valid.shape[0], c, dtype=y.dtype, device=y.device).index_copy(0, sel, y)
