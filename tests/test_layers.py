@@ -52,6 +52,13 @@ LAZY_THIRD_PARTY = {
 }
 
 
+# First-party imports kept inside a function, each with its reason.
+LAZY_FIRST_PARTY = {
+    # Tile stays numpy-only: the rasterizer's worker processes never import torch (1 s and 230 MB each).
+    ("snapseg.geo.tiles", "snapseg.geo.geometry"),
+}
+
+
 def is_entry(module: str) -> bool:
     """Command-line entry modules: imported by `snapseg --help`, so they import their stage in `run`."""
     last = module.rsplit(".", 1)[-1]
@@ -141,7 +148,7 @@ def violations(sources: dict[str, tuple[str, bool]]) -> list[str]:
                         (module, line, "stage"),
                         f"{module}:{line}: stage {stage} imports {target} (not a declared contract)",
                     )
-            if nested and not as_string and not is_entry(module):
+            if nested and not as_string and not is_entry(module) and (module, target) not in LAZY_FIRST_PARTY:
                 found.setdefault(
                     (module, line, "hoist"),
                     f"{module}:{line}: imports {target} inside a function (hoist it to the top)",

@@ -21,8 +21,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .geometry import Pose2
-
 if TYPE_CHECKING:
     import torch
 
@@ -80,6 +78,8 @@ class Tile:
     def world_T_tile(self, dtype: torch.dtype | None = None) -> Pose2:
         """The tile's pose in the world (``dtype`` default float64)."""
         import torch
+
+        from .geometry import Pose2  # lazy: geometry imports torch (see the docstring of _xp)
 
         return Pose2.from_xy_angle(self.cx, self.cy, self.yaw, dtype=dtype or torch.float64)
 
