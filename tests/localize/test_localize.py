@@ -1,118 +1,52 @@
-"""Localization loop, map-to-map alignment and the `snapseg localize` CLI, with a texture mapper.
-
-The texture mapper satisfies the NeuralMapper contract (build_map / build_query) with features read
-from one fixed smooth random field of WORLD xy, so frames and bookkeeping are tested independently of
-the learned mapper.
+"""Localization loop, map-to-map alignment and the `snapseg localize` CLI, with a field mapper
+(helpers.localize_fakes.FieldMapper: features of one fixed smooth random field of WORLD xy, so frames and
+bookkeeping are tested independently of the learned mapper).
 """
 
 import csv
 import json
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
-from torch import nn
 
 from helpers.figure_check import colours, has_colour, legend_pixels, panel_pixels, tab_colour
+from helpers.localize_fakes import (
+    DAY,
+    TILE,
+    FieldMapper,
+    cam_pose,
+    one_tile_dataset,
+    query_view,
+    snapseg_cli,
+    tiny_city,
+)
 from helpers.score_ref import reference_score
 from localize.evaluate import EvalPlan, evaluate
 from localize.records import closest_view
 from localize.solvers import SolverConfig, estimate_pose, map_as_query, map_to_map_gt
-from snapseg.data.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
-from snapseg.data.images import write_image
-from snapseg.geo.geometry import Pose3, gravity_frame
+from snapseg.geo.geometry import Pose3
 from snapseg.geo.tiles import Tile
-from snapseg.model import NeuralMap, QueryBEV, query_grid
-
-
-class TextureMapper(nn.Module):
-    """Matching features = normalised sums of random sinusoids of world xy (wavelengths 1.5-4 m)."""
-
-    def __init__(self, dim: int = 8, modalities=("streetview", "aerial"), seed: int = 0):
-        super().__init__()
-        g = torch.Generator().manual_seed(seed)
-        ang = torch.rand(dim, 6, generator=g) * 2 * math.pi
-        k = 2 * math.pi / (1.5 + 2.5 * torch.rand(dim, 6, generator=g))
-        self.register_buffer("freq", torch.stack([torch.cos(ang), torch.sin(ang)], -1) * k[..., None])
-        self.register_buffer("phase", torch.rand(dim, 6, generator=g) * 2 * math.pi)
-        self.config = SimpleNamespace(modalities=list(modalities))
-        self.calls: list[tuple[bool, bool]] = []
-
-    def field(self, xy: torch.Tensor) -> torch.Tensor:
-        f = torch.cos(torch.einsum("...j,ckj->...ck", xy.double(), self.freq.double()) + self.phase).sum(-1)
-        return F.normalize(f.float(), dim=-1)
-
-    def build_map(self, tile, views, aerial, train=False):
-        self.calls.append((views is not None, aerial is not None))
-        f = self.field(torch.from_numpy(tile.cell_centers("world"))).permute(2, 0, 1)
-        valid = torch.ones(tile.shape, dtype=torch.bool)
-        return NeuralMap(f, valid, f, tile)
-
-    def build_query(self, view, z_offset=0.0):
-        pts = query_grid(8.0, 72.0, 0.2)
-        world_T_grav = gravity_frame(view.world_T_cam.to(torch.float64)[0]).to_pose2()
-        f = self.field(world_T_grav.transform(pts.double()))
-        return QueryBEV(pts, f, torch.ones(len(pts), dtype=torch.bool), f)
-
-
-def _cam(x: float, y: float, heading: float, z: float = 1.5) -> np.ndarray:
-    fwd = np.array([math.cos(heading), math.sin(heading), 0.0])
-    right = np.array([math.sin(heading), -math.cos(heading), 0.0])
-    T = np.eye(4)
-    T[:3, :3] = np.stack([right, [0, 0, -1.0], fwd], 1)
-    T[:3, 3] = [x, y, z]
-    return T
-
-
-TILE = Tile(10.0, 5.0, 0.3, length=16.0, width=8.0, cell=0.2)
+from snapseg.model import query_grid
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("locdata")
-    w = DatasetWriter(root, "loc")
-    cam = CameraSpec("pinhole", 16, 12, 10.0, 10.0, 8.0, 6.0)
-    img = np.zeros((12, 16, 3), np.uint8)
-    write_image(root / "img.png", img)
-    write_image(root / "aerial.png", np.zeros((40, 40, 3), np.uint8))
-    day = 86400.0
-    views = [
-        View(
-            f"v{i}",
-            "img.png",
-            cam,
-            _cam(*TILE.tile_to_world(np.array([-6.0 + 3 * i, -3.5])), TILE.yaw + 1.2),
-            100 * day + i,
-            "car",
-            "s0",
-            "c0",
-        )
-        for i in range(5)
-    ]
-    seg = Segment(
-        "seg0", "test", views, [TileRecord("t0", TILE)], [Aerial("a0", "aerial.png", (-10.0, 30.0), 1.0, 90 * day)]
-    )
-    w.write_segment(seg)
     rng = np.random.default_rng(0)
     queries = []
     for i in range(3):  # cameras near either end of the tile, looking inwards (most of the frustum on the map)
         side = 1 if i % 2 else -1
         xy = TILE.tile_to_world(np.array([side * rng.uniform(4, 6), rng.uniform(-2, 2)]))
         heading = TILE.yaw + (math.pi if side > 0 else 0.0) + rng.uniform(-0.35, 0.35)
-        v = View(f"q{i}", "img.png", cam, _cam(*xy, heading), 130 * day, "backpack", "s1", "c1")
-        queries.append(Query(f"q{i}", "seg0", "t0", v))
-    w.write_queries(queries)
-    w.write_index({"test": ["seg0"]})
-    return root
+        queries.append(query_view(f"q{i}", xy, heading, 130 * DAY, "backpack", "s1", "c1"))
+    return one_tile_dataset(tmp_path_factory.mktemp("locdata"), "loc", queries)
 
 
 def test_evaluate_localizes_every_query_with_both_solvers_and_variants(dataset):
     from snapseg.data.dataset import DatasetReader
 
-    mapper = TextureMapper()
+    mapper = FieldMapper()
     plan = EvalPlan(
         [
             SolverConfig("ransac", num_poses=500, log_temperature=3.0, xy_range=0.6, deg_range=5.0),
@@ -134,14 +68,14 @@ def test_evaluate_localizes_every_query_with_both_solvers_and_variants(dataset):
 
 
 def test_closest_view_distance_and_axis_angle():
-    q = Pose3.from_matrix(torch.as_tensor(_cam(0, 0, 0.0)))
-    views = Pose3.from_matrix(torch.as_tensor(np.stack([_cam(3, 4, math.pi / 2), _cam(10, 0, 0.0)])))
+    q = Pose3.from_matrix(torch.as_tensor(cam_pose(0, 0, 0.0)))
+    views = Pose3.from_matrix(torch.as_tensor(np.stack([cam_pose(3, 4, math.pi / 2), cam_pose(10, 0, 0.0)])))
     d, a = closest_view(q, views)
     assert d == pytest.approx(5.0) and a == pytest.approx(90.0)
 
 
 def test_map_to_map_alignment_recovers_relative_tile_pose():
-    mapper = TextureMapper(seed=3)
+    mapper = FieldMapper(seed=3)
     tile2 = Tile(11.3, 4.2, 0.3 + math.radians(7), length=9.6, width=6.4, cell=0.2)
     query = map_as_query(
         mapper.build_map(tile2, None, None), stride=2, max_points=300, generator=torch.Generator().manual_seed(0)
@@ -210,37 +144,31 @@ class _Spy:
 def test_cli_writes_errors_summaries_and_figures(dataset, tmp_path, monkeypatch):
     import localize.figures as cli
     import snapseg.model
-    from snapseg.cli import main
 
-    monkeypatch.setattr(snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: TextureMapper()))
+    monkeypatch.setattr(snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: FieldMapper()))
     recall_spy, map_spy = _Spy(cli.recall_figure), _Spy(cli.map_figure)
     monkeypatch.setattr(cli, "recall_figure", recall_spy)
     monkeypatch.setattr(cli, "map_figure", map_spy)
     out = tmp_path / "loc"
-    rc = main(
-        [
-            "localize",
-            "--data",
-            str(dataset),
-            "--mapper",
-            str(tmp_path),
-            "--out",
-            str(out),
-            "--solver",
-            "ransac,voting",
-            "--modalities",
-            "multi,aerial",
-            "--num-poses",
-            "500",
-            "--num-rotations",
-            "72",
-            "--refine-range",
-            "0.6,5",
-            "--log-temperature",
-            "3",
-            "--figures",
-            "1",
-        ]
+    rc = snapseg_cli(
+        "localize",
+        dataset,
+        tmp_path,
+        out,
+        "--solver",
+        "ransac,voting",
+        "--modalities",
+        "multi,aerial",
+        "--num-poses",
+        "500",
+        "--num-rotations",
+        "72",
+        "--refine-range",
+        "0.6,5",
+        "--log-temperature",
+        "3",
+        "--figures",
+        "1",
     )
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -296,11 +224,11 @@ def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_pat
     cfg = PretrainConfig.preset("tiny", clip_negative_scores=False, init_log_temperature=1.25)
     (run / "pretrain.json").write_text(cfg.to_json())
     (run / "objective.json").write_text(json.dumps({"log_temperature": 3.5, "clip_negative_scores": False}))
-    monkeypatch.setattr(snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: TextureMapper()))
+    monkeypatch.setattr(snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: FieldMapper()))
     monkeypatch.setattr(
         snapseg.model.NeuralMapper,
         "fresh",
-        classmethod(lambda cls, config, seed, backbone_weights=True: TextureMapper(seed=9)),
+        classmethod(lambda cls, config, seed, backbone_weights=True: FieldMapper(seed=9)),
     )
     seen: list[tuple[str, float, bool]] = []
     real_estimate = loc.estimate_pose
@@ -389,21 +317,8 @@ def test_chance_row_is_the_expected_recall_of_uniform_poses():
 
 
 def test_cli_rejects_unknown_solver(dataset, tmp_path, capsys):
-    from snapseg.cli import main
 
-    rc = main(
-        [
-            "localize",
-            "--data",
-            str(dataset),
-            "--mapper",
-            str(tmp_path),
-            "--out",
-            str(tmp_path / "o"),
-            "--solver",
-            "magic",
-        ]
-    )
+    rc = snapseg_cli("localize", dataset, tmp_path, tmp_path / "o", "--solver", "magic")
     err = capsys.readouterr().err
     assert rc == 2 and "solvers: unknown value(s) ['magic']" in err
     assert not (tmp_path / "o").exists()
@@ -412,43 +327,27 @@ def test_cli_rejects_unknown_solver(dataset, tmp_path, capsys):
 @pytest.mark.slow
 def test_real_mapper_on_tiny_synthetic_city(tmp_path_factory):
     """End to end with an untrained NeuralMapper (tiny preset) on the synthetic city: bookkeeping only."""
-    from snapseg import synth
-    from snapseg.cli import main
-    from snapseg.model import MapperConfig, NeuralMapper
-
-    data = synth.generate(tmp_path_factory.mktemp("city"), preset="tiny", segments=2, seed=0)
-    run = tmp_path_factory.mktemp("run")
-    torch.manual_seed(0)
-    NeuralMapper(MapperConfig.preset("tiny")).save(run)
+    data, run, split = tiny_city(tmp_path_factory.mktemp("city"), tmp_path_factory.mktemp("run"))
     out = run / "loc"
-    from snapseg.data.dataset import DatasetReader
-
-    reader = DatasetReader(data)
-    split = next(s for s, ids in reader.splits.items() if any(q.segment in ids for q in reader.queries()))
-    rc = main(
-        [
-            "localize",
-            "--data",
-            str(data),
-            "--mapper",
-            str(run),
-            "--out",
-            str(out),
-            "--split",
-            split,
-            "--solver",
-            "ransac,voting",
-            "--num-poses",
-            "200",
-            "--num-rotations",
-            "36",
-            "--coarse-to-fine",
-            "--max-queries",
-            "2",
-            "--figures",
-            "1",
-            "--random-control",
-        ]
+    rc = snapseg_cli(
+        "localize",
+        data,
+        run,
+        out,
+        "--split",
+        split,
+        "--solver",
+        "ransac,voting",
+        "--num-poses",
+        "200",
+        "--num-rotations",
+        "36",
+        "--coarse-to-fine",
+        "--max-queries",
+        "2",
+        "--figures",
+        "1",
+        "--random-control",
     )
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())

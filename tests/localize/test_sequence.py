@@ -4,43 +4,35 @@ frame's gravity frame, and `snapseg localize --sequence N` end to end."""
 import csv
 import json
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from test_localize import _cam
 from torch import nn
 
+from helpers.localize_fakes import (
+    CELL,
+    DAY,
+    TILE,
+    Field,
+    FieldMapper,
+    cam_pose,
+    one_tile_dataset,
+    query_view,
+    snapseg_cli,
+    tiny_city,
+)
 from localize.sequences import fuse_queries, relative_poses, sequence_frames
 from localize.solvers import SolverConfig, estimate_pose
-from snapseg.data.dataset import Aerial, CameraSpec, DatasetWriter, Query, Segment, TileRecord, View
-from snapseg.data.images import write_image
+from snapseg.data.dataset import CameraSpec, Query, View
 from snapseg.geo.geometry import Pose2, Pose3, gravity_frame
 from snapseg.geo.tiles import Tile
 from snapseg.model import NeuralMap, QueryBEV, query_grid
 
-CELL = 0.2
-
 
 def _world_T_grav(T: np.ndarray) -> Pose2:
     return gravity_frame(Pose3.from_matrix(torch.as_tensor(T))).to_pose2()
-
-
-class Field:
-    """Smooth random features of world xy: normalised sums of sinusoids (wavelengths 1.5-4 m)."""
-
-    def __init__(self, dim: int = 8, seed: int = 0):
-        g = torch.Generator().manual_seed(seed)
-        ang = torch.rand(dim, 6, generator=g) * 2 * math.pi
-        k = 2 * math.pi / (1.5 + 2.5 * torch.rand(dim, 6, generator=g))
-        self.freq = torch.stack([torch.cos(ang), torch.sin(ang)], -1).double() * k[..., None].double()
-        self.phase = (torch.rand(dim, 6, generator=g) * 2 * math.pi).double()
-
-    def __call__(self, xy: torch.Tensor) -> torch.Tensor:
-        f = torch.cos(torch.einsum("...j,ckj->...ck", xy.double(), self.freq) + self.phase).sum(-1)
-        return F.normalize(f.float(), dim=-1)
 
 
 def _frame_bev(features_of_world, T: np.ndarray, depth: float = 6.0, invalid: torch.Tensor | None = None) -> QueryBEV:
@@ -56,7 +48,7 @@ def _frame_bev(features_of_world, T: np.ndarray, depth: float = 6.0, invalid: to
 # ---------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("with_head", [False, True], ids=["pooled-matching", "matching-head"])
 def test_copies_of_one_frame_fuse_to_exactly_that_frame(with_head):
-    T = _cam(3.0, -1.0, 0.4)
+    T = cam_pose(3.0, -1.0, 0.4)
     invalid = torch.rand(len(query_grid(6.0, 72.0, CELL)), generator=torch.Generator().manual_seed(0)) < 0.2
     single = _frame_bev(Field(), T, invalid=invalid)
     head = nn.Linear(8, 8).requires_grad_(False)
@@ -84,7 +76,7 @@ def test_copies_of_one_frame_fuse_to_exactly_that_frame(with_head):
 
 
 def test_one_frame_is_its_own_sequence():
-    bev = _frame_bev(Field(), _cam(0.0, 0.0, 1.0))
+    bev = _frame_bev(Field(), cam_pose(0.0, 0.0, 1.0))
     fused = fuse_queries([bev], Pose2.identity(1, dtype=torch.float64))  # cell inferred: 0.2
     assert torch.equal(fused.points, bev.points) and torch.equal(fused.features, bev.features)
 
@@ -117,10 +109,10 @@ def test_shifted_frames_put_every_feature_at_its_world_point(first):
     feature either frame saw at world point X sits at X in the fused grid, the overlap is the cell-wise
     max, and the fused cells are exactly the union of the world cells the frames saw."""
     world = _lattice_world_field()
-    last_T = _cam(4 * CELL, 10 * CELL, math.pi / 2)  # gravity frame = world axes, origin on a lattice corner
+    last_T = cam_pose(4 * CELL, 10 * CELL, math.pi / 2)  # gravity frame = world axes, origin on a lattice corner
     # (cells x, cells y, heading): 0.6 m left and 2.4 m behind it looking the same way, or 3 m ahead of it
     # looking across its frustum from its left (+90 deg) or right (-90 deg)
-    first_T = _cam(first[0] * CELL, first[1] * CELL, first[2])
+    first_T = cam_pose(first[0] * CELL, first[1] * CELL, first[2])
     invalid = torch.zeros(len(query_grid(6.0, 72.0, CELL)), dtype=torch.bool)
     invalid[::7] = True
     b0 = _frame_bev(world, first_T, invalid=invalid)
@@ -151,7 +143,7 @@ def test_rotated_frames_fuse_at_the_nearest_cell_and_localize_as_one_body():
     field = Field(seed=2)
     tile = Tile(2.0, 1.0, 0.25, length=24.0, width=12.0, cell=CELL)
     poses = [
-        _cam(*tile.tile_to_world(np.array(xy)), tile.yaw + h)
+        cam_pose(*tile.tile_to_world(np.array(xy)), tile.yaw + h)
         for xy, h in (([-7.0, -2.5], 0.1), ([-4.5, -1.0], 0.5), ([-2.0, 0.5], 0.8))
     ]
     bevs = [_frame_bev(field, T) for T in poses]
@@ -202,118 +194,58 @@ def test_sequence_frames_take_the_queries_before_in_time_of_the_same_sequence_an
 # ---------------------------------------------------------------------------------------------------
 # (c) the CLI
 # ---------------------------------------------------------------------------------------------------
-class FieldMapper(nn.Module):
-    """build_map / build_query reading Field() of world xy (no matching head: fused matching is pooled)."""
-
-    def __init__(self):
-        super().__init__()
-        self.field = Field()
-        self.config = SimpleNamespace(modalities=["streetview", "aerial"])
-        self.queries = 0
-
-    def build_map(self, tile, views, aerial, train=False):
-        f = self.field(torch.from_numpy(tile.cell_centers("world"))).permute(2, 0, 1)
-        return NeuralMap(f, torch.ones(tile.shape, dtype=torch.bool), f, tile)
-
-    def build_query(self, view, z_offset=0.0):
-        self.queries += 1
-        pts = query_grid(6.0, 72.0, CELL)
-        f = self.field(gravity_frame(view.world_T_cam.to(torch.float64)[0]).to_pose2().transform(pts.double()))
-        return QueryBEV(pts, f, torch.ones(len(pts), dtype=torch.bool), f)
-
-
-TILE = Tile(10.0, 5.0, 0.3, length=16.0, width=8.0, cell=CELL)
-
-
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """One tile; four queries of one backpack sequence walking along it, a car query of another sequence."""
-    root = tmp_path_factory.mktemp("seqdata")
-    w = DatasetWriter(root, "seq")
-    cam = CameraSpec("pinhole", 16, 12, 10.0, 10.0, 8.0, 6.0)
-    write_image(root / "img.png", np.zeros((12, 16, 3), np.uint8))
-    write_image(root / "aerial.png", np.zeros((40, 40, 3), np.uint8))
-    day = 86400.0
-    views = [
-        View(
-            f"v{i}",
-            "img.png",
-            cam,
-            _cam(*TILE.tile_to_world(np.array([-6.0 + 3 * i, -3.5])), TILE.yaw + 1.2),
-            100 * day + i,
-            "car",
-            "map",
-            "c0",
-        )
-        for i in range(5)
-    ]
-    aerial = Aerial("a0", "aerial.png", (-10.0, 30.0), 1.0, 90 * day)
-    seg = Segment("seg0", "test", views, [TileRecord("t0", TILE)], [aerial])
-    w.write_segment(seg)
-    queries = []
-    for i in range(4):  # walking along +x of the tile, turning slightly; ids out of time order
-        v = View(
+    queries = [  # walking along +x of the tile, turning slightly; ids out of time order
+        query_view(
             f"w{3 - i}",
-            "img.png",
-            cam,
-            _cam(*TILE.tile_to_world(np.array([-6.0 + 1.0 * i, -1.0 + 0.3 * i])), TILE.yaw + 0.1 * i),
-            100.5 * day + i,
+            TILE.tile_to_world(np.array([-6.0 + 1.0 * i, -1.0 + 0.3 * i])),
+            TILE.yaw + 0.1 * i,
+            100.5 * DAY + i,
             "backpack",
             "walk",
             "c1",
         )
-        queries.append(Query(v.id, "seg0", "t0", v))
-    v = View(
-        "car0",
-        "img.png",
-        cam,
-        _cam(*TILE.tile_to_world(np.array([5.0, 1.0])), TILE.yaw + math.pi),
-        160 * day,
-        "car",
-        "drive",
-        "c2",
+        for i in range(4)
+    ]
+    car = query_view(
+        "car0", TILE.tile_to_world(np.array([5.0, 1.0])), TILE.yaw + math.pi, 160 * DAY, "car", "drive", "c2"
     )
-    queries.append(Query("car0", "seg0", "t0", v))
-    w.write_queries(queries)
-    w.write_index({"test": ["seg0"]})
-    return root
+    return one_tile_dataset(tmp_path_factory.mktemp("seqdata"), "seq", [*queries, car], map_sequence="map")
 
 
 def test_cli_sequence_localizes_fused_queries_under_seq_keys(dataset, tmp_path, monkeypatch):
     import snapseg.model
-    from snapseg.cli import main
 
     mappers = []
     monkeypatch.setattr(
-        snapseg.model.NeuralMapper, "load", classmethod(lambda cls, path: mappers.append(FieldMapper()) or mappers[-1])
+        snapseg.model.NeuralMapper,
+        "load",
+        classmethod(lambda cls, path: mappers.append(FieldMapper(query_depth=6.0)) or mappers[-1]),
     )
     out = tmp_path / "loc"
-    rc = main(
-        [
-            "localize",
-            "--data",
-            str(dataset),
-            "--mapper",
-            str(tmp_path),
-            "--out",
-            str(out),
-            "--sequence",
-            "3",
-            "--solver",
-            "ransac",
-            "--modalities",
-            "multi",
-            "--num-poses",
-            "300",
-            "--refine-range",
-            "0.6,2",
-            "--log-temperature",
-            "3",
-            "--figures",
-            "1",
-            "--chance-draws",
-            "0",
-        ]
+    rc = snapseg_cli(
+        "localize",
+        dataset,
+        tmp_path,
+        out,
+        "--sequence",
+        "3",
+        "--solver",
+        "ransac",
+        "--modalities",
+        "multi",
+        "--num-poses",
+        "300",
+        "--refine-range",
+        "0.6,2",
+        "--log-temperature",
+        "3",
+        "--figures",
+        "1",
+        "--chance-draws",
+        "0",
     )
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -332,54 +264,36 @@ def test_cli_sequence_localizes_fused_queries_under_seq_keys(dataset, tmp_path, 
 
 
 def test_cli_rejects_a_sequence_below_one(dataset, tmp_path, capsys):
-    from snapseg.cli import main
 
-    rc = main(
-        ["localize", "--data", str(dataset), "--mapper", str(tmp_path), "--out", str(tmp_path / "o"), "--sequence", "0"]
-    )
+    rc = snapseg_cli("localize", dataset, tmp_path, tmp_path / "o", "--sequence", "0")
     assert rc == 2 and "sequence must be >= 1" in capsys.readouterr().err
 
 
 def test_cli_sequence_on_the_tiny_synthetic_city(tmp_path_factory):
     """End to end with an untrained NeuralMapper (tiny preset): its query cell and matching head (~12 s on a
     shared 2-core machine, so not marked slow)."""
-    from snapseg import synth
-    from snapseg.cli import main
-    from snapseg.data.dataset import DatasetReader
-    from snapseg.model import MapperConfig, NeuralMapper
-
-    data = synth.generate(tmp_path_factory.mktemp("city"), preset="tiny", segments=2, seed=0)
-    run = tmp_path_factory.mktemp("run")
-    torch.manual_seed(0)
-    NeuralMapper(MapperConfig.preset("tiny")).save(run)
-    reader = DatasetReader(data)
-    split = next(s for s, ids in reader.splits.items() if any(q.segment in ids for q in reader.queries()))
+    data, run, split = tiny_city(tmp_path_factory.mktemp("city"), tmp_path_factory.mktemp("run"))
     out = run / "loc"
-    rc = main(
-        [
-            "localize",
-            "--data",
-            str(data),
-            "--mapper",
-            str(run),
-            "--out",
-            str(out),
-            "--split",
-            split,
-            "--sequence",
-            "2",
-            "--solver",
-            "ransac",
-            "--modalities",
-            "multi",
-            "--num-poses",
-            "200",
-            "--coarse-to-fine",
-            "--figures",
-            "0",
-            "--chance-draws",
-            "0",
-        ]
+    rc = snapseg_cli(
+        "localize",
+        data,
+        run,
+        out,
+        "--split",
+        split,
+        "--sequence",
+        "2",
+        "--solver",
+        "ransac",
+        "--modalities",
+        "multi",
+        "--num-poses",
+        "200",
+        "--coarse-to-fine",
+        "--figures",
+        "0",
+        "--chance-draws",
+        "0",
     )
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())

@@ -11,6 +11,7 @@ import pycolmap  # a dependency (pyproject): a missing one must fail, not skip
 import pytest
 import torch
 
+from helpers.localize_fakes import save_untrained_mapper, snapseg_cli
 from localize.sfm_baseline import QueryLocalizer, localize_query, tile_T_query
 from localize.sfm_colmap import SfmConfig, colmap_camera, colmap_model, uint8_image
 from localize.sfm_map import MapImage, SfmMap, spatial_pairs
@@ -163,36 +164,26 @@ def city(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def localized(city, tmp_path_factory):
-    from snapseg.cli import main
-    from snapseg.model import MapperConfig, NeuralMapper
-
-    run = tmp_path_factory.mktemp("run")
-    torch.manual_seed(0)
-    NeuralMapper(MapperConfig.preset("tiny")).save(run)
+    run = save_untrained_mapper(tmp_path_factory.mktemp("run"))
     out = run / "loc"
-    rc = main(
-        [
-            "localize",
-            "--data",
-            str(city),
-            "--mapper",
-            str(run),
-            "--out",
-            str(out),
-            "--split",
-            "test",
-            "--solver",
-            "ransac,sfm-sift",
-            "--modalities",
-            "multi",
-            "--num-poses",
-            "200",
-            "--coarse-to-fine",
-            "--figures",
-            "0",
-            "--chance-draws",
-            "10",
-        ]
+    rc = snapseg_cli(
+        "localize",
+        city,
+        run,
+        out,
+        "--split",
+        "test",
+        "--solver",
+        "ransac,sfm-sift",
+        "--modalities",
+        "multi",
+        "--num-poses",
+        "200",
+        "--coarse-to-fine",
+        "--figures",
+        "0",
+        "--chance-draws",
+        "10",
     )
     assert rc == 0
     return out, run

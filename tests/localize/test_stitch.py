@@ -11,6 +11,7 @@ import pytest
 import torch
 from scipy.ndimage import map_coordinates
 
+from helpers.localize_fakes import snapseg_cli, tiny_city
 from localize.stitch import WorldGrid, crop_tile, sample_cells, stitch
 from localize.stitch_build import MapConfig
 from localize.stitch_files import load_stitched, map_meta, save_stitched
@@ -239,44 +240,17 @@ def test_map_options_are_checked():
 # --- with a real mapper, through the command line ----------------------------------------------------------
 @pytest.fixture(scope="module")
 def city(tmp_path_factory):
-    from snapseg import synth
-    from snapseg.data.dataset import DatasetReader
-    from snapseg.model import MapperConfig, NeuralMapper
-
-    data = synth.generate(tmp_path_factory.mktemp("city"), preset="tiny", segments=2, seed=0)
-    run = tmp_path_factory.mktemp("run")
-    NeuralMapper.fresh(MapperConfig.preset("tiny"), 0).save(run)
-    reader = DatasetReader(data)
-    split = next(s for s, ids in reader.splits.items() if any(q.segment in ids for q in reader.queries()))
-    return data, run, split
+    return tiny_city(tmp_path_factory.mktemp("city"), tmp_path_factory.mktemp("run"), fresh=True)
 
 
 def test_snapseg_map_writes_the_stitched_map_of_the_splits_tiles(city, tmp_path):
     from localize.evaluate import EvalPlan, tile_maps
-    from snapseg.cli import main
     from snapseg.data.dataset import DatasetReader
     from snapseg.model import NeuralMapper
 
     data, run, split = city
     out = tmp_path / "map"
-    assert (
-        main(
-            [
-                "map",
-                "--data",
-                str(data),
-                "--mapper",
-                str(run),
-                "--out",
-                str(out),
-                "--split",
-                split,
-                "--modality",
-                "aerial",
-            ]
-        )
-        == 0
-    )
+    assert snapseg_cli("map", data, run, out, "--split", split, "--modality", "aerial") == 0
     assert {p.name for p in out.iterdir()} == {"map.safetensors", "map.json", "preview.png", "map.yaml"}
     meta = json.loads((out / "map.json").read_text())
     reader = DatasetReader(data)
@@ -294,43 +268,9 @@ def test_snapseg_map_writes_the_stitched_map_of_the_splits_tiles(city, tmp_path)
     ref = stitch(maps)
     assert st.grid == ref.grid and torch.equal(st.valid, ref.valid)
     assert torch.allclose(st.features, ref.features, atol=2e-3 * ref.features.abs().max())  # float16
-    assert main(["map", "--data", str(data), "--mapper", str(run), "--out", str(out), "--split", split]) == 2  # exists
-    assert (
-        main(
-            [
-                "map",
-                "--data",
-                str(data),
-                "--mapper",
-                str(run),
-                "--out",
-                str(tmp_path / "x"),
-                "--split",
-                split,
-                "--segments",
-                "nope",
-            ]
-        )
-        == 2
-    )
-    assert (
-        main(
-            [
-                "map",
-                "--data",
-                str(data),
-                "--mapper",
-                str(run),
-                "--out",
-                str(tmp_path / "y"),
-                "--split",
-                split,
-                "--max-gigabytes",
-                "1e-6",
-            ]
-        )
-        == 2
-    )
+    assert snapseg_cli("map", data, run, out, "--split", split) == 2  # exists
+    assert snapseg_cli("map", data, run, tmp_path / "x", "--split", split, "--segments", "nope") == 2
+    assert snapseg_cli("map", data, run, tmp_path / "y", "--split", split, "--max-gigabytes", "1e-6") == 2
 
 
 def test_stitched_mapper_crops_instead_of_building(city, tmp_path):
@@ -368,55 +308,31 @@ def test_stitched_mapper_crops_instead_of_building(city, tmp_path):
 
 
 def test_localize_against_a_stitched_map(city, tmp_path, capsys):
-    from snapseg.cli import main
     from snapseg.data.dataset import DatasetReader
 
     data, run, split = city
     mapdir = tmp_path / "map"
-    assert (
-        main(
-            [
-                "map",
-                "--data",
-                str(data),
-                "--mapper",
-                str(run),
-                "--out",
-                str(mapdir),
-                "--split",
-                split,
-                "--modality",
-                "aerial",
-                "--no-preview",
-            ]
-        )
-        == 0
-    )
+    assert snapseg_cli("map", data, run, mapdir, "--split", split, "--modality", "aerial", "--no-preview") == 0
     out = tmp_path / "loc"
     assert (
-        main(
-            [
-                "localize",
-                "--data",
-                str(data),
-                "--mapper",
-                str(run),
-                "--out",
-                str(out),
-                "--split",
-                split,
-                "--stitched",
-                str(mapdir),
-                "--num-poses",
-                "200",
-                "--coarse-to-fine",
-                "--max-queries",
-                "2",
-                "--figures",
-                "0",
-                "--chance-draws",
-                "0",
-            ]
+        snapseg_cli(
+            "localize",
+            data,
+            run,
+            out,
+            "--split",
+            split,
+            "--stitched",
+            str(mapdir),
+            "--num-poses",
+            "200",
+            "--coarse-to-fine",
+            "--max-queries",
+            "2",
+            "--figures",
+            "0",
+            "--chance-draws",
+            "0",
         )
         == 0
     )
@@ -431,22 +347,17 @@ def test_localize_against_a_stitched_map(city, tmp_path, capsys):
     assert all(math.isfinite(float(r["err_m"])) for r in rows)
     # a map folder that is not one
     assert (
-        main(
-            [
-                "localize",
-                "--data",
-                str(data),
-                "--mapper",
-                str(run),
-                "--out",
-                str(tmp_path / "loc2"),
-                "--split",
-                split,
-                "--stitched",
-                str(tmp_path),
-                "--num-poses",
-                "200",
-            ]
+        snapseg_cli(
+            "localize",
+            data,
+            run,
+            tmp_path / "loc2",
+            "--split",
+            split,
+            "--stitched",
+            str(tmp_path),
+            "--num-poses",
+            "200",
         )
         == 2
     )
@@ -457,29 +368,12 @@ def test_localize_stitched_evaluates_only_the_segments_on_the_map(tmp_path):
     are not on it), and every query of the dataset is still checked."""
     from helpers.pretrain_scene import write_dataset
     from localize.run import LocalizeConfig, localize
-    from snapseg.cli import main
     from snapseg.model import MapperConfig, NeuralMapper
 
     data = write_dataset(tmp_path / "data", {"s0": "test", "s1": "test"}, queries_per_segment=2)
     run = tmp_path / "run"
     NeuralMapper.fresh(MapperConfig.preset("tiny"), 0).save(run)
-    assert (
-        main(
-            [
-                "map",
-                "--data",
-                str(data),
-                "--mapper",
-                str(run),
-                "--out",
-                str(tmp_path / "map"),
-                "--segments",
-                "s1",
-                "--no-preview",
-            ]
-        )
-        == 0
-    )
+    assert snapseg_cli("map", data, run, tmp_path / "map", "--segments", "s1", "--no-preview") == 0
     res = localize(
         data,
         run,
