@@ -4,7 +4,7 @@ Tile: the paper's 64 x 16 m at 0.2 m (80 x 320 cells), Cm = 32 matching channels
 presets), SNAP's 16 m / 72 deg query frustum at 0.2 m (4,652 points, a 202 x 202 template), a synthetic
 matching pair (localize.synthetic.synthetic_pair). "after" = ``exhaustive_voting`` (templates streamed
 ``chunk`` rotations at a time); "before" = the former all-at-once algorithm, the reference copy
-``_voting_all_at_once`` of tests/test_voting.py (tested equal to the new one).
+``voting_all_at_once`` of tests/helpers/voting_reference.py (tested equal to the new one).
 
 Each measurement runs in a fresh child process: peak = the child's VmHWM (peak RSS) after the call, and
 "above base" = that minus its RSS just before the call (Python, torch and the inputs). VmHWM rather than
@@ -43,8 +43,8 @@ def child(algorithm: str, num_rotations: int, chunk: int) -> None:
     """One voting call on the default tile; prints {"peak", "base", "seconds", "cpu"} (bytes, s) as JSON."""
     sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
     import torch
-    from test_voting import _voting_all_at_once
 
+    from helpers.voting_reference import voting_all_at_once
     from localize.synthetic import synthetic_pair
     from localize.voting import exhaustive_voting
     from snapseg.geo.geometry import Pose2
@@ -60,7 +60,7 @@ def child(algorithm: str, num_rotations: int, chunk: int) -> None:
         query_points=query_grid(16.0, 72.0, 0.2),
         generator=torch.Generator().manual_seed(0),
     )
-    vote = exhaustive_voting if algorithm == "after" else _voting_all_at_once
+    vote = exhaustive_voting if algorithm == "after" else voting_all_at_once
     q, m = pair.query, pair.nmap
     cpu = lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2])  # noqa: E731  user + sys
     base = _status_kb("VmRSS")

@@ -133,7 +133,7 @@ class VotingResult:
     rotation_scores: Tensor
 
 
-def _fft_size(n: int) -> int:
+def fft_size(n: int) -> int:
     """Smallest 2^a 3^b 5^c >= n (fast FFT lengths)."""
     best = 1 << (n - 1).bit_length()
     p5 = 1
@@ -187,7 +187,7 @@ def exhaustive_voting(
         t = query_template(q_points, q_matching, q_valid, tile.cell)
         rows, cols = m_valid.shape
         size = t.valid.shape[0]
-        ph, pw = _fft_size(rows + size - 1), _fft_size(cols + size - 1)
+        ph, pw = fft_size(rows + size - 1), fft_size(cols + size - 1)
         m_feat = (m_matching.float() * m_valid).to(t.features.device)
         fm = torch.fft.rfft2(m_feat, s=(ph, pw))  # (Cm, ph, pw//2+1)
         fmv = torch.fft.rfft2(m_valid.float(), s=(ph, pw))

@@ -12,10 +12,11 @@ import torch
 from torch import Tensor
 
 from helpers.score_ref import reference_score
+from helpers.voting_reference import templates_all_at_once, voting_all_at_once
 from localize import voting
 from localize.solvers import SolverConfig, estimate_pose
 from localize.synthetic import synthetic_pair
-from localize.voting import Template, exhaustive_voting, query_template, rotate_template, rotated_templates
+from localize.voting import exhaustive_voting, query_template, rotate_template, rotated_templates
 from snapseg.geo.geometry import Pose2
 from snapseg.geo.tiles import Tile
 from snapseg.model import query_grid
@@ -137,57 +138,6 @@ def test_voting_masks_translations_without_overlap():
 # --------------------------------------------------------------------------------------------
 # chunked templates vs the all-at-once algorithm
 # --------------------------------------------------------------------------------------------
-def _templates_all_at_once(t: Template, num_rotations: int) -> tuple[Tensor, Tensor, Tensor]:
-    """The former ``rotated_templates``: every template materialised, (R,), (R, Cm, S, S), (R, S, S)."""
-    angles = torch.arange(num_rotations, dtype=torch.float64) * (2 * math.pi / num_rotations)
-    if num_rotations % 4:
-        return (angles, *rotate_template(t, angles))
-    f0, v0 = rotate_template(t, angles[: num_rotations // 4])
-    feats = torch.cat([torch.rot90(f0, -k, dims=(-2, -1)) for k in range(4)])
-    valid = torch.cat([torch.rot90(v0, -k, dims=(-2, -1)) for k in range(4)])
-    return angles, feats, valid
-
-
-def _voting_all_at_once(
-    q_points: Tensor,
-    q_matching: Tensor,
-    q_valid: Tensor,
-    m_matching: Tensor,
-    m_valid: Tensor,
-    tile: Tile,
-    num_rotations: int,
-    min_overlap: float = 0.3,
-    chunk: int = 8,
-) -> voting.VotingResult:
-    """The former ``exhaustive_voting``, kept as the reference (also the "before" of
-    bench/bench_voting_memory.py): all R templates first (R x Cm x S x S), then correlated ``chunk`` at a
-    time in the angle order."""
-    t = query_template(q_points, q_matching, q_valid, tile.cell)
-    angles, feats, valid = _templates_all_at_once(t, num_rotations)
-    rows, cols = m_valid.shape
-    size = t.valid.shape[0]
-    ph, pw = voting._fft_size(rows + size - 1), voting._fft_size(cols + size - 1)
-    fm = torch.fft.rfft2(m_matching.float() * m_valid, s=(ph, pw))
-    fmv = torch.fft.rfft2(m_valid.float(), s=(ph, pw))
-    di, dj = torch.arange(-(size - 1), rows), torch.arange(-(size - 1), cols)
-    ii, jj = di % ph, dj % pw
-    best_score = torch.full((num_rotations,), -math.inf)
-    best_idx = torch.zeros(num_rotations, dtype=torch.long)
-    for s in range(0, num_rotations, chunk):
-        f, v = feats[s : s + chunk], valid[s : s + chunk].float()
-        ft = torch.fft.rfft2(f, s=(ph, pw))
-        corr = torch.fft.irfft2((fm[None] * ft.conj()).sum(1), s=(ph, pw))[:, ii][:, :, jj]
-        overlap = torch.fft.irfft2(fmv[None] * torch.fft.rfft2(v, s=(ph, pw)).conj(), s=(ph, pw))[:, ii][:, :, jj]
-        n_valid = v.sum((-2, -1)).clamp(min=1)[:, None, None]
-        score = (corr / n_valid).masked_fill(overlap < min_overlap * n_valid - 0.5, -math.inf)
-        best_score[s : s + chunk], best_idx[s : s + chunk] = score.flatten(1).max(1)
-    r = int(best_score.argmax())
-    i, j = divmod(int(best_idx[r]), len(dj))
-    uv = torch.tensor([size / 2 + float(dj[j]), size / 2 + float(di[i])], dtype=torch.float64)
-    pose = Pose2(angles[r].float(), tile.grid_to_tile(uv).float())
-    return voting.VotingResult(pose, float(best_score[r]), best_score)
-
-
 SMALL_TILE = Tile(0.3, -1.0, 0.2, length=9.6, width=6.4, cell=0.2)  # 32 x 48 cells
 SMALL_POINTS = query_grid(3.0, 72.0, 0.2)  # template 42 x 42
 
@@ -209,7 +159,7 @@ def _small_inputs(seed: int, dim: int = 4) -> tuple[Tensor, Tensor, Tensor, Tens
 @pytest.mark.parametrize("num_rotations", [4, 10, 12, 13, 36])
 def test_rotated_templates_equal_the_all_at_once_templates(num_rotations):
     t = query_template(*_small_inputs(0)[:3], 0.2)
-    for a, b in zip(rotated_templates(t, num_rotations), _templates_all_at_once(t, num_rotations)):
+    for a, b in zip(rotated_templates(t, num_rotations), templates_all_at_once(t, num_rotations)):
         assert torch.equal(a, b)
 
 
@@ -222,7 +172,7 @@ def test_chunked_voting_equals_the_all_at_once_algorithm(num_rotations, chunk):
     for seed in range(2):
         inputs = _small_inputs(seed)
         new = exhaustive_voting(*inputs, SMALL_TILE, num_rotations, chunk=chunk)
-        ref = _voting_all_at_once(*inputs, SMALL_TILE, num_rotations, chunk=chunk)
+        ref = voting_all_at_once(*inputs, SMALL_TILE, num_rotations, chunk=chunk)
         assert torch.equal(new.pose.angle, ref.pose.angle) and torch.equal(new.pose.t, ref.pose.t)
         assert new.rotation_scores.shape == (num_rotations,) and torch.isfinite(new.rotation_scores).all()
         if num_rotations % 4 or (num_rotations // 4) % chunk == 0:
