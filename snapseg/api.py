@@ -30,7 +30,7 @@ _SETTINGS = {
     "FinetuneConfig": "finetune.options",
     "RasterConfig": "rasterize.core",
     "MapperConfig": "snapseg.model",
-    "LayoutOptions": "snapseg.importers.layout",
+    "LayoutConfig": "snapseg.importers.layout",
 }
 
 __all__ = [

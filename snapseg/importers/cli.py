@@ -38,9 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings(args: argparse.Namespace):
     """The layout settings of a capture import (an orthophoto import has none)."""
-    from .layout import LayoutOptions, layout_settings
+    from .layout import LayoutConfig, layout_settings
 
-    return LayoutOptions() if args.importer == "orthophoto" else layout_settings(args)
+    return LayoutConfig() if args.importer == "orthophoto" else layout_settings(args)
 
 
 def output_folder(args: argparse.Namespace) -> Path | None:

@@ -41,7 +41,7 @@ from .orthophoto import attach
 
 
 @dataclass(frozen=True)
-class LayoutOptions:
+class LayoutConfig:
     length: float = 64.0  # tile extent along travel, m
     width: float = 16.0  # tile extent across travel, m
     cell: float = 0.2  # cell size, m
@@ -74,7 +74,7 @@ class LayoutOptions:
 def add_layout_arguments(p: argparse.ArgumentParser) -> None:
 
     add_settings_arguments(
-        p, LayoutOptions, LayoutOptions(), {"length": "tile_length", "width": "tile_width"}, title="layout"
+        p, LayoutConfig, LayoutConfig(), {"length": "tile_length", "width": "tile_width"}, title="layout"
     )
     p.add_argument(
         "--overlap",
@@ -84,10 +84,10 @@ def add_layout_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def layout_settings(args: argparse.Namespace) -> LayoutOptions:
-    """LayoutOptions: defaults < --config (YAML/JSON, or a dataset.json's "layout") < flags < --set."""
+def layout_settings(args: argparse.Namespace) -> LayoutConfig:
+    """LayoutConfig: defaults < --config (YAML/JSON, or a dataset.json's "layout") < flags < --set."""
 
-    opt = resolve(LayoutOptions, args, LayoutOptions(), file_key="layout")
+    opt = resolve(LayoutConfig, args, LayoutConfig(), file_key="layout")
     return opt if args.overlap is None else replace(opt, spacing=opt.length - args.overlap)
 
 
@@ -172,7 +172,7 @@ class _Block:
     split: str = "train"
 
 
-def plan_blocks(views: list[View], opt: LayoutOptions) -> tuple[list[_Block], list[str]]:
+def plan_blocks(views: list[View], opt: LayoutConfig) -> tuple[list[_Block], list[str]]:
     """Tiles along every trajectory, grouped into area blocks with their split; plus notes."""
     notes: list[str] = []
     trajs = sorted(trajectories(views, opt.min_step), key=lambda t: -len(t[2]))  # longest first
@@ -198,7 +198,7 @@ def plan_blocks(views: list[View], opt: LayoutOptions) -> tuple[list[_Block], li
     return [b for b in blocks if b.tiles], notes
 
 
-def _assign_splits(blocks: list[_Block], opt: LayoutOptions, notes: list[str]) -> None:
+def _assign_splits(blocks: list[_Block], opt: LayoutConfig, notes: list[str]) -> None:
     n = len(blocks)
     share = np.asarray(opt.fractions, np.float64) / sum(opt.fractions)
     counts = np.floor(share * n).astype(int)
@@ -232,7 +232,7 @@ def _drop_overlaps(blocks: list[_Block], notes: list[str]) -> None:
         notes.append(f"{dropped} tile(s) dropped where they overlapped a tile of a later split")
 
 
-def build_segments(capture: Capture, blocks: list[_Block], opt: LayoutOptions) -> tuple[list[Segment], list[Query]]:
+def build_segments(capture: Capture, blocks: list[_Block], opt: LayoutConfig) -> tuple[list[Segment], list[Query]]:
     """Segments with their views (minus queries) and all point files, and the queries."""
     views = capture.views
     centres = np.array([np.asarray(v.world_T_cam, np.float64)[:2, 3] for v in views]).reshape(-1, 2)
@@ -268,7 +268,7 @@ def build_segments(capture: Capture, blocks: list[_Block], opt: LayoutOptions) -
     return segments, queries
 
 
-def lay_out(root: str | Path, capture: Capture, opt: LayoutOptions) -> DatasetReader:
+def lay_out(root: str | Path, capture: Capture, opt: LayoutConfig) -> DatasetReader:
     """(Re)write ``segments/``, ``queries.jsonl`` and ``dataset.json`` of ``root`` from the capture; stale
     rasters are removed. Returns the validated reader."""
 

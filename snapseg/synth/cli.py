@@ -9,7 +9,7 @@ from .presets import PRESETS
 
 
 @dataclass
-class SynthOptions:
+class SynthConfig:
     preset: str = "default"  # size preset: tiny, default, paper (see docs/synth.md)
     segments: int | None = None  # number of segments (None: the preset's)
     seed: int = 0  # random seed: same seed + preset = identical files
@@ -26,13 +26,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from snapseg.infra.settings import add_settings_arguments
 
     p.add_argument("--out", required=True, help="output dataset folder (a rerun completes it)")
-    add_settings_arguments(p, SynthOptions, SynthOptions())
+    add_settings_arguments(p, SynthConfig, SynthConfig())
 
 
-def settings(args: argparse.Namespace) -> SynthOptions:
+def settings(args: argparse.Namespace) -> SynthConfig:
     from snapseg.infra import settings as settings_io
 
-    return settings_io.resolve(SynthOptions, args, SynthOptions())
+    return settings_io.resolve(SynthConfig, args, SynthConfig())
 
 
 def run(args: argparse.Namespace) -> int:

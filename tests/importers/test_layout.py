@@ -14,7 +14,7 @@ from snapseg.data.dataset import CameraSpec, DatasetReader, View
 from snapseg.geo.georef import Georef
 from snapseg.geo.tiles import Tile
 from snapseg.importers.layout import (
-    LayoutOptions,
+    LayoutConfig,
     distance_to_tile,
     lay_out,
     plan_blocks,
@@ -59,7 +59,7 @@ def test_rectangles_intersect_and_distance():
 
 def test_straight_road_gives_tiles_every_spacing_with_disjoint_splits(tmp_path):
     views = [_view(f"f{i:04d}", 2.0 * i, 0.0, 0.0, float(i)) for i in range(300)]  # 598 m along +x
-    opt = LayoutOptions()
+    opt = LayoutConfig()
     blocks, _ = plan_blocks(views, opt)
     tiles = {b.split: [t for t in b.tiles] for b in blocks}
     centres = sorted(t.cx for b in blocks for t in b.tiles)
@@ -78,7 +78,7 @@ def test_straight_road_gives_tiles_every_spacing_with_disjoint_splits(tmp_path):
 def test_second_pass_on_same_street_is_not_tiled_twice(tmp_path):
     go = [_view(f"g{i:03d}", 2.0 * i, 0.0, 0.0, float(i), capture="day1") for i in range(100)]
     back = [_view(f"b{i:03d}", 198.0 - 2.0 * i, 0.5, math.pi, 1000.0 + i, capture="day2") for i in range(100)]
-    blocks, _ = plan_blocks(go + back, LayoutOptions(block=10000.0))
+    blocks, _ = plan_blocks(go + back, LayoutConfig(block=10000.0))
     n = sum(len(b.tiles) for b in blocks)
     assert n == 7  # stations 0..192 of the first pass; the opposite pass 0.5 m aside adds none
 
@@ -88,7 +88,7 @@ def test_lay_out_writes_a_valid_dataset_with_queries_from_the_other_capture(tmp_
     other = [_view(f"o{i:03d}", 2.0 * i + 1.0, 1.0, 0.0, 5000.0 + i, capture="day2") for i in range(150)]
     cap = _capture(tmp_path, go + other)
     write_capture(tmp_path, cap)
-    reader = lay_out(tmp_path, read_capture(tmp_path), LayoutOptions(block=100.0, seed=3))
+    reader = lay_out(tmp_path, read_capture(tmp_path), LayoutConfig(block=100.0, seed=3))
     qs = reader.queries()
     assert qs and all(q.view.capture == "day2" for q in qs)
     map_ids = {v.id for s in reader.segments() for v in s.views}
@@ -105,7 +105,7 @@ def test_lay_out_writes_a_valid_dataset_with_queries_from_the_other_capture(tmp_
 def test_single_capture_holds_out_every_nth_frame(tmp_path):
     views = [_view(f"f{i:03d}", 2.0 * i, 0.0, 0.0, float(i)) for i in range(40)]  # 78 m, one block
     cap = _capture(tmp_path, views)
-    reader = lay_out(tmp_path, cap, LayoutOptions(query_every=4))
+    reader = lay_out(tmp_path, cap, LayoutConfig(query_every=4))
     qids = sorted(q.view.id for q in reader.queries())
     assert qids == [f"f{i:03d}" for i in range(3, 40, 4)]
     assert list(reader.splits) == ["train"]
