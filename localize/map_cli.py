@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from .evaluate import VARIANTS
     from .run import read_run, torch_device
     from .stitch_build import build_stitched
-    from .stitch_files import save_stitched
+    from .stitch_files import SETTINGS_FILE, save_stitched
 
     opts = settings(args)
     if args.out.exists() and not args.overwrite:
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     st.meta["mapper"]["path"] = str(args.mapper)
     with atomic_dir(args.out) as tmp:
         save_stitched(tmp, st, preview=opts.preview)
-        (tmp / "map.yaml").write_text(dump(opts))
+        (tmp / SETTINGS_FILE).write_text(dump(opts))
     g = st.grid
     log.info(f"{len(st.meta['tiles'])} tiles stitched in {st.meta['seconds']:.1f} s")
     print(

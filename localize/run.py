@@ -13,7 +13,7 @@ from tqdm.auto import tqdm
 
 from pretrain.config import PretrainConfig
 from snapseg.data.dataset import DatasetReader
-from snapseg.data.outputs import LocalizeRun, PretrainRun
+from snapseg.data.outputs import DatasetFolder, LocalizeRun, PretrainRun
 from snapseg.infra.atomic import read_json
 from snapseg.infra.errors import InputError
 from snapseg.infra.progress import log
@@ -184,7 +184,7 @@ def controls(mapper, run: RunSettings, opts: LocalizeConfig) -> list[tuple[str, 
 def open_dataset(data: Path, split: str) -> DatasetReader:
     reader = DatasetReader(data)
     if split not in reader.splits:
-        raise InputError(Path(data) / "dataset.json", f"no split {split!r} (has {sorted(reader.splits)})")
+        raise InputError(DatasetFolder(Path(data)).index, f"no split {split!r} (has {sorted(reader.splits)})")
     return reader
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from snapseg.data.outputs import DatasetFolder
 from snapseg.infra.digests import module_digest
 from snapseg.infra.errors import InputError
 
@@ -50,7 +51,9 @@ def mapper_digest(mapper) -> str:
 def map_tiles(reader, opts: MapConfig) -> list[tuple[str, str]]:
     """(segment, tile id) of every tile of the chosen segments of ``opts.split``; InputError when there is none."""
     if opts.split not in reader.splits:
-        raise InputError(Path(reader.root) / "dataset.json", f"no split {opts.split!r} (has {sorted(reader.splits)})")
+        raise InputError(
+            DatasetFolder(Path(reader.root)).index, f"no split {opts.split!r} (has {sorted(reader.splits)})"
+        )
     ids = reader.splits[opts.split]
     unknown = [s for s in opts.segments if s not in ids]
     if unknown:
@@ -58,7 +61,7 @@ def map_tiles(reader, opts: MapConfig) -> list[tuple[str, str]]:
     segs = [reader.segment(s) for s in (opts.segments or ids)]
     pairs = [(s.id, t.id) for s in segs for t in s.tiles]
     if not pairs:
-        raise InputError(Path(reader.root) / "dataset.json", f"the {opts.split!r} split has no tiles")
+        raise InputError(DatasetFolder(Path(reader.root)).index, f"the {opts.split!r} split has no tiles")
     return pairs
 
 

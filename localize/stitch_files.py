@@ -22,6 +22,7 @@ from .stitch import Stitched, WorldGrid
 
 FORMAT, VERSION = "snapseg.stitched_map", 1
 MAP_FILE, META_FILE, PREVIEW_FILE = "map.safetensors", "map.json", "preview.png"
+SETTINGS_FILE = "map.yaml"  # written by `snapseg map` (localize.map_cli): the resolved MapConfig
 
 
 def map_meta(
