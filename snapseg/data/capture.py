@@ -24,7 +24,7 @@ from snapseg.geo.georef import Georef, parse_georef
 from snapseg.infra.atomic import atomic_path, read_json, write_json
 from snapseg.infra.errors import InputError
 
-from .dataset import PointCloud, View, _Ctx, _parse_points, _parse_view, _unique
+from .dataset import PointCloud, RecordContext, View, check_unique, parse_points, parse_view
 
 FORMAT = "snapseg.capture"
 VERSION = 1
@@ -66,18 +66,18 @@ def read_capture(root: str | Path, check_files: bool = True) -> Capture:
     if not path.exists():
         raise InputError(root, f"no {FILE}: not an imported dataset (run `snapseg import ...` first)")
     d = read_json(path)
-    ctx = _Ctx(path, root, check_files)
+    ctx = RecordContext(path, root, check_files)
     if ctx.get(d, "format", "capture", str) != FORMAT:
         ctx.fail("capture.format", f"expected {FORMAT!r}")
     if ctx.get(d, "version", "capture", int) != VERSION:
         ctx.fail("capture.version", f"this snapseg reads version {VERSION}")
-    views = [_parse_view(ctx, v, f"views[{i}]") for i, v in enumerate(ctx.get(d, "views", "capture", list))]
+    views = [parse_view(ctx, v, f"views[{i}]") for i, v in enumerate(ctx.get(d, "views", "capture", list))]
     points = [
-        _parse_points(ctx, p, f"points[{i}]")
+        parse_points(ctx, p, f"points[{i}]")
         for i, p in enumerate(ctx.get(d, "points", "capture", list, optional=True, default=[]))
     ]
-    _unique(ctx, [v.id for v in views], "views")
-    _unique(ctx, [p.id for p in points], "points")
+    check_unique(ctx, [v.id for v in views], "views")
+    check_unique(ctx, [p.id for p in points], "points")
     orthos = ctx.get(d, "orthophotos", "capture", list, optional=True, default=[])
     return Capture(
         ctx.get(d, "name", "capture", str),

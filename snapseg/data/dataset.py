@@ -215,7 +215,7 @@ class Query:
 # --------------------------------------------------------------------------------------------
 # validation helpers
 # --------------------------------------------------------------------------------------------
-class _Ctx:
+class RecordContext:
     """Field access with errors that name the file and the field path."""
 
     def __init__(self, file: Path, root: Path, check_files: bool):
@@ -272,7 +272,7 @@ class _Ctx:
         return rel
 
 
-def _parse_camera(ctx: _Ctx, d: dict, where: str) -> CameraSpec:
+def _parse_camera(ctx: RecordContext, d: dict, where: str) -> CameraSpec:
     model = ctx.get(d, "model", where, str)
     if model not in MODELS:
         ctx.fail(f"{where}.model", f"unknown camera model {model!r}; expected one of {sorted(MODELS)}")
@@ -292,7 +292,7 @@ def _parse_camera(ctx: _Ctx, d: dict, where: str) -> CameraSpec:
     return CameraSpec(model, w, h, **vals, dist=dist, max_fov_deg=fov)
 
 
-def _parse_pose(ctx: _Ctx, d: dict, key: str, where: str) -> np.ndarray:
+def _parse_pose(ctx: RecordContext, d: dict, key: str, where: str) -> np.ndarray:
     rows = ctx.get(d, key, where, list)
     if len(rows) not in (3, 4) or not all(isinstance(r, list) and len(r) == 4 for r in rows):
         ctx.fail(f"{where}.{key}", "expected a 4x4 (or 3x4) matrix as nested lists")
@@ -306,7 +306,7 @@ def _parse_pose(ctx: _Ctx, d: dict, key: str, where: str) -> np.ndarray:
     return m
 
 
-def _parse_view(ctx: _Ctx, d: dict, where: str) -> View:
+def parse_view(ctx: RecordContext, d: dict, where: str) -> View:
     vid = ctx.get(d, "id", where, str)
     where = f"{where}[{vid}]"
     platform = ctx.get(d, "platform", where, str)
@@ -326,7 +326,7 @@ def _parse_view(ctx: _Ctx, d: dict, where: str) -> View:
     )
 
 
-def _parse_tile(ctx: _Ctx, d: dict, where: str) -> TileRecord:
+def _parse_tile(ctx: RecordContext, d: dict, where: str) -> TileRecord:
     tid = ctx.get(d, "id", where, str)
     where = f"{where}[{tid}]"
     _check_name(ctx, tid, f"{where}.id")
@@ -351,7 +351,7 @@ def _parse_tile(ctx: _Ctx, d: dict, where: str) -> TileRecord:
     return TileRecord(tid, tile)
 
 
-def _parse_aerial(ctx: _Ctx, d: dict, where: str) -> Aerial:
+def _parse_aerial(ctx: RecordContext, d: dict, where: str) -> Aerial:
     aid = ctx.get(d, "id", where, str)
     where = f"{where}[{aid}]"
     gsd = ctx.get(d, "gsd", where, float)
@@ -366,7 +366,7 @@ def _parse_aerial(ctx: _Ctx, d: dict, where: str) -> Aerial:
     )
 
 
-def _parse_points(ctx: _Ctx, d: dict, where: str) -> PointCloud:
+def parse_points(ctx: RecordContext, d: dict, where: str) -> PointCloud:
     pid = ctx.get(d, "id", where, str)
     where = f"{where}[{pid}]"
     kind = ctx.get(d, "kind", where, str, optional=True, default="lidar")
@@ -390,13 +390,13 @@ def _parse_points(ctx: _Ctx, d: dict, where: str) -> PointCloud:
     )
 
 
-def _check_name(ctx: _Ctx, name: str, where: str) -> None:
+def _check_name(ctx: RecordContext, name: str, where: str) -> None:
     """Segment and tile ids name folders and files (segments/<id>/, rasters/<seg>/<tile>.npz)."""
     if name in ("", ".", "..") or "/" in name or "\\" in name:
         ctx.fail(where, f"id {name!r} must be a plain file name (no path separators, not '.' or '..')")
 
 
-def _unique(ctx: _Ctx, ids: Iterable[str], what: str):
+def check_unique(ctx: RecordContext, ids: Iterable[str], what: str):
     seen = set()
     for i in ids:
         if i in seen:
@@ -420,7 +420,7 @@ class DatasetReader:
         if not self.root.is_dir():
             raise InputError(self.root, "dataset folder does not exist")
         meta = read_json(meta_path)
-        ctx = _Ctx(meta_path, self.root, check_files)
+        ctx = RecordContext(meta_path, self.root, check_files)
         fmt = ctx.get(meta, "format", "dataset", str)
         if fmt != FORMAT:
             ctx.fail("dataset.format", f"expected {FORMAT!r}, got {fmt!r}")
@@ -438,7 +438,7 @@ class DatasetReader:
             for i in ids:
                 _check_name(ctx, i, f"dataset.splits.{s}")
             self.splits[s] = list(ids)
-        _unique(ctx, [i for ids in self.splits.values() for i in ids], "dataset.splits")
+        check_unique(ctx, [i for ids in self.splits.values() for i in ids], "dataset.splits")
         self.georef: Georef = parse_georef(meta, meta_path)
         self.meta = meta
         self._segments: dict[str, Segment] = {}
@@ -469,21 +469,21 @@ class DatasetReader:
     def _parse_segment(self, sid: str) -> Segment:
         path = self.root / "segments" / sid / "segment.json"
         d = read_json(path)
-        ctx = _Ctx(path, self.root, self.check_files)
+        ctx = RecordContext(path, self.root, self.check_files)
         if ctx.get(d, "id", "segment", str) != sid:
             ctx.fail("segment.id", f"does not match its folder name {sid!r}")
-        views = [_parse_view(ctx, v, f"views[{i}]") for i, v in enumerate(ctx.get(d, "views", "segment", list))]
+        views = [parse_view(ctx, v, f"views[{i}]") for i, v in enumerate(ctx.get(d, "views", "segment", list))]
         tiles = [_parse_tile(ctx, t, f"tiles[{i}]") for i, t in enumerate(ctx.get(d, "tiles", "segment", list))]
         aerial = [
             _parse_aerial(ctx, a, f"aerial[{i}]")
             for i, a in enumerate(ctx.get(d, "aerial", "segment", list, optional=True, default=[]))
         ]
         points = [
-            _parse_points(ctx, p, f"points[{i}]")
+            parse_points(ctx, p, f"points[{i}]")
             for i, p in enumerate(ctx.get(d, "points", "segment", list, optional=True, default=[]))
         ]
         for what, items in (("views", views), ("tiles", tiles), ("aerial", aerial), ("points", points)):
-            _unique(ctx, [x.id for x in items], what)
+            check_unique(ctx, [x.id for x in items], what)
         if not tiles:
             ctx.fail("tiles", "a segment needs at least one tile")
         split = ctx.get(d, "split", "segment", str, optional=True, default=self.split_of(sid))
@@ -502,7 +502,7 @@ class DatasetReader:
         path = self.root / "queries.jsonl"
         if not path.exists():
             return []
-        ctx = _Ctx(path, self.root, self.check_files)
+        ctx = RecordContext(path, self.root, self.check_files)
         out = []
         try:
             lines = path.read_text().splitlines()
@@ -520,12 +520,12 @@ class DatasetReader:
                 ctx.get(d, "id", where, str),
                 ctx.get(d, "segment", where, str),
                 ctx.get(d, "tile", where, str),
-                _parse_view(ctx, ctx.get(d, "view", where, dict), f"{where}.view"),
+                parse_view(ctx, ctx.get(d, "view", where, dict), f"{where}.view"),
             )
             if q.segment not in self.segment_ids:
                 ctx.fail(f"{where}.segment", f"unknown segment {q.segment!r}")
             out.append(q)
-        _unique(ctx, [q.id for q in out], "queries")
+        check_unique(ctx, [q.id for q in out], "queries")
         return out
 
     def validate(self) -> None:
