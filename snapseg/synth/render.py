@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .captures import Capture
 from .meshes import Mesh
+from .recordings import Recording
 from .textures import shade_albedo
 
 NO_HIT = 255
@@ -36,7 +36,7 @@ class Hits:
 class Renderer:
     """A scene of one capture. ``street_R_world`` (3, 3) rotates world directions into the street frame."""
 
-    def __init__(self, mesh: Mesh, capture: Capture, street_R_world: np.ndarray, nthreads: int = 1):
+    def __init__(self, mesh: Mesh, capture: Recording, street_R_world: np.ndarray, nthreads: int = 1):
         self.mesh = mesh
         self.capture = capture
         self.nthreads = nthreads

@@ -14,10 +14,10 @@ from snapseg.data.pointio import write_labelled_ply
 from snapseg.geo.tiles import Tile
 from snapseg.infra.atomic import write_json
 
-from .captures import Capture, make_captures
 from .contact_sheet import contact_sheet, write_contact_sheet
 from .lidar import bev_top_labels, lidar_centres, lidar_sweeps, sfm_points
 from .presets import CAR_CAMERA_HEIGHT, MAP_PITCH_DEG, SynthPreset
+from .recordings import Recording, make_recordings
 from .render import Renderer
 from .world import Street, capture_mesh, generate_street
 
@@ -96,7 +96,7 @@ class SegmentBuilder:
         self.street: Street = generate_street(layout_rng)
         self.yaw = float(layout_rng.uniform(-math.pi, math.pi))
         self.world_T_street = world_T_street(index, self.yaw)
-        self.captures: list[Capture] = make_captures(rng_for(seed, index, 1), preset.captures)
+        self.captures: list[Recording] = make_recordings(rng_for(seed, index, 1), preset.captures)
         self.drive_y = -self.street.lane_width / 2  # the map car keeps to the inner right lane
         self._renderers: dict[str, Renderer] = {}
 

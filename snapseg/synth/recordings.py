@@ -1,4 +1,5 @@
-"""Captures: the times at which a street was recorded, with their light and season."""
+"""Recordings: the times at which a street was captured, with their light and season (not to be confused
+with :class:`snapseg.data.capture.Capture`, an imported capture)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ DAY = 86400.0
 
 
 @dataclass(frozen=True)
-class Capture:
+class Recording:
     """One recording of a street. Directions are in the world frame (x east, y north, z up)."""
 
     id: str
@@ -38,7 +39,7 @@ class Capture:
         }
 
 
-def make_capture(cid: str, rng: np.random.Generator, day: int) -> Capture:
+def make_recording(cid: str, rng: np.random.Generator, day: int) -> Recording:
     """A capture on ``day`` (days after 2019-01-01) at a random hour with its sun and weather."""
     hour = float(rng.uniform(8.0, 18.0))
     doy = day % 365
@@ -52,11 +53,11 @@ def make_capture(cid: str, rng: np.random.Generator, day: int) -> Capture:
     sun_c = tuple(strength * c for c in (1.0, 0.8 + 0.2 * k, 0.6 + 0.4 * k))
     sky = (0.7, 0.72, 0.75) if overcast else (0.45 + 0.1 * (1 - k), 0.6, 0.85)
     ambient = 1.1 if overcast else float(rng.uniform(0.35, 0.45))
-    return Capture(cid, EPOCH0 + day * DAY + hour * 3600.0, season_of(doy), sun, sun_c, sky, ambient)
+    return Recording(cid, EPOCH0 + day * DAY + hour * 3600.0, season_of(doy), sun, sun_c, sky, ambient)
 
 
-def make_captures(rng: np.random.Generator, n: int) -> list[Capture]:
+def make_recordings(rng: np.random.Generator, n: int) -> list[Recording]:
     """``n`` captures on distinct days over two years (the first one is the map capture) + aerial."""
     days = rng.choice(730, size=n + 1, replace=False)
-    caps = [make_capture(f"c{i}", rng, int(d)) for i, d in enumerate(days[:n])]
-    return caps + [make_capture("aerial", rng, int(days[n]))]
+    caps = [make_recording(f"c{i}", rng, int(d)) for i, d in enumerate(days[:n])]
+    return caps + [make_recording("aerial", rng, int(days[n]))]
