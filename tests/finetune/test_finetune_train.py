@@ -293,7 +293,9 @@ def test_two_ddp_ranks_train_the_head_of_one_process(tmp_path):
 
     script = tmp_path / "ddp.py"
     script.write_text(DDP_SCRIPT.format(tests=str(Path(__file__).parent), out=str(tmp_path)))
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PL_DISABLE_FORK": "1"}
+    root = Path(__file__).resolve().parents[2]  # this checkout's packages, not an installed copy's
+    path = os.pathsep.join([str(root), str(root / "tests")])
+    env = {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1", "PL_DISABLE_FORK": "1"}
     for devices in (1, 2):
         res = subprocess.run(
             [sys.executable, str(script), str(devices)],
