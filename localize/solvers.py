@@ -139,32 +139,13 @@ def refine_pose(
     query: QueryBEV, nmap: NeuralMap, sim: Tensor, coarse: Pose2, map_valid: Tensor | None, config: SolverConfig
 ) -> tuple[Pose2, float]:
     """The local grid refinement around ``coarse`` (coarse-to-fine if ``config.coarse_to_fine``) and its score."""
+    grid = (config.xy_range, config.xy_step, config.deg_range, config.deg_step)
     if config.coarse_to_fine:
         return refine_coarse_to_fine(
-            sim,
-            query.points,
-            query.valid,
-            nmap.tile,
-            coarse,
-            config.xy_range,
-            config.xy_step,
-            config.deg_range,
-            config.deg_step,
-            chunk=config.chunk,
-            map_valid=map_valid,
+            sim, query.points, query.valid, nmap.tile, coarse, *grid, chunk=config.chunk, map_valid=map_valid
         )
     pose, vol = refine_on_grid(
-        sim,
-        query.points,
-        query.valid,
-        nmap.tile,
-        coarse,
-        config.xy_range,
-        config.xy_step,
-        config.deg_range,
-        config.deg_step,
-        config.chunk,
-        map_valid,
+        sim, query.points, query.valid, nmap.tile, coarse, *grid, chunk=config.chunk, map_valid=map_valid
     )
     return pose, float(vol.max())
 
