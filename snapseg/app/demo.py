@@ -93,23 +93,74 @@ def _no_backbone_weights(o: Path) -> str | None:
     return None
 
 
+def _synth_args(a: argparse.Namespace, o: Path, m: float) -> list[str]:
+    """`snapseg synth`: the demo's city."""
+    return [
+        "synth",
+        "--out",
+        str(o / "data"),
+        "--preset",
+        a.preset,
+        "--seed",
+        str(a.seed),
+        *(["--segments", str(a.segments)] if a.segments else []),
+        "--workers",
+        str(a.workers),
+    ]
+
+
+def _pretrain_args(a: argparse.Namespace, o: Path, m: float) -> list[str]:
+    """`snapseg pretrain` for ``m`` minutes."""
+    return [
+        "pretrain",
+        "--data",
+        str(o / "data"),
+        "--out",
+        str(o / "pretrain"),
+        "--preset",
+        a.pretrain_preset,
+        "--max-minutes",
+        f"{m:.2f}",
+        *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else []),
+        *_backbone_settings(a.backbone),
+    ]
+
+
+def _localize_args(a: argparse.Namespace, o: Path, m: float) -> list[str]:
+    """`snapseg localize` with the pretrained mapper and its controls, at CPU settings."""
+    return [
+        "localize",
+        "--data",
+        str(o / "data"),
+        "--mapper",
+        str(o / "pretrain"),
+        "--out",
+        str(o / "localize"),
+        "--overwrite",
+        "--solvers",
+        a.solvers,
+        "--modalities",
+        "multi,streetview,aerial",
+        "--random-control",
+        "--imagenet-control",
+        # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
+        # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
+        "--num-poses",
+        "5000",
+        "--coarse-to-fine",
+        "--num-rotations",
+        "36",
+        *(["--max-queries", str(a.max_queries)] if a.max_queries else []),
+    ]
+
+
 def _stages() -> list[Stage]:
+    """The demo's stages in order: (name, done?, arguments, share of the time left, fixed seconds, ...)."""
     return [
         Stage(
             "synth",
             lambda o: DatasetFolder(o / "data").complete,
-            lambda a, o, m: [
-                "synth",
-                "--out",
-                str(o / "data"),
-                "--preset",
-                a.preset,
-                "--seed",
-                str(a.seed),
-                *(["--segments", str(a.segments)] if a.segments else []),
-                "--workers",
-                str(a.workers),
-            ],
+            _synth_args,
             0.0,
             30.0,
         ),
@@ -123,49 +174,14 @@ def _stages() -> list[Stage]:
         Stage(
             "pretrain",
             lambda o: PretrainRun(o / "pretrain").complete,
-            lambda a, o, m: [
-                "pretrain",
-                "--data",
-                str(o / "data"),
-                "--out",
-                str(o / "pretrain"),
-                "--preset",
-                a.pretrain_preset,
-                "--max-minutes",
-                f"{m:.2f}",
-                *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else []),
-                *_backbone_settings(a.backbone),
-            ],
+            _pretrain_args,
             0.64,
             40.0,
         ),
         Stage(
             "localize",
             lambda o: LocalizeRun(o / "localize").complete,
-            lambda a, o, m: [
-                "localize",
-                "--data",
-                str(o / "data"),
-                "--mapper",
-                str(o / "pretrain"),
-                "--out",
-                str(o / "localize"),
-                "--overwrite",
-                "--solvers",
-                a.solvers,
-                "--modalities",
-                "multi,streetview,aerial",
-                "--random-control",
-                "--imagenet-control",
-                # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
-                # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
-                "--num-poses",
-                "5000",
-                "--coarse-to-fine",
-                "--num-rotations",
-                "36",
-                *(["--max-queries", str(a.max_queries)] if a.max_queries else []),
-            ],
+            _localize_args,
             0.0,
             70.0,
         ),
