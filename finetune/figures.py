@@ -13,6 +13,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from snapseg.data.classes import CLASS_COLORS, CLASSES, NO_LABEL_COLOR, NO_SURFACE, NUM_SURFACE
+from snapseg.model.map_colors import pca_rgb
 
 _RGB = np.array([CLASS_COLORS[c] for c in CLASSES], np.uint8)
 METRIC_NAMES = {"ap": "average precision", "mean_ap": "mean AP", "calibrated_mean_f1": "calibrated mean F1"}
@@ -108,34 +109,13 @@ def raster_comparison(tiles: Sequence[dict], titles: Sequence[str], predicted: s
     return fig
 
 
-def pca_rgb(maps: Sequence[tuple[np.ndarray, np.ndarray]], seed: int = 0) -> list[np.ndarray]:
-    """Neural maps [(features (C, R, W), valid (R, W))] -> RGB images (R, W, 3) float in [0, 1] from a
-    3-component PCA fitted jointly on their valid cells (1st-99th percentile stretch); invalid = black."""
-    from sklearn.decomposition import PCA
-
-    cells = [f.reshape(f.shape[0], -1).T[v.reshape(-1)].astype(np.float32) for f, v in maps]
-    stacked = np.concatenate(cells) if cells else np.zeros((0, 1), np.float32)
-    out = []
-    if len(stacked) < 3:
-        return [np.zeros(v.shape + (3,)) for _, v in maps]
-    pca = PCA(n_components=min(3, stacked.shape[1]), random_state=seed).fit(stacked)
-    proj = pca.transform(stacked)
-    lo, hi = np.percentile(proj, 1, axis=0), np.percentile(proj, 99, axis=0)
-    for (_f, v), c in zip(maps, cells):
-        img = np.zeros(v.shape + (3,))
-        p = np.clip((pca.transform(c) - lo) / np.maximum(hi - lo, 1e-12), 0, 1)
-        img.reshape(-1, 3)[v.reshape(-1), : p.shape[1]] = p
-        out.append(img)
-    return out
-
-
 def neural_map_pca(maps: Sequence[tuple[np.ndarray, np.ndarray]], titles: Sequence[str], seed: int = 0) -> Figure:
     """PCA-to-RGB rendering of neural maps, one row per map."""
     n = len(maps)
     rows, cols = maps[0][1].shape if n else (1, 4)
     fig = Figure(figsize=(10, max(1.0, n * (10 * rows / cols + 0.4))), layout="constrained")
     axes = fig.subplots(max(n, 1), 1, squeeze=False)[:, 0]
-    for ax, img, title in zip(axes, pca_rgb(maps, seed), titles):
+    for ax, img, title in zip(axes, pca_rgb(maps, seed=seed), titles):
         ax.imshow(img, interpolation="nearest")
         ax.set_title(f"{title}: neural map (PCA to RGB)", fontsize=8)
         ax.set_axis_off()

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 
+from snapseg.model.map_colors import pca_rgb
+
 from .metrics import recall_curve
 from .records import QueryRecord
 
@@ -29,28 +31,13 @@ def recall_figure(errors: dict[str, tuple[np.ndarray, np.ndarray]], max_m: float
     return fig
 
 
-def pca_rgb(features, valid) -> np.ndarray:
-    """(C, rows, cols) features + (rows, cols) validity -> (rows, cols, 3) float RGB in [0, 1] (PCA)."""
-    from sklearn.decomposition import PCA
-
-    f = np.asarray(features, np.float32)
-    v = np.asarray(valid, bool)
-    rgb = np.zeros((*v.shape, 3), np.float32)
-    x = f.reshape(f.shape[0], -1).T[v.reshape(-1)]
-    if len(x) >= 3:
-        y = PCA(n_components=3, random_state=0).fit_transform(x)
-        lo, hi = np.percentile(y, 2, 0), np.percentile(y, 98, 0)
-        rgb[v] = np.clip((y - lo) / np.maximum(hi - lo, 1e-6), 0, 1)
-    return rgb
-
-
 def map_figure(nmap, records: list[QueryRecord], title: str = ""):
     """A neural map (PCA-to-RGB, tile frame) with each query's GT (green) and predicted (red) camera
     position and heading (the optical axis, +y of the query gravity frame)."""
     from matplotlib.figure import Figure
 
     tile = nmap.tile
-    rgb = pca_rgb(nmap.features.detach().cpu().numpy(), nmap.valid.cpu().numpy())
+    rgb = pca_rgb([(nmap.features.detach().cpu().numpy(), nmap.valid.cpu().numpy())], (2, 98))[0]
     aspect = tile.width / tile.length
     fig = Figure(figsize=(10, max(2.5, 10 * aspect + 0.8)), layout="constrained")
     ax = fig.add_subplot()

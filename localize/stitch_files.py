@@ -16,8 +16,8 @@ from snapseg.data.images import write_image
 from snapseg.geo.georef import Georef
 from snapseg.infra.atomic import read_json
 from snapseg.infra.errors import InputError
+from snapseg.model.map_colors import pca_rgb
 
-from .figures import pca_rgb
 from .stitch import Stitched, WorldGrid
 
 FORMAT, VERSION = "snapseg.stitched_map", 1
@@ -78,7 +78,7 @@ def save_stitched(out: Path, st: Stitched, preview: bool = True) -> None:
     )
     (out / META_FILE).write_text(json.dumps(st.meta, indent=2, sort_keys=True) + "\n")
     if preview:
-        rgb = pca_rgb(st.features.numpy(), st.valid.numpy())
+        rgb = pca_rgb([(st.features.numpy(), st.valid.numpy())], (2, 98))[0]
         write_image(out / PREVIEW_FILE, (rgb * 255).round().astype(np.uint8))
 
 
