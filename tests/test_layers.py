@@ -56,6 +56,9 @@ LAZY_THIRD_PARTY = {
 LAZY_FIRST_PARTY = {
     # Tile stays numpy-only: the rasterizer's worker processes never import torch (1 s and 230 MB each).
     ("snapseg.geo.tiles", "snapseg.geo.geometry"),
+    # The output contracts are read by `snapseg demo --help` and the API's import; the dataset reader imports
+    # torch (through the cameras).
+    ("snapseg.data.outputs", "snapseg.data.dataset"),
 }
 
 

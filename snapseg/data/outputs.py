@@ -14,8 +14,6 @@ from typing import Any
 
 from snapseg.infra.atomic import read_json
 
-from .dataset import DatasetReader
-
 
 @dataclass(frozen=True)
 class DatasetFolder:
@@ -36,6 +34,8 @@ class DatasetFolder:
         return sorted((self.root / "rasters").glob("*/*.npz"))
 
     def load(self):
+
+        from .dataset import DatasetReader  # lazy: it imports torch (cameras), and the CLI reads contracts
 
         return DatasetReader(self.root)
 
