@@ -216,7 +216,7 @@ class MapRecorder:
         self.storage[(seg, tile, solver)] = smap.storage_bytes()
 
 
-def progress_bar(n: int, desc: str, progress: bool):
+def query_bar(n: int, desc: str, progress: bool):
     return tqdm(total=n, desc=desc, unit="query", disable=None if progress else True)
 
 
@@ -227,10 +227,10 @@ def solver_records(
     its own maps)."""
     records: list[QueryRecord] = []
     if plan.solvers:
-        with progress_bar(n, "localize", progress) as bar:
+        with query_bar(n, "localize", progress) as bar:
             records.extend(evaluate(reader, mapper, plan, progress=bar.update, on_map=maps.neural))
     if any(s in BASELINES for s in opts.solvers):
-        with progress_bar(n, "localize (sfm-sift)", progress) as bar:
+        with query_bar(n, "localize (sfm-sift)", progress) as bar:
             records.extend(evaluate_sfm(reader, plan, SfmConfig(seed=opts.seed), progress=bar.update, on_map=maps.sfm))
     return records
 
@@ -243,7 +243,7 @@ def control_records(
     records: list[QueryRecord] = []
     for name, control in controls(mapper, run, opts) if plan.solvers else []:
         untrained = replace(plan.solvers[0], log_temperature=run.config.init_log_temperature)
-        with progress_bar(n, f"localize ({name} control)", progress) as bar:
+        with query_bar(n, f"localize ({name} control)", progress) as bar:
             records.extend(
                 evaluate(
                     reader,

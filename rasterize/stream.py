@@ -143,7 +143,7 @@ def rasterize_pending(
     merger = TileMerger(job_tiles, tasks)
     with TaskRunner(job, tasks, config.workers, config.scheduler) as runner:  # worker processes first, then threads
         writer = TileWriter(out, params, config.geotiff, crs, min(config.workers, 6) + 2)  # + 2: fsync waits
-        bar = progress_bar(files, tasks, config.progress)
+        bar = points_bar(files, tasks, config.progress)
         try:
             nonfinite = merge_and_write(runner, merger, writer, pending, files, bar, summary)
             writer.close()
@@ -166,7 +166,7 @@ def rasterize_pending(
     return writer.features
 
 
-def progress_bar(files: list[PointFile], tasks: list[Task], enabled: bool):
+def points_bar(files: list[PointFile], tasks: list[Task], enabled: bool):
     """A tqdm bar over the points of the planned tasks' files (grown as files of unknown size are read)."""
     from tqdm.auto import tqdm
 
