@@ -26,7 +26,7 @@ from snapseg.data.classes import NO_SURFACE
 from snapseg.data.dataset import DatasetReader
 from snapseg.data.rasters import load_raster
 
-from .features import CachedTile, ViewChoice, load_cached, tile_inputs, tile_key
+from .features import CachedTile, ViewChoice, load_cached, mapper_inputs, tile_key
 from .head import label_frequencies
 
 
@@ -101,7 +101,7 @@ class RawTileDataset(Dataset):
         tile = self.reader.segment(seg_id).tile(tile_id).tile
         item = self.labels(i)
         if (seg_id, tile_id) not in self._inputs:
-            self._inputs[(seg_id, tile_id)] = tile_inputs(self.reader, seg_id, tile_id, self.views)
+            self._inputs[(seg_id, tile_id)] = mapper_inputs(self.reader, seg_id, tile_id, self.views)
         item.update(key=tile_key(seg_id, tile_id), inputs=(tile, *self._inputs[(seg_id, tile_id)]))
         return item
 

@@ -28,8 +28,7 @@ import torch
 from snapseg.data.classes import NO_SURFACE
 from snapseg.data.dataset import DatasetReader
 from snapseg.data.rasters import load_raster
-from snapseg.data.tensors import load_aerial, load_views
-from snapseg.data.views import views_for_tile
+from snapseg.data.tile_inputs import ViewSelection, tile_inputs
 from snapseg.geo.tiles import Tile
 from snapseg.infra.atomic import read_json, save_npz
 from snapseg.infra.digests import file_digest, module_digest
@@ -146,19 +145,17 @@ class ViewChoice:
         return f"views(margin={self.margin:g}, min_overlap={self.min_overlap:g})"
 
 
-def tile_inputs(reader: DatasetReader, segment: str, tile_id: str, choice: ViewChoice = ViewChoice()):
+def mapper_inputs(reader: DatasetReader, segment: str, tile_id: str, choice: ViewChoice = ViewChoice()):
     """The mapper inputs of one tile: (ViewTensors of its map views or None, AerialTensor or None), of the
     modalities in ``choice``; InputError naming the segment if the tile has none of them."""
-    seg = reader.segment(segment)
-    use_views, use_aerial = "streetview" in choice.modalities, "aerial" in choice.modalities
-    picks = views_for_tile(seg, seg.tile(tile_id).tile, choice.margin, choice.min_overlap) if use_views else []
-    if not picks and not (use_aerial and seg.aerial):
+    selection = ViewSelection(margin=choice.margin, min_overlap=choice.min_overlap)
+    inputs = tile_inputs(reader, segment, tile_id, selection, choice.modalities)
+    if inputs.views is None and inputs.aerial is None:
+        use_views, use_aerial = "streetview" in choice.modalities, "aerial" in choice.modalities
         within = f" within {choice.margin:g} m" if math.isfinite(choice.margin) else ""
         missing = ([f"no view sees it{within}"] if use_views else []) + (["no aerial image"] if use_aerial else [])
         raise InputError(reader.path(f"segments/{segment}/segment.json"), f"tile {tile_id}: {' and '.join(missing)}")
-    views = load_views(reader, [seg.views[i] for i in picks], f"segment {segment}") if picks else None
-    aerial = load_aerial(reader, seg.aerial[0]) if use_aerial and seg.aerial else None
-    return views, aerial
+    return inputs.views, inputs.aerial
 
 
 def extract_split(
@@ -194,7 +191,7 @@ def extract_split(
             tile = reader.segment(seg_id).tile(tile_id).tile
             labels = load_raster(raster_path, tile)
             with torch.no_grad():
-                nm = mapper.build_map(tile, *tile_inputs(reader, seg_id, tile_id, views), train=False)
+                nm = mapper.build_map(tile, *mapper_inputs(reader, seg_id, tile_id, views), train=False)
             feats, valid = nm.features, nm.valid
             if tuple(valid.shape) != labels.surface.shape:
                 raise InputError(

@@ -126,7 +126,9 @@ class SemanticMetrics:
         return out
 
     def compute(self) -> dict:
-        return summarize(self.counts(), self.average_precision(), self.counts(calibrated=True), self.thresholds)
+        return summarize_semantics(
+            self.counts(), self.average_precision(), self.counts(calibrated=True), self.thresholds
+        )
 
 
 def _ratio(num: int, den: int) -> float | None:
@@ -163,7 +165,7 @@ def group_means(classes: dict[str, dict], names: tuple[str, ...]) -> dict[str, f
     return out
 
 
-def summarize(
+def summarize_semantics(
     counts: dict[str, dict[str, int]],
     ap: dict[str, float | None] | None = None,
     calibrated_counts: dict[str, dict[str, int]] | None = None,

@@ -56,7 +56,7 @@ class FinetuneResult:
 
 @dataclass
 class Evaluation:
-    """What :func:`evaluate` settles: the test maps (and their cache folder), the calibrated thresholds, the
+    """What :func:`evaluate_head` settles: the test maps (and their cache folder), the calibrated thresholds, the
     test metrics and the trivial row."""
 
     test_set: CachedTileDataset
@@ -80,7 +80,7 @@ class Trained:
     steps: int
 
 
-def evaluate(
+def evaluate_head(
     trained: Trained, init_digest: str, opts: FinetuneConfig, cache: Path, train_set, val_set, run: FinetuneRun
 ):
     """The object thresholds calibrated on the val maps, the test maps, the metrics of the predictions
@@ -199,5 +199,5 @@ def finetune(
     keep.restore(module, trainer)
     trained = Trained(plan, module, mapper, seed, views, keep, int(trainer.global_step))
     cache = features_dir if opts.mode != "scratch" else run.features
-    ev = evaluate(trained, init_digest, opts, cache, train_set, val_set, run)
+    ev = evaluate_head(trained, init_digest, opts, cache, train_set, val_set, run)
     return FinetuneResult(run, write_run(run, trained, opts, ev))

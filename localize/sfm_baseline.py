@@ -17,7 +17,7 @@ Steps, one function or class each:
    ``guided=False``, by COLMAP's ``match_exhaustive`` / ``match_image_pairs`` and their pose-free geometric
    verification), and points are triangulated with the known poses (``pycolmap.triangulate_points``:
    cameras and poses stay fixed).
-3. :func:`localize_query` -- one query image: SIFT (the same extraction options), matched with the same
+3. :func:`localize_sfm_query` -- one query image: SIFT (the same extraction options), matched with the same
    SIFT matcher (ratio test, cross check) against each map image's kept descriptors (those with a 3D point),
    the matches lifted to 2D-3D correspondences, ``pycolmap.estimate_and_refine_absolute_pose`` (LO-RANSAC, then
    non-linear refinement) with the query's camera. Too few correspondences or inliers, or no estimate, is a
@@ -158,7 +158,7 @@ class QueryLocalizer:
         return SfmQueryResult(world_T_cam, nkp, len(p2d), inliers, time.perf_counter() - t0)
 
 
-def localize_query(smap: SfmMap, image: Tensor, camera: Camera, config: SfmConfig) -> SfmQueryResult:
+def localize_sfm_query(smap: SfmMap, image: Tensor, camera: Camera, config: SfmConfig) -> SfmQueryResult:
     """One query image (3, H, W) in [0, 1] with its camera (batch ()) -> :class:`SfmQueryResult`."""
     return QueryLocalizer(config).localize(smap, image, camera)
 

@@ -48,8 +48,8 @@ def write_tiny_dataset(root: Path) -> Path:
         TileRecord,
         View,
     )
-    from snapseg.data.pointio import write_points_npz
     from snapseg.data.images import write_image
+    from snapseg.data.pointio import write_points_npz
     from snapseg.geo.tiles import Tile
 
     rng = np.random.default_rng(0)

@@ -8,7 +8,7 @@ import pytest
 import torch
 from sklearn.metrics import average_precision_score
 
-from finetune.metrics import SemanticMetrics, summarize, trivial_metrics
+from finetune.metrics import SemanticMetrics, summarize_semantics, trivial_metrics
 from finetune.thresholds import DEFAULT_THRESHOLD, ObjectThresholds, best_f1_threshold, read_thresholds
 from snapseg.data.classes import CLASSES, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
 from snapseg.infra.errors import InputError
@@ -127,7 +127,7 @@ def test_empty_metrics_are_null():
 def test_summarize_exact_ratios():
     counts = {k: {"tp": 0, "fp": 0, "fn": 0} for k in CLASSES}
     counts["road"] = {"tp": 7, "fp": 2, "fn": 3}
-    r = summarize(counts)
+    r = summarize_semantics(counts)
     assert r["classes"]["road"]["recall"] == 7 / 10
     assert r["classes"]["road"]["precision"] == 7 / 9
     assert r["classes"]["road"]["iou"] == 7 / 12

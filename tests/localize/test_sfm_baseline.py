@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from helpers.localize_fakes import save_untrained_mapper, snapseg_cli
-from localize.sfm_baseline import QueryLocalizer, localize_query, tile_T_query
+from localize.sfm_baseline import QueryLocalizer, localize_sfm_query, tile_T_query
 from localize.sfm_colmap import SfmConfig, colmap_camera, colmap_model, uint8_image
 from localize.sfm_map import MapImage, SfmMap, spatial_pairs
 from localize.summaries import neural_map_bytes
@@ -282,5 +282,5 @@ def test_map_building_and_blank_query(city):
         assert other.views == len(views) and other.storage_bytes() >= 0
         if cfg.guided:
             assert len(other.points) > 0
-    res = localize_query(smap, torch.full_like(views.images[0], 0.5), views.cameras[0], SfmConfig())
+    res = localize_sfm_query(smap, torch.full_like(views.images[0], 0.5), views.cameras[0], SfmConfig())
     assert not res.ok and res.keypoints == 0 and res.world_T_cam is None and "correspondences" in res.reason
