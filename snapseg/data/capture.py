@@ -8,7 +8,8 @@ absolute, since they can be too large to copy.
 
     {"format": "snapseg.capture", "version": 1, "name": str, "source": str,
      "crs": str | null, "origin": [e0, n0, u0],
-     "views": [View, ...], "points": [Points, ...], "orthophotos": [Orthophoto, ...]}
+     "views": [View, ...], "points": [Points, ...], "orthophotos": [Orthophoto, ...],
+     "georeference": {...}}   # optional: the fit of `import --locations/--gps-exif` (docs/format.md)
 
 Orthophoto: ``{"file": path, "kind": "geotiff" | "worldfile", "time": number}``.
 """
@@ -39,6 +40,7 @@ class Capture:
     views: list[View] = field(default_factory=list)
     points: list[PointCloud] = field(default_factory=list)
     orthophotos: list[dict] = field(default_factory=list)
+    georeference: dict | None = None  # the fit of --locations / --gps-exif (snapseg.importers.georeference)
 
     def to_dict(self) -> dict:
         return {
@@ -50,6 +52,7 @@ class Capture:
             "views": [v.to_dict() for v in self.views],
             "points": [p.to_dict() for p in self.points],
             "orthophotos": list(self.orthophotos),
+            **({} if self.georeference is None else {"georeference": self.georeference}),
         }
 
 
@@ -79,6 +82,7 @@ def read_capture(root: str | Path, check_files: bool = True) -> Capture:
     check_unique(ctx, [v.id for v in views], "views")
     check_unique(ctx, [p.id for p in points], "points")
     orthos = ctx.get(d, "orthophotos", "capture", list, optional=True, default=[])
+    georeference = ctx.get(d, "georeference", "capture", dict, optional=True, default=None)
     return Capture(
         ctx.get(d, "name", "capture", str),
         ctx.get(d, "source", "capture", str),
@@ -86,6 +90,7 @@ def read_capture(root: str | Path, check_files: bool = True) -> Capture:
         views,
         points,
         orthos,
+        georeference,
     )
 
 

@@ -3,7 +3,8 @@
 A capture import builds the whole dataset in a temporary folder beside ``--out`` and swaps it in only when
 it is complete and valid (an existing non-empty ``--out`` is refused unless ``--overwrite``). It then lays
 the capture out into tiles and splits (:mod:`snapseg.importers.layout`, the same options as ``snapseg layout``),
-validates the result and prints a summary. ``import orthophoto`` adds an orthophoto to an existing dataset.
+validates the result and prints a summary. ``import colmap|opensfm --locations FILE.csv | --gps-exif`` first
+scales and georeferences the capture (:mod:`snapseg.importers.georeference`). ``import orthophoto`` adds an orthophoto to an existing dataset.
 """
 
 from __future__ import annotations
@@ -24,12 +25,15 @@ IMPORTERS: dict[str, tuple[str, str]] = {
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from snapseg.infra.settings import HelpFormatter
 
+    from .georeference import add_georeference_arguments
     from .layout import add_layout_arguments
 
     sub = p.add_subparsers(dest="importer", metavar="SOURCE", required=True)
     for name, (module, help_) in IMPORTERS.items():  # importer modules keep heavy imports inside functions
         q = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
         importlib.import_module(module).add_arguments(q)
+        if name in ("colmap", "opensfm"):
+            add_georeference_arguments(q, crs_flag=name == "opensfm")  # colmap has its own --crs
         if name != "orthophoto":
             q.add_argument("--out", type=Path, required=True, help="dataset folder to write")
             q.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
@@ -59,12 +63,18 @@ def run(args: argparse.Namespace) -> int:
     from snapseg.data.capture import write_capture
     from snapseg.infra.atomic import atomic_dir
 
+    from .georeference import georeference, prepare, summary_lines
     from .layout import lay_out, summary
 
+    read_args, request = prepare(args) if args.importer in ("colmap", "opensfm") else (args, None)
     with atomic_dir(out) as tmp:
-        capture = module.read(args, tmp)
+        capture = module.read(read_args, tmp)
+        if request is not None:  # one place for every SfM importer: poses and point files alike
+            capture = georeference(capture, tmp, request)
         write_capture(tmp, capture)
         reader = lay_out(tmp, capture, settings(args))
         text = summary(reader, capture)
+        if args.importer in ("colmap", "opensfm"):
+            text = "\n".join([text, *summary_lines(capture)])
     print(text.replace(str(tmp), str(out)))
     return 0
