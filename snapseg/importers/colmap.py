@@ -80,7 +80,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--crs",
         default=None,
-        help="the model's world frame is this projected CRS (EPSG:<code> or WKT), e.g. after model_aligner",
+        help="the model's world frame is this projected CRS (EPSG:<code> or WKT), e.g. after model_aligner; "
+        "with --locations / --gps-exif: the CRS of the positions instead",
     )
     add_label_arguments(p)
 
