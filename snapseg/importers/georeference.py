@@ -85,6 +85,8 @@ def prepare(args: argparse.Namespace) -> tuple[argparse.Namespace, dict | None]:
     if source is None:
         if getattr(args, "position_noise", None) is not None:
             raise InputError(None, "--position-noise needs --locations or --gps-exif")
+        if getattr(args, "importer", None) == "opensfm" and getattr(args, "crs", None) is not None:
+            raise InputError(None, "--crs (the positions' CRS) needs --locations or --gps-exif")
         return args, None
     noise = args.position_noise if args.position_noise is not None else NOISE[source]
     if not (math.isfinite(noise) and noise > 0):
@@ -92,7 +94,10 @@ def prepare(args: argparse.Namespace) -> tuple[argparse.Namespace, dict | None]:
     crs = crs_string(parse_crs(args.crs, "--crs")) if getattr(args, "crs", None) is not None else None
     if source == "locations" and crs is None:
         raise InputError(args.locations, "--locations needs --crs, the projected CRS of its coordinates")
-    request = {"source": source, "crs": crs, "noise": float(noise)}
+    images = getattr(args, "images", None)
+    if images is None and getattr(args, "reconstruction", None) is not None:
+        images = Path(args.reconstruction).parent / "images"  # OpenSfM's default
+    request = {"source": source, "crs": crs, "noise": float(noise), "images": images}
     if source == "locations":
         request["rows"] = read_locations(args.locations)
         request["file"] = args.locations
@@ -163,15 +168,16 @@ def exif_gps(path: Path) -> tuple[float, float, float] | None:
     return lat, lon, alt
 
 
-def gps_positions(capture: Capture, root: Path, crs: str | None) -> tuple[dict, str]:
-    """view id -> projected (e, n, up) of the views whose images carry EXIF GPS, and the CRS used."""
+def gps_positions(capture: Capture, root: Path, crs: str | None, where: object) -> tuple[dict, str]:
+    """view id -> projected (e, n, up) of the views whose images (placed under ``root``) carry EXIF GPS, and
+    the CRS used; InputError naming ``where`` with fewer than 3 such images."""
     from pyproj import Transformer
 
     lla = {v.id: exif_gps(root / v.image) for v in capture.views}
     lla = {k: g for k, g in lla.items() if g is not None}
     if len(lla) < MIN_CAMERAS:
         raise InputError(
-            root / "images",
+            where,
             f"--gps-exif: {len(lla)} of {len(capture.views)} images carry EXIF GPS; the fit needs at least "
             f"{MIN_CAMERAS}",
         )
@@ -201,8 +207,8 @@ def georeference(capture: Capture, root: Path, request: dict) -> Capture:
             )
         what = "locations"
     else:
-        rows, crs = gps_positions(capture, root, request["crs"])
-        where, what = root / "images", "GPS positions"
+        where, what = request.get("images") or root / "images", "GPS positions"  # the user's folder, not ours
+        rows, crs = gps_positions(capture, root, request["crs"], where)
     used = [v for v in capture.views if v.id in rows]
     model = np.array([v.world_T_cam[:3, 3] for v in used], np.float64).reshape(-1, 3)
     target = np.array([rows[v.id] for v in used], np.float64).reshape(-1, 3)

@@ -345,7 +345,8 @@ def test_coincident_camera_centres_refused(tmp_path, capsys):
 
 def test_gps_exif_without_gps_refused(tmp_path, capsys):
     sparse, images, _, _ = synthetic_colmap(tmp_path)
-    cli_refusal(capsys, colmap_argv(sparse, images, tmp_path / "ds", "--gps-exif"), tmp_path / "ds", "EXIF GPS")
+    err = cli_refusal(capsys, colmap_argv(sparse, images, tmp_path / "ds", "--gps-exif"), tmp_path / "ds", "EXIF GPS")
+    assert str(images) in err and ".tmp" not in err
 
 
 # --------------------------------------------------------------------------------------------------
@@ -378,3 +379,18 @@ def test_berlin_gps_exif(tmp_path, capsys):
         assert (za["labels"] == zb["labels"]).all() and (za["colors"] == zb["colors"]).all()
     # the altitudes (27, 30, 39 m) set only the vertical offset: up stays up
     assert np.allclose(np.array(g["rotation"])[2], [0, 0, 1])
+
+
+@real
+def test_opensfm_crs_needs_a_georeference_option(tmp_path, capsys):
+    argv = ["import", "opensfm", str(BERLIN / "reconstruction_example.json"), "--out", str(tmp_path / "ds")]
+    cli_refusal(capsys, [*argv, "--crs", CRS], tmp_path / "ds", "--crs", "--gps-exif")
+    cli_refusal(capsys, [*argv, "--position-noise", "3"], tmp_path / "ds", "--position-noise")
+
+
+@real
+def test_berlin_gps_exif_tight_noise_refused(tmp_path, capsys):
+    """With 1 m noise the Berlin GPS (residuals 1.5 to 3.7 m) cannot pass: inliers within 3 m, median at most 2 m."""
+    argv = ["import", "opensfm", str(BERLIN / "reconstruction_example.json"), "--out", str(tmp_path / "ds")]
+    err = cli_refusal(capsys, [*argv, "--gps-exif", "--position-noise", "1"], tmp_path / "ds", "cameras agree")
+    assert ".tmp" not in err and str(BERLIN / "images") in err
