@@ -216,6 +216,9 @@ def test_colmap_locations_recover_the_known_transform(tmp_path, capsys):
     reader = DatasetReader(out)
     reader.validate()
     assert reader.georef.crs == CRS
+    assert main(["layout", "--data", str(out), "--block", "32"]) == 0  # a re-layout keeps the fit
+    assert json.loads((out / "capture.json").read_text())["georeference"] == g
+    assert check_against_truth(out, cams, pts) == (dc, dr)
 
 
 def test_colmap_noisy_locations_and_bad_altitudes(tmp_path, capsys):
