@@ -116,55 +116,20 @@ def fit_similarity_2d(
     largest accepted median horizontal residual. InputError naming ``where`` (the file or source) otherwise."""
     src = np.asarray(model_xyz, np.float64).reshape(-1, 3)
     dst = np.asarray(target_xyz, np.float64).reshape(-1, 3)
-    n = len(src)
-    if n < MIN_CAMERAS:
-        raise InputError(where, f"{n} camera(s) with {what}: the fit needs at least {MIN_CAMERAS}")
-    if not (np.isfinite(src).all() and np.isfinite(dst[:, :2]).all()):
-        raise InputError(where, f"camera centres and {what} must be finite")
-    spread = _extent(dst[:, :2])
-    if spread < 2 * noise:
-        raise InputError(
-            where,
-            f"the {what} all lie within {spread:.2f} m of one another, within twice their noise "
-            f"({noise:g} m): scale and heading cannot be recovered",
-        )
-    model_spread = _extent(src[:, :2])
-    if model_spread <= 1e-9 * max(1.0, float(np.abs(src).max())):
-        raise InputError(where, "the camera centres all coincide horizontally: scale and heading cannot be recovered")
+    model_spread = _check_recoverable(src, dst, noise, where, what)
     # centre both sets for conditioning
     c_src, c_dst = src[:, :2].mean(0), dst[:, :2].mean(0)
     a, b = src[:, :2] - c_src, dst[:, :2] - c_dst
     thr = 3.0 * noise
-    if n <= MAX_EXHAUSTIVE:
-        pairs = list(itertools.combinations(range(n), 2))
-    else:
-        rng = np.random.default_rng(seed)
-        pairs = [tuple(rng.choice(n, 2, replace=False)) for _ in range(SAMPLES)]
-    best, best_key = None, None
-    for i, j in pairs:
-        h = _pair(a, b, int(i), int(j))
-        if h is None or np.hypot(*(b[j] - b[i])) < noise:  # a pair within the noise fixes nothing
-            continue
-        r = _residuals(a, b, *h)
-        inl = r < thr
-        key = (int(inl.sum()), -float(np.minimum(r, thr).sum()))  # most inliers, then MSAC cost
-        if best_key is None or key > best_key:
-            best, best_key = inl, key
+    best = _ransac_inliers(a, b, noise, thr, seed)
     if best is None or best.sum() < MIN_CAMERAS:
         found = 0 if best is None else int(best.sum())
         raise InputError(
             where,
-            f"only {found} of {n} cameras agree with their {what} within {thr:g} m: the fit needs at least "
+            f"only {found} of {len(src)} cameras agree with their {what} within {thr:g} m: the fit needs at least "
             f"{MIN_CAMERAS} usable cameras",
         )
-    inl = best
-    for _ in range(10):  # least squares on the inliers until the set is stable
-        s, th, t = umeyama_2d(a[inl], b[inl])
-        r = _residuals(a, b, s, th, t)
-        new = r < thr
-        if new.sum() < MIN_CAMERAS or (new == inl).all():
-            break
-        inl = new
+    s, th, t, inl = _refine(a, b, best, thr)
     if not (math.isfinite(s) and s > 0):
         raise InputError(where, f"the camera centres do not determine a scale against the {what}")
     if s * model_spread < 2 * noise:
@@ -185,10 +150,66 @@ def fit_similarity_2d(
         raise InputError(
             where,
             f"median horizontal residual {fit.median_residual:.2f} m over the {max_median:g} m threshold "
-            f"(residuals {', '.join(f'{v:.1f}' for v in res[:8])}{' ...' if n > 8 else ''} m): the model does not "
+            f"(residuals {', '.join(f'{v:.1f}' for v in res[:8])}{' ...' if len(res) > 8 else ''} m): the model does not "
             f"fit its {what}",
         )
     return fit
+
+
+def _check_recoverable(src: np.ndarray, dst: np.ndarray, noise: float, where: object, what: str) -> float:
+    """Refuse inputs from which neither scale nor heading can be recovered; return the model's horizontal
+    extent."""
+    n = len(src)
+    if n < MIN_CAMERAS:
+        raise InputError(where, f"{n} camera(s) with {what}: the fit needs at least {MIN_CAMERAS}")
+    if not (np.isfinite(src).all() and np.isfinite(dst[:, :2]).all()):
+        raise InputError(where, f"camera centres and {what} must be finite")
+    spread = _extent(dst[:, :2])
+    if spread < 2 * noise:
+        raise InputError(
+            where,
+            f"the {what} all lie within {spread:.2f} m of one another, within twice their noise "
+            f"({noise:g} m): scale and heading cannot be recovered",
+        )
+    model_spread = _extent(src[:, :2])
+    if model_spread <= 1e-9 * max(1.0, float(np.abs(src).max())):
+        raise InputError(where, "the camera centres all coincide horizontally: scale and heading cannot be recovered")
+    return model_spread
+
+
+def _ransac_inliers(a: np.ndarray, b: np.ndarray, noise: float, thr: float, seed: int) -> np.ndarray | None:
+    """Inliers (N,) of the best 2-camera hypothesis (most inliers within ``thr``, then the MSAC cost), over
+    every pair of up to MAX_EXHAUSTIVE cameras or SAMPLES random pairs; None if no pair spans the noise."""
+    n = len(a)
+    if n <= MAX_EXHAUSTIVE:
+        pairs = list(itertools.combinations(range(n), 2))
+    else:
+        rng = np.random.default_rng(seed)
+        pairs = [tuple(rng.choice(n, 2, replace=False)) for _ in range(SAMPLES)]
+    best, best_key = None, None
+    for i, j in pairs:
+        h = _pair(a, b, int(i), int(j))
+        if h is None or np.hypot(*(b[j] - b[i])) < noise:  # a pair within the noise fixes nothing
+            continue
+        r = _residuals(a, b, *h)
+        inl = r < thr
+        key = (int(inl.sum()), -float(np.minimum(r, thr).sum()))  # most inliers, then MSAC cost
+        if best_key is None or key > best_key:
+            best, best_key = inl, key
+    return best
+
+
+def _refine(a: np.ndarray, b: np.ndarray, inl: np.ndarray, thr: float) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """Least squares on the inliers, re-selected until the set is stable (at most 10 rounds): (scale,
+    heading, translation, inliers)."""
+    for _ in range(10):  # least squares on the inliers until the set is stable
+        s, th, t = umeyama_2d(a[inl], b[inl])
+        r = _residuals(a, b, s, th, t)
+        new = r < thr
+        if new.sum() < MIN_CAMERAS or (new == inl).all():
+            break
+        inl = new
+    return s, th, t, inl
 
 
 def _rot2(th: float) -> np.ndarray:
