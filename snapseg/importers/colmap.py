@@ -29,6 +29,7 @@ from snapseg.data.dataset import CameraSpec, View
 from snapseg.geo.georef import Georef, crs_string, parse_crs
 from snapseg.infra.errors import InputError
 
+from .colmap_files import check_model, model_format
 from .sfm_labels import Observations, add_label_arguments, label_points, write_sfm_points
 
 # COLMAP model -> (snapseg model, function of params -> (fx, fy, cx, cy, dist)); params as COLMAP's models.h.
@@ -229,9 +230,10 @@ def read_model(sparse: Path):
     import pycolmap
 
     path = find_model(sparse)
+    check_model(path)  # damaged files: one line here, not a crash inside pycolmap
     try:
         return path, pycolmap.Reconstruction(str(path))
-    except (ValueError, RuntimeError, OSError) as e:
+    except Exception as e:  # anything the checks missed, as one line
         line = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         if line.startswith("[") and "] " in line:
             line = line.split("] ", 1)[1]  # drop pycolmap's "[file.cc:123]" prefix
@@ -254,8 +256,7 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
 
     poses, specs = [], []
     for im in images:
-        M = np.asarray(_call(_call(im.cam_from_world).matrix), np.float64)  # (3, 4) cam_from_world
-        R, t = M[:3, :3], M[:3, 3]
+        R, t = _cam_from_world(im, path)
         poses.append(pose_matrix(R.T, -R.T @ t))
         specs.append(cameras[im.camera_id])
 
@@ -288,6 +289,29 @@ def read(args: argparse.Namespace, root: Path) -> Capture:
     cloud = write_sfm_points(root, xyz, labels, colors, track, err)
     name = args.out.name if getattr(args, "out", None) else "colmap"
     return Capture(name=name, source="colmap", georef=Georef(crs, origin), views=views, points=[cloud])
+
+
+def _cam_from_world(im, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The image's cam_from_world rotation (3, 3) and translation (3,). pycolmap keeps a quaternion as it was
+    read, and its matrix is a rotation only for a unit quaternion (else it scales and shears): a non-unit one
+    is normalised here to the rotation it stands for; a zero or non-finite one cannot be a pose: refused."""
+    pose = _call(im.cam_from_world)
+    M = np.asarray(_call(pose.matrix), np.float64)  # (3, 4) cam_from_world
+    q = np.asarray(pose.rotation.quat, np.float64)  # x, y, z, w
+    norm = float(np.linalg.norm(q)) if np.isfinite(q).all() else float("nan")
+    if not (norm > 1e-9) or not np.isfinite(M).all():
+        fmt = model_format(path)
+        where = path / (f"frames.{fmt}" if (path / f"frames.{fmt}").is_file() else f"images.{fmt}")
+        raise InputError(
+            where,
+            f"image {im.image_id} {im.name!r}: its pose (quaternion {q[3]:g} {q[0]:g} {q[1]:g} {q[2]:g}, "
+            f"translation {' '.join(f'{v:g}' for v in M[:, 3])}) cannot be a pose (zero or non-finite)",
+        )
+    if abs(norm - 1.0) > 1e-9:
+        import pycolmap
+
+        M = np.asarray(_call(pycolmap.Rigid3d(pycolmap.Rotation3d(q / norm), M[:, 3]).matrix), np.float64)
+    return M[:3, :3], M[:3, 3]
 
 
 def _camera_specs(rec, images: list, path: Path) -> dict[int, CameraSpec]:

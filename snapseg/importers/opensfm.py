@@ -287,13 +287,20 @@ def _read_shots(
         s = shots_json[name]
         where = f"shot {name!r}"
         try:
-            R = rotation_from_axis_angle(np.array(s["rotation"], np.float64).reshape(3))
+            r = np.array(s["rotation"], np.float64).reshape(3)
             t = np.array(s["translation"], np.float64).reshape(3)
             cam_key = s["camera"]
         except (KeyError, TypeError, ValueError):
             raise InputError(
                 path, f"{where}: expected rotation (3 numbers), translation (3 numbers) and camera"
             ) from None
+        if not (np.isfinite(r).all() and np.isfinite(t).all()):
+            raise InputError(
+                path,
+                f"{where}: rotation {s['rotation']} and translation {s['translation']} must be finite "
+                f"numbers: not a pose",
+            )
+        R = rotation_from_axis_angle(r)
         if not isinstance(cams_json.get(cam_key), dict):
             raise InputError(path, f"{where}: unknown camera {cam_key!r}")
         if cam_key not in cams:
