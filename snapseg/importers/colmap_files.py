@@ -116,6 +116,16 @@ class _Reader:
 
 
 def _check_binary(path: Path) -> None:
+    cameras = _check_cameras_bin(path)
+    rigs = _check_rigs_bin(path, cameras)
+    image_frame = _check_frames_bin(path, rigs)
+    legacy = not (path / "rigs.bin").is_file() and not (path / "frames.bin").is_file()
+    images = _check_images_bin(path, cameras, image_frame, legacy)
+    _check_points_bin(path, images)
+
+
+def _check_cameras_bin(path: Path) -> set[int]:
+    """The camera ids of cameras.bin (models known, parameters present, no id twice)."""
     params = _num_params()
     r = _Reader(path / "cameras.bin")
     cameras: set[int] = set()
@@ -128,8 +138,11 @@ def _check_binary(path: Path) -> None:
             raise InputError(r.file, f"camera {cid} appears twice")
         cameras.add(cid)
     r.end()
+    return cameras
 
-    legacy = not (path / "rigs.bin").is_file() and not (path / "frames.bin").is_file()
+
+def _check_rigs_bin(path: Path, cameras: set[int]) -> set[int]:
+    """The rig ids of rigs.bin (COLMAP 3.12+; empty without the file)."""
     rigs: set[int] = set()
     if (path / "rigs.bin").is_file():
         r = _Reader(path / "rigs.bin")
@@ -145,6 +158,11 @@ def _check_binary(path: Path) -> None:
                     r.take("<7d", f"the pose of sensor {k} of rig {rid}")
             rigs.add(rid)
         r.end()
+    return rigs
+
+
+def _check_frames_bin(path: Path, rigs: set[int]) -> dict[int, int]:
+    """Image id -> frame id from frames.bin (COLMAP 3.12+; empty without the file)."""
     image_frame: dict[int, int] = {}
     if (path / "frames.bin").is_file():
         r = _Reader(path / "frames.bin")
@@ -159,7 +177,11 @@ def _check_binary(path: Path) -> None:
                 if st == 0:
                     image_frame[did] = fid
         r.end()
+    return image_frame
 
+
+def _check_images_bin(path: Path, cameras: set[int], image_frame: dict[int, int], legacy: bool) -> dict:
+    """Image id -> the point3D ids of its 2D points, from images.bin."""
     r = _Reader(path / "images.bin")
     p2d = np.dtype([("x", "<f8"), ("y", "<f8"), ("p", "<u8")])
     images: dict[int, np.ndarray] = {}  # image id -> point3D ids of its 2D points
@@ -177,7 +199,11 @@ def _check_binary(path: Path) -> None:
         images[iid] = np.frombuffer(r.data, p2d, n, r.pos)["p"]
         r.pos += 24 * n
     r.end()
+    return images
 
+
+def _check_points_bin(path: Path, images: dict) -> None:
+    """points3D.bin: every record within the file, and every track element naming a real 2D point."""
     r = _Reader(path / "points3D.bin")
     ids, starts, lens = [], [], []
     for _ in range(r.count("points", 51)):
@@ -269,6 +295,15 @@ def _check_pose(file: Path, n: int, pose: list[float], what: str) -> None:
 
 
 def _check_text(path: Path) -> None:
+    cameras = _check_cameras_txt(path)
+    image_frame = _check_frames_txt(path)
+    legacy = not (path / "rigs.txt").is_file() and not (path / "frames.txt").is_file()
+    images = _check_images_txt(path, cameras, image_frame, legacy)
+    _check_points_txt(path, images)
+
+
+def _check_cameras_txt(path: Path) -> set[int]:
+    """The camera ids of cameras.txt (models known, parameter counts right)."""
     params = {name: k for name, k in _num_params().values()}
     f = path / "cameras.txt"
     cameras: set[int] = set()
@@ -282,9 +317,12 @@ def _check_text(path: Path) -> None:
             raise InputError(f, f"line {n}: camera {cid}: {x[1]} needs {params[x[1]]} parameters, got {len(x) - 4}")
         _nums(f, n, x[4:], "f" * (len(x) - 4), f"camera {cid}'s parameters")
         cameras.add(cid)
+    return cameras
 
+
+def _check_frames_txt(path: Path) -> set[int]:
+    """The image ids that frames.txt puts in a frame (COLMAP 3.12+; empty without the file)."""
     image_frame: set[int] = set()
-    legacy = not (path / "rigs.txt").is_file() and not (path / "frames.txt").is_file()
     if (path / "frames.txt").is_file():
         f = path / "frames.txt"
         for n, x in _data(_lines(f)):
@@ -300,7 +338,11 @@ def _check_text(path: Path) -> None:
             ids = [int(x[12 + 3 * j]) for j in range(head[-1]) if x[10 + 3 * j] == "CAMERA" and x[12 + 3 * j].isdigit()]
             _check_pose(f, n, head[2:9], f"frame {head[0]} (image id {', '.join(map(str, ids)) or 'none'})")
             image_frame.update(ids)
+    return image_frame
 
+
+def _check_images_txt(path: Path, cameras: set[int], image_frame: set[int], legacy: bool) -> dict:
+    """Image id -> the point3D ids of its 2D points, from images.txt (two lines per image)."""
     f = path / "images.txt"
     lines = _lines(f)
     images: dict[int, np.ndarray] = {}
@@ -330,7 +372,11 @@ def _check_text(path: Path) -> None:
         v = _nums(f, n, pts, "ffi" * (len(pts) // 3), f"the 2D points of image {iid}")
         p = np.array(v[2::3], np.int64)
         images[iid] = np.where(p < 0, NO_POINT, p).astype(np.uint64)
+    return images
 
+
+def _check_points_txt(path: Path, images: dict) -> None:
+    """points3D.txt: every line well formed, ids unique, every track element naming a real 2D point."""
     f = path / "points3D.txt"
     all_ids, owner, img, idx = [], [], [], []
     for n, x in _data(_lines(f)):
