@@ -4,6 +4,11 @@ For each segment, the point files of one kind (``lidar`` or ``sfm``) are read on
 recorded class map and label attribute) and binned over every tile whose raster
 ``DATASET/rasters/<segment>/<tile>.npz`` (DatasetReader.raster_path) does not exist yet. Rasters
 are written atomically, so an existing file is a finished one and a rerun resumes where it stopped.
+
+A run that would write no raster (no segment has point files of the kind), or only rasters without a
+labelled cell (every point unlabelled, or none in a tile), is refused with an InputError that says why and
+what to pass, before anything is written: a segment's rasters are written as soon as one of them has a
+labelled cell; the others wait until one segment has (or a raster from an earlier run exists).
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from snapseg.data.classes import get_class_map
+from snapseg.data.classes import IGNORED, NO_SURFACE, get_class_map
 from snapseg.data.dataset import POINT_KINDS, DatasetReader
 from snapseg.geo.georef import same_crs
 from snapseg.infra.errors import InputError
@@ -37,11 +42,21 @@ class _Job:
     kind: str
     tiles: list[str]  # tile ids still to do
     params: RasterConfig
+    defer: bool = False  # write nothing unless one of the rasters has a labelled cell
 
 
-def _run_job(job: _Job) -> tuple[list[Path], list[str]]:
-    """Rasterize one segment's pending tiles -> (written, warnings). An InputError (picklable) reaches the
-    caller from a worker process as it is."""
+@dataclass
+class _Outcome:
+    written: list[Path]
+    warnings: list[str]
+    labelled: bool  # one of the rasters has a labelled cell (a surface class or an object)
+    points: int = 0  # points of the segment's files
+    labelled_points: int = 0  # of them with a snapseg class (not ignored / 255)
+
+
+def _run_job(job: _Job) -> _Outcome:
+    """Rasterize one segment's pending tiles (with ``job.defer``: only when one has a labelled cell). An
+    InputError (picklable) reaches the caller from a worker process as it is."""
     reader = DatasetReader(job.root)
     seg = reader.segment(job.segment)
     sources = []
@@ -57,16 +72,18 @@ def _run_job(job: _Job) -> tuple[list[Path], list[str]]:
         origin = _las_origin(path, reader) if path.suffix.lower() in (".las", ".laz") else None
         sources.append(PointSource(path, cmap, "auto", rec.label_attribute, origin))
     points = load_sources(sources)
-    written, warns, nonfinite = [], [], False
+    results, warns, nonfinite = [], [], False
     for tile_id in job.tiles:
         result = bin_points(points.xyz, points.ids, seg.tile(tile_id).tile, job.params)
         out = reader.raster_path(job.segment, tile_id)
         warns += [f"{out}: {w}" for w in result_warnings(result) if "non-finite" not in w]
-        written.append(result.save(out))
+        results.append((out, result))
         nonfinite |= result.num_nonfinite > 0
     if nonfinite:
         warns += [f"{f}: dropped {n} points with non-finite coordinates" for f, n in points.nonfinite_by_file().items()]
-    return written, warns
+    labelled = any(bool((r.surface != NO_SURFACE).any() or r.objects.any()) for _, r in results)
+    written = [r.save(out) for out, r in results] if labelled or not job.defer else []
+    return _Outcome(written, warns, labelled, len(points.ids), int((points.ids != IGNORED).sum()))
 
 
 def _las_origin(path: Path, reader: DatasetReader) -> tuple[float, float, float]:
@@ -95,7 +112,8 @@ def rasterize_dataset(
     """Write the rasters of every tile of every segment of the dataset at ``root`` (see module doc).
 
     ``workers`` > 1 runs segments in that many processes. Segments without point files of ``kind``
-    are skipped with a warning. Returns the paths written and skipped and the warnings.
+    are skipped with a warning. Returns the paths written and skipped and the warnings. InputError, with
+    nothing written, when no raster would be written or none would have a labelled cell (module doc).
     """
     if kind not in POINT_KINDS:
         raise InputError(root, f"unknown point kind {kind!r}; expected one of {POINT_KINDS}")
@@ -105,7 +123,9 @@ def rasterize_dataset(
     reader.validate()
     summary = DatasetSummary()
     jobs = []
+    kinds: set[str] = set()
     for seg in reader.segments():
+        kinds |= {p.kind for p in seg.points}
         if not any(p.kind == kind for p in seg.points):
             summary.warnings.append(f"{reader.root / 'segments' / seg.id}: no {kind!r} point files; tiles skipped")
             continue
@@ -117,24 +137,75 @@ def rasterize_dataset(
             else:
                 todo.append(t.id)
         if todo:
-            jobs.append(_Job(reader.root, seg.id, kind, todo, params))
+            jobs.append(_Job(reader.root, seg.id, kind, todo, params, defer=True))
+    if not jobs and not summary.skipped:
+        raise InputError(reader.root, _nothing_to_write(kind, kinds))
     bar = progress_bar(total=sum(len(j.tiles) for j in jobs), desc="rasterize", unit="tile", enabled=progress)
+    deferred: list[_Job] = []
+    counts = [0, 0]  # points, labelled points
 
-    def collect(outcome):
-        written, warns = outcome
-        summary.written += written
-        summary.warnings += warns
-        bar.update(len(written))
+    def collect(job: _Job, outcome: _Outcome):
+        if job.defer and not outcome.labelled:
+            deferred.append(job)  # written (with its warnings) once another segment has labelled cells
+        else:
+            summary.written += outcome.written
+            summary.warnings += outcome.warnings
+            bar.update(len(outcome.written))
+        counts[0] += outcome.points
+        counts[1] += outcome.labelled_points
 
     try:
-        if workers == 1 or len(jobs) <= 1:
-            for job in jobs:
-                collect(_run_job(job))
-        else:
-            with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-                futures = [pool.submit(_run_job, job) for job in jobs]
-                for fut in as_completed(futures):
-                    collect(fut.result())
+        _run_jobs(jobs, workers, collect)
+        if deferred and not summary.written and not summary.skipped:
+            n = sum(len(j.tiles) for j in deferred)
+            raise InputError(reader.root, _no_labelled_cell(kind, n, *counts))
+        _run_jobs([_Job(j.root, j.segment, j.kind, j.tiles, j.params) for j in deferred], workers, collect)
     finally:
         bar.close()
     return summary
+
+
+def _run_jobs(jobs: list[_Job], workers: int, collect) -> None:
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            collect(job, _run_job(job))
+    else:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+            futures = {pool.submit(_run_job, job): job for job in jobs}
+            for fut in as_completed(futures):
+                collect(futures[fut], fut.result())
+
+
+def _nothing_to_write(kind: str, kinds: set[str]) -> str:
+    """Why a dataset run would write no raster, and what to pass."""
+    if kind not in kinds and kinds:
+        other = sorted(kinds)
+        return (
+            f"no segment has {kind!r} point files, so no raster would be written; the dataset has "
+            f"{' and '.join(map(repr, other))} point files: pass --kind {other[0]}"
+        )
+    if kind in kinds:  # and no tile to do nor done
+        return (
+            f"the segments with {kind!r} point files have no tiles, so no raster would be written; "
+            f"lay the dataset out first (snapseg layout)"
+        )
+    return (
+        "the dataset has no point files, so no raster would be written; add labelled points to its segments "
+        "(docs/format.md, Points)"
+    )
+
+
+def _no_labelled_cell(kind: str, rasters: int, points: int, labelled: int) -> str:
+    """Why a dataset run would write only rasters without a labelled cell, and what to pass."""
+    head = f"none of the {rasters} rasters would have a labelled cell, so none is written: "
+    if labelled == 0:
+        fix = (
+            "import the capture with --labels (masks or label images, docs/import.md)"
+            if kind == "sfm"
+            else "give the point files labels their class map knows (docs/format.md, Points)"
+        )
+        return head + f"all {points} {kind!r} points are unlabelled (255 or a class the map ignores); {fix}"
+    return (
+        head + f"the {labelled} labelled {kind!r} points of {points} fall outside every tile (or below the raster "
+        f"thresholds min_surface_points / object_min_points); check the tiles and the points' frame"
+    )

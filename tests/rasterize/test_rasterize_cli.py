@@ -312,8 +312,8 @@ def test_dataset_mode_writes_skips_and_matches(tmp_path, capsys):
     code = main(["rasterize", "--data", str(tmp_path / "ds")])
     assert code == 0 and "wrote 1 rasters, 1 already done" in capsys.readouterr().out
     assert done.stat().st_mtime_ns == mtime
-    code, err = run_cli(capsys, "--data", tmp_path / "ds", "--kind", "sfm")
-    assert code == 0 and "no 'sfm' point files" in err
+    code, err = run_cli(capsys, "--data", tmp_path / "ds", "--kind", "sfm")  # no sfm files: nothing to write
+    assert code == 2 and "no segment has 'sfm' point files" in err and "pass --kind lidar" in err
 
 
 @pytest.mark.slow
@@ -336,3 +336,105 @@ def test_dataset_mode_bad_point_file(tmp_path, capsys):
     code, err = run_cli(capsys, "--data", tmp_path / "ds")
     assert code == 2 and len(err.strip().splitlines()) == 1 and str(ply) in err
     assert not (tmp_path / "ds" / "rasters" / "seg0" / "t0.npz").exists()
+
+
+# --- dataset mode: a run that would write nothing useful is refused, with nothing written ------------
+def relabel(root: Path, sid: str, xyz: np.ndarray, labels: np.ndarray) -> None:
+    write_labelled_ply(root / "segments" / sid / "lidar.ply", xyz, labels)
+
+
+def assert_refused(capsys, ds: Path, argv, match: str) -> str:
+    before = sorted(p.relative_to(ds) for p in ds.rglob("*"))
+    code, err = run_cli(capsys, "--data", ds, *argv)
+    lines = err.strip().splitlines()
+    assert code == 2, err
+    assert len(lines) == 1 and str(ds) in lines[0] and match in lines[0], err
+    assert sorted(p.relative_to(ds) for p in ds.rglob("*")) == before  # nothing written, no rasters/ folder
+    assert not [p for p in ds.parent.iterdir() if p.name.startswith(".")]  # no lock or temp file left
+    return lines[0]
+
+
+def test_dataset_mode_all_points_unlabelled(tmp_path, capsys):
+    xyz, _, _ = make_dataset(tmp_path / "ds")["seg0"]
+    relabel(tmp_path / "ds", "seg0", xyz, np.full(len(xyz), 255))
+    err = assert_refused(capsys, tmp_path / "ds", [], "none of the 2 rasters would have a labelled cell")
+    assert f"all {len(xyz)} 'lidar' points are unlabelled" in err
+
+
+def test_dataset_mode_labelled_points_outside_every_tile(tmp_path, capsys):
+    xyz, labels, _ = make_dataset(tmp_path / "ds")["seg0"]
+    relabel(tmp_path / "ds", "seg0", xyz + [1000.0, 0, 0], labels)
+    assert_refused(capsys, tmp_path / "ds", [], "fall outside every tile")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_dataset_mode_unlabelled_segment_beside_a_labelled_one(tmp_path, capsys, workers):
+    """One segment with labelled cells is enough: the unlabelled one's rasters are written too (as before)."""
+    from snapseg.data.dataset import DatasetReader
+
+    clouds = make_dataset(tmp_path / "ds", segments=2)
+    xyz, _, tiles = clouds["seg0"]  # the first segment (run first) is the unlabelled one
+    relabel(tmp_path / "ds", "seg0", xyz, np.full(len(xyz), 255))
+    code, err = run_cli(capsys, "--data", tmp_path / "ds", "--workers", workers)
+    assert code == 0, err
+    reader = DatasetReader(tmp_path / "ds")
+    for sid, (xyz, labels, tiles) in clouds.items():
+        labels = np.full(len(xyz), 255) if sid == "seg0" else labels
+        for t in tiles:
+            got = RasterResult.load(reader.raster_path(sid, t.id))
+            np.testing.assert_array_equal(got.counts, rasterize(xyz, labels, t.tile, "snapseg").counts)
+
+
+def test_dataset_mode_resume_with_unlabelled_rest(tmp_path, capsys):
+    """A raster of an earlier run exists: the remaining tiles are written even without a labelled cell."""
+    from snapseg.data.dataset import DatasetReader
+
+    xyz, _, _ = make_dataset(tmp_path / "ds")["seg0"]
+    assert main(["rasterize", "--data", str(tmp_path / "ds")]) == 0
+    reader = DatasetReader(tmp_path / "ds")
+    reader.raster_path("seg0", "t1").unlink()
+    relabel(tmp_path / "ds", "seg0", xyz, np.full(len(xyz), 255))
+    code = main(["rasterize", "--data", str(tmp_path / "ds")])
+    assert code == 0 and "wrote 1 rasters, 1 already done" in capsys.readouterr().out
+    assert reader.raster_path("seg0", "t1").is_file()
+
+
+def berlin_import(tmp_path: Path, *extra: str) -> Path:
+    berlin = REAL / "opensfm_berlin"
+    out = tmp_path / "berlin"
+    argv = ["import", "opensfm", str(berlin / "reconstruction_example.json"), "--out", str(out), *extra]
+    assert main(argv) == 0
+    return out
+
+
+@real
+def test_dataset_mode_berlin_refusals(tmp_path, capsys):
+    """An imported Berlin capture (SfM points only, no masks): before, `wrote 0 rasters` and exit 0, and with
+    --kind sfm one raster without a labelled cell."""
+    ds = berlin_import(tmp_path)
+    capsys.readouterr()
+    assert_refused(capsys, ds, [], "no segment has 'lidar' point files, so no raster would be written")
+    assert_refused(capsys, ds, [], "pass --kind sfm")
+    err = assert_refused(capsys, ds, ["--kind", "sfm"], "all 1430 'sfm' points are unlabelled")
+    assert "import the capture with --labels" in err
+
+
+@real
+def test_dataset_mode_berlin_with_masks(tmp_path, capsys):
+    """With label masks (every pixel road) the same capture rasterizes: one raster, with road cells."""
+    from PIL import Image
+
+    from snapseg.data.dataset import DatasetReader
+
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for shot in ("01.jpg", "02.jpg", "03.jpg"):
+        Image.fromarray(np.zeros((2448, 3264), np.uint8), "L").save(masks / f"{shot}.png")
+    ds = berlin_import(tmp_path, "--labels", str(masks))
+    code, err = run_cli(capsys, "--data", ds, "--kind", "sfm")
+    assert code == 0, err
+    reader = DatasetReader(ds)
+    (seg,) = reader.segments()
+    (tile,) = seg.tiles
+    got = RasterResult.load(reader.raster_path(seg.id, tile.id))
+    assert (got.surface != 255).any()
