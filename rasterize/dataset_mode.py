@@ -121,23 +121,7 @@ def rasterize_dataset(
         raise InputError(None, f"--workers must be >= 1, got {workers}")
     reader = DatasetReader(root)
     reader.validate()
-    summary = DatasetSummary()
-    jobs = []
-    kinds: set[str] = set()
-    for seg in reader.segments():
-        kinds |= {p.kind for p in seg.points}
-        if not any(p.kind == kind for p in seg.points):
-            summary.warnings.append(f"{reader.root / 'segments' / seg.id}: no {kind!r} point files; tiles skipped")
-            continue
-        todo = []
-        for t in seg.tiles:
-            out = reader.raster_path(seg.id, t.id)
-            if out.exists() and not overwrite:
-                summary.skipped.append(out)
-            else:
-                todo.append(t.id)
-        if todo:
-            jobs.append(_Job(reader.root, seg.id, kind, todo, params, defer=True))
+    summary, jobs, kinds = _plan_jobs(reader, kind, params, overwrite)
     if not jobs and not summary.skipped:
         raise InputError(reader.root, _nothing_to_write(kind, kinds))
     bar = progress_bar(total=sum(len(j.tiles) for j in jobs), desc="rasterize", unit="tile", enabled=progress)
@@ -163,6 +147,31 @@ def rasterize_dataset(
     finally:
         bar.close()
     return summary
+
+
+def _plan_jobs(
+    reader: DatasetReader, kind: str, params: RasterConfig, overwrite: bool
+) -> tuple[DatasetSummary, list[_Job], set[str]]:
+    """One job per segment with tiles to write (those existing are skipped unless ``overwrite``), the summary
+    so far (skipped rasters, segments without ``kind`` points) and the point kinds the dataset has."""
+    summary = DatasetSummary()
+    jobs = []
+    kinds: set[str] = set()
+    for seg in reader.segments():
+        kinds |= {p.kind for p in seg.points}
+        if not any(p.kind == kind for p in seg.points):
+            summary.warnings.append(f"{reader.root / 'segments' / seg.id}: no {kind!r} point files; tiles skipped")
+            continue
+        todo = []
+        for t in seg.tiles:
+            out = reader.raster_path(seg.id, t.id)
+            if out.exists() and not overwrite:
+                summary.skipped.append(out)
+            else:
+                todo.append(t.id)
+        if todo:
+            jobs.append(_Job(reader.root, seg.id, kind, todo, params, defer=True))
+    return summary, jobs, kinds
 
 
 def _run_jobs(jobs: list[_Job], workers: int, collect) -> None:
