@@ -1,7 +1,7 @@
 """`snapseg rasterize`: labelled points -> surface / object rasters of a tile (see docs/rasterize.md).
 
 File mode:    snapseg rasterize INPUT... --classes NAME|FILE.json --tile CX,CY,YAW --out OUT.npz
-Dataset mode: snapseg rasterize --data DIR [--kind lidar|sfm] [--workers N]
+Dataset mode: snapseg rasterize --data DIR [--kind auto|lidar|sfm] [--workers N]
 Tiles mode:   snapseg rasterize INPUT... --classes NAME|FILE.json --tiles TILES.(csv|geojson) --out DIR
               [--workers N] [--scheduler local|ADDRESS] [--chunk-points N] [--geotiff]
               (or --tiles-from-line LINE.geojson / --tiles-from-trajectory DATASET --spacing M: tiles along
@@ -36,7 +36,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preview", type=Path, help="also write a coloured PNG preview with a legend")
     d = p.add_argument_group("dataset mode")
     d.add_argument("--data", type=Path, help="dataset folder: rasterize every segment's tiles into DIR/rasters")
-    d.add_argument("--kind", default="lidar", choices=("lidar", "sfm"), help="which point files to rasterize")
+    d.add_argument(
+        "--kind",
+        default="auto",
+        choices=("auto", "lidar", "sfm"),
+        help="which point files to rasterize (auto: lidar when the dataset has lidar files, else sfm)",
+    )
     d.add_argument(
         "--workers",
         type=int,

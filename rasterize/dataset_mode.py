@@ -1,6 +1,7 @@
 """Dataset mode: rasterize every segment's labelled points over each of its tiles.
 
-For each segment, the point files of one kind (``lidar`` or ``sfm``) are read once (each with its
+For each segment, the point files of one kind (``lidar`` or ``sfm``; by default lidar when the dataset has
+lidar files, else sfm) are read once (each with its
 recorded class map and label attribute) and binned over every tile whose raster
 ``DATASET/rasters/<segment>/<tile>.npz`` (DatasetReader.raster_path) does not exist yet. Rasters
 are written atomically, so an existing file is a finished one and a rerun resumes where it stopped.
@@ -103,7 +104,7 @@ def _las_origin(path: Path, reader: DatasetReader) -> tuple[float, float, float]
 
 def rasterize_dataset(
     root: str | Path,
-    kind: str = "lidar",
+    kind: str = "auto",
     workers: int = 1,
     params: RasterConfig = RasterConfig(),
     overwrite: bool = False,
@@ -111,16 +112,19 @@ def rasterize_dataset(
 ) -> DatasetSummary:
     """Write the rasters of every tile of every segment of the dataset at ``root`` (see module doc).
 
-    ``workers`` > 1 runs segments in that many processes. Segments without point files of ``kind``
+    ``kind`` "auto" (the default): "lidar" when a segment has lidar point files, else "sfm" when one has sfm
+    point files, else "lidar". ``workers`` > 1 runs segments in that many processes. Segments without point files of ``kind``
     are skipped with a warning. Returns the paths written and skipped and the warnings. InputError, with
     nothing written, when no raster would be written or none would have a labelled cell (module doc).
     """
-    if kind not in POINT_KINDS:
-        raise InputError(root, f"unknown point kind {kind!r}; expected one of {POINT_KINDS}")
+    if kind not in (*POINT_KINDS, "auto"):
+        raise InputError(root, f"unknown point kind {kind!r}; expected auto or one of {POINT_KINDS}")
     if workers < 1:
         raise InputError(None, f"--workers must be >= 1, got {workers}")
     reader = DatasetReader(root)
     reader.validate()
+    if kind == "auto":
+        kind = auto_kind(reader)
     summary, jobs, kinds = _plan_jobs(reader, kind, params, overwrite)
     if not jobs and not summary.skipped:
         raise InputError(reader.root, _nothing_to_write(kind, kinds))
@@ -147,6 +151,13 @@ def rasterize_dataset(
     finally:
         bar.close()
     return summary
+
+
+def auto_kind(reader: DatasetReader) -> str:
+    """The point kind a dataset run uses by default: lidar when any segment has lidar files, else sfm when any
+    has sfm files, else lidar (refused later as a dataset without point files)."""
+    kinds = {p.kind for seg in reader.segments() for p in seg.points}
+    return "sfm" if "lidar" not in kinds and "sfm" in kinds else "lidar"
 
 
 def _plan_jobs(

@@ -98,7 +98,7 @@ class RasterizeResult:
 def rasterize(
     data: str | Path | DatasetFolder,
     params: Any = None,
-    kind: str = "lidar",
+    kind: str = "auto",
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = False,

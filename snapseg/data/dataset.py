@@ -1,6 +1,7 @@
 """The snapseg dataset folder: typed records, a validating reader and an atomic writer.
 
-Layout (all paths inside records are relative to the dataset root and may not leave it)::
+Layout (all paths inside records are relative to the dataset root and may not leave it, except a point
+file and its class map, which may be absolute: ``snapseg import points`` leaves files outside the dataset)::
 
     DATASET/
       dataset.json                 {"format": "snapseg.dataset", "version": 1, "name", "splits": {...}}
@@ -153,7 +154,8 @@ class Aerial:
 @dataclass
 class PointCloud:
     """Labelled points: PLY with an integer attribute ``label_attribute`` or NPZ with xyz + labels.
-    ``class_map``: a registered class-map name (snapseg.data.classes) or a dataset-relative .json path."""
+    ``class_map``: a registered class-map name (snapseg.data.classes) or a .json path. ``file`` and a .json
+    ``class_map`` are relative to the dataset root, or absolute for files outside the dataset."""
 
     id: str
     file: str
@@ -257,11 +259,16 @@ class RecordContext:
             out.append(float(x))
         return out
 
-    def path(self, d: dict, key: str, where: str, optional: bool = False) -> str | None:
+    def path(self, d: dict, key: str, where: str, optional: bool = False, absolute: bool = False) -> str | None:
+        """A dataset-relative file path; ``absolute``: an absolute path (a file outside the dataset) is kept."""
         rel = self.get(d, key, where, str, optional=optional)
         if rel is None:
             return None
         p = Path(rel)
+        if absolute and p.is_absolute():
+            if self.check_files and not p.is_file():
+                self.fail(f"{where}.{key}", f"file {rel!r} does not exist")
+            return rel
         if p.is_absolute() or ".." in p.parts:
             self.fail(f"{where}.{key}", f"path {rel!r} escapes the dataset folder")
         full = (self.root / p).resolve()
@@ -380,10 +387,10 @@ def parse_points(ctx: RecordContext, d: dict, where: str) -> PointCloud:
                 f"unknown class map {cmap!r}; expected one of "
                 f"{', '.join(class_map_names())} or a .json file in the dataset folder",
             )
-        ctx.path(d, "class_map", where)
+        ctx.path(d, "class_map", where, absolute=True)
     return PointCloud(
         pid,
-        ctx.path(d, "file", where),
+        ctx.path(d, "file", where, absolute=True),
         kind,
         cmap,
         ctx.get(d, "label_attribute", where, str, optional=True, default="labels"),

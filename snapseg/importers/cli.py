@@ -1,10 +1,10 @@
-"""`snapseg import colmap|opensfm|kitti|orthophoto ...`: bring a capture into a snapseg dataset.
+"""`snapseg import colmap|opensfm|kitti|orthophoto|points ...`: bring a capture into a snapseg dataset.
 
 A capture import builds the whole dataset in a temporary folder beside ``--out`` and swaps it in only when
 it is complete and valid (an existing non-empty ``--out`` is refused unless ``--overwrite``). It then lays
 the capture out into tiles and splits (:mod:`snapseg.importers.layout`, the same options as ``snapseg layout``),
 validates the result and prints a summary. ``import colmap|opensfm --locations FILE.csv | --gps-exif`` first
-scales and georeferences the capture (:mod:`snapseg.importers.georeference`). ``import orthophoto`` adds an orthophoto to an existing dataset.
+scales and georeferences the capture (:mod:`snapseg.importers.georeference`). ``import orthophoto`` adds an orthophoto, and ``import points`` labelled point files, to an existing dataset.
 """
 
 from __future__ import annotations
@@ -19,7 +19,14 @@ IMPORTERS: dict[str, tuple[str, str]] = {
     "opensfm": ("snapseg.importers.opensfm", "an OpenSfM reconstruction.json with its images"),
     "kitti": ("snapseg.importers.kitti", "a KITTI odometry sequence: images, poses, calibration, LiDAR"),
     "orthophoto": ("snapseg.importers.orthophoto", "a GeoTIFF or world-file orthophoto, attached to every segment"),
+    "points": (
+        "snapseg.importers.points",
+        "labelled LAS/LAZ, PLY, PCD, NPZ or SemanticKITTI points, added to a dataset",
+    ),
 }
+
+
+ADD_TO_DATASET = ("orthophoto", "points")  # importers that add to an existing --data dataset
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,17 +41,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         importlib.import_module(module).add_arguments(q)
         if name in ("colmap", "opensfm"):
             add_georeference_arguments(q, crs_flag=name == "opensfm")  # colmap has its own --crs
-        if name != "orthophoto":
+        if name not in ADD_TO_DATASET:
             q.add_argument("--out", type=Path, required=True, help="dataset folder to write")
             q.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
             add_layout_arguments(q)
 
 
 def settings(args: argparse.Namespace):
-    """The layout settings of a capture import (an orthophoto import has none)."""
+    """The layout settings of a capture import (an orthophoto or points import has none)."""
     from .layout import LayoutConfig, layout_settings
 
-    return LayoutConfig() if args.importer == "orthophoto" else layout_settings(args)
+    return LayoutConfig() if args.importer in ADD_TO_DATASET else layout_settings(args)
 
 
 def output_folder(args: argparse.Namespace) -> Path | None:
@@ -55,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from snapseg.infra.errors import InputError
 
     module = importlib.import_module(IMPORTERS[args.importer][0])
-    if args.importer == "orthophoto":
+    if args.importer in ADD_TO_DATASET:
         return int(module.run(args) or 0)
     out: Path = args.out
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:

@@ -413,10 +413,12 @@ def test_dataset_mode_berlin_refusals(tmp_path, capsys):
     --kind sfm one raster without a labelled cell."""
     ds = berlin_import(tmp_path)
     capsys.readouterr()
-    assert_refused(capsys, ds, [], "no segment has 'lidar' point files, so no raster would be written")
-    assert_refused(capsys, ds, [], "pass --kind sfm")
-    err = assert_refused(capsys, ds, ["--kind", "sfm"], "all 1430 'sfm' points are unlabelled")
-    assert "import the capture with --labels" in err
+    lidar = ["--kind", "lidar"]
+    assert_refused(capsys, ds, lidar, "no segment has 'lidar' point files, so no raster would be written")
+    assert_refused(capsys, ds, lidar, "pass --kind sfm")
+    for argv in ([], ["--kind", "sfm"]):  # the default kind (auto) is sfm: the dataset has no lidar files
+        err = assert_refused(capsys, ds, argv, "all 1430 'sfm' points are unlabelled")
+        assert "import the capture with --labels" in err
 
 
 @real
