@@ -165,3 +165,40 @@ def test_class_map_json_outside_the_dataset(tmp_path, capsys):
     raster = load_raster(DatasetReader(root).raster_path("seg0", "t0"))
     for (r, c), cls in CELLS.items():
         assert raster.surface[r, c] == CLASS_IDS["road" if cls == 11 else "building"]
+
+
+def test_segments_covered_and_restricted(tmp_path, capsys):
+    """A second segment with a tile 100 m away: a file covering both goes to both, --segment keeps one; a
+    SemanticKITTI scan (.bin + .label, labels 40 road / 50 building) is read by the same reader."""
+    from snapseg.data.dataset import TileRecord
+    from snapseg.geo.tiles import Tile
+
+    root = _dataset(tmp_path)
+    reader = DatasetReader(root)
+    seg1 = reader.segment("seg0")
+    seg1.id, seg1.split, seg1.tiles = "seg1", "val", [TileRecord("t1", Tile(100.0, 0.0, 0.0, 6.4, 1.6, 0.2))]
+    DatasetWriter(root, reader.name).write_segment(seg1)
+    meta = json.loads((root / "dataset.json").read_text())
+    meta["splits"]["val"] = ["seg1"]
+    (root / "dataset.json").write_text(json.dumps(meta))
+    xyz, labels = _points(root)
+    both = np.concatenate([xyz, xyz + [100.0, 0.0, 0.0]])
+    kitti = {11: 40, 6: 50}
+    scan = np.column_stack([both, np.zeros(len(both))]).astype(np.float32)
+    scan.tofile(tmp_path / "000000.bin")
+    np.asarray([kitti[v] for v in np.concatenate([labels, labels])], np.uint32).tofile(tmp_path / "000000.label")
+    argv = ["import", "points", str(tmp_path / "000000.bin"), "--data", str(root), "--classes", "semantickitti"]
+    assert main(argv) == 0, capsys.readouterr().err
+    assert "added to 2 of 2 segments: seg0, seg1" in capsys.readouterr().out
+    reader = DatasetReader(root)
+    assert [len(reader.segment(s).points) for s in ("seg0", "seg1")] == [1, 1]
+    far = tmp_path / "far.npz"
+    write_points_npz(far, xyz + [100.0, 0.0, 0.0], labels)
+    seg0_json = (root / "segments" / "seg0" / "segment.json").read_bytes()
+    assert main(["import", "points", str(far), "--data", str(root), "--classes", "asprs", "--segment", "seg1"]) == 0
+    assert (root / "segments" / "seg0" / "segment.json").read_bytes() == seg0_json
+    assert [p.id for p in DatasetReader(root).segment("seg1").points] == ["000000", "far"]
+    # restricted to seg0, which it does not cover: refused
+    argv = ["import", "points", str(far), "--data", str(root), "--classes", "asprs", "--segment", "seg0"]
+    assert main(argv) == 2 and "covers none of the 1 tiles of 1 segments" in capsys.readouterr().err
+    _check_rasters(capsys, root)
