@@ -28,10 +28,7 @@ from snapseg.infra.settings import HelpFormatter, dump
 # name -> (module, one-line help). Stage packages are dispatched to lazily, never imported here.
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("snapseg.synth.cli", "generate the built-in synthetic city dataset"),
-    "import": (
-        "snapseg.importers.cli",
-        "import a COLMAP, OpenSfM or KITTI capture, or add an orthophoto or labelled points",
-    ),
+    "import": ("snapseg.importers.cli", "import a capture (COLMAP, OpenSfM, KITTI), orthophoto or points"),
     "layout": ("snapseg.app.layout_cli", "lay tiles, splits and queries out along an imported capture"),
     "validate": ("snapseg.app.validate_cli", "check a dataset folder and report the first problem"),
     "rasterize": ("rasterize.cli", "bin labelled points into surface and object rasters"),
