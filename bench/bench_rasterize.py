@@ -74,9 +74,9 @@ def main() -> None:
 
     from rasterize import bin_points
     from rasterize.cli import run
-    from rasterize.readers import read_points
     from snapseg.cli import build_parser
     from snapseg.data.classes import get_class_map
+    from snapseg.data.pointio import read_points
     from snapseg.geo.tiles import Tile
 
     a.cache.mkdir(parents=True, exist_ok=True)

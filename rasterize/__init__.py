@@ -10,7 +10,8 @@ Python API::
 See docs/rasterize.md for the exact semantics, the file format and the CLI.
 """
 
+from snapseg.data.pointio import read_points
+
 from .core import RasterConfig, RasterizeWarning, RasterResult, bin_points, cell_keys, rasterize
-from .readers import read_points
 
 __all__ = ["RasterConfig", "RasterResult", "RasterizeWarning", "bin_points", "cell_keys", "rasterize", "read_points"]

@@ -15,9 +15,8 @@ import math
 import sys
 from pathlib import Path
 
+from snapseg.data.pointio import FORMATS
 from snapseg.infra.errors import InputError
-
-from .readers import FORMATS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from snapseg.data.pointio import detect_format
 from snapseg.infra.errors import InputError
-
-from .readers import detect_format
 
 LAS_FORMATS = ("las", "laz")  # formats read in chunks, with header bounds and CRS
 

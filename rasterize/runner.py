@@ -18,13 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from snapseg.data.classes import ClassMap
+from snapseg.data.pointio import read_points
 from snapseg.geo.tiles import Tile
 from snapseg.infra.errors import InputError
 
 from .core import SLOTS, count_nonfinite, slot_keys
 from .index import TileGrid
 from .plan import LAS_FORMATS, PointFile, Task
-from .readers import read_points
 
 
 @dataclass(frozen=True)

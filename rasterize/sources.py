@@ -13,10 +13,10 @@ import numpy as np
 
 from snapseg.data.classes import ClassMap
 from snapseg.data.kitti_calib import scan_index, transform_points
+from snapseg.data.pointio import read_points
 from snapseg.infra.errors import InputError
 
 from .core import count_nonfinite
-from .readers import read_points
 
 
 @dataclass

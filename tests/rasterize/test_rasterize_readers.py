@@ -8,11 +8,10 @@ import pytest
 from test_rasterize import brute_force
 
 from rasterize import bin_points, read_points
-from rasterize.readers import detect_format, read_semantickitti
 from rasterize.sources import PointSource, load_sources
 from snapseg.data.classes import CLASS_IDS, get_class_map
 from snapseg.data.kitti_calib import read_calib, read_poses, world_T_scans
-from snapseg.data.pointio import write_labelled_ply, write_points_npz
+from snapseg.data.pointio import detect_format, read_semantickitti, write_labelled_ply, write_points_npz
 from snapseg.geo.tiles import Tile
 from snapseg.infra.errors import InputError
 
