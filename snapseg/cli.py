@@ -29,6 +29,7 @@ from snapseg.infra.settings import HelpFormatter, dump
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("snapseg.synth.cli", "generate the built-in synthetic city dataset"),
     "import": ("snapseg.importers.cli", "import a capture (COLMAP, OpenSfM, KITTI), orthophoto or points"),
+    "export": ("snapseg.importers.export_cli", "write a dataset as COLMAP + images, LAS/LAZ, GeoTIFF"),
     "layout": ("snapseg.app.layout_cli", "lay tiles, splits and queries out along an imported capture"),
     "validate": ("snapseg.app.validate_cli", "check a dataset folder and report the first problem"),
     "rasterize": ("rasterize.cli", "bin labelled points into surface and object rasters"),

@@ -1,0 +1,134 @@
+"""`snapseg export DATASET --out DIR`: a dataset in the formats other tools read, and the importers read back.
+
+``DIR`` (built in a temporary sibling folder and renamed into place as a whole; docs/import.md, Export):
+
+- ``colmap/``: a COLMAP text model of every posed view (:mod:`.export_colmap`), ``images/`` its images,
+  ``locations.csv`` the cameras' true centres in the CRS (``snapseg import colmap --locations``);
+- ``lidar/<segment>.laz`` (or ``.las`` without a LAZ backend) and ``classes.json`` (:mod:`.export_points`);
+- ``orthophoto.tif``: a GeoTIFF mosaic of the aerial tiles (:mod:`.export_ortho`);
+- ``export.json``: CRS, origin, counts, the files written and the model similarity.
+
+The CRS is the dataset's (``dataset.json``); a dataset without one (the synthetic city) needs ``--crs`` and
+``--origin``, the CRS coordinates of its local (0, 0, 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from snapseg.data.dataset import DatasetReader
+from snapseg.geo.georef import Georef, crs_string, parse_crs
+from snapseg.infra.atomic import atomic_dir, write_json
+from snapseg.infra.errors import InputError
+
+from .export_colmap import ModelFrame, place_images, posed_views, write_colmap, write_locations
+
+FORMAT = "snapseg.export"
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    crs: str | None = None  # CRS of a dataset that has none (EPSG:<code> or WKT, projected); needs --origin
+    origin: tuple[float, ...] | None = None  # E,N[,H]: CRS coordinates of the dataset's local (0, 0, 0)
+    model_similarity: tuple[float, ...] | None = None  # S,HEADING_DEG,TX,TY,TZ: COLMAP model frame from local
+
+    def __post_init__(self):
+        if self.origin is not None and (len(self.origin) not in (2, 3) or not all(map(math.isfinite, self.origin))):
+            raise InputError("--origin", f"expected E,N or E,N,H (finite numbers), got {self.origin}")
+        s = self.model_similarity
+        if s is not None and (len(s) != 5 or not all(map(math.isfinite, s)) or not s[0] > 0):
+            raise InputError("--model-similarity", f"expected S,HEADING_DEG,TX,TY,TZ with S > 0, got {s}")
+
+
+def dataset_georef(reader: DatasetReader, opt: ExportConfig) -> Georef:
+    """The dataset's own CRS and origin, or ``--crs``/``--origin`` for a dataset without a CRS."""
+    dataset_json = reader.root / "dataset.json"
+    if reader.georef.crs is not None:
+        if opt.crs is not None or opt.origin is not None:
+            raise InputError(
+                dataset_json, f"has its own CRS {reader.georef.crs}: --crs and --origin are only for one without"
+            )
+        return reader.georef
+    if opt.crs is None or opt.origin is None:
+        raise InputError(
+            dataset_json,
+            "has no CRS: pass --crs (a projected CRS) and --origin E,N[,H] (the CRS coordinates of its local 0,0,0)",
+        )
+    o = [float(v) for v in opt.origin] + [0.0] * (3 - len(opt.origin))
+    return Georef(crs_string(parse_crs(opt.crs, "--crs")), (o[0], o[1], o[2]))
+
+
+def model_frame(georef: Georef, opt: ExportConfig) -> ModelFrame:
+    """The COLMAP model's frame: the CRS (identity, translated by the origin) or ``--model-similarity``."""
+    if opt.model_similarity is None:
+        return ModelFrame(1.0, 0.0, tuple(float(v) for v in georef.origin))
+    s, heading_deg, tx, ty, tz = opt.model_similarity
+    return ModelFrame(float(s), math.radians(heading_deg), (float(tx), float(ty), float(tz)))
+
+
+def check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise InputError(out, "exists and is not empty; pass --overwrite to replace it")
+
+
+def export_dataset(root: Path, out: Path, opt: ExportConfig, overwrite: bool = False) -> dict:
+    """Write the export of the dataset ``root`` to ``out`` (atomically, as a whole); returns export.json."""
+    check_out(out, overwrite)
+    reader = DatasetReader(root)
+    reader.validate()
+    georef = dataset_georef(reader, opt)
+    frame = model_frame(georef, opt)
+    views = posed_views(reader)
+    origin = np.asarray(georef.origin, np.float64)
+    with atomic_dir(out) as tmp:
+        n_cameras, n_images, n_points = write_colmap(reader, views, frame, tmp / "colmap")
+        place_images(views, tmp)
+        write_locations(views, origin, tmp / "locations.csv")
+        files = ["colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "locations.csv"]
+        files += [f"images/{v.name}" for v in views]
+        doc = {
+            "format": FORMAT,
+            "version": VERSION,
+            "dataset": str(root.resolve()),
+            "crs": georef.crs,
+            "origin": [float(v) for v in georef.origin],
+            "model_similarity": _similarity_doc(opt, frame),
+            "counts": {"cameras": n_cameras, "images": n_images, "sfm_points": n_points},
+            "files": files,
+        }
+        write_json(tmp / "export.json", doc)
+    return doc
+
+
+def _similarity_doc(opt: ExportConfig, frame: ModelFrame) -> dict:
+    """export.json's "model_similarity": ``x_model = scale * rotation @ x_local + translation``."""
+    return {
+        "frame": "crs" if opt.model_similarity is None else "similarity",
+        "scale": frame.scale,
+        "heading_deg": math.degrees(frame.heading),
+        "rotation": frame.rotation.tolist(),
+        "translation": list(frame.translation),
+        "from": "dataset local metres (CRS - origin)",
+    }
+
+
+def summary(doc: dict, out: Path) -> str:
+    c = doc["counts"]
+    lines = [
+        f"{out}: exported {c['images']} images ({c['cameras']} cameras), {c['sfm_points']} SfM points",
+        f"  CRS {doc['crs']}, origin ({', '.join(f'{v:.3f}' for v in doc['origin'])})",
+    ]
+    s = doc["model_similarity"]
+    if s["frame"] == "similarity":
+        lines.append(
+            f"  COLMAP model in x = {s['scale']:g} Rz({s['heading_deg']:g} deg) x_local + "
+            f"({', '.join(f'{v:g}' for v in s['translation'])}); locations.csv holds the CRS centres"
+        )
+    else:
+        lines.append("  COLMAP model in CRS coordinates")
+    return "\n".join(lines)
