@@ -26,6 +26,8 @@ from snapseg.infra.atomic import atomic_dir, write_json
 from snapseg.infra.errors import InputError
 
 from .export_colmap import ModelFrame, place_images, posed_views, write_colmap, write_locations
+from .export_ortho import write_orthophoto
+from .export_points import SCALE, write_lidar
 
 FORMAT = "snapseg.export"
 VERSION = 1
@@ -89,8 +91,11 @@ def export_dataset(root: Path, out: Path, opt: ExportConfig, overwrite: bool = F
         n_cameras, n_images, n_points = write_colmap(reader, views, frame, tmp / "colmap")
         place_images(views, tmp)
         write_locations(views, origin, tmp / "locations.csv")
+        lidar = write_lidar(reader, georef, tmp)
+        ortho = write_orthophoto(reader, georef, tmp / "orthophoto.tif")
         files = ["colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "locations.csv"]
-        files += [f"images/{v.name}" for v in views]
+        files += [f"images/{v.name}" for v in views] + list(lidar) + (["classes.json"] if lidar else [])
+        files += [] if ortho is None else ["orthophoto.tif"]
         doc = {
             "format": FORMAT,
             "version": VERSION,
@@ -98,7 +103,16 @@ def export_dataset(root: Path, out: Path, opt: ExportConfig, overwrite: bool = F
             "crs": georef.crs,
             "origin": [float(v) for v in georef.origin],
             "model_similarity": _similarity_doc(opt, frame),
-            "counts": {"cameras": n_cameras, "images": n_images, "sfm_points": n_points},
+            "counts": {
+                "cameras": n_cameras,
+                "images": n_images,
+                "sfm_points": n_points,
+                "lidar_points": sum(lidar.values()),
+                "lidar_files": lidar,
+                "orthophoto_cells": 0 if ortho is None else ortho["size"][0] * ortho["size"][1],
+            },
+            "orthophoto": ortho,
+            "las": {"scale_m": SCALE, "point_format": 6, "version": "1.4", "classes": "classes.json"},
             "files": files,
         }
         write_json(tmp / "export.json", doc)
@@ -120,7 +134,13 @@ def _similarity_doc(opt: ExportConfig, frame: ModelFrame) -> dict:
 def summary(doc: dict, out: Path) -> str:
     c = doc["counts"]
     lines = [
-        f"{out}: exported {c['images']} images ({c['cameras']} cameras), {c['sfm_points']} SfM points",
+        f"{out}: exported {c['images']} images ({c['cameras']} cameras), {c['sfm_points']} SfM points, "
+        f"{c['lidar_points']} LiDAR points in {len(c['lidar_files'])} file(s), "
+        + (
+            "no orthophoto"
+            if doc["orthophoto"] is None
+            else f"a {'x'.join(map(str, doc['orthophoto']['size']))} orthophoto"
+        ),
         f"  CRS {doc['crs']}, origin ({', '.join(f'{v:.3f}' for v in doc['origin'])})",
     ]
     s = doc["model_similarity"]

@@ -174,6 +174,117 @@ def test_round_trip_of_the_crs_model(exported, city, tmp_path):
         assert _angle(T[:3, :3], ref[:3, :3]) < 1e-6
 
 
+# --- LiDAR: LAS/LAZ with CRS and classes ------------------------------------------------------------
+# the documented codes, written out here: snapseg ids 0-9, the synthetic extras 10-14, anything else -> 1
+EXPECTED_CODES = {0: 11, 1: 64, 2: 65, 3: 6, 4: 5, 5: 66, 6: 67, 7: 68, 8: 69, 9: 70, 10: 71, 11: 72, 12: 73, 13: 74}
+EXPECTED_CODES[14] = 75
+
+
+def _lidar(city: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    reader = DatasetReader(city)
+    return {s.id: read_points(reader.path(p.file)) for s in reader.segments() for p in s.points if p.kind == "lidar"}
+
+
+def test_las_files_hold_crs_coordinates_and_classes(exported, city):
+    import laspy
+    from pyproj import CRS as ProjCRS
+
+    for sid, (xyz, labels) in _lidar(city).items():
+        las = laspy.read(exported / "lidar" / f"{sid}.laz")
+        assert las.header.version == "1.4" and las.header.point_format.id == 6
+        assert las.header.parse_crs().equals(ProjCRS(CRS))
+        np.testing.assert_array_equal(las.header.scales, [1e-4] * 3)
+        got = np.column_stack([las.x, las.y, las.z])
+        assert len(got) == len(xyz)
+        err = float(np.abs(got - (xyz + np.array(ORIGIN))).max())
+        print(f"{sid}: {len(got)} points, max coordinate error {err * 1000:.4f} mm")
+        assert err <= 0.5e-4 + 1e-9  # half a 0.1 mm step
+        want = np.array([EXPECTED_CODES.get(int(v), 1) for v in labels], np.uint8)
+        np.testing.assert_array_equal(np.asarray(las.classification), want)
+        assert {5, 6, 11, 64} <= set(np.unique(want).tolist())  # the city has road, sidewalk, building, tree
+
+
+@pytest.fixture(scope="module")
+def city_crs(city, tmp_path_factory) -> Path:
+    """A copy of the city whose dataset.json states the export's CRS and origin."""
+    copy = tmp_path_factory.mktemp("crs") / "city"
+    shutil.copytree(city, copy)
+    meta = json.loads((copy / "dataset.json").read_text())
+    meta.update(crs=CRS, origin=list(ORIGIN))
+    (copy / "dataset.json").write_text(json.dumps(meta))
+    return copy
+
+
+def test_import_points_restores_every_label(exported, city, city_crs):
+    from snapseg.data.classes import get_class_map
+
+    files = sorted(str(p) for p in (exported / "lidar").glob("*.laz"))
+    classes = str(exported / "classes.json")
+    assert main(["import", "points", *files, "--data", str(city_crs), "--classes", classes]) == 0
+    reader = DatasetReader(city_crs)
+    snapseg_map, exported_map = get_class_map("snapseg"), get_class_map(classes)
+    for sid, (_, labels) in _lidar(city).items():
+        (rec,) = [p for p in reader.segment(sid).points if p.file.endswith(f"{sid}.laz")]
+        assert rec.class_map == classes and rec.kind == "lidar"
+        _, codes = read_points(rec.file)
+        np.testing.assert_array_equal(exported_map.apply(codes), snapseg_map.apply(labels))
+
+
+# --- orthophoto: one GeoTIFF mosaic ---------------------------------------------------------------------
+def test_orthophoto_mosaic(exported, city):
+    import rasterio
+    from PIL import Image
+    from pyproj import CRS as ProjCRS
+    from rasterio.windows import Window
+
+    reader = DatasetReader(city)
+    aerials = [a for s in reader.segments() for a in s.aerial]
+    with rasterio.open(exported / "orthophoto.tif") as ds:
+        assert ProjCRS(ds.crs.to_wkt()).equals(ProjCRS(CRS)) and ds.count == 3 and ds.dtypes[0] == "uint8"
+        assert ds.profile["compress"] == "deflate" and ds.profile["tiled"]
+        t = ds.transform
+        assert t.a == pytest.approx(0.2) and t.e == pytest.approx(-0.2) and t.b == t.d == 0
+        mask = ds.read_masks(1)
+        for a in aerials:
+            img = np.asarray(Image.open(reader.path(a.image)).convert("RGB"))
+            col, row = (a.origin[0] + ORIGIN[0] - t.c) / t.a, (t.f - a.origin[1] - ORIGIN[1]) / -t.e
+            assert abs(col - round(col)) < 1e-6 and abs(row - round(row)) < 1e-6
+            w = Window(round(col), round(row), img.shape[1], img.shape[0])
+            np.testing.assert_array_equal(ds.read(window=w).transpose(1, 2, 0), img)
+            assert (mask[w.toslices()] == 255).all()
+        assert int((mask == 255).sum()) == sum(
+            np.asarray(Image.open(reader.path(a.image))).shape[0]
+            * np.asarray(Image.open(reader.path(a.image))).shape[1]
+            for a in aerials
+        )  # nodata everywhere else (the two tiles do not overlap)
+
+
+def test_import_orthophoto_crops_the_same_pixels(exported, city, city_crs):
+    from PIL import Image
+
+    assert main(["import", "orthophoto", str(exported / "orthophoto.tif"), "--data", str(city_crs), "--id", "x"]) == 0
+    reader, orig = DatasetReader(city_crs), DatasetReader(city)
+    for sid in reader.segment_ids:
+        (a,) = [a for a in orig.segment(sid).aerial]
+        (b,) = [b for b in reader.segment(sid).aerial if b.id == "x"]
+        assert b.gsd == pytest.approx(a.gsd, abs=1e-9)
+        dc, dr = (a.origin[0] - b.origin[0]) / a.gsd, (b.origin[1] - a.origin[1]) / a.gsd
+        assert abs(dc - round(dc)) < 1e-6 and abs(dr - round(dr)) < 1e-6 and round(dc) >= 0 and round(dr) >= 0
+        ia = np.asarray(Image.open(orig.path(a.image)).convert("RGB"))
+        ib = np.asarray(Image.open(reader.path(b.image)).convert("RGB"))
+        r, c = round(dr), round(dc)
+        np.testing.assert_array_equal(ib[r : r + ia.shape[0], c : c + ia.shape[1]], ia)
+
+
+def test_a_dataset_with_its_own_crs(city_crs, tmp_path, capsys):
+    out = tmp_path / "x"
+    assert main(["export", str(city_crs), "--out", str(out)]) == 0
+    doc = json.loads((out / "export.json").read_text())
+    assert doc["crs"] == CRS and doc["origin"] == list(ORIGIN)
+    capsys.readouterr()
+    _refused(capsys, ["export", str(city_crs), *_args(tmp_path / "y")], tmp_path / "y", "has its own CRS")
+
+
 # --- refusals: exit 2, one line, nothing written ------------------------------------------------------
 def _refused(capsys, argv: list[str], out: Path, words: str) -> None:
     assert main(argv) == 2
@@ -208,6 +319,17 @@ def test_refuses_an_unknown_camera_model(city, tmp_path, capsys):
     seg.write_text(json.dumps(doc))
     out = tmp_path / "x"
     _refused(capsys, ["export", str(copy), *_args(out)], out, "camera.model")
+
+
+def test_refuses_aerial_tiles_of_different_gsd(city, tmp_path, capsys):
+    copy = tmp_path / "city"
+    shutil.copytree(city, copy)
+    seg = copy / "segments" / "s0001" / "segment.json"
+    doc = json.loads(seg.read_text())
+    doc["aerial"][0]["gsd"] = 0.25
+    seg.write_text(json.dumps(doc))
+    out = tmp_path / "x"
+    _refused(capsys, ["export", str(copy), *_args(out)], out, "aerial tiles of different gsd (0.2, 0.25 m)")
 
 
 def test_other_camera_models():
