@@ -5,6 +5,7 @@ it is complete and valid (an existing non-empty ``--out`` is refused unless ``--
 the capture out into tiles and splits (:mod:`snapseg.importers.layout`, the same options as ``snapseg layout``),
 validates the result and prints a summary. ``import colmap|opensfm --locations FILE.csv | --gps-exif`` first
 scales and georeferences the capture (:mod:`snapseg.importers.georeference`). ``import orthophoto`` adds an orthophoto, and ``import points`` labelled point files, to an existing dataset.
+The reverse, ``snapseg export`` (:mod:`snapseg.importers.export_cli`), writes a dataset in the formats these read.
 """
 
 from __future__ import annotations
