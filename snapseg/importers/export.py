@@ -25,8 +25,8 @@ from snapseg.geo.georef import Georef, crs_string, parse_crs
 from snapseg.infra.atomic import atomic_dir, write_json
 from snapseg.infra.errors import InputError
 
-from .export_colmap import ModelFrame, place_images, posed_views, write_colmap, write_locations
-from .export_ortho import write_orthophoto
+from .export_colmap import ModelFrame, check_cameras, place_images, posed_views, write_colmap, write_locations
+from .export_ortho import plan_mosaic, write_orthophoto
 from .export_points import SCALE, write_lidar
 
 FORMAT = "snapseg.export"
@@ -86,13 +86,15 @@ def export_dataset(root: Path, out: Path, opt: ExportConfig, overwrite: bool = F
     georef = dataset_georef(reader, opt)
     frame = model_frame(georef, opt)
     views = posed_views(reader)
+    check_cameras(reader, views)  # every refusal before anything is written
+    mosaic = plan_mosaic(reader)
     origin = np.asarray(georef.origin, np.float64)
     with atomic_dir(out) as tmp:
         n_cameras, n_images, n_points = write_colmap(reader, views, frame, tmp / "colmap")
         place_images(views, tmp)
         write_locations(views, origin, tmp / "locations.csv")
         lidar = write_lidar(reader, georef, tmp)
-        ortho = write_orthophoto(reader, georef, tmp / "orthophoto.tif")
+        ortho = None if mosaic is None else write_orthophoto(mosaic, georef, tmp / "orthophoto.tif")
         files = ["colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "locations.csv"]
         files += [f"images/{v.name}" for v in views] + list(lidar) + (["classes.json"] if lidar else [])
         files += [] if ortho is None else ["orthophoto.tif"]

@@ -25,6 +25,7 @@ from snapseg.data.dataset import CameraSpec, DatasetReader, View
 from snapseg.data.pointio import read_points
 from snapseg.infra.atomic import write_text
 from snapseg.infra.errors import InputError
+from snapseg.infra.progress import bar
 
 
 @dataclass(frozen=True)
@@ -132,6 +133,12 @@ def sfm_points(reader: DatasetReader) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(xyz), np.concatenate(rgb)
 
 
+def check_cameras(reader: DatasetReader, views: list[ExportedView]) -> None:
+    """InputError for the first view whose camera has no COLMAP model."""
+    for ev in views:
+        camera_model(ev.view.camera, f"{reader.root}: view {ev.view.id!r}")
+
+
 def write_colmap(
     reader: DatasetReader, views: list[ExportedView], frame: ModelFrame, out: Path
 ) -> tuple[int, int, int]:
@@ -167,7 +174,7 @@ def write_colmap(
 
 def place_images(views: list[ExportedView], root: Path) -> None:
     """Each view's image at ``root/images/<name>`` (a hard link where the file system allows, else a copy)."""
-    for ev in views:
+    for ev in bar(views, desc="images", unit="image", leave=False):
         place_file(ev.source, root, f"images/{ev.name}")
 
 

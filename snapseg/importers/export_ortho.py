@@ -11,9 +11,11 @@ Written tiled (512 x 512) with deflate compression, tile by tile: only the cover
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from snapseg.data.dataset import Aerial, DatasetReader
 from snapseg.data.images import read_image
@@ -60,25 +62,48 @@ def _grid(tiles: list[tuple[Aerial, Path]], sizes: list[tuple[int, int]], where:
     return g, x0, y0, width, height, offsets
 
 
-def write_orthophoto(reader: DatasetReader, georef: Georef, path: Path) -> dict | None:
-    """Write the mosaic to ``path`` (GeoTIFF, RGB uint8, internal nodata mask); None when the dataset has
-    no aerial tile. Returns {"size": [w, h], "gsd", "tiles", "top_left": [E, N] in the CRS}."""
+@dataclass
+class Mosaic:
+    """The mosaic's plan: its tiles and grid (local metres), checked before anything is written."""
+
+    tiles: list[tuple[Aerial, Path]]
+    gsd: float
+    x0: float  # top-left corner, local metres
+    y0: float
+    width: int
+    height: int
+    offsets: list[tuple[int, int]]  # (col, row) of each tile's top-left pixel
+
+
+def plan_mosaic(reader: DatasetReader) -> Mosaic | None:
+    """The mosaic of the dataset's aerial tiles (None without any); InputError for tiles of different gsd
+    or off one pixel grid. Reads only the images' headers."""
+    tiles = aerial_tiles(reader)
+    if not tiles:
+        return None
+    sizes = []
+    for _, path in tiles:
+        try:
+            with Image.open(path) as im:
+                sizes.append(im.size)
+        except (OSError, UnidentifiedImageError) as e:
+            raise InputError(path, f"not a readable image: {e}") from None
+    return Mosaic(tiles, *_grid(tiles, sizes, reader.root / "dataset.json"))
+
+
+def write_orthophoto(mosaic: Mosaic, georef: Georef, path: Path) -> dict:
+    """Write the mosaic to ``path`` (GeoTIFF, RGB uint8, internal nodata mask). Returns {"size": [w, h],
+    "gsd", "tiles", "top_left": [E, N] in the CRS}."""
     import rasterio
     from affine import Affine
     from rasterio.crs import CRS as RioCRS
     from rasterio.windows import Window
 
-    tiles = aerial_tiles(reader)
-    if not tiles:
-        return None
-    images = [read_image(p) for _, p in tiles]  # (H, W, 3) uint8 each
-    sizes = [(im.shape[1], im.shape[0]) for im in images]
-    g, x0, y0, width, height, offsets = _grid(tiles, sizes, reader.root / "dataset.json")
-    left, top = x0 + georef.origin[0], y0 + georef.origin[1]
+    g, left, top = mosaic.gsd, mosaic.x0 + georef.origin[0], mosaic.y0 + georef.origin[1]
     profile = {
         "driver": "GTiff",
-        "width": width,
-        "height": height,
+        "width": mosaic.width,
+        "height": mosaic.height,
         "count": 3,
         "dtype": "uint8",
         "crs": RioCRS.from_wkt(georef.pyproj_crs().to_wkt()),
@@ -92,8 +117,9 @@ def write_orthophoto(reader: DatasetReader, georef: Georef, path: Path) -> dict 
     }
     with atomic_path(path) as tmp:
         with rasterio.Env(GDAL_TIFF_INTERNAL_MASK=True), rasterio.open(tmp, "w", **profile) as dst:
-            for im, (c, r) in zip(images, offsets):
+            for (_, src), (c, r) in zip(mosaic.tiles, mosaic.offsets):
+                im = read_image(src)  # (H, W, 3) uint8
                 window = Window(c, r, im.shape[1], im.shape[0])
                 dst.write(np.ascontiguousarray(im.transpose(2, 0, 1)), window=window)
                 dst.write_mask(np.full(im.shape[:2], 255, np.uint8), window=window)
-    return {"size": [width, height], "gsd": g, "tiles": len(tiles), "top_left": [left, top]}
+    return {"size": [mosaic.width, mosaic.height], "gsd": g, "tiles": len(mosaic.tiles), "top_left": [left, top]}

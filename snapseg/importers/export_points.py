@@ -25,6 +25,7 @@ from snapseg.data.pointio import read_points
 from snapseg.geo.georef import Georef
 from snapseg.infra.atomic import atomic_path, write_json
 from snapseg.infra.errors import InputError
+from snapseg.infra.progress import bar
 
 # snapseg class -> LAS classification: ASPRS where it has the class, else user-definable codes (64-255).
 LAS_CODES: dict[str, int] = {
@@ -121,7 +122,7 @@ def write_lidar(reader: DatasetReader, georef: Georef, out: Path) -> dict[str, i
     """``out/lidar/<segment><.laz|.las>`` per segment with LiDAR points and ``out/classes.json``; returns
     {file (relative to out): points}."""
     suffix, written, done = las_suffix(), {}, set()
-    for seg in reader.segments():
+    for seg in bar(reader.segments(), desc="lidar", unit="segment", leave=False):
         got = segment_points(reader, seg, done)
         if got is None:
             continue

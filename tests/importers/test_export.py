@@ -172,6 +172,18 @@ def test_round_trip_of_the_crs_model(exported, city, tmp_path):
         T, ref = np.array(v["world_T_cam"]), records[v["id"]].world_T_cam
         np.testing.assert_allclose(T[:3, 3] + reader.georef.origin, ref[:3, 3] + ORIGIN, rtol=0, atol=1e-6)
         assert _angle(T[:3, :3], ref[:3, :3]) < 1e-6
+    # exported again: a dataset with its own CRS, one SfM file shared by both segments, no LiDAR, no aerial
+    again = tmp_path / "again"
+    assert main(["export", str(d), "--out", str(again)]) == 0
+    doc = json.loads((again / "export.json").read_text())
+    with np.load(d / "points" / "sfm.npz") as z:
+        xyz, colors = z["xyz"], z["colors"]
+    assert doc["crs"] == CRS and doc["counts"]["sfm_points"] == len(xyz) and doc["orthophoto"] is None
+    assert not (again / "lidar").exists() and not (again / "orthophoto.tif").exists()
+    rec = pycolmap.Reconstruction(str(again / "colmap"))
+    got = np.array([np.r_[p.xyz, p.color] for p in rec.points3D.values()])
+    want = np.column_stack([xyz + reader.georef.origin, colors])
+    np.testing.assert_allclose(np.sort(got, axis=0), np.sort(want, axis=0), rtol=0, atol=1e-6)
 
 
 # --- LiDAR: LAS/LAZ with CRS and classes ------------------------------------------------------------
@@ -330,6 +342,17 @@ def test_refuses_aerial_tiles_of_different_gsd(city, tmp_path, capsys):
     seg.write_text(json.dumps(doc))
     out = tmp_path / "x"
     _refused(capsys, ["export", str(copy), *_args(out)], out, "aerial tiles of different gsd (0.2, 0.25 m)")
+
+
+def test_refuses_aerial_tiles_off_one_grid(city, tmp_path, capsys):
+    copy = tmp_path / "city"
+    shutil.copytree(city, copy)
+    seg = copy / "segments" / "s0001" / "segment.json"
+    doc = json.loads(seg.read_text())
+    doc["aerial"][0]["origin"][0] += 0.05  # a quarter pixel
+    seg.write_text(json.dumps(doc))
+    out = tmp_path / "x"
+    _refused(capsys, ["export", str(copy), *_args(out)], out, "0.25 pixel off the mosaic's grid")
 
 
 def test_other_camera_models():
