@@ -18,6 +18,7 @@ Stage packages are imported only when a call needs them. docs/api.md walks throu
 from __future__ import annotations
 
 import importlib
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,11 +32,13 @@ _SETTINGS = {
     "RasterConfig": "rasterize.core",
     "MapperConfig": "snapseg.model",
     "LayoutConfig": "snapseg.importers.layout",
+    "ExportConfig": "snapseg.importers.export",
 }
 
 __all__ = [
     "synth",
     "load_dataset",
+    "export",
     "rasterize",
     "pretrain",
     "localize",
@@ -57,7 +60,9 @@ def __getattr__(name: str) -> Any:
 
 
 def _root(x: Any) -> Path:
-    return Path(getattr(x, "root", x))
+    """A folder given as a path or as a result / contract object with a ``root`` (a Path's own ``root`` is its
+    anchor, "/": not that)."""
+    return Path(x) if isinstance(x, (str, os.PathLike)) else Path(x.root)
 
 
 def load_settings(cls: type, path: str | Path, key: str | None = None) -> Any:
@@ -85,6 +90,15 @@ def synth(
 def load_dataset(data: str | Path | DatasetFolder):
     """A validating :class:`snapseg.data.dataset.DatasetReader` of the folder."""
     return DatasetFolder(_root(data)).load()
+
+
+def export(data: str | Path | DatasetFolder, out: str | Path, config: Any = None, overwrite: bool = False) -> dict:
+    """Write the dataset as a COLMAP model with images, LAS/LAZ and a GeoTIFF in ``out`` (``snapseg export``;
+    ``config``: an :class:`ExportConfig`, e.g. with the CRS and origin of a dataset without one); returns
+    the export.json written."""
+    from snapseg.importers.export import ExportConfig, export_dataset
+
+    return export_dataset(_root(data), Path(out), config or ExportConfig(), overwrite=overwrite)
 
 
 @dataclass

@@ -289,9 +289,11 @@ def test_import_orthophoto_crops_the_same_pixels(exported, city, city_crs):
 
 
 def test_a_dataset_with_its_own_crs(city_crs, tmp_path, capsys):
+    from snapseg import api
+
     out = tmp_path / "x"
-    assert main(["export", str(city_crs), "--out", str(out)]) == 0
-    doc = json.loads((out / "export.json").read_text())
+    doc = api.export(city_crs, out)
+    assert doc == json.loads((out / "export.json").read_text())
     assert doc["crs"] == CRS and doc["origin"] == list(ORIGIN)
     capsys.readouterr()
     _refused(capsys, ["export", str(city_crs), *_args(tmp_path / "y")], tmp_path / "y", "has its own CRS")
