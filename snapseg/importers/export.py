@@ -73,14 +73,18 @@ def model_frame(georef: Georef, opt: ExportConfig) -> ModelFrame:
     return ModelFrame(float(s), math.radians(heading_deg), (float(tx), float(ty), float(tz)))
 
 
-def check_out(out: Path, overwrite: bool) -> None:
+def check_out(out: Path, overwrite: bool, root: Path) -> None:
+    """Refuse a non-empty ``out`` without ``overwrite``, and an ``out`` that is the dataset or holds it
+    (replacing it would delete the dataset)."""
+    if root.resolve().is_relative_to(out.resolve()):
+        raise InputError(out, f"is the dataset {root} or a folder holding it: export to another folder")
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise InputError(out, "exists and is not empty; pass --overwrite to replace it")
 
 
 def export_dataset(root: Path, out: Path, opt: ExportConfig, overwrite: bool = False) -> dict:
     """Write the export of the dataset ``root`` to ``out`` (atomically, as a whole); returns export.json."""
-    check_out(out, overwrite)
+    check_out(out, overwrite, root)
     reader = DatasetReader(root)
     reader.validate()
     georef = dataset_georef(reader, opt)
@@ -95,7 +99,7 @@ def export_dataset(root: Path, out: Path, opt: ExportConfig, overwrite: bool = F
         write_locations(views, origin, tmp / "locations.csv")
         lidar = write_lidar(reader, georef, tmp)
         ortho = None if mosaic is None else write_orthophoto(mosaic, georef, tmp / "orthophoto.tif")
-        files = ["colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "locations.csv"]
+        files = [f"colmap/{n}.txt" for n in ("cameras", "images", "points3D", "rigs", "frames")] + ["locations.csv"]
         files += [f"images/{v.name}" for v in views] + list(lidar) + (["classes.json"] if lidar else [])
         files += [] if ortho is None else ["orthophoto.tif"]
         doc = {
@@ -114,7 +118,9 @@ def export_dataset(root: Path, out: Path, opt: ExportConfig, overwrite: bool = F
                 "orthophoto_cells": 0 if ortho is None else ortho["size"][0] * ortho["size"][1],
             },
             "orthophoto": ortho,
-            "las": {"scale_m": SCALE, "point_format": 6, "version": "1.4", "classes": "classes.json"},
+            "las": {"scale_m": SCALE, "point_format": 6, "version": "1.4", "classes": "classes.json"}
+            if lidar
+            else None,
             "files": files,
         }
         write_json(tmp / "export.json", doc)

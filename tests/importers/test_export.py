@@ -320,6 +320,11 @@ def test_refuses_a_non_empty_out(city, tmp_path, capsys):
     (out / "keep").write_text("mine")
     _refused(capsys, ["export", str(city), *_args(out)], out, "not empty; pass --overwrite")
     assert (out / "keep").read_text() == "mine"
+    before = sorted(p.relative_to(city) for p in city.rglob("*"))
+    assert main(["export", str(city), *_args(city, "--overwrite")]) == 2  # --out the dataset itself
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is the dataset" in err, err
+    assert sorted(p.relative_to(city) for p in city.rglob("*")) == before
 
 
 def test_refuses_an_unknown_camera_model(city, tmp_path, capsys):
