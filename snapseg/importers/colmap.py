@@ -42,6 +42,8 @@ _MODELS = {
     "OPENCV_FISHEYE": ("fisheye", lambda p: (p[0], p[1], p[2], p[3], [p[4], p[5], p[6], p[7]])),
     "SIMPLE_FISHEYE": ("fisheye", lambda p: (p[0], p[0], p[1], p[2], [0, 0, 0, 0])),
     "FISHEYE": ("fisheye", lambda p: (p[0], p[1], p[2], p[3], [0, 0, 0, 0])),
+    # fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6: OpenCV's rational model; only k4 = k5 = k6 = 0 is snapseg's
+    "FULL_OPENCV": ("pinhole", lambda p: (p[0], p[1], p[2], p[3], [p[4], p[5], p[6], p[7], p[8]])),
 }
 _NPARAMS = {
     "SIMPLE_PINHOLE": 3,
@@ -52,6 +54,7 @@ _NPARAMS = {
     "OPENCV_FISHEYE": 8,
     "SIMPLE_FISHEYE": 3,
     "FISHEYE": 4,
+    "FULL_OPENCV": 12,
 }
 FAR = 1e4  # metres: recentre a world whose mean camera centre is farther than this from 0
 
@@ -199,6 +202,10 @@ def camera_spec(model: str, width: int, height: int, params: list[float], where:
         raise InputError(where, f"camera {camera_id}: model {model} is not supported; supported: {', '.join(_MODELS)}")
     if len(params) != _NPARAMS[model]:
         raise InputError(where, f"camera {camera_id}: {model} needs {_NPARAMS[model]} parameters, got {len(params)}")
+    if model == "FULL_OPENCV" and any(float(v) != 0 for v in params[9:12]):
+        raise InputError(
+            where, f"camera {camera_id}: FULL_OPENCV with k4, k5, k6 {list(params[9:12])}: only 0, 0, 0 is supported"
+        )
     kind, f = _MODELS[model]
     fx, fy, cx, cy, dist = f([float(v) for v in params])
     if not (fx > 0 and fy > 0) or not all(np.isfinite([fx, fy, cx, cy, *dist])):

@@ -362,6 +362,31 @@ def test_refuses_aerial_tiles_off_one_grid(city, tmp_path, capsys):
     _refused(capsys, ["export", str(copy), *_args(out)], out, "0.25 pixel off the mosaic's grid")
 
 
+@pytest.mark.parametrize(
+    ("dist", "model"), [([0.1, -0.02, 0.001, 0.002, 0.0], "OPENCV"), ([0.1, -0.02, 0.001, 0.002, 0.01], "FULL_OPENCV")]
+)
+def test_distorted_cameras_round_trip(city, tmp_path, dist, model):
+    """Distortion goes out as OPENCV / FULL_OPENCV and comes back from `import colmap` as it was."""
+    copy = tmp_path / "city"
+    shutil.copytree(city, copy)
+    for seg in (copy / "segments").glob("*/segment.json"):
+        doc = json.loads(seg.read_text())
+        for v in doc["views"]:
+            v["camera"]["dist"] = dist
+        seg.write_text(json.dumps(doc))
+    out, back = tmp_path / "x", tmp_path / "back"
+    assert main(["export", str(copy), *_args(out)]) == 0
+    rec = pycolmap.Reconstruction(str(out / "colmap"))
+    assert model in {c.model.name for c in rec.cameras.values()}
+    argv = ["import", "colmap", str(out / "colmap"), "--images", str(out / "images"), "--out", str(back)]
+    assert main([*argv, "--crs", CRS]) == 0
+    records = _records(copy)
+    for v in json.loads((back / "capture.json").read_text())["views"]:
+        want = records[v["id"]].camera
+        assert v["camera"]["dist"] == pytest.approx(list(want.dist), abs=1e-15)
+        assert [v["camera"][k] for k in ("fx", "fy", "cx", "cy")] == [want.fx, want.fy, want.cx, want.cy]
+
+
 def test_other_camera_models():
     assert camera_model(CameraSpec("pinhole", 9, 9, 5, 6, 4, 4, [0.1, 0.2, 0.01, 0.02, 0]), "v") == (
         "OPENCV",
@@ -372,3 +397,12 @@ def test_other_camera_models():
         "OPENCV_FISHEYE",
         [5.0, 6.0, 4.0, 4.0, 0.1, 0.2, 0.3, 0.4],
     )
+
+
+def test_import_reads_full_opencv_only_without_rational_terms():
+    from snapseg.importers.colmap import camera_spec
+
+    p = [5.0, 6.0, 4.0, 4.0, 0.1, 0.2, 0.01, 0.02, 0.3]
+    assert camera_spec("FULL_OPENCV", 9, 9, [*p, 0, 0, 0], Path("m"), 1).dist == [0.1, 0.2, 0.01, 0.02, 0.3]
+    with pytest.raises(InputError, match="FULL_OPENCV with k4, k5, k6"):
+        camera_spec("FULL_OPENCV", 9, 9, [*p, 0.5, 0, 0], Path("m"), 1)
