@@ -9,7 +9,11 @@ absolute, since they can be too large to copy.
     {"format": "snapseg.capture", "version": 1, "name": str, "source": str,
      "crs": str | null, "origin": [e0, n0, u0],
      "views": [View, ...], "points": [Points, ...], "orthophotos": [Orthophoto, ...],
+     "imported_points": [Points, ...],   # optional: the files of `snapseg import points`
      "georeference": {...}}   # optional: the fit of `import --locations/--gps-exif` (docs/format.md)
+
+``points`` go to every segment; ``imported_points`` (relative or absolute paths, docs/format.md) only to the
+segments whose tiles they cover, and ``snapseg layout`` re-attaches them so (snapseg.importers.points).
 
 Orthophoto: ``{"file": path, "kind": "geotiff" | "worldfile", "time": number}``.
 """
@@ -41,6 +45,7 @@ class Capture:
     points: list[PointCloud] = field(default_factory=list)
     orthophotos: list[dict] = field(default_factory=list)
     georeference: dict | None = None  # the fit of --locations / --gps-exif (snapseg.importers.georeference)
+    imported_points: list[PointCloud] = field(default_factory=list)  # `snapseg import points` files
 
     def to_dict(self) -> dict:
         return {
@@ -53,6 +58,7 @@ class Capture:
             "points": [p.to_dict() for p in self.points],
             "orthophotos": list(self.orthophotos),
             **({} if self.georeference is None else {"georeference": self.georeference}),
+            **({"imported_points": [p.to_dict() for p in self.imported_points]} if self.imported_points else {}),
         }
 
 
@@ -81,6 +87,10 @@ def read_capture(root: str | Path, check_files: bool = True) -> Capture:
     ]
     check_unique(ctx, [v.id for v in views], "views")
     check_unique(ctx, [p.id for p in points], "points")
+    imported = [
+        parse_points(ctx, p, f"imported_points[{i}]")
+        for i, p in enumerate(ctx.get(d, "imported_points", "capture", list, optional=True, default=[]))
+    ]
     orthos = ctx.get(d, "orthophotos", "capture", list, optional=True, default=[])
     georeference = ctx.get(d, "georeference", "capture", dict, optional=True, default=None)
     return Capture(
@@ -91,6 +101,7 @@ def read_capture(root: str | Path, check_files: bool = True) -> Capture:
         points,
         orthos,
         georeference,
+        imported,
     )
 
 

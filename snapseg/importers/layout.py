@@ -8,6 +8,11 @@
 3. **Area blocks and splits.** Each trajectory is cut into blocks of ``block`` m of arc length; a seeded
    draw gives whole blocks to train / val / test in the ``fractions``. A train or val tile whose footprint
    intersects a tile of a later split (val, test) is dropped, so no test tile overlaps a training tile.
+   **Small captures**: when the default block (256 m; ``block`` None) leaves a split asked for without a tile,
+   the block becomes a whole number of tile spacings, and the seed one of ``SEED_TRIES`` from ``seed`` on,
+   chosen to keep the most train tiles while every split keeps one (:func:`shorter_layout`); one note says
+   so and which flags reproduce it. An explicit ``block`` is kept and the note suggests one. A straight
+   trajectory needs :func:`min_tiles` tiles (5 of 64 m every 32 m) for three splits.
 4. **Segments.** One segment per block, holding its tiles, every view whose camera centre lies within
    ``view_margin`` m of one of its tiles, and all point files (the rasterizer keeps only points inside tiles).
 5. **Queries.** Where a segment's views come from several captures, the views of the captures other than
@@ -15,7 +20,8 @@
    every ``query_every``-th such frame is held out as a query. A query view is never a map view anywhere.
    Each query is paired with the tile containing its camera centre whose centre is nearest.
 
-Orthophotos recorded in the capture are re-attached to the new segments; old rasters are removed, since
+Orthophotos and imported point files (``snapseg import points``) recorded in the capture are re-attached to
+the new segments (the point files to those whose tiles they cover); old rasters are removed, since
 they belong to the old tiles. Frames: local metres of the dataset (snapseg.geo.georef), z up.
 """
 
@@ -38,6 +44,9 @@ from snapseg.infra.progress import log
 from snapseg.infra.settings import add_settings_arguments, resolve
 
 from .orthophoto import attach
+from .points import attach_points
+
+DEFAULT_BLOCK = 256.0  # m of trajectory per block when --block is not given
 
 
 @dataclass(frozen=True)
@@ -46,7 +55,9 @@ class LayoutConfig:
     width: float = 16.0  # tile extent across travel, m
     cell: float = 0.2  # cell size, m
     spacing: float = 32.0  # distance between tile centres along travel, m (or --overlap)
-    block: float = 256.0  # length of trajectory given whole to one split, m
+    # length of trajectory given whole to one split, m (default: 256, shorter for a small capture, see
+    # docs/import.md)
+    block: float | None = None
     fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)  # train,val,test shares of the blocks
     view_margin: float = 8.0  # a segment holds the views within this distance of its tiles, m
     query_every: int = 5  # with one capture, hold out every N-th frame inside a tile as a query
@@ -56,6 +67,8 @@ class LayoutConfig:
     def __post_init__(self):
         for name in ("length", "width", "cell", "spacing", "block", "min_step"):
             v = getattr(self, name)
+            if v is None and name == "block":
+                continue
             if not (math.isfinite(v) and v > 0):
                 raise InputError(f"--{name.replace('_', '-')}", f"must be a positive number, got {v}")
         for name in ("length", "width"):
@@ -172,12 +185,18 @@ class _Block:
     split: str = "train"
 
 
-def plan_blocks(views: list[View], opt: LayoutConfig) -> tuple[list[_Block], list[str]]:
-    """Tiles along every trajectory, grouped into area blocks with their split; plus notes."""
-    notes: list[str] = []
+@dataclass(frozen=True)
+class _Station:
+    trajectory: int  # index of its trajectory (longest first)
+    index: int  # station number along it (skipped stations count)
+    tile: Tile
+
+
+def _stations(views: list[View], opt: LayoutConfig) -> list[_Station]:
+    """A tile every ``spacing`` m along every trajectory, longest first, skipping streets already tiled."""
     trajs = sorted(trajectories(views, opt.min_step), key=lambda t: -len(t[2]))  # longest first
     placed: list[tuple[float, float, float]] = []
-    blocks: list[_Block] = []
+    out: list[_Station] = []
     for n, (_key, idx, xy) in enumerate(trajs):
         st = stations_along(xy, opt.spacing) if len(xy) > 1 else np.zeros((0, 3))
         if not len(st):  # one position: one tile along the camera's heading
@@ -186,21 +205,113 @@ def plan_blocks(views: list[View], opt: LayoutConfig) -> tuple[list[_Block], lis
             if any(_same_street((x, y, yaw), p, opt.spacing) for p in placed):
                 continue
             placed.append((x, y, yaw))
-            b = int(k * opt.spacing // opt.block)
-            bkey = f"s{n:02d}b{b:03d}"
-            if not blocks or blocks[-1].key != bkey:
-                blocks.append(_Block(bkey, []))
-            blocks[-1].tiles.append(Tile(float(x), float(y), float(yaw), opt.length, opt.width, opt.cell))
-    if not blocks:
+            out.append(_Station(n, k, Tile(float(x), float(y), float(yaw), opt.length, opt.width, opt.cell)))
+    return out
+
+
+def _split_stations(stations: list[_Station], opt: LayoutConfig, block: float, seed: int) -> tuple[list[_Block], int]:
+    """Blocks of ``block`` m of each trajectory with their split (seeded draw), overlapping tiles of earlier
+    splits dropped; returns (blocks, tiles dropped). Blocks may be left without tiles."""
+    blocks: list[_Block] = []
+    for s in stations:
+        bkey = f"s{s.trajectory:02d}b{math.floor(s.index * opt.spacing / block + 1e-9):03d}"
+        if not blocks or blocks[-1].key != bkey:
+            blocks.append(_Block(bkey, []))
+        blocks[-1].tiles.append(s.tile)
+    _assign_splits(blocks, opt.fractions, seed)
+    return blocks, _drop_overlaps(blocks)
+
+
+def _missing(blocks: list[_Block], fractions: tuple[float, float, float]) -> list[str]:
+    """The splits asked for (fraction > 0) that hold no tile."""
+    have = {b.split for b in blocks if b.tiles}
+    return [s for s, f in zip(SPLITS, fractions) if f > 0 and s not in have]
+
+
+def min_tiles(opt: LayoutConfig) -> int:
+    """Tiles a straight trajectory needs for train, val and test that do not overlap: one per split plus, at
+    each of the two split boundaries, the tiles overlapping the next split's first tile, which are dropped."""
+    return 3 + 2 * (math.ceil(opt.length / opt.spacing - 1e-9) - 1)
+
+
+SEED_TRIES = 16  # seeds tried (--seed, --seed + 1, ...) for a small capture's shorter blocks
+SEARCH_MAX_TILES = 300  # captures with more tiles are not searched for a shorter block (each try is O(tiles^2))
+
+
+def shorter_layout(stations: list[_Station], opt: LayoutConfig, block: float) -> tuple[float, int] | None:
+    """(block, seed) for a capture whose ``block`` leaves a split empty: among blocks of 1 up to fewer tile
+    spacings than ``block`` and the seeds --seed .. --seed + SEED_TRIES - 1, the one that keeps the most
+    train tiles while every split asked for keeps at least one (ties: the longer block, then the first
+    seed); None when none does."""
+    if len(stations) > SEARCH_MAX_TILES:
+        return None
+    top = min(math.ceil(block / opt.spacing - 1e-9) - 1, len(stations))
+    best: tuple[int, int, int] | None = None  # (train tiles, tiles per block, -seed)
+    for seed in range(opt.seed, opt.seed + SEED_TRIES):
+        for m in range(top, 0, -1):
+            blocks = _split_stations(stations, opt, m * opt.spacing, seed)[0]
+            if not _missing(blocks, opt.fractions):
+                key = (sum(len(b.tiles) for b in blocks if b.split == "train"), m, -seed)
+                best = key if best is None or key > best else best
+    return None if best is None else (best[1] * opt.spacing, -best[2])
+
+
+STAGES_WITHOUT = {  # what the later stages do without a split (docs/import.md, Layout)
+    "val": "pretrain has no validation loss, finetune calibrates on the train tiles",
+    "test": "localize takes the val (else train) queries, finetune scores on val",
+}
+
+
+def _small_capture_note(opt: LayoutConfig, block: float, found: tuple[float, int] | None, missing, n: int) -> str:
+    """The one note line of a layout whose requested block length leaves a split empty."""
+    what = f"{block:g} m blocks leave no {' or '.join(missing)} split"
+    if found is not None:
+        b, seed = found
+        flags = f"--block {b:g} --fractions {','.join(f'{f:g}' for f in opt.fractions)}" + (
+            f" --seed {seed}" if seed != opt.seed else ""
+        )
+        if opt.block is None:
+            return f"small capture: {what}; laid out in blocks of {b:g} m instead ({flags} reproduces it)"
+        return f"--block {opt.block:g}: {what}; {flags} would give train, val and test"
+    lack = "; ".join(STAGES_WITHOUT.get(s, "pretrain and finetune have nothing to train on") for s in missing)
+    if "val" in missing and "test" in missing:
+        lack = "pretrain has no validation loss, localize takes the train queries, finetune cannot score"
+    why = f"{n} tiles, fewer than the {min_tiles(opt)} that" if n < min_tiles(opt) else "no shorter block"
+    return f"small capture: {what} ({why} give train, val and test without overlap): {lack}"
+
+
+def choose_layout(views: list[View], opt: LayoutConfig) -> tuple[LayoutConfig, list[_Block], list[str]]:
+    """The layout settings used (``block`` and ``seed`` settled), the non-empty blocks with their split, and
+    notes. With the default block (``opt.block`` None), a capture too small for every split gets the longest
+    shorter block that gives each one a tile (:func:`shorter_layout`); an explicit ``--block`` is kept."""
+    stations = _stations(views, opt)
+    if not stations:
         raise InputError("layout", "the capture has no views to lay tiles along")
-    _assign_splits(blocks, opt, notes)
-    _drop_overlaps(blocks, notes)
-    return [b for b in blocks if b.tiles], notes
+    block = DEFAULT_BLOCK if opt.block is None else opt.block
+    blocks, dropped = _split_stations(stations, opt, block, opt.seed)
+    used = replace(opt, block=block)
+    notes: list[str] = []
+    missing = _missing(blocks, opt.fractions)
+    if missing:
+        found = shorter_layout(stations, opt, block)
+        notes.append(_small_capture_note(opt, block, found, missing, len(stations)))
+        if found is not None and opt.block is None:
+            used = replace(opt, block=found[0], seed=found[1])
+            blocks, dropped = _split_stations(stations, opt, found[0], found[1])
+    if dropped:
+        notes.append(f"{dropped} tile(s) dropped where they overlapped a tile of a later split")
+    return used, [b for b in blocks if b.tiles], notes
 
 
-def _assign_splits(blocks: list[_Block], opt: LayoutConfig, notes: list[str]) -> None:
+def plan_blocks(views: list[View], opt: LayoutConfig) -> tuple[list[_Block], list[str]]:
+    """Tiles along every trajectory, grouped into area blocks with their split; plus notes."""
+    _, blocks, notes = choose_layout(views, opt)
+    return blocks, notes
+
+
+def _assign_splits(blocks: list[_Block], fractions: tuple[float, float, float], seed: int) -> None:
     n = len(blocks)
-    share = np.asarray(opt.fractions, np.float64) / sum(opt.fractions)
+    share = np.asarray(fractions, np.float64) / sum(fractions)
     counts = np.floor(share * n).astype(int)
     for i in np.argsort(-(share * n - counts))[: n - counts.sum()]:  # largest remainders
         counts[i] += 1
@@ -208,19 +319,14 @@ def _assign_splits(blocks: list[_Block], opt: LayoutConfig, notes: list[str]) ->
         for i in (2, 1):
             if share[i] > 0 and counts[i] == 0 and counts[0] > 1:
                 counts[i], counts[0] = 1, counts[0] - 1
-    order = np.random.default_rng(opt.seed).permutation(n)
+    order = np.random.default_rng(seed).permutation(n)
     splits = [s for s, c in zip(SPLITS, counts) for _ in range(c)]
     for b, s in zip((blocks[i] for i in order), splits):
         b.split = s
-    missing = [s for s, c, f in zip(SPLITS, counts, share) if c == 0 and f > 0]
-    if missing:
-        notes.append(
-            f"only {n} area block(s) of {opt.block:g} m: no {' or '.join(missing)} split (lower --block for more)"
-        )
 
 
-def _drop_overlaps(blocks: list[_Block], notes: list[str]) -> None:
-    """Drop train (then val) tiles that intersect a tile of a later split."""
+def _drop_overlaps(blocks: list[_Block]) -> int:
+    """Drop train (then val) tiles that intersect a tile of a later split; returns how many."""
     rank = {s: i for i, s in enumerate(SPLITS)}
     dropped = 0
     for b in blocks:
@@ -228,8 +334,7 @@ def _drop_overlaps(blocks: list[_Block], notes: list[str]) -> None:
         keep = [t for t in b.tiles if not any(rectangles_intersect(t, o) for o in later)]
         dropped += len(b.tiles) - len(keep)
         b.tiles = keep
-    if dropped:
-        notes.append(f"{dropped} tile(s) dropped where they overlapped a tile of a later split")
+    return dropped
 
 
 def build_segments(capture: Capture, blocks: list[_Block], opt: LayoutConfig) -> tuple[list[Segment], list[Query]]:
@@ -273,8 +378,10 @@ def lay_out(root: str | Path, capture: Capture, opt: LayoutConfig) -> DatasetRea
     rasters are removed. Returns the validated reader."""
 
     root = Path(root)
-    blocks, notes = plan_blocks(capture.views, opt)
+    opt, blocks, notes = choose_layout(capture.views, opt)
     segments, queries = build_segments(capture, blocks, opt)
+    for rec in capture.imported_points:  # before the orthophotos write their crops: a missing file stops it
+        notes += attach_points(root, capture.georef, segments, rec)
     if capture.orthophotos:
         for spec in capture.orthophotos:
             notes += attach(root, capture.georef, segments, spec)

@@ -21,10 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from snapseg.data.capture import FILE as CAPTURE
 from snapseg.data.classes import class_map_names, get_class_map
 from snapseg.data.dataset import POINT_KINDS, DatasetReader, DatasetWriter, PointCloud, Segment
 from snapseg.data.pointio import detect_format, read_points
 from snapseg.geo.georef import Georef, same_crs
+from snapseg.infra.atomic import read_json, write_json
 from snapseg.infra.errors import InputError
 
 LAS_FORMATS = ("las", "laz")
@@ -110,25 +112,69 @@ def covered_segments(xyz: np.ndarray, segments: list[Segment]) -> list[str]:
     return out
 
 
-def _plan_file(file: Path, reader: DatasetReader, segments: list[Segment]) -> _Planned:
-    path = file.resolve()
+def local_points(path: Path, georef: Georef, dataset_json: Path) -> np.ndarray:
+    """The points of ``path`` (N, 3) float64 in the dataset's local metres: a LAS/LAZ file's CRS (and
+    classification) checked and the origin subtracted; other formats as they are."""
     fmt = detect_format(path)
     xyz, labels = read_points(path, fmt)
     if fmt in LAS_FORMATS:
-        _check_las(path, labels, reader.georef, reader.root / "dataset.json")
-        xyz = xyz - np.asarray(reader.georef.origin, np.float64)
+        _check_las(path, labels, georef, dataset_json)
+        xyz = xyz - np.asarray(georef.origin, np.float64)
+    return xyz
+
+
+def _span(xyz: np.ndarray) -> str:
+    ok = xyz[np.isfinite(xyz).all(axis=1)]
+    if not len(ok):
+        return "it has no finite point"
+    return (
+        f"its {len(ok)} points span x {ok[:, 0].min():.1f}..{ok[:, 0].max():.1f}, "
+        f"y {ok[:, 1].min():.1f}..{ok[:, 1].max():.1f} in the dataset frame"
+    )
+
+
+def _plan_file(file: Path, reader: DatasetReader, segments: list[Segment]) -> _Planned:
+    path = file.resolve()
+    xyz = local_points(path, reader.georef, reader.root / "dataset.json")
     covered = covered_segments(xyz, segments)
     if not covered:
-        ok = xyz[np.isfinite(xyz).all(axis=1)]
-        span = (
-            f"its {len(ok)} points span x {ok[:, 0].min():.1f}..{ok[:, 0].max():.1f}, "
-            f"y {ok[:, 1].min():.1f}..{ok[:, 1].max():.1f} in the dataset frame"
-            if len(ok)
-            else "it has no finite point"
-        )
         n = sum(len(s.tiles) for s in segments)
-        raise InputError(path, f"covers none of the {n} tiles of {len(segments)} segments of {reader.root}; {span}")
+        raise InputError(
+            path, f"covers none of the {n} tiles of {len(segments)} segments of {reader.root}; {_span(xyz)}"
+        )
     return _Planned(path, record_path(path, reader.root), covered)
+
+
+def attach_points(root: Path, georef: Georef, segments: list[Segment], rec: PointCloud) -> list[str]:
+    """Add the imported point file ``rec`` (a Points record of capture.json's ``imported_points``) to the
+    ``segments`` (in place) whose tiles it covers, as ``snapseg import points`` did; the caller writes them.
+    Returns notes (a file that covers none of them). InputError when the file cannot be read or placed."""
+    root = Path(root)
+    path = Path(rec.file) if Path(rec.file).is_absolute() else root / rec.file
+    if not path.is_file():
+        raise InputError(path, f"imported point file recorded in {root / CAPTURE} does not exist")
+    xyz = local_points(path, georef, root / CAPTURE)
+    covered = set(covered_segments(xyz, segments))
+    for seg in segments:
+        if seg.id in covered:
+            _add_record(seg, PointCloud(path.stem, rec.file, rec.kind, rec.class_map, rec.label_attribute))
+    if not covered:
+        return [f"{rec.file}: covers none of the new tiles ({_span(xyz)}); not attached"]
+    return []
+
+
+def record_in_capture(root: Path, records: list[PointCloud]) -> bool:
+    """Record the imported files in ``root/capture.json`` (``imported_points``, replacing records of the same
+    file) so that ``snapseg layout`` re-attaches them; False when the dataset has no capture.json."""
+    cap = Path(root) / CAPTURE
+    if not cap.is_file():
+        return False
+    d = read_json(cap)
+    files = {r.file for r in records}
+    kept = [p for p in d.get("imported_points") or [] if p.get("file") not in files]
+    d["imported_points"] = kept + [r.to_dict() for r in records]
+    write_json(cap, d)
+    return True
 
 
 def _select_segments(reader: DatasetReader, wanted: list[str] | None) -> list[Segment]:
@@ -171,9 +217,11 @@ def run(args: argparse.Namespace) -> int:
     writer = DatasetWriter(root, reader.name)
     for seg in changed.values():
         writer.write_segment(seg)
+    recorded = record_in_capture(root, [PointCloud(p.path.stem, p.record_path, args.kind, cmap) for p in planned])
     for p in planned:
         print(
             f"{root}: {p.record_path} ({args.kind}, classes {cmap}) added to {len(p.segments)} of "
             f"{len(reader.segment_ids)} segments: {', '.join(p.segments)}"
+            + (f"; recorded in {CAPTURE}" if recorded else "")
         )
     return 0

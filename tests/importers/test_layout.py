@@ -11,12 +11,15 @@ import pytest
 from snapseg.cli import main
 from snapseg.data.capture import Capture, read_capture, write_capture
 from snapseg.data.dataset import CameraSpec, DatasetReader, View
+from snapseg.data.pointio import write_points_npz
 from snapseg.geo.georef import Georef
 from snapseg.geo.tiles import Tile
 from snapseg.importers.layout import (
     LayoutConfig,
+    choose_layout,
     distance_to_tile,
     lay_out,
+    min_tiles,
     plan_blocks,
     rectangles_intersect,
     stations_along,
@@ -144,3 +147,132 @@ def test_layout_settings_read_back_from_dataset_json(tmp_path, capsys):
     assert main(["layout", "--print-config", "--config", str(tmp_path / "dataset.json")]) == 0
     printed = capsys.readouterr().out
     assert "spacing: 20.0" in printed and "- 0.25" in printed
+
+
+# --- small captures: a shorter block so that every split gets a tile (docs/import.md, Layout) ----------------
+def _line(n_tiles: int) -> list[View]:
+    """A straight drive along +x whose stations (every 32 m) give ``n_tiles`` tiles at x = 0, 32, ..."""
+    return [_view(f"f{i:04d}", 2.0 * i, 0.0, 0.0, float(i)) for i in range(16 * (n_tiles - 1) + 1)]
+
+
+def _by_split(blocks) -> dict[str, list[float]]:
+    return {s: sorted(t.cx for b in blocks if b.split == s for t in b.tiles) for s in ("train", "val", "test")}
+
+
+def test_six_tiles_get_one_tile_blocks_and_the_next_seed(tmp_path):
+    """Six tiles at x = 0, 32, ..., 160 (64 m tiles: each overlaps its neighbours only). By hand:
+    - blocks of 5, 4 or 3 tiles make 2 blocks: both train (largest remainders of 1.6, 0.2, 0.2);
+    - blocks of 2 tiles (3 blocks, one per split) keep one train tile at best: the train block loses the
+      tile next to a later split's block (seed 0: permutation [2, 0, 1] puts val, test, train along x:
+      val keeps x=0, test 64 and 96, train 160);
+    - blocks of 1 tile: 6 blocks, counts 4, 1, 1. Seed 0 (permutation [3, 2, 5, 4, 0, 1]) puts val at
+      x=0 next to test at x=32: val is dropped. Seed 1 (permutation [4, 0, 2, 1, 5, 3]) gives block 4 -> train,
+      0 -> train, 2 -> train, 1 -> train, 5 -> val, 3 -> test: along x t t t TEST t VAL; the train tiles at 64
+      and 128 touch the test tile, val at 160 touches only train: train keeps 0 and 32.
+    With counts 4, 1, 1 no draw keeps more than 2 train tiles (val and test each cost the train tiles beside
+    them, and must not touch each other), so the rule (the most train tiles, then the longer block, then
+    the first seed) takes blocks of 32 m with seed 1."""
+    assert [int(v) for v in np.random.default_rng(1).permutation(6)] == [4, 0, 2, 1, 5, 3]
+    used, blocks, notes = choose_layout(_line(6), LayoutConfig())
+    assert (used.block, used.seed) == (32.0, 1)
+    assert _by_split(blocks) == {"train": [0.0, 32.0], "val": [160.0], "test": [96.0]}
+    assert notes[0] == (
+        "small capture: 256 m blocks leave no val or test split; laid out in blocks of 32 m instead "
+        "(--block 32 --fractions 0.8,0.1,0.1 --seed 1 reproduces it)"
+    )
+    # the flags of the note reproduce it
+    again = plan_blocks(_line(6), LayoutConfig(block=32.0, seed=1))[0]
+    assert _by_split(again) == _by_split(blocks)
+
+
+def test_explicit_block_is_kept_with_a_suggestion(tmp_path):
+    blocks, notes = plan_blocks(_line(6), LayoutConfig(block=256.0))
+    assert _by_split(blocks) == {"train": [0.0, 32.0, 64.0, 96.0, 128.0, 160.0], "val": [], "test": []}
+    assert notes == [
+        "--block 256: 256 m blocks leave no val or test split; --block 32 --fractions 0.8,0.1,0.1 --seed 1 "
+        "would give train, val and test"
+    ]
+
+
+def test_below_the_minimum_lays_out_what_exists_and_says_which_stages_lack_a_split(tmp_path):
+    opt = LayoutConfig()
+    assert min_tiles(opt) == 5 and min_tiles(LayoutConfig(spacing=64.0)) == 3
+    blocks, notes = plan_blocks(_line(4), opt)
+    assert _by_split(blocks)["train"] == [0.0, 32.0, 64.0, 96.0] and len(blocks) == 1
+    assert notes == [
+        "small capture: 256 m blocks leave no val or test split (4 tiles, fewer than the 5 that give train, "
+        "val and test without overlap): pretrain has no validation loss, localize takes the train queries, "
+        "finetune cannot score"
+    ]
+    # without overlap (spacing = tile length) 3 tiles are enough: one per split
+    views = [_view(f"f{i:04d}", 2.0 * i, 0.0, 0.0, float(i)) for i in range(65)]  # 128 m: x = 0, 64, 128
+    used, blocks, _ = choose_layout(views, LayoutConfig(spacing=64.0))
+    assert used.block == 64.0 and all(len(v) == 1 for v in _by_split(blocks).values())
+
+
+def test_large_capture_keeps_the_requested_block(tmp_path):
+    used, blocks, notes = choose_layout(_line(19), LayoutConfig())  # the 598 m road above: 3 blocks of 256 m
+    assert used.block == 256.0 and used.seed == 0 and not any("small capture" in n for n in notes)
+    assert all(_by_split(blocks).values())
+
+
+def _curve(n_tiles: int, radius: float = 150.0) -> list[View]:
+    """A drive along a quarter circle of ``radius`` m (then straight on) long enough for ``n_tiles`` stations."""
+    views = []
+    for i in range(16 * (n_tiles - 1) + 2):
+        s = 2.0 * i
+        a = min(s / radius, math.pi / 2)
+        if s <= radius * math.pi / 2:
+            x, y = radius * math.sin(a), radius * (1 - math.cos(a))
+        else:
+            x, y = radius, radius + s - radius * math.pi / 2
+        views.append(_view(f"f{i:04d}", x, y, a, float(i)))
+    return views
+
+
+@pytest.mark.parametrize("shape,n_tiles", [("line", 6), ("curve", 7), ("curve", 8)])
+def test_small_import_gets_three_disjoint_splits(tmp_path, capsys, shape, n_tiles):
+    """`snapseg layout` of a 6-8 tile drive: train, val and test non-empty, no tile of one split overlapping a
+    tile of another, and dataset.json records the block and seed that reproduce it. (On a curve a tile also
+    overlaps the one two stations on, on its inner side: 7 tiles are needed there.)"""
+    views = _line(n_tiles) if shape == "line" else _curve(n_tiles)
+    assert len(plan_blocks(views, LayoutConfig(block=1e6))[0][0].tiles) == n_tiles
+    write_capture(tmp_path, _capture(tmp_path, views))
+    assert main(["layout", "--data", str(tmp_path)]) == 0
+    assert "small capture: 256 m blocks leave no val or test split; laid out in blocks of" in capsys.readouterr().err
+    reader = DatasetReader(tmp_path)
+    tiles = {s: [t.tile for g in reader.segments(s) for t in g.tiles] for s in ("train", "val", "test")}
+    assert all(tiles.values()), {s: len(v) for s, v in tiles.items()}
+    for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
+        assert not any(rectangles_intersect(p, q) for p in tiles[a] for q in tiles[b])
+    layout = json.loads((tmp_path / "dataset.json").read_text())["layout"]
+    again = plan_blocks(views, LayoutConfig(block=layout["block"], seed=layout["seed"]))[0]
+    assert sorted((b.split, t.cx, t.cy) for b in again for t in b.tiles) == sorted(
+        (s, t.cx, t.cy) for s, v in tiles.items() for t in v
+    )
+
+
+def test_imported_points_survive_a_relayout(tmp_path, capsys):
+    """`snapseg import points` records the file in capture.json; `snapseg layout` re-attaches it to the new
+    segments whose tiles hold its points, and to no other."""
+    views = [_view(f"f{i:03d}", 2.0 * i, 0.0, 0.0, float(i)) for i in range(300)]  # 598 m along +x
+    write_capture(tmp_path, _capture(tmp_path, views))
+    assert main(["layout", "--data", str(tmp_path)]) == 0
+    xyz = np.column_stack([np.linspace(500.0, 520.0, 50), np.zeros(50), np.full(50, 0.5)])  # x 500..520 only
+    npz = tmp_path.parent / f"{tmp_path.name}-scan.npz"  # outside the dataset: recorded absolute
+    write_points_npz(npz, xyz, np.full(50, 11))
+    assert main(["import", "points", str(npz), "--data", str(tmp_path), "--classes", "asprs"]) == 0
+    assert "recorded in capture.json" in capsys.readouterr().out
+    (rec,) = read_capture(tmp_path).imported_points
+    assert (rec.file, rec.kind, rec.class_map) == (str(npz.resolve()), "lidar", "asprs")
+
+    assert main(["layout", "--data", str(tmp_path), "--spacing", "16", "--block", "64"]) == 0
+    reader = DatasetReader(tmp_path)
+    expect = {s.id for s in reader.segments() if any(distance_to_tile(t.tile, xyz[:, :2]).min() == 0 for t in s.tiles)}
+    have = {s.id for s in reader.segments() if any(p.file == str(npz.resolve()) for p in s.points)}
+    assert expect and have == expect and len(reader.segments()) > len(expect)
+    # a recorded file that has gone stops the layout with one line, nothing rewritten
+    before = (tmp_path / "dataset.json").read_bytes()
+    npz.unlink()
+    assert main(["layout", "--data", str(tmp_path), "--block", "128"]) == 2
+    assert "does not exist" in capsys.readouterr().err and (tmp_path / "dataset.json").read_bytes() == before
