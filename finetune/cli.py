@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     if not report:  # a DDP rank other than 0
         return 0
     print(
-        f"{opts.mode}: {headline_text(report)} over {report['num_test_tiles']} test tiles; "
+        f"{opts.mode}: {headline_text(report)} over {report['num_test_tiles']} {report['split']} tiles; "
         f"report in {result.run.report_markdown}"
     )
     return 0

@@ -24,6 +24,7 @@ from .options import FinetuneConfig, check_options
 from .prediction import calibrate, save_head, write_predictions
 from .report import write_report
 from .scoring import build_report, trivial_row
+from .splits import settle_splits, splits_record
 from .thresholds import ObjectThresholds
 from .training import (
     FinetuneLifecycle,
@@ -126,8 +127,11 @@ def head_info(trained: Trained, opts: FinetuneConfig, ev: Evaluation) -> dict:
     }
 
 
-def run_report(trained: Trained, opts: FinetuneConfig, ev: Evaluation, run: FinetuneRun) -> dict:
-    """The report.json document of the run: its information beside the test metrics and the trivial row."""
+def run_report(
+    trained: Trained, opts: FinetuneConfig, ev: Evaluation, run: FinetuneRun, splits_note: str | None = None
+) -> dict:
+    """The report.json document of the run: its information (with the splits used and ``splits_note``, the
+    line saying which split stood in for a missing one) beside the test metrics and the trivial row."""
     plan = trained.plan
     train_split, _, test_split = opts.splits
     return build_report(
@@ -140,6 +144,7 @@ def run_report(trained: Trained, opts: FinetuneConfig, ev: Evaluation, run: Fine
         mapper_digest=module_digest(trained.mapper),
         map_inputs=trained.views.tag,
         split=test_split,
+        splits=splits_record(opts, splits_note),
         num_test_tiles=len(ev.test_set),
         num_train_tiles=len(plan.chosen),
         num_labelled_train_tiles=len(plan.items[train_split]),
@@ -151,13 +156,15 @@ def run_report(trained: Trained, opts: FinetuneConfig, ev: Evaluation, run: Fine
     )
 
 
-def write_run(run: FinetuneRun, trained: Trained, opts: FinetuneConfig, ev: Evaluation) -> dict:
+def write_run(
+    run: FinetuneRun, trained: Trained, opts: FinetuneConfig, ev: Evaluation, splits_note: str | None = None
+) -> dict:
     """The scratch mapper (mapper/), the head (head.safetensors, head.json with its object thresholds), then
     the report (report.json last); returns the report dict."""
     if opts.mode == "scratch":
         trained.mapper.save(run.mapper)
     save_head(run, trained.module.head, head_info(trained, opts, ev))
-    report = run_report(trained, opts, ev, run)
+    report = run_report(trained, opts, ev, run, splits_note)
     write_report(run.root, report)
     return report
 
@@ -180,6 +187,9 @@ def finetune(
     writes.
     """
     check_options(opts)
+    opts, splits_note = settle_splits(Path(data), opts)  # a small dataset's missing val or test split
+    if splits_note:  # on stdout, like the run's other notes (FinetuneLifecycle.note): --quiet keeps it
+        print(f"note: {splits_note}", flush=True)
     run = FinetuneRun(Path(out))
     lifecycle = FinetuneLifecycle(run, fallback)  # before anything is written: did this run create ``out``?
     features_dir = Path(features_dir) if features_dir is not None else run.features
@@ -200,4 +210,4 @@ def finetune(
     trained = Trained(plan, module, mapper, seed, views, keep, int(trainer.global_step))
     cache = features_dir if opts.mode != "scratch" else run.features
     ev = evaluate_head(trained, init_digest, opts, cache, train_set, val_set, run)
-    return FinetuneResult(run, write_run(run, trained, opts, ev))
+    return FinetuneResult(run, write_run(run, trained, opts, ev, splits_note))

@@ -152,6 +152,15 @@ def _labelled(report: dict, baselines: list[dict]) -> dict[str, dict]:
     return out
 
 
+def splits_line(report: dict) -> str:
+    """report.md's line on the splits used (reports written before the splits were recorded have none)."""
+    sp = report.get("splits")
+    if not sp:
+        return ""
+    note = f" ({sp['note']})" if sp.get("note") else ""
+    return f"- splits: train `{sp['train']}`, val `{sp['val']}`, test `{sp['test']}`{note}\n"
+
+
 def report_markdown(report: dict, baselines: list[dict] = ()) -> str:
     """report.md: the headline (sentence + table), the AP chart and the rasters, then the run's details and
     tables."""
@@ -167,7 +176,8 @@ def report_markdown(report: dict, baselines: list[dict] = ()) -> str:
         f"- mapper: `{report['mapper']}` ({report.get('mapper_weights', 'pretrained')} weights); head trained on "
         f"{report['num_train_tiles']} of {report['num_labelled_train_tiles']} labelled train tiles (fraction "
         f"{report['train_fraction']:g}), {report['steps']} steps, kept step {report['best_step']}\n"
-        f"- loss weighting: {report.get('class_weights', 'paper')}\n"
+        + splits_line(report)
+        + f"- loss weighting: {report.get('class_weights', 'paper')}\n"
         f"- metrics in %: {report['aggregation']}\n\n"
     )
     text = top + head + "## Per class (paper protocol: argmax surfaces, objects at 0.5; AP threshold-free)\n\n"

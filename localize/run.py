@@ -37,7 +37,9 @@ class LocalizeConfig:
     # solvers: ransac, voting (neural maps), sfm-sift (the SfM+SIFT baseline, pycolmap: row sfm-sift-streetview)
     solvers: list[str] = field(default_factory=lambda: ["ransac"])
     modalities: list[str] = field(default_factory=lambda: ["multi", "streetview", "aerial"])  # map variants
-    split: str = "test"  # dataset split whose queries are evaluated
+    # dataset split whose queries are evaluated (default: test; a dataset without test queries falls back to
+    # val, then train, with a note)
+    split: str | None = None
     num_poses: int = 20_000  # RANSAC hypotheses per query
     retries: int = 8  # minimal sets per hypothesis (most rigid kept)
     num_rotations: int = 360  # voting yaw bins over 360 deg
@@ -188,6 +190,26 @@ def open_dataset(data: Path, split: str) -> DatasetReader:
     return reader
 
 
+FALLBACK_SPLITS = ("test", "val", "train")  # the default split, then the ones used in its place
+
+
+def choose_split(reader: DatasetReader, split: str | None) -> str:
+    """The split whose queries are localized: ``split`` when asked for (InputError when the dataset lacks it),
+    else the first of :data:`FALLBACK_SPLITS` with a query, with one note line when it is not test."""
+    index = DatasetFolder(Path(reader.root)).index
+    if split is not None:
+        if split not in reader.splits:
+            raise InputError(index, f"no split {split!r} (has {sorted(reader.splits)})")
+        return split
+    for s in FALLBACK_SPLITS:
+        if select_queries(reader, s, None):
+            if s != FALLBACK_SPLITS[0]:
+                why = "no 'test' split" if "test" not in reader.splits else "no query in the 'test' split"
+                log.info(f"note: {why} in {reader.root}: localizing the {s!r} split's queries")
+            return s
+    raise InputError(Path(reader.root) / "queries.jsonl", f"no query in any split ({', '.join(FALLBACK_SPLITS)})")
+
+
 def check_modalities(mapper, opts: LocalizeConfig, mapper_path: Path) -> None:
     have = set(mapper.config.modalities)
     for v in opts.modalities:
@@ -277,7 +299,8 @@ def first_key(plan: EvalPlan, opts: LocalizeConfig) -> str:
 
 def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeConfig, progress: bool = True) -> LocalizeResult:
     """Evaluate the split's queries and write ``out`` as a whole (replaced atomically)."""
-    reader = open_dataset(data, opts.split)
+    reader = DatasetReader(data)
+    opts = replace(opts, split=choose_split(reader, opts.split))
     device = torch_device(opts.accelerator)
     mapper = NeuralMapper.load(mapper_path).to(device).eval()
     if opts.stitched is not None:  # tile maps cropped from a stitched map (localize.stitch_localize)

@@ -25,6 +25,7 @@ from lightning.pytorch.strategies import DDPStrategy
 from snapseg.data.outputs import PretrainRun
 from snapseg.infra.checkpoints import LastCheckpoint
 from snapseg.infra.errors import InputError
+from snapseg.infra.progress import log
 from snapseg.infra.run_lifecycle import Resume, RunLifecycle
 from snapseg.infra.runlock import is_launching_rank
 
@@ -134,6 +135,11 @@ def train(
     plan = lifecycle.plan()
     dm = MapDataModule(data, config)
     has_val = dm.has_val  # the dataset is checked before the folder is touched
+    if not has_val and is_launching_rank():  # a small capture's layout may have no val split (docs/import.md)
+        log.info(
+            f"note: no query of a 'val'-split segment in {data}: no validation loss; checkpoints every "
+            f"{config.val_every_steps} steps and the final mapper is kept"
+        )
     L.seed_everything(config.seed, workers=True, verbose=False)
     # built before the folder is touched: bad backbone weights stop the run with nothing written
     model = PretrainModule(config, time_budget_s=None if max_minutes is None else max_minutes * 60)

@@ -283,3 +283,76 @@ def test_bad_inputs_name_the_file(city, tmp_path, capsys):
     assert main(["finetune", "--data", str(broken), "--mapper", str(mapper_dir), "--out", str(out)]) == 2
     assert "rasters/s0001/right.npz" in capsys.readouterr().err
     assert not out.exists()
+
+
+def _resplit(data, tmp_path, moves: dict[str, str]):
+    """A copy of the city with segments moved to other splits (``{segment: split}``); empty splits removed."""
+    root = tmp_path / "resplit"
+    shutil.copytree(data, root)
+    meta = json.loads((root / "dataset.json").read_text())
+    for sid, split in moves.items():
+        meta["splits"] = {s: [i for i in ids if i != sid] for s, ids in meta["splits"].items()}
+        meta["splits"].setdefault(split, []).append(sid)
+        seg = json.loads((root / "segments" / sid / "segment.json").read_text())
+        seg["split"] = split
+        (root / "segments" / sid / "segment.json").write_text(json.dumps(seg))
+    meta["splits"] = {s: ids for s, ids in meta["splits"].items() if ids}
+    (root / "dataset.json").write_text(json.dumps(meta))
+    return root
+
+
+@pytest.mark.parametrize(
+    "moves,used,note",
+    [
+        ({"s0002": "val"}, ["train", "val", "val"], "no 'test' split: the 'val' split is scored"),
+        ({"s0001": "train"}, ["train", "train", "test"], "no 'val' split: the thresholds and the kept state"),
+    ],
+)
+def test_default_splits_take_the_splits_that_exist(city, tmp_path, capsys, moves, used, note):
+    """Without test, val is scored; without val, the train tiles calibrate: one line says so, and report.json,
+    report.md and head.json record the splits used."""
+    data = _resplit(city[0], tmp_path, moves)
+    out = tmp_path / "run"
+    assert main(["finetune", "--data", str(data), "--mapper", str(city[1]), "--out", str(out), *FAST]) == 0
+    cap = capsys.readouterr()
+    lines = [ln for ln in cap.out.splitlines() if "numbers are optimistic" in ln]
+    assert len(lines) == 1 and note in lines[0] and f"(--splits {','.join(used)})" in lines[0]
+    report = json.loads((out / "report.json").read_text())
+    assert [report["splits"][r] for r in ("train", "val", "test")] == used and report["split"] == used[2]
+    assert report["splits"]["note"] in lines[0]
+    assert f"{report['num_test_tiles']} {used[2]} tiles" in cap.out
+    assert f"- splits: train `{used[0]}`, val `{used[1]}`, test `{used[2]}`" in (out / "report.md").read_text()
+    assert json.loads((out / "head.json").read_text())["options"]["splits"] == used
+    scored = {"s0001", "s0002"} if used[2] == "val" else {"s0002"}  # the segments of the scored split
+    assert {p.stem.split("__")[0] for p in (out / "predictions").glob("*.npz")} == scored
+
+
+def test_no_train_split_or_nothing_to_score_is_refused(city, tmp_path, capsys):
+    data = _resplit(city[0], tmp_path, {"s0000": "val"})
+    out = tmp_path / "run"
+    assert main(["finetune", "--data", str(data), "--mapper", str(city[1]), "--out", str(out), *FAST]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "dataset.json" in err[0] and "no 'train' split with tiles" in err[0]
+    only_train = _resplit(city[0], tmp_path / "b", {"s0001": "train", "s0002": "train"})
+    assert main(["finetune", "--data", str(only_train), "--mapper", str(city[1]), "--out", str(out), *FAST]) == 2
+    assert "no val or test split to score on" in capsys.readouterr().err
+    # splits named explicitly must exist
+    assert (
+        main(
+            [
+                "finetune",
+                "--data",
+                str(only_train),
+                "--mapper",
+                str(city[1]),
+                "--out",
+                str(out),
+                *FAST,
+                "--splits",
+                "train,val,test2",
+            ]
+        )
+        == 2
+    )
+    assert "no tiles in split(s) val, test2" in capsys.readouterr().err
+    assert not out.exists()

@@ -267,3 +267,21 @@ def test_ddp_two_processes_match_one_process_with_twice_the_batch(two_map_datase
     # the movement), hence 2 steps and a 1e-6 tolerance
     assert moved > 1e-3 and diff < 1e-6 and diff_ranks == 0.0, (moved, diff, diff_ranks)
     assert (tmp_path / "ddp" / "run" / "mapper.safetensors").is_file()
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_no_val_split_trains_and_says_so(tmp_path, capsys):
+    """A small capture's dataset may have no val split: pretraining runs, checkpoints at --val-every, keeps the
+    final mapper and says so in one line."""
+    data = write_dataset(tmp_path / "ds", {"seg0": "train"}, queries_per_segment=2)
+    run = tmp_path / "run"
+    args = ["pretrain", "--data", str(data), "--out", str(run), "--preset", "tiny", "--max-steps", "2"]
+    assert main([*args, "--val-every", "1"]) == 0
+    notes = [line for line in capsys.readouterr().err.splitlines() if "no validation loss" in line]
+    assert notes == [
+        f"note: no query of a 'val'-split segment in {data}: no validation loss; checkpoints every 1 steps and "
+        "the final mapper is kept"
+    ]
+    final, kept = load_file(run / "last" / "mapper.safetensors"), load_file(run / "mapper.safetensors")
+    assert all(torch.equal(final[k], kept[k]) for k in final)
+    assert "val/loss" not in (run / "logs" / "version_0" / "metrics.csv").read_text().splitlines()[0]
