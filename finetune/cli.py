@@ -21,9 +21,9 @@ def _fractions(text: str) -> list[float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import add_settings_arguments
+    from snapseg.infra.settings import add_preset_argument, add_settings_arguments
 
-    from .options import FinetuneConfig
+    from .options import PRESETS, FinetuneConfig
 
     p.add_argument("--data", required=True, type=Path, help="dataset folder with rasters/ (snapseg rasterize --data)")
     p.add_argument("--mapper", required=True, type=Path, help="mapper run folder (mapper.json + mapper.safetensors)")
@@ -64,18 +64,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="if OUT/checkpoints/last.ckpt is unreadable, train afresh instead of stopping",
     )
-    add_settings_arguments(p, FinetuneConfig, FinetuneConfig(), exclude=("progress",))
+    add_preset_argument(
+        p, PRESETS, "settings every other source overrides: cpu (3-minute budget), paper (5k steps, the paper's)"
+    )
+    add_settings_arguments(
+        p,
+        FinetuneConfig,
+        FinetuneConfig.preset("cpu"),
+        exclude=("progress", "preset_name"),
+        base_name="the cpu preset",
+    )
 
 
 def settings(args: argparse.Namespace):
-    """FinetuneConfig: defaults < --config (YAML/JSON, or a run's head.json) < flags < --set."""
+    """FinetuneConfig: --preset < --config (YAML/JSON, or a run's head.json) < flags < --set."""
     from snapseg.infra import settings as settings_io
     from snapseg.infra.errors import InputError
 
     from .head import WEIGHT_SCHEMES
     from .options import MODES, FinetuneConfig
 
-    opts = settings_io.resolve(FinetuneConfig, args, FinetuneConfig(), file_key="options")
+    opts = settings_io.resolve(FinetuneConfig, args, settings_io.preset_base(FinetuneConfig, args), file_key="options")
     opts = replace(opts, progress=opts.progress and not getattr(args, "quiet", False))
     if opts.mode not in MODES:
         raise InputError("--mode", f"must be one of {', '.join(MODES)}, got {opts.mode!r}")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 from snapseg.infra.errors import InputError
 
@@ -41,11 +41,29 @@ class FinetuneConfig:
     strategy: str = "auto"  # Lightning strategy ("ddp" is chosen for devices > 1)
     workers: int = 0  # DataLoader worker processes for the train/val tiles
     progress: bool = True  # tqdm / Lightning progress bars
+    # the --preset these settings started from (a label: the values above are what runs)
+    preset_name: str | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["splits"] = list(self.splits)
         return d
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> FinetuneConfig:
+        """The settings of preset ``name`` (:data:`PRESETS`) with ``overrides``."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown finetune preset {name!r}; choose from {sorted(PRESETS)}")
+        return replace(PRESETS[name](), preset_name=name, **overrides)
+
+
+# cpu: a 3-minute training budget (at most 1000 steps, validated every 100), the demo's quality on 2 cores;
+# paper: the paper's recipe, 5k iterations keeping the checkpoint of lowest validation loss. They differ only
+# in RUNTIME_OPTIONS, so a run may resume under the other preset.
+PRESETS = {
+    "cpu": lambda: FinetuneConfig(max_steps=1000, max_minutes=3.0, val_every=100),
+    "paper": lambda: FinetuneConfig(),
+}
 
 
 # options that change how long or where a run trains, not what one step does: they may differ on resume
@@ -59,6 +77,7 @@ RUNTIME_OPTIONS = (
     "devices",
     "strategy",
     "progress",
+    "preset_name",
 )
 
 

@@ -1,7 +1,8 @@
 """`snapseg localize`: evaluate single-image localization of a split's queries with a trained mapper.
 
 OUT/ (written whole, then swapped in; an existing OUT is replaced only with --overwrite):
-  localize.yaml                 the resolved settings (LocalizeConfig; accepted back by --config)
+  localize.yaml                 the resolved settings (LocalizeConfig, preset_name: the --preset; accepted back
+                                by --config)
   errors.csv                    one row per (query, solver, modality, mapper) (columns: localize.records.QueryRecord)
   summary.json                  {"<solver>-<modality>": summary, ...}, with --random-control also
                                 "random-<solver>-<modality>" (frozen random-init mapper, first solver and
@@ -28,15 +29,25 @@ FLAG_NAMES = {"solvers": ("solvers", "solver")}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import add_settings_arguments
+    from snapseg.infra.settings import add_preset_argument, add_settings_arguments
 
-    from .run import LocalizeConfig
+    from .run import PRESETS, LocalizeConfig
 
     p.add_argument("--data", type=Path, required=True, help="dataset folder")
     p.add_argument("--mapper", type=Path, required=True, help="pretraining run folder (or its mapper.json)")
     p.add_argument("--out", type=Path, required=True, help="output folder (written whole)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    add_settings_arguments(p, LocalizeConfig, LocalizeConfig(), FLAG_NAMES)
+    add_preset_argument(
+        p, PRESETS, "settings every other source overrides: cpu (5k poses, coarse-to-fine), paper (the official 20k)"
+    )
+    add_settings_arguments(
+        p,
+        LocalizeConfig,
+        LocalizeConfig.preset("cpu"),
+        FLAG_NAMES,
+        exclude=("preset_name",),
+        base_name="the cpu preset",
+    )
 
 
 def settings(args: argparse.Namespace):
@@ -44,7 +55,7 @@ def settings(args: argparse.Namespace):
 
     from .run import LocalizeConfig
 
-    return settings_io.resolve(LocalizeConfig, args, LocalizeConfig())
+    return settings_io.resolve(LocalizeConfig, args, settings_io.preset_base(LocalizeConfig, args))
 
 
 def run(args: argparse.Namespace) -> int:

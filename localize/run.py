@@ -67,6 +67,8 @@ class LocalizeConfig:
     # a `snapseg map` folder: each tile's map is cropped from its stitched map instead of built (its modality
     # variant replaces --modalities; only the queries of the segments it was built from are evaluated)
     stitched: str | None = None
+    # the --preset these settings started from (a label: the values above are what runs)
+    preset_name: str | None = None
 
     def __post_init__(self):
         if self.sequence < 1:
@@ -77,6 +79,22 @@ class LocalizeConfig:
             if bad or not items:
                 raise ValueError(f"{name}: unknown value(s) {bad or items}; choose from {','.join(allowed)}")
             setattr(self, name, items)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> LocalizeConfig:
+        """The settings of preset ``name`` (:data:`PRESETS`) with ``overrides``."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown localize preset {name!r}; choose from {sorted(PRESETS)}")
+        return replace(PRESETS[name](), preset_name=name, **overrides)
+
+
+# cpu: the demo's settings, about 0.2 s per query on 2 cores: 5k hypotheses, refined on a 4x coarser grid first
+# and then on the paper's 0.2 m / 0.25 deg lattice, voting at 10 deg bins (then the same refinement).
+# paper: the official evaluation (20k hypotheses, 8 retries, full grid refinement), about 12 s per query.
+PRESETS = {
+    "cpu": lambda: LocalizeConfig(num_poses=5000, coarse_to_fine=True, num_rotations=36),
+    "paper": lambda: LocalizeConfig(),
+}
 
 
 @dataclass(frozen=True)

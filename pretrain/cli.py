@@ -17,17 +17,16 @@ FLAG_NAMES = {"num_workers": "workers", "val_every_steps": "val_every", "log_eve
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import add_settings_arguments
+    from snapseg.infra.settings import add_preset_argument, add_settings_arguments
 
     from .config import PRESETS, PretrainConfig
 
     p.add_argument("--data", required=True, type=Path, help="dataset folder (snapseg format)")
     p.add_argument("--out", required=True, type=Path, help="run folder (created; an existing one is resumed)")
-    p.add_argument(
-        "--preset",
-        default="cpu",
-        choices=sorted(PRESETS),
-        help="settings every other source overrides: cpu (2 cores, minutes), paper (SNAP's recipe, GPU), tiny (tests)",
+    add_preset_argument(
+        p,
+        PRESETS,
+        "settings every other source overrides: cpu (2 cores, 5 minutes), paper (SNAP's recipe, GPU), tiny (tests)",
     )
     p.add_argument(
         "--modalities",
@@ -39,14 +38,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--num-nodes", type=int, default=1, help="nodes (multi-node through Lightning's launcher)")
     r.add_argument("--strategy", default="auto", help="Lightning strategy, e.g. ddp")
     r.add_argument("--accelerator", default="auto", help="Lightning accelerator: auto, cpu, gpu")
-    r.add_argument("--max-minutes", type=float, default=None, help="stop training after this wall time")
     r.add_argument(
         "--fallback-checkpoint",
         action="store_true",
         help="if checkpoints/last.ckpt is unreadable, resume from the newest readable checkpoint",
     )
     add_settings_arguments(
-        p, PretrainConfig, PretrainConfig.preset("cpu"), FLAG_NAMES, exclude=("mapper",), base_name="the cpu preset"
+        p,
+        PretrainConfig,
+        PretrainConfig.preset("cpu"),
+        FLAG_NAMES,
+        exclude=("mapper", "preset_name"),
+        base_name="the cpu preset",
     )
 
 
@@ -56,7 +59,7 @@ def settings(args: argparse.Namespace):
 
     from .config import PretrainConfig
 
-    cfg = settings_io.resolve(PretrainConfig, args, PretrainConfig.preset(args.preset))
+    cfg = settings_io.resolve(PretrainConfig, args, settings_io.preset_base(PretrainConfig, args))
     if args.modalities:
         mods = [m.strip() for m in args.modalities.split(",") if m.strip()]
         try:
@@ -65,6 +68,8 @@ def settings(args: argparse.Namespace):
             raise InputError("--modalities", str(e)) from None
     if cfg.max_steps < 1:
         raise InputError("--max-steps", "must be >= 1")
+    if cfg.max_minutes is not None and cfg.max_minutes <= 0:
+        raise InputError("--max-minutes", "must be positive")
     return cfg
 
 
@@ -72,8 +77,6 @@ def run(args: argparse.Namespace) -> int:
     from .train import train
 
     config = settings(args)
-    if args.max_minutes is not None and args.max_minutes <= 0:
-        raise InputError(None, "--max-minutes must be positive")
     result = train(
         args.data,
         args.out,
@@ -82,7 +85,6 @@ def run(args: argparse.Namespace) -> int:
         strategy=args.strategy,
         accelerator=args.accelerator,
         num_nodes=args.num_nodes,
-        max_minutes=args.max_minutes,
         fallback=args.fallback_checkpoint,
     )
     print(f"mapper written to {result.run.mapper}")

@@ -1,7 +1,7 @@
 """PretrainConfig: every number of the contrastive pretraining, JSON-serialisable, with presets.
 
-Presets: ``paper`` (SNAP's R50 recipe; needs a GPU), ``cpu`` (learns on 2 cores in minutes), ``tiny``
-(tests). Every departure of ``cpu`` from the paper's objective is an option below whose ``paper`` value
+Presets: ``paper`` (SNAP's R50 recipe; needs a GPU), ``cpu`` (learns on 2 cores in minutes: a 5-minute
+budget, at most 2000 steps), ``tiny`` (tests). Every departure of ``cpu`` from the paper's objective is an option below whose ``paper`` value
 is the paper's (docs/pretrain.md lists them with what each does to the learning curve).
 """
 
@@ -26,6 +26,8 @@ class PretrainConfig:
     warmup_steps: int = 0  # linear warm-up from 0 (the paper: none)
     temperature_lr: float | None = None  # Adam lr of the log temperature (None: ``lr``)
     max_steps: int = 400_000  # optimizer steps
+    # wall-time budget of training in minutes (None: none); the lr schedule ends with it (may change on resume)
+    max_minutes: float | None = None
     batch_size: int = 1  # maps per device and step
     grad_clip: float = 1.0  # gradient-norm clipping
     precision: str = "bf16-mixed"  # Lightning precision ("32-true", "bf16-mixed", "16-mixed")
@@ -77,6 +79,8 @@ class PretrainConfig:
     val_examples: int = 8192  # at most this many validation maps per validation run
     train_eval_examples: int = 0  # train maps also scored as at validation (train/val gap), logged as trainval/*
     log_every_steps: int = 100
+    # the --preset these settings started from (a label: the values above are what runs)
+    preset_name: str | None = None
 
     def __post_init__(self):
         if isinstance(self.mapper, dict):
@@ -98,7 +102,7 @@ class PretrainConfig:
     def preset(cls, name: str, **overrides) -> PretrainConfig:
         if name not in PRESETS:
             raise ValueError(f"unknown pretrain preset {name!r}; choose from {sorted(PRESETS)}")
-        return replace(PRESETS[name](), **overrides)
+        return replace(PRESETS[name](), preset_name=name, **overrides)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -131,6 +135,7 @@ PRESETS = {
         lr_schedule="cosine",
         warmup_steps=20,
         max_steps=2000,
+        max_minutes=5.0,
         temperature_lr=3e-2,
         precision="32-true",
         num_poses=1000,

@@ -35,7 +35,9 @@ from .module import PretrainModule
 
 MONITOR = "val/loss"  # the smoothest read-out of held-out alignment (recall moves in steps of 1 query)
 # settings that shape how long and how observably a run trains, not what it learns per step
-RUNTIME_KEYS = frozenset({"max_steps", "num_workers", "val_every_steps", "log_every_steps"})
+RUNTIME_KEYS = frozenset(
+    {"max_steps", "max_minutes", "num_workers", "val_every_steps", "log_every_steps", "preset_name"}
+)
 
 
 @dataclass
@@ -126,7 +128,8 @@ def train(
 ) -> PretrainResult:
     """Fit (or resume) the run folder ``out``; returns it with the Trainer. ``fallback``: resume from the newest
     readable checkpoint when last.ckpt is unreadable. Bad input (not a dataset, a refused resume, bad backbone
-    weights) stops the run before the folder is touched."""
+    weights) stops the run before the folder is touched. ``max_minutes``: overrides ``config.max_minutes``."""
+    max_minutes = config.max_minutes if max_minutes is None else max_minutes
     run = PretrainRun(Path(out))
     lifecycle = PretrainLifecycle(run, config, fallback)
     if not (Path(data) / "dataset.json").is_file():

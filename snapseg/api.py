@@ -156,13 +156,15 @@ def localize(
     options: Any = None,
     progress: bool = False,
 ):
-    """Localization of the split's queries (``options``: a ``LocalizeConfig``); returns a LocalizeResult
+    """Localization of the split's queries (``options``: a ``LocalizeConfig``, default its cpu preset); returns a LocalizeResult
     (``run``: the LocalizeRun it wrote, ``summaries``: recall and AUC per solver/modality and controls,
     ``records``: one per query)."""
     from localize.run import LocalizeConfig
     from localize.run import localize as run_localize
 
-    return run_localize(_root(data), _root(mapper), Path(out), options or LocalizeConfig(), progress=progress)
+    return run_localize(
+        _root(data), _root(mapper), Path(out), options or LocalizeConfig.preset("cpu"), progress=progress
+    )
 
 
 @dataclass
@@ -181,12 +183,12 @@ def finetune(
     out: str | Path,
     options: Any = None,
 ) -> FinetuneResult:
-    """The semantic head on frozen neural maps (``options``: a ``FinetuneConfig``; ``mode`` "random" is the
+    """The semantic head on frozen neural maps (``options``: a ``FinetuneConfig``, default its cpu preset; ``mode`` "random" is the
     random-init control, "scratch" the end-to-end baseline); an existing run folder is resumed."""
     from finetune.options import FinetuneConfig
     from finetune.pipeline import finetune as run_finetune
 
-    opts = options or FinetuneConfig(progress=False)
+    opts = options or FinetuneConfig.preset("cpu", progress=False)
     result = run_finetune(_root(data), _root(mapper), Path(out), opts)
     return FinetuneResult(result.run, result.report)
 

@@ -69,6 +69,8 @@ def _finetune(
             str(o / name),
             "--train-fraction",
             str(a.train_fraction),
+            "--preset",
+            "cpu",  # validation every 100 steps; the budget below replaces its 3 minutes
             *extra,
             *budget,
         ]
@@ -127,7 +129,7 @@ def _pretrain_args(a: argparse.Namespace, o: Path, m: float) -> list[str]:
 
 
 def _localize_args(a: argparse.Namespace, o: Path, m: float) -> list[str]:
-    """`snapseg localize` with the pretrained mapper and its controls, at CPU settings."""
+    """`snapseg localize` with the pretrained mapper and its controls, at the cpu preset."""
     return [
         "localize",
         "--data",
@@ -143,13 +145,9 @@ def _localize_args(a: argparse.Namespace, o: Path, m: float) -> list[str]:
         "multi,streetview,aerial",
         "--random-control",
         "--imagenet-control",
-        # CPU settings: 5k hypotheses + coarse-to-fine refinement on the paper's
-        # 0.2 m / 0.25 deg lattice; voting at 10 deg bins (then the same +-5 deg refinement)
-        "--num-poses",
-        "5000",
-        "--coarse-to-fine",
-        "--num-rotations",
-        "36",
+        # 5k hypotheses + coarse-to-fine refinement, voting at 10 deg bins (localize.run.PRESETS)
+        "--preset",
+        "cpu",
         *(["--max-queries", str(a.max_queries)] if a.max_queries else []),
     ]
 
@@ -256,7 +254,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(default: the pretraining preset's)",
     )
     p.add_argument("--pretrain-steps", type=int, default=None, help="cap on pretraining steps")
-    p.add_argument("--finetune-steps", type=int, default=None, help="cap on fine-tuning steps")
+    p.add_argument(
+        "--finetune-steps", type=int, default=None, help="cap on fine-tuning steps (default: the cpu preset's, 1000)"
+    )
     p.add_argument("--train-fraction", type=float, default=0.5, help="share of labelled train tiles for fine-tuning")
     p.add_argument("--max-queries", type=int, default=48, help="cap on localization queries (evenly spread)")
     p.add_argument(

@@ -9,7 +9,7 @@ derives from it, generically:
   (dotted, repeatable: ``--set mapper.feature_dim=64``; values in YAML syntax, ``null`` for None) and
   ``--print-config`` (prints the resolved settings as YAML and exits).
 
-Precedence: the stage's base (a preset or the class defaults) < ``--config`` < flags < ``--set``. Values are
+Precedence: the stage's base (``--preset``, :func:`add_preset_argument`, or the class defaults) < ``--config`` < flags < ``--set``. Values are
 type-checked against the dataclass hints and unknown keys are refused by their dotted names
 (:class:`snapseg.infra.errors.InputError`). OmegaConf parses files and dotted overrides.
 """
@@ -266,6 +266,21 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         help="dotted override, repeatable (e.g. --set mapper.feature_dim=64; null for None)",
     )
     g.add_argument("--print-config", action="store_true", help="print the resolved settings as YAML and exit")
+
+
+def add_preset_argument(parser: argparse.ArgumentParser, presets: dict, help_: str, default: str = "cpu") -> None:
+    """``--preset NAME``: the stage's base settings (checked by :func:`preset_base`, a one-line refusal)."""
+    parser.add_argument(
+        "--preset", default=default, metavar="|".join(sorted(presets)), help=f"{help_} (default: {default})"
+    )
+
+
+def preset_base(cls: type, args: argparse.Namespace) -> Any:
+    """``cls.preset(args.preset)``, the base every other source overrides; an unknown name is an InputError."""
+    try:
+        return cls.preset(args.preset)
+    except ValueError as e:
+        raise InputError("--preset", str(e)) from None
 
 
 def given_flags(args: argparse.Namespace) -> dict[str, Any]:
