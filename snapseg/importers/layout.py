@@ -10,11 +10,13 @@
    intersects a tile of a later split (val, test) is dropped, so no test tile overlaps a training tile.
    **Small captures**: when the default block (256 m; ``block`` None) leaves a split asked for without a tile,
    the block becomes a whole number of tile spacings, and the seed one of ``SEED_TRIES`` from ``seed`` on,
-   chosen to keep the most train tiles while every split keeps one (:func:`shorter_layout`); one note says
-   so and which flags reproduce it. An explicit ``block`` is kept and the note suggests one. A straight
-   trajectory needs :func:`min_tiles` tiles (5 of 64 m every 32 m) for three splits.
+   chosen to serve the later stages best (train, then every split, then the most train tiles:
+   :func:`shorter_layout`); one note says so and which flags reproduce it. An explicit ``block`` is kept
+   and the note suggests one. A straight trajectory needs :func:`min_tiles` tiles (5 of 64 m every 32 m)
+   for three splits.
 4. **Segments.** One segment per block, holding its tiles, every view whose camera centre lies within
-   ``view_margin`` m of one of its tiles, and all point files (the rasterizer keeps only points inside tiles).
+   ``view_margin`` m of one of its tiles, and all the capture's point files (the rasterizer keeps only points
+   inside tiles), plus the imported point files that cover one of its tiles.
 5. **Queries.** Where a segment's views come from several captures, the views of the captures other than
    the one with most views (on a tie, the earliest), whose camera centre lies inside a tile, are its queries. With one capture,
    every ``query_every``-th such frame is held out as a query. A query view is never a map view anywhere.
@@ -238,52 +240,76 @@ SEED_TRIES = 16  # seeds tried (--seed, --seed + 1, ...) for a small capture's s
 SEARCH_MAX_TILES = 300  # captures with more tiles are not searched for a shorter block (each try is O(tiles^2))
 
 
-def shorter_layout(stations: list[_Station], opt: LayoutConfig, block: float) -> tuple[float, int] | None:
-    """(block, seed) for a capture whose ``block`` leaves a split empty: among blocks of 1 up to fewer tile
-    spacings than ``block`` and the seeds --seed .. --seed + SEED_TRIES - 1, the one that keeps the most
-    train tiles while every split asked for keeps at least one (ties: the longer block, then the first
-    seed); None when none does."""
+def _score(blocks: list[_Block], fractions: tuple[float, float, float]) -> tuple[bool, int, int]:
+    """How well a layout serves the later stages: (has train tiles, splits asked for that have tiles, train tiles)."""
+    have = {b.split for b in blocks if b.tiles}
+    asked = [s for s, f in zip(SPLITS, fractions) if f > 0]
+    train = sum(len(b.tiles) for b in blocks if b.split == "train")
+    return "train" in have, sum(s in have for s in asked), train
+
+
+def shorter_layout(stations: list[_Station], opt: LayoutConfig, block: float) -> tuple[float, int, tuple] | None:
+    """(block, seed, score) of the best layout with a shorter block: among blocks of 1 up to fewer tile spacings
+    than ``block`` and the seeds --seed .. --seed + SEED_TRIES - 1, the highest :func:`_score` (train first,
+    then every split asked for, then the most train tiles; ties: the longer block, then the first seed);
+    None for a capture of more than SEARCH_MAX_TILES tiles or a block of one spacing."""
     if len(stations) > SEARCH_MAX_TILES:
         return None
     top = min(math.ceil(block / opt.spacing - 1e-9) - 1, len(stations))
-    best: tuple[int, int, int] | None = None  # (train tiles, tiles per block, -seed)
+    best: tuple | None = None  # (score, tiles per block, -seed)
     for seed in range(opt.seed, opt.seed + SEED_TRIES):
         for m in range(top, 0, -1):
-            blocks = _split_stations(stations, opt, m * opt.spacing, seed)[0]
-            if not _missing(blocks, opt.fractions):
-                key = (sum(len(b.tiles) for b in blocks if b.split == "train"), m, -seed)
-                best = key if best is None or key > best else best
-    return None if best is None else (best[1] * opt.spacing, -best[2])
+            key = (_score(_split_stations(stations, opt, m * opt.spacing, seed)[0], opt.fractions), m, -seed)
+            best = key if best is None or key > best else best
+    return None if best is None else (best[1] * opt.spacing, -best[2], best[0])
 
 
-STAGES_WITHOUT = {  # what the later stages do without a split (docs/import.md, Layout)
-    "val": "pretrain has no validation loss, finetune calibrates on the train tiles",
-    "test": "localize takes the val (else train) queries, finetune scores on val",
-}
+def stages_without(missing: list[str]) -> str:
+    """What the later stages do without the ``missing`` splits (docs/import.md, Layout)."""
+    out = []
+    if "train" in missing:
+        out.append("pretrain and finetune have nothing to train on")
+    if "val" in missing:
+        out.append("pretrain has no validation loss")
+    if "test" in missing:
+        out.append(f"localize takes the {'train' if 'val' in missing else 'val'} queries")
+    if "train" not in missing:
+        if "val" in missing and "test" in missing:
+            out.append("finetune cannot score")
+        elif "val" in missing:
+            out.append("finetune calibrates on the train tiles")
+        elif "test" in missing:
+            out.append("finetune scores on val")
+    return ", ".join(out)
 
 
-def _small_capture_note(opt: LayoutConfig, block: float, found: tuple[float, int] | None, missing, n: int) -> str:
-    """The one note line of a layout whose requested block length leaves a split empty."""
+def _small_capture_note(
+    opt: LayoutConfig, block: float, found: tuple[float, int] | None, missing: list[str], left: list[str], n: int
+) -> str:
+    """The one note line of a layout whose requested ``block`` leaves the ``missing`` splits empty; ``found``:
+    the block and seed used (or suggested) instead, ``left``: the splits still missing with them."""
     what = f"{block:g} m blocks leave no {' or '.join(missing)} split"
-    if found is not None:
-        b, seed = found
-        flags = f"--block {b:g} --fractions {','.join(f'{f:g}' for f in opt.fractions)}" + (
-            f" --seed {seed}" if seed != opt.seed else ""
+    if found is None:
+        why = (
+            f"{n} tiles, fewer than the {min_tiles(opt)} that give" if n < min_tiles(opt) else "no shorter block gives"
         )
-        if opt.block is None:
-            return f"small capture: {what}; laid out in blocks of {b:g} m instead ({flags} reproduces it)"
-        return f"--block {opt.block:g}: {what}; {flags} would give train, val and test"
-    lack = "; ".join(STAGES_WITHOUT.get(s, "pretrain and finetune have nothing to train on") for s in missing)
-    if "val" in missing and "test" in missing:
-        lack = "pretrain has no validation loss, localize takes the train queries, finetune cannot score"
-    why = f"{n} tiles, fewer than the {min_tiles(opt)} that" if n < min_tiles(opt) else "no shorter block"
-    return f"small capture: {what} ({why} give train, val and test without overlap): {lack}"
+        return f"small capture: {what} ({why} train, val and test without overlap): {stages_without(missing)}"
+    b, seed = found
+    flags = f"--block {b:g} --fractions {','.join(f'{f:g}' for f in opt.fractions)}" + (
+        f" --seed {seed}" if seed != opt.seed else ""
+    )
+    still = f"; still no {' or '.join(left)} split: {stages_without(left)}" if left else ""
+    if opt.block is None:
+        return f"small capture: {what}; laid out in blocks of {b:g} m instead ({flags} reproduces it){still}"
+    gives = "train, val and test" if not left else f"fewer missing splits (no {' or '.join(left)})"
+    return f"--block {opt.block:g}: {what} ({stages_without(missing)}); {flags} would give {gives}"
 
 
 def choose_layout(views: list[View], opt: LayoutConfig) -> tuple[LayoutConfig, list[_Block], list[str]]:
     """The layout settings used (``block`` and ``seed`` settled), the non-empty blocks with their split, and
-    notes. With the default block (``opt.block`` None), a capture too small for every split gets the longest
-    shorter block that gives each one a tile (:func:`shorter_layout`); an explicit ``--block`` is kept."""
+    notes. With the default block (``opt.block`` None), a capture too small for every split gets the shorter
+    block (and seed) of :func:`shorter_layout` when it serves the later stages better; an explicit ``--block``
+    is kept and the note suggests that one."""
     stations = _stations(views, opt)
     if not stations:
         raise InputError("layout", "the capture has no views to lay tiles along")
@@ -294,10 +320,15 @@ def choose_layout(views: list[View], opt: LayoutConfig) -> tuple[LayoutConfig, l
     missing = _missing(blocks, opt.fractions)
     if missing:
         found = shorter_layout(stations, opt, block)
-        notes.append(_small_capture_note(opt, block, found, missing, len(stations)))
-        if found is not None and opt.block is None:
-            used = replace(opt, block=found[0], seed=found[1])
-            blocks, dropped = _split_stations(stations, opt, found[0], found[1])
+        better = found is not None and found[2] > _score(blocks, opt.fractions)
+        left = missing
+        if better:
+            alt, _ = _split_stations(stations, opt, found[0], found[1])
+            left = _missing(alt, opt.fractions)
+            if opt.block is None:
+                used = replace(opt, block=found[0], seed=found[1])
+                blocks, dropped = _split_stations(stations, opt, found[0], found[1])
+        notes.append(_small_capture_note(opt, block, found[:2] if better else None, missing, left, len(stations)))
     if dropped:
         notes.append(f"{dropped} tile(s) dropped where they overlapped a tile of a later split")
     return used, [b for b in blocks if b.tiles], notes

@@ -108,7 +108,7 @@ def test_lay_out_writes_a_valid_dataset_with_queries_from_the_other_capture(tmp_
 def test_single_capture_holds_out_every_nth_frame(tmp_path):
     views = [_view(f"f{i:03d}", 2.0 * i, 0.0, 0.0, float(i)) for i in range(40)]  # 78 m, one block
     cap = _capture(tmp_path, views)
-    reader = lay_out(tmp_path, cap, LayoutConfig(query_every=4))
+    reader = lay_out(tmp_path, cap, LayoutConfig(query_every=4, block=256.0))  # kept: one block
     qids = sorted(q.view.id for q in reader.queries())
     assert qids == [f"f{i:03d}" for i in range(3, 40, 4)]
     assert list(reader.splits) == ["train"]
@@ -189,18 +189,33 @@ def test_explicit_block_is_kept_with_a_suggestion(tmp_path):
     blocks, notes = plan_blocks(_line(6), LayoutConfig(block=256.0))
     assert _by_split(blocks) == {"train": [0.0, 32.0, 64.0, 96.0, 128.0, 160.0], "val": [], "test": []}
     assert notes == [
-        "--block 256: 256 m blocks leave no val or test split; --block 32 --fractions 0.8,0.1,0.1 --seed 1 "
-        "would give train, val and test"
+        "--block 256: 256 m blocks leave no val or test split (pretrain has no validation loss, localize takes "
+        "the train queries, finetune cannot score); --block 32 --fractions 0.8,0.1,0.1 --seed 1 would give "
+        "train, val and test"
     ]
 
 
-def test_below_the_minimum_lays_out_what_exists_and_says_which_stages_lack_a_split(tmp_path):
+def test_below_the_minimum_lays_out_what_serves_best_and_says_which_stages_lack_a_split(tmp_path):
+    """Four tiles at x = 0, 32, 64, 96 cannot hold three splits (5 needed). The best layout keeps train and
+    one more split: blocks of one tile, counts 2, 1, 1; seed 3 (permutation [3, 2, 1, 0]) gives block 3 ->
+    train, 2 -> train, 1 -> val, 0 -> test: along x TEST VAL t t. Val at 32 touches test at 0 and is dropped;
+    train at 64 then overlaps nothing later (test at 0 is 64 m away: edges touch): train keeps 64 and 96.
+    (Seeds 0-2 keep at most one train tile beside a second split.)"""
     opt = LayoutConfig()
     assert min_tiles(opt) == 5 and min_tiles(LayoutConfig(spacing=64.0)) == 3
-    blocks, notes = plan_blocks(_line(4), opt)
-    assert _by_split(blocks)["train"] == [0.0, 32.0, 64.0, 96.0] and len(blocks) == 1
-    assert notes == [
-        "small capture: 256 m blocks leave no val or test split (4 tiles, fewer than the 5 that give train, "
+    assert [int(v) for v in np.random.default_rng(3).permutation(4)] == [3, 2, 1, 0]
+    used, blocks, notes = choose_layout(_line(4), opt)
+    assert (used.block, used.seed) == (32.0, 3)
+    assert _by_split(blocks) == {"train": [64.0, 96.0], "val": [], "test": [0.0]}
+    assert notes[0] == (
+        "small capture: 256 m blocks leave no val or test split; laid out in blocks of 32 m instead (--block 32 "
+        "--fractions 0.8,0.1,0.1 --seed 3 reproduces it); still no val split: pretrain has no validation loss, "
+        "finetune calibrates on the train tiles"
+    )
+    # one tile: nothing better than what exists
+    blocks, notes = plan_blocks(_line(1), opt)
+    assert _by_split(blocks)["train"] == [0.0] and notes == [
+        "small capture: 256 m blocks leave no val or test split (1 tiles, fewer than the 5 that give train, "
         "val and test without overlap): pretrain has no validation loss, localize takes the train queries, "
         "finetune cannot score"
     ]
