@@ -291,3 +291,34 @@ def test_imported_points_survive_a_relayout(tmp_path, capsys):
     npz.unlink()
     assert main(["layout", "--data", str(tmp_path), "--block", "128"]) == 2
     assert "does not exist" in capsys.readouterr().err and (tmp_path / "dataset.json").read_bytes() == before
+
+
+@pytest.mark.slow
+def test_tiny_city_capture_gets_every_split_with_queries(tmp_path, capsys):
+    """The tiny synthetic city (2 streets, 3 captures each) as a capture: every view and the point files, laid
+    out afresh by `snapseg layout`. The default 256 m blocks give no train split; the shorter block gives
+    train, val and test tiles, each with queries, no tile of one split overlapping a tile of another."""
+    from dataclasses import replace
+
+    from snapseg.synth import generate
+
+    root = generate(tmp_path / "mine", preset="tiny", segments=2, seed=0)
+    city = DatasetReader(root)
+    views = {v.id: v for s in city.segments() for v in s.views} | {q.view.id: q.view for q in city.queries()}
+    points = {p.id: p for s in city.segments() for p in s.points}
+    (root / "segments").rename(root / "imported")  # where an importer would have put the images
+
+    def moved(path: str) -> str:
+        return path.replace("segments/", "imported/", 1) if path.startswith("segments/") else path
+
+    views = [replace(v, image=moved(v.image), class_image=None, depth_image=None) for v in views.values()]
+    points = [replace(p, file=moved(p.file)) for p in points.values()]
+    write_capture(root, Capture("mine", "synth", city.georef, views, points))
+    assert main(["layout", "--data", str(root)]) == 0
+    assert "leave no train split; laid out in blocks of" in capsys.readouterr().err
+    reader = DatasetReader(root)
+    tiles = {s: [t.tile for g in reader.segments(s) for t in g.tiles] for s in ("train", "val", "test")}
+    queries = {s: [q for q in reader.queries() if reader.split_of(q.segment) == s] for s in tiles}
+    assert all(tiles.values()) and all(queries.values())
+    for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
+        assert not any(rectangles_intersect(p, q) for p in tiles[a] for q in tiles[b])
