@@ -108,7 +108,7 @@ def test_lay_out_writes_a_valid_dataset_with_queries_from_the_other_capture(tmp_
 def test_single_capture_holds_out_every_nth_frame(tmp_path):
     views = [_view(f"f{i:03d}", 2.0 * i, 0.0, 0.0, float(i)) for i in range(40)]  # 78 m, one block
     cap = _capture(tmp_path, views)
-    reader = lay_out(tmp_path, cap, LayoutConfig(query_every=4))
+    reader = lay_out(tmp_path, cap, LayoutConfig(query_every=4, block=256.0))  # kept: one block
     qids = sorted(q.view.id for q in reader.queries())
     assert qids == [f"f{i:03d}" for i in range(3, 40, 4)]
     assert list(reader.splits) == ["train"]
@@ -189,18 +189,33 @@ def test_explicit_block_is_kept_with_a_suggestion(tmp_path):
     blocks, notes = plan_blocks(_line(6), LayoutConfig(block=256.0))
     assert _by_split(blocks) == {"train": [0.0, 32.0, 64.0, 96.0, 128.0, 160.0], "val": [], "test": []}
     assert notes == [
-        "--block 256: 256 m blocks leave no val or test split; --block 32 --fractions 0.8,0.1,0.1 --seed 1 "
-        "would give train, val and test"
+        "--block 256: 256 m blocks leave no val or test split (pretrain has no validation loss, localize takes "
+        "the train queries, finetune cannot score); --block 32 --fractions 0.8,0.1,0.1 --seed 1 would give "
+        "train, val and test"
     ]
 
 
-def test_below_the_minimum_lays_out_what_exists_and_says_which_stages_lack_a_split(tmp_path):
+def test_below_the_minimum_lays_out_what_serves_best_and_says_which_stages_lack_a_split(tmp_path):
+    """Four tiles at x = 0, 32, 64, 96 cannot hold three splits (5 needed). The best layout keeps train and
+    one more split: blocks of one tile, counts 2, 1, 1; seed 3 (permutation [3, 2, 1, 0]) gives block 3 ->
+    train, 2 -> train, 1 -> val, 0 -> test: along x TEST VAL t t. Val at 32 touches test at 0 and is dropped;
+    train at 64 then overlaps nothing later (test at 0 is 64 m away: edges touch): train keeps 64 and 96.
+    (Seeds 0-2 keep at most one train tile beside a second split.)"""
     opt = LayoutConfig()
     assert min_tiles(opt) == 5 and min_tiles(LayoutConfig(spacing=64.0)) == 3
-    blocks, notes = plan_blocks(_line(4), opt)
-    assert _by_split(blocks)["train"] == [0.0, 32.0, 64.0, 96.0] and len(blocks) == 1
-    assert notes == [
-        "small capture: 256 m blocks leave no val or test split (4 tiles, fewer than the 5 that give train, "
+    assert [int(v) for v in np.random.default_rng(3).permutation(4)] == [3, 2, 1, 0]
+    used, blocks, notes = choose_layout(_line(4), opt)
+    assert (used.block, used.seed) == (32.0, 3)
+    assert _by_split(blocks) == {"train": [64.0, 96.0], "val": [], "test": [0.0]}
+    assert notes[0] == (
+        "small capture: 256 m blocks leave no val or test split; laid out in blocks of 32 m instead (--block 32 "
+        "--fractions 0.8,0.1,0.1 --seed 3 reproduces it); still no val split: pretrain has no validation loss, "
+        "finetune calibrates on the train tiles"
+    )
+    # one tile: nothing better than what exists
+    blocks, notes = plan_blocks(_line(1), opt)
+    assert _by_split(blocks)["train"] == [0.0] and notes == [
+        "small capture: 256 m blocks leave no val or test split (1 tiles, fewer than the 5 that give train, "
         "val and test without overlap): pretrain has no validation loss, localize takes the train queries, "
         "finetune cannot score"
     ]
@@ -276,3 +291,34 @@ def test_imported_points_survive_a_relayout(tmp_path, capsys):
     npz.unlink()
     assert main(["layout", "--data", str(tmp_path), "--block", "128"]) == 2
     assert "does not exist" in capsys.readouterr().err and (tmp_path / "dataset.json").read_bytes() == before
+
+
+@pytest.mark.slow
+def test_tiny_city_capture_gets_every_split_with_queries(tmp_path, capsys):
+    """The tiny synthetic city (2 streets, 3 captures each) as a capture: every view and the point files, laid
+    out afresh by `snapseg layout`. The default 256 m blocks give no train split; the shorter block gives
+    train, val and test tiles, each with queries, no tile of one split overlapping a tile of another."""
+    from dataclasses import replace
+
+    from snapseg.synth import generate
+
+    root = generate(tmp_path / "mine", preset="tiny", segments=2, seed=0)
+    city = DatasetReader(root)
+    views = {v.id: v for s in city.segments() for v in s.views} | {q.view.id: q.view for q in city.queries()}
+    points = {p.id: p for s in city.segments() for p in s.points}
+    (root / "segments").rename(root / "imported")  # where an importer would have put the images
+
+    def moved(path: str) -> str:
+        return path.replace("segments/", "imported/", 1) if path.startswith("segments/") else path
+
+    views = [replace(v, image=moved(v.image), class_image=None, depth_image=None) for v in views.values()]
+    points = [replace(p, file=moved(p.file)) for p in points.values()]
+    write_capture(root, Capture("mine", "synth", city.georef, views, points))
+    assert main(["layout", "--data", str(root)]) == 0
+    assert "leave no train split; laid out in blocks of" in capsys.readouterr().err
+    reader = DatasetReader(root)
+    tiles = {s: [t.tile for g in reader.segments(s) for t in g.tiles] for s in ("train", "val", "test")}
+    queries = {s: [q for q in reader.queries() if reader.split_of(q.segment) == s] for s in tiles}
+    assert all(tiles.values()) and all(queries.values())
+    for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
+        assert not any(rectangles_intersect(p, q) for p in tiles[a] for q in tiles[b])
