@@ -201,13 +201,6 @@ def controls(mapper, run: RunSettings, opts: LocalizeConfig) -> list[tuple[str, 
     return out
 
 
-def open_dataset(data: Path, split: str) -> DatasetReader:
-    reader = DatasetReader(data)
-    if split not in reader.splits:
-        raise InputError(DatasetFolder(Path(data)).index, f"no split {split!r} (has {sorted(reader.splits)})")
-    return reader
-
-
 FALLBACK_SPLITS = ("test", "val", "train")  # the default split, then the ones used in its place
 
 
