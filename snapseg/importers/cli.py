@@ -46,6 +46,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             q.add_argument("--out", type=Path, required=True, help="dataset folder to write")
             q.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out")
             add_layout_arguments(q)
+        # -v/-q also after the importer's name (`import colmap ... -q`); SUPPRESS keeps a -q given before it
+        noise = q.add_mutually_exclusive_group()
+        noise.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS, help="more messages (debug)")
+        noise.add_argument(
+            "-q", "--quiet", action="store_true", default=argparse.SUPPRESS, help="warnings and results only"
+        )
 
 
 def settings(args: argparse.Namespace):

@@ -121,3 +121,13 @@ def test_an_existing_out_is_never_silently_replaced(tmp_path, capsys):
         err = capsys.readouterr().err
         assert "--overwrite" in err and str(out) in err
         assert [p.name for p in out.iterdir()] == ["mine.txt"] and (out / "mine.txt").read_text() == "keep"
+
+
+def test_quiet_and_verbose_after_an_importer_name():
+    from snapseg.cli import build_parser
+
+    parse = build_parser("import").parse_args
+    assert parse(["import", "points", "f.las", "--data", "d", "--classes", "asprs", "-q"]).quiet is True
+    assert parse(["import", "-q", "points", "f.las", "--data", "d", "--classes", "asprs"]).quiet is True
+    assert parse(["import", "points", "f.las", "--data", "d", "--classes", "asprs"]).quiet is False
+    assert parse(["import", "colmap", "m", "--images", "i", "--out", "o", "-vv"]).verbose == 2
