@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 from snapseg.infra.errors import InputError
+from snapseg.infra.settings import from_preset
 
 from .head import WEIGHT_SCHEMES
 
@@ -52,9 +53,7 @@ class FinetuneConfig:
     @classmethod
     def preset(cls, name: str, **overrides) -> FinetuneConfig:
         """The settings of preset ``name`` (:data:`PRESETS`) with ``overrides``."""
-        if name not in PRESETS:
-            raise ValueError(f"unknown finetune preset {name!r}; choose from {sorted(PRESETS)}")
-        return replace(PRESETS[name](), preset_name=name, **overrides)
+        return from_preset(PRESETS, name, "finetune", **overrides)
 
 
 # cpu: a 3-minute training budget (at most 1000 steps, validated every 100), the demo's quality on 2 cores;

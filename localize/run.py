@@ -17,7 +17,7 @@ from snapseg.data.outputs import DatasetFolder, LocalizeRun, PretrainRun
 from snapseg.infra.atomic import read_json
 from snapseg.infra.errors import InputError
 from snapseg.infra.progress import log
-from snapseg.infra.settings import dump
+from snapseg.infra.settings import dump, from_preset
 from snapseg.model import NeuralMapper
 
 from .evaluate import BASELINES, VARIANTS, EvalPlan, evaluate, select_queries
@@ -85,12 +85,10 @@ class LocalizeConfig:
     @classmethod
     def preset(cls, name: str, **overrides) -> LocalizeConfig:
         """The settings of preset ``name`` (:data:`PRESETS`) with ``overrides``."""
-        if name not in PRESETS:
-            raise ValueError(f"unknown localize preset {name!r}; choose from {sorted(PRESETS)}")
-        return replace(PRESETS[name](), preset_name=name, **overrides)
+        return from_preset(PRESETS, name, "localize", **overrides)
 
 
-# cpu: the demo's settings, about 0.2 s per query on 2 cores: 5k hypotheses, refined on a 4x coarser grid first
+# cpu: the demo's settings, 0.36-0.45 s per query and map on 2 idle cores (docs/benchmarks.md): 5k hypotheses, refined on a 4x coarser grid first
 # and then on the paper's 0.2 m / 0.25 deg lattice, voting at 10 deg bins (then the same refinement).
 # paper: the official evaluation (20k hypotheses, 8 retries, full grid refinement), about 12 s per query.
 PRESETS = {

@@ -8,9 +8,10 @@ is the paper's (docs/pretrain.md lists them with what each does to the learning 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 
 from snapseg.infra.errors import InputError
+from snapseg.infra.settings import from_preset
 from snapseg.model import MapperConfig
 
 SCHEDULES = ("half-cosine", "cosine")
@@ -100,9 +101,7 @@ class PretrainConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> PretrainConfig:
-        if name not in PRESETS:
-            raise ValueError(f"unknown pretrain preset {name!r}; choose from {sorted(PRESETS)}")
-        return replace(PRESETS[name](), preset_name=name, **overrides)
+        return from_preset(PRESETS, name, "pretrain", **overrides)
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -268,6 +268,14 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--print-config", action="store_true", help="print the resolved settings as YAML and exit")
 
 
+def from_preset(presets: dict, name: str, stage: str, **overrides) -> Any:
+    """The settings of preset ``name`` (``presets``: name -> factory of the settings dataclass), with its
+    ``preset_name`` set and ``overrides``; ValueError naming the ``stage`` for an unknown name."""
+    if name not in presets:
+        raise ValueError(f"unknown {stage} preset {name!r}; choose from {sorted(presets)}")
+    return dataclasses.replace(presets[name](), preset_name=name, **overrides)
+
+
 def add_preset_argument(parser: argparse.ArgumentParser, presets: dict, help_: str, default: str = "cpu") -> None:
     """``--preset NAME``: the stage's base settings (checked by :func:`preset_base`, a one-line refusal)."""
     parser.add_argument(
