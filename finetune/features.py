@@ -210,7 +210,8 @@ def extract_split(
                 mapper_digest=np.array(digest),
                 raster_digest=np.array(raster_digest),
             )
-            save_npz(out, content_digest=np.array(content_digest(arrays)), **arrays)
+            # uncompressed: zlib saves a third of a float16 map's bytes but costs 0.2 s per tile
+            save_npz(out, compressed=False, content_digest=np.array(content_digest(arrays)), **arrays)
     finally:
         mapper.train(was_training)
     return paths

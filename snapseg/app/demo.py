@@ -78,12 +78,16 @@ def _finetune(
     return argv
 
 
-def _backbone_settings(backbone: str | None) -> list[str]:
-    """pretrain flags for ``--backbone``: EfficientNet-Lite with its ImageNet weights, BiT without weights."""
+def _backbone_overrides(backbone: str | None) -> dict[str, str]:
+    """Mapper settings for ``--backbone``: EfficientNet-Lite with its ImageNet weights, BiT without weights."""
     if backbone is None:
-        return []
-    weights = "none" if backbone == "bit_resnet" else "imagenet"
-    return ["--set", f"mapper.backbone={backbone}", "--set", f"mapper.backbone_weights={weights}"]
+        return {}
+    return {"backbone": backbone, "backbone_weights": "none" if backbone == "bit_resnet" else "imagenet"}
+
+
+def _backbone_settings(backbone: str | None) -> list[str]:
+    """pretrain flags for ``--backbone`` (:func:`_backbone_overrides`)."""
+    return [a for k, v in _backbone_overrides(backbone).items() for a in ("--set", f"mapper.{k}={v}")]
 
 
 def _no_backbone_weights(o: Path) -> str | None:
@@ -216,19 +220,62 @@ def _stages() -> list[Stage]:
     ]
 
 
+def fixed_total(stages: list[Stage], i: int = 0) -> float:
+    """Seconds ``stages[i:]`` spend outside their training budgets; a stage held to another's wall time
+    (``at_least_as_long_as``) also trains that stage's fixed cost."""
+    fixed = {s.name: s.fixed_s for s in stages}
+    return sum(s.fixed_s + fixed.get(s.at_least_as_long_as or "", 0.0) for s in stages[i:])
+
+
 def stage_minutes(stages: list[Stage], i: int, left_s: float, times: dict[str, float]) -> float:
     """Training minutes of ``stages[i]``: its share of the ``left_s`` seconds left once the fixed costs of
     ``stages[i:]`` are set aside (so a stage that ran over its plan shrinks the later ones), at least 0.5,
     and at least the wall time of the stage it is compared with (``at_least_as_long_as``, from ``times``).
     A stage held to another's wall time trains that stage's fixed cost longer, so it counts as fixed too."""
-    fixed = {s.name: s.fixed_s for s in stages}
     rest = stages[i:]
-    trainable = left_s - sum(s.fixed_s + fixed.get(s.at_least_as_long_as or "", 0.0) for s in rest)
+    trainable = left_s - fixed_total(stages, i)
     st = rest[0]
     minutes = max(0.5, trainable * st.share / max(sum(s.share for s in rest), 1e-9) / 60)
     if st.at_least_as_long_as:
         minutes = max(minutes, times.get(st.at_least_as_long_as, 0.0) / 60)
     return minutes
+
+
+def price_fixed_work(args: argparse.Namespace, out: Path, planned: list[Stage], left_s: float) -> dict:
+    """Set the ``fixed_s`` of the ``planned`` stages from the city's counts and one map timed on this machine
+    (:mod:`snapseg.app.demo_plan`), drop the ImageNet-init stage when the backbones start from no weights, print
+    the plan in one line (and one more when the budget cannot hold it) and return it for summary.json."""
+    from dataclasses import asdict, replace
+
+    from pretrain.config import PretrainConfig
+
+    from .demo_plan import city_work, fixed_seconds, time_one_map
+
+    overrides = _backbone_overrides(args.backbone)
+    weights = replace(PretrainConfig.preset(args.pretrain_preset).mapper, **overrides).has_backbone_weights
+    if not weights:
+        planned[:] = [s for s in planned if s.name != "finetune-imagenet"]
+    work = city_work(out / "data", args.train_fraction, args.max_queries, controls=1 + weights)
+    map_s = time_one_map(out / "data", args.pretrain_preset, overrides)
+    fixed = fixed_seconds(work, map_s)
+    for st in planned:
+        st.fixed_s = fixed.get(st.name, st.fixed_s)
+    total = fixed_total(planned)
+    train_s = left_s - total
+    print(
+        f"plan: {total / 60:.1f} min of fixed work on this machine (one tile map {map_s:.2f} s; "
+        f"{work.queries} localization queries), {max(train_s, 0) / 60:.1f} min left for training",
+        flush=True,
+    )
+    floors = 60 * sum(0.5 for s in planned if s.share) + 60 * 0.5  # scratch trains at least the head's time
+    if train_s < floors:
+        need = (args.budget_minutes * 60 - left_s + total + floors) / 60
+        print(
+            f"plan: the {args.budget_minutes:g}-minute budget is too small for this city here: "
+            f"expect about {need:.0f} min (`--minutes {need:.0f}` plans for it; --max-queries fewer queries)",
+            flush=True,
+        )
+    return {"map_seconds": round(map_s, 3), "work": asdict(work), "fixed_seconds": {k: round(v, 1) for k, v in fixed.items()}}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -279,14 +326,19 @@ def run(args: argparse.Namespace) -> int:
     planned = list(stages)  # the stages still counted in the time plan (a skipped one gives its time back)
     budget_s = args.budget_minutes * 60
     t_start = time.time()
+    plan: dict | None = None
     for i, st in enumerate(stages, 1):
         if st.done(out):
             print(f"[{i}/{len(stages) + 1}] {st.name}: done already, skipped", flush=True)
             continue
         if why := st.skip(out):
             print(f"[{i}/{len(stages) + 1}] {st.name}: skipped ({why})", flush=True)
-            planned.remove(st)
+            if st in planned:  # the plan may have left it out already
+                planned.remove(st)
             continue
+        if st.share and plan is None:
+            plan = price_fixed_work(args, out, planned, budget_s - (time.time() - t_start))
+            write_json(out / "stage_plan.json", plan)
         minutes = stage_minutes(planned, planned.index(st), budget_s - (time.time() - t_start), times)
         if st.share:
             budgets[st.name] = round(minutes, 2)
@@ -304,7 +356,12 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.time()
     summary = _summary(out, times)  # `times` is the same dict, so the report's own time lands in it
-    summary["budget"] = {"minutes": args.budget_minutes, "stage_training_minutes": budgets}
+    plan_path = out / "stage_plan.json"
+    summary["budget"] = {
+        "minutes": args.budget_minutes,
+        "stage_training_minutes": budgets,
+        "plan": json.loads(plan_path.read_text()) if plan_path.is_file() else None,
+    }
     page = write_demo_report(out, summary)
     times["report"] = round(time.time() - t0, 1)
     write_json(times_path, times)

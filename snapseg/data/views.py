@@ -7,6 +7,7 @@ frustum with the tile keeps the views that see it.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -14,7 +15,7 @@ import torch
 
 from snapseg.geo.tiles import Tile
 
-from .dataset import Segment, View
+from .dataset import CameraSpec, Segment, View
 
 FRUSTUM_DEPTH = 16.0  # metres of ground in front of a camera that count as its footprint
 
@@ -22,9 +23,15 @@ FRUSTUM_DEPTH = 16.0  # metres of ground in front of a camera that count as its 
 def horizontal_fov(view: View) -> tuple[float, float]:
     """(left, right) horizontal angles (radians, right positive) of the image's left and right edges at
     the principal row, through the camera model (distortion included)."""
-    cam = view.camera.to_camera(torch.float64)
-    uv = torch.tensor([[0.0, view.camera.cy], [float(view.camera.width), view.camera.cy]], dtype=torch.float64)
-    rays = cam.unproject(uv)
+    c = view.camera
+    return _horizontal_fov(c.model, c.width, c.height, c.fx, c.fy, c.cx, c.cy, tuple(c.dist), c.max_fov_deg)
+
+
+@functools.lru_cache(maxsize=256)  # a rig has a few cameras; undistorting the edges costs ~15 ms each time
+def _horizontal_fov(*intrinsics) -> tuple[float, float]:
+    cam = CameraSpec(*intrinsics[:7], list(intrinsics[7]), intrinsics[8]).to_camera(torch.float64)
+    cy, width = intrinsics[6], intrinsics[1]
+    rays = cam.unproject(torch.tensor([[0.0, cy], [float(width), cy]], dtype=torch.float64))
     return math.atan(float(rays[0, 0])), math.atan(float(rays[1, 0]))
 
 

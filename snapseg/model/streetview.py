@@ -19,6 +19,7 @@ import math
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 from torch.utils.checkpoint import checkpoint
 
 from snapseg.geo.cameras import Camera
@@ -31,21 +32,21 @@ def bilinear_gather(table: Tensor, hw: tuple[int, int], view: Tensor, uv: Tensor
     """Bilinear lookup with border clamp (grid_sample align_corners=False convention).
 
     table (V*h*w, F) flattened feature maps; view (...) view indices; uv (..., 2) pixel coordinates
-    (corner convention) in the feature maps -> (..., F).
+    (corner convention) in the feature maps -> (..., F). The four taps are one weighted ``embedding_bag``
+    sum, which never materialises the (..., 4, F) taps (5-12x faster than four gathers on CPU).
     """
     h, w = hw
     x, y = uv[..., 0] - 0.5, uv[..., 1] - 0.5
     x0, y0 = torch.floor(x), torch.floor(y)
-    ax, ay = (x - x0)[..., None], (y - y0)[..., None]
+    ax, ay = x - x0, y - y0
     x0, y0 = x0.long(), y0.long()
+    x1, y1 = (x0 + 1).clamp(0, w - 1), (y0 + 1).clamp(0, h - 1)
+    x0, y0 = x0.clamp(0, w - 1), y0.clamp(0, h - 1)
     base = view * (h * w)
-    out = 0
-    for dy, wy in ((0, 1 - ay), (1, ay)):
-        yi = (y0 + dy).clamp(0, h - 1)
-        for dx, wx in ((0, 1 - ax), (1, ax)):
-            xi = (x0 + dx).clamp(0, w - 1)
-            out = out + (wy * wx) * table[base + yi * w + xi]
-    return out
+    rows = torch.stack([base + y0 * w + x0, base + y0 * w + x1, base + y1 * w + x0, base + y1 * w + x1], -1)
+    wts = torch.stack([(1 - ay) * (1 - ax), (1 - ay) * ax, ay * (1 - ax), ay * ax], -1).to(table.dtype)
+    out = F.embedding_bag(rows.reshape(-1, 4), table, per_sample_weights=wts.reshape(-1, 4), mode="sum")
+    return out.reshape(*view.shape, table.shape[1])
 
 
 def depth_score(scores: Tensor, depth: Tensor, dmin: float, dmax: float) -> Tensor:
