@@ -35,9 +35,11 @@ class Stage:
     done: Callable[[Path], bool]  # are the stage's outputs complete?
     argv: Callable[[argparse.Namespace, Path, float], list[str]]  # (args, out, minutes) -> snapseg argv
     share: float  # share of the budget left for training, once the fixed costs are set aside
-    fixed_s: float  # expected wall time the stage spends outside its training budget (start-up, maps, predictions)
     at_least_as_long_as: str | None = None  # a stage whose wall time is this stage's minimum budget
     skip: Callable[[Path], str | None] = lambda o: None  # why the stage does not apply to this run (None: it does)
+    # expected wall time outside the training budget (start-up, maps, solves, predictions): priced on this machine
+    # before the first training stage (price_fixed_work); the stages before it train nothing
+    fixed_s: float = 0.0
 
 
 def _steps_of(run: Path) -> str:
@@ -157,56 +159,49 @@ def _localize_args(a: argparse.Namespace, o: Path, m: float) -> list[str]:
 
 
 def _stages() -> list[Stage]:
-    """The demo's stages in order: (name, done?, arguments, share of the time left, fixed seconds, ...)."""
+    """The demo's stages in order: (name, done?, arguments, share of the time left, ...)."""
     return [
         Stage(
             "synth",
             lambda o: DatasetFolder(o / "data").complete,
             _synth_args,
             0.0,
-            30.0,
         ),
         Stage(
             "rasterize",
             lambda o: False,  # cheap, and skips the tiles already done
             lambda a, o, m: ["rasterize", "--data", str(o / "data"), "--workers", str(a.workers)],
             0.0,
-            2.0,
         ),
         Stage(
             "pretrain",
             lambda o: PretrainRun(o / "pretrain").complete,
             _pretrain_args,
             0.64,
-            40.0,
         ),
         Stage(
             "localize",
             lambda o: LocalizeRun(o / "localize").complete,
             _localize_args,
             0.0,
-            70.0,
         ),
         Stage(
             "finetune-pretrained",
             lambda o: FinetuneRun(o / "finetune-pretrained").complete,
             _finetune("finetune-pretrained"),
             0.09,
-            50.0,
         ),
         Stage(
             "finetune-random",
             lambda o: FinetuneRun(o / "finetune-random").complete,
             _finetune("finetune-random", "--random-init", same_steps_as="finetune-pretrained"),
             0.09,
-            50.0,
         ),
         Stage(
             "finetune-imagenet",
             lambda o: FinetuneRun(o / "finetune-imagenet").complete,
             _finetune("finetune-imagenet", "--imagenet-init", same_steps_as="finetune-pretrained"),
             0.09,
-            50.0,
             skip=_no_backbone_weights,
         ),
         Stage(
@@ -214,7 +209,6 @@ def _stages() -> list[Stage]:
             lambda o: FinetuneRun(o / "finetune-scratch").complete,
             _finetune("finetune-scratch", "--from-scratch"),
             0.09,
-            25.0,
             at_least_as_long_as="finetune-pretrained",
         ),
     ]
@@ -242,28 +236,28 @@ def stage_minutes(stages: list[Stage], i: int, left_s: float, times: dict[str, f
 
 
 def price_fixed_work(args: argparse.Namespace, out: Path, planned: list[Stage], left_s: float) -> dict:
-    """Set the ``fixed_s`` of the ``planned`` stages from the city's counts and one map timed on this machine
+    """Set the ``fixed_s`` of the ``planned`` stages from the city's counts and maps timed on this machine
     (:mod:`snapseg.app.demo_plan`), drop the ImageNet-init stage when the backbones start from no weights, print
     the plan in one line (and one more when the budget cannot hold it) and return it for summary.json."""
     from dataclasses import asdict, replace
 
     from pretrain.config import PretrainConfig
 
-    from .demo_plan import city_work, fixed_seconds, time_one_map
+    from .demo_plan import city_work, fixed_seconds, time_maps
 
     overrides = _backbone_overrides(args.backbone)
     weights = replace(PretrainConfig.preset(args.pretrain_preset).mapper, **overrides).has_backbone_weights
     if not weights:
         planned[:] = [s for s in planned if s.name != "finetune-imagenet"]
     work = city_work(out / "data", args.train_fraction, args.max_queries, controls=1 + weights)
-    map_s = time_one_map(out / "data", args.pretrain_preset, overrides)
+    map_s = time_maps(out / "data", args.pretrain_preset, overrides)
     fixed = fixed_seconds(work, map_s)
     for st in planned:
         st.fixed_s = fixed.get(st.name, st.fixed_s)
     total = fixed_total(planned)
     train_s = left_s - total
     print(
-        f"plan: {total / 60:.1f} min of fixed work on this machine (one tile map {map_s:.2f} s; "
+        f"plan: {total / 60:.1f} min of fixed work on this machine (a neural map {map_s:.2f} s; "
         f"{work.queries} localization queries), {max(train_s, 0) / 60:.1f} min left for training",
         flush=True,
     )
@@ -275,7 +269,11 @@ def price_fixed_work(args: argparse.Namespace, out: Path, planned: list[Stage], 
             f"expect about {need:.0f} min (`--minutes {need:.0f}` plans for it; --max-queries fewer queries)",
             flush=True,
         )
-    return {"map_seconds": round(map_s, 3), "work": asdict(work), "fixed_seconds": {k: round(v, 1) for k, v in fixed.items()}}
+    return {
+        "map_seconds": round(map_s, 3),
+        "work": asdict(work),
+        "fixed_seconds": {k: round(v, 1) for k, v in fixed.items()},
+    }
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -1,12 +1,12 @@
 """The demo's fixed costs on this machine: the work each stage does outside its training budget, counted on the
-city and priced by one neural map timed here.
+city and priced by neural maps timed here.
 
 A stage's fixed work is tile maps, localization solves and an overhead (start-up, validation rounds,
-predictions, reports). The maps are counted from the city's splits; one map of a test tile, built by a fresh
-mapper of the pretraining preset's config, prices a map on this machine, and the solves and overheads,
-measured on the project machine, are scaled by the same ratio. Localization builds three modality variants per
-tile for the pretrained mapper and one multi-modal map per control: measured, a streetview-only map costs 0.85
-and an aerial-only one 0.15 of a multi-modal map.
+predictions, reports). The maps are counted from the city's splits. The mean time of the map of a train, a
+val and a test tile, built by a fresh mapper of the pretraining preset's config, prices a map on this machine;
+the solves and overheads, measured on the project machine, are scaled by its ratio to the same mean there.
+Localization builds three modality variants per tile for the pretrained mapper and one multi-modal map per
+control, each from fewer views.
 """
 
 from __future__ import annotations
@@ -24,11 +24,14 @@ from snapseg.data.dataset import DatasetReader
 from snapseg.data.tile_inputs import ViewSelection, tile_inputs
 from snapseg.model import NeuralMapper
 
-# project machine (2-core AMD EPYC, idle), the cpu preset's mapper on the default city, code of 2026-12-20
-REF_MAP_S = 1.6  # one multi-modal tile map at the tile's cell
-REF_SOLVE_S = 0.45  # one RANSAC localization (5k poses, coarse-to-fine) of one query in one map
-REF_OVERHEAD_S = {"pretrain": 45.0, "localize": 10.0, "finetune": 25.0}
-LOCALIZE_VARIANT_MAPS = 1.0 + 0.85 + 0.15  # multi + streetview + aerial, in multi-modal maps
+# measured on the project machine (2-core AMD EPYC VM, idle), the cpu presets on the default city, 2026-12-20
+REF_MAP_S = 1.4  # :func:`time_maps` (single builds vary 1.1-1.7 s there)
+REF_SOLVE_S = 0.38  # one RANSAC localization (5k poses, coarse-to-fine) of one query in one map
+REF_OVERHEAD_S = {"pretrain": 26.0, "localize": 5.0, "finetune": 10.0}
+# localization maps of the pretrained mapper (multi, streetview 0.85, aerial 0.15 of a multi-modal map), from the
+# run's map_views (6 at the cpu preset): 0.7 of a map from all ~10 views of a tile
+LOCALIZE_VARIANT_MAPS = 1.0 + 0.85 + 0.15
+LOCALIZE_MAP_SHARE = 0.7
 
 
 @dataclass(frozen=True)
@@ -58,32 +61,34 @@ def city_work(data: Path, train_fraction: float, max_queries: int | None, contro
     )
 
 
-def time_one_map(data: Path, pretrain_preset: str, mapper_overrides: dict) -> float:
-    """Seconds of one neural map of the first test tile, built (twice, the faster counts: the first pays for
-    warm-up) by a fresh mapper of the pretraining preset's config with ``mapper_overrides``."""
+def time_maps(data: Path, pretrain_preset: str, mapper_overrides: dict) -> float:
+    """Mean seconds of a neural map, over the first tile of a train, a val and a test segment (train tiles, seen
+    by more captures, take longer), built by a fresh mapper of the pretraining preset's config with
+    ``mapper_overrides``, after one warm-up build."""
     cfg = PretrainConfig.preset(pretrain_preset)
     mapper = NeuralMapper.fresh(replace(cfg.mapper, **mapper_overrides), seed=0).eval()
     reader = DatasetReader(data)
-    seg = next(iter(reader.segments("test") or reader.segments("train")))
     selection = ViewSelection(cfg.view_margin, cfg.min_view_overlap)
-    inputs = tile_inputs(reader, seg.id, seg.tiles[0].id, selection, mapper.config.modalities)
-    best = float("inf")
-    for _ in range(2):
+    segs = [reader.segment(i) for split in ("train", "val", "test") for i in reader.splits.get(split, [])[:1]]
+    inputs = [tile_inputs(reader, g.id, g.tiles[0].id, selection, mapper.config.modalities) for g in segs]
+    seconds = []
+    for x in inputs[:1] + inputs:
         t0 = time.perf_counter()
         with torch.no_grad():
-            mapper.build_map(inputs.tile, inputs.views, inputs.aerial)
-        best = min(best, time.perf_counter() - t0)
-    return best
+            mapper.build_map(x.tile, x.views, x.aerial)
+        seconds.append(time.perf_counter() - t0)
+    return sum(seconds[1:]) / len(inputs)
 
 
 def fixed_seconds(work: CityWork, map_s: float) -> dict[str, float]:
     """Expected seconds each training stage spends outside its training budget, with maps at ``map_s``."""
     k = map_s / REF_MAP_S
     head_maps = work.train_tiles + work.val_tiles + work.test_tiles
-    localize_maps = work.query_tiles * (LOCALIZE_VARIANT_MAPS + work.controls)
+    localize_maps = work.query_tiles * (LOCALIZE_VARIANT_MAPS + work.controls) * LOCALIZE_MAP_SHARE
     return {
         "pretrain": REF_OVERHEAD_S["pretrain"] * k,
-        "localize": localize_maps * map_s + work.queries * (3 + work.controls) * REF_SOLVE_S * k
+        "localize": localize_maps * map_s
+        + work.queries * (3 + work.controls) * REF_SOLVE_S * k
         + REF_OVERHEAD_S["localize"] * k,
         "finetune-pretrained": head_maps * map_s + REF_OVERHEAD_S["finetune"] * k,
         "finetune-random": head_maps * map_s + REF_OVERHEAD_S["finetune"] * k,

@@ -79,9 +79,18 @@ def headline_sentence(summary: dict) -> str:
     ]
     if controls:
         text += f" (controls: {', '.join(controls)})"
+    seeds = [
+        f"{m}: {r['mapper_weights']}" for m, r in runs.items() if m in ("random", "imagenet") and "mapper_weights" in r
+    ]
     return (
         text + f"; calibrated mean F1 {f(h.get('calibrated_mean_f1'))} (trivial {f(t.get('calibrated_mean_f1'))}), "
         f"mean recall {f(h.get('mean_recall'))} (trivial {f(t.get('mean_recall'))})."
+        + (
+            f" Each frozen control shows one init seed ({'; '.join(seeds)}); bench/bench_control_seeds.py scores "
+            "three init seeds per control and three labelled subsets."
+            if seeds
+            else ""
+        )
     )
 
 
@@ -177,6 +186,8 @@ def write_demo_report(out: Path, summary: dict) -> Path:
             data_figs.append((str(target.relative_to(report)), f"contact sheet of segment {sheet.parent.name}"))
         times = summary.get("stage_seconds", {})
         budgets = summary.get("budget", {}).get("stage_training_minutes", {})
+        plan = summary.get("budget", {}).get("plan") or {}
+        planned = plan.get("fixed_seconds", {})
         figs_dir.mkdir(parents=True, exist_ok=True)
         rasters = out / "finetune-pretrained" / "figures" / "rasters.png"
         lead_figs = _ap_chart(summary, figs_dir)
@@ -195,10 +206,12 @@ def write_demo_report(out: Path, summary: dict) -> Path:
                 "Synthetic city -> rasters -> pretraining -> localization -> fine-tuning.",
                 [
                     Table(
-                        ["stage", "seconds", "training budget (minutes)"],
-                        [[k, v, budgets.get(k, "")] for k, v in times.items()],
+                        ["stage", "seconds", "training budget (minutes)", "planned fixed work (seconds)"],
+                        [[k, v, budgets.get(k, ""), planned.get(k, "")] for k, v in times.items()],
                         f"Wall time per stage against a budget of {summary.get('budget', {}).get('minutes', '?')} "
-                        "minutes: each training stage got its share of the time left when it started",
+                        "minutes: each training stage got its share of the time left when it started, once the "
+                        "fixed work of the stages after it was set aside"
+                        + (f" (priced at {plan['map_seconds']:.2f} s per neural map on this machine)" if plan else ""),
                     )
                 ],
                 data_figs,

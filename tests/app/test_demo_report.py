@@ -44,6 +44,9 @@ def test_headline_table_and_sentence_are_the_summary_numbers():
     assert "mean AP of 0.450, 5.0x the trivial constant's 0.090 (controls: random 0.300, scratch 0.200)" in text
     assert "calibrated mean F1 0.400 (trivial 0.120)" in text and "mean recall 0.700 (trivial 0.600)" in text
     assert headline_sentence({"finetune": {"pretrained": None}}) == "The pretrained fine-tuning run has not finished."
+    assert "init seed" not in text  # the reports say nothing of their mapper's seed
+    summary["finetune"]["random"]["mapper_weights"] = "fresh (seed 3)"
+    assert "Each frozen control shows one init seed (random: fresh (seed 3))" in headline_sentence(summary)
 
 
 def test_page_leads_with_the_headline(tmp_path):

@@ -47,6 +47,27 @@ def demo(tmp_path_factory):
     return out
 
 
+def _city_counts(data, max_queries):
+    """The demo's work counted from the dataset's JSON files: tiles per split, the heads' half of the train
+    tiles, the evenly spread test queries and their tiles, two localization controls."""
+    splits = json.loads((data / "dataset.json").read_text())["splits"]
+    tiles = {
+        s: sum(len(json.loads((data / "segments" / g / "segment.json").read_text())["tiles"]) for g in ids)
+        for s, ids in splits.items()
+    }
+    queries = [json.loads(line) for line in (data / "queries.jsonl").read_text().splitlines()]
+    test = [q for q in queries if q["segment"] in splits["test"]]
+    picked = [test[round(i * (len(test) - 1) / (max_queries - 1))] for i in range(max_queries)]
+    return {
+        "train_tiles": max(1, round(0.5 * tiles["train"])),
+        "val_tiles": tiles["val"],
+        "test_tiles": tiles["test"],
+        "query_tiles": len({(q["segment"], q["tile"]) for q in picked}),
+        "queries": max_queries,
+        "controls": 2,
+    }
+
+
 def test_every_output_exists(demo):
     for rel in (
         "data/dataset.json",
@@ -113,6 +134,8 @@ def test_summary_matches_stage_outputs(demo):
     assert img["mode"] == "imagenet" and img["steps"] == pre["steps"] and "(seed 0)" in img["mapper_weights"]
     assert len({img["mapper_digest"], rnd["mapper_digest"], pre["mapper_digest"]}) == 3
     assert summary["budget"]["minutes"] == 4 and set(summary["budget"]["stage_training_minutes"]) >= {"pretrain"}
+    assert summary["budget"]["plan"]["work"] == _city_counts(demo / "data", max_queries=2)
+    assert set(summary["budget"]["plan"]["fixed_seconds"]) >= {"pretrain", "localize", "finetune-scratch"}
     page = (demo / "report" / "index.html").read_text()
     assert "recall (random)" in page and "AP (trivial)" in page and "random-ransac-multi" in page and "chance" in page
     assert "AP (imagenet)" in page and "imagenet-ransac-multi" in page

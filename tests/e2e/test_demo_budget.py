@@ -1,12 +1,14 @@
-"""The demo's time plan: stage_minutes splits what is left after the fixed costs by share."""
+"""The demo's time plan: fixed costs priced from the city's counts and one timed map, and stage_minutes
+splitting what is left after them by share."""
 
 import pytest
 
-from snapseg.app.demo import Stage, _stages, stage_minutes
+from snapseg.app.demo import Stage, _stages, fixed_total, stage_minutes
+from snapseg.app.demo_plan import REF_MAP_S, CityWork, fixed_seconds
 
 
 def _stage(name, share, fixed_s, at_least=None):
-    return Stage(name, lambda o: False, lambda a, o, m: [], share, fixed_s, at_least)
+    return Stage(name, lambda o: False, lambda a, o, m: [], share, at_least, fixed_s=fixed_s)
 
 
 def test_share_of_what_is_left_after_fixed_costs():
@@ -26,18 +28,39 @@ def test_a_stage_held_to_another_wall_time():
     assert stage_minutes(stages, 1, 0.0, {"head": 150.0}) == pytest.approx(2.5)  # at least head's wall time
 
 
-def test_default_plan_fits_the_budget():
-    """With every stage at its planned cost, the default 14-minute plan spends the budget and no more."""
-    stages, left, times = _stages(), 14 * 60.0, {}
+def test_fixed_seconds_count_maps_solves_and_overheads():
+    """Maps on a machine twice as slow as the project machine: 2 x every reference time."""
+    work = CityWork(train_tiles=10, val_tiles=4, test_tiles=6, query_tiles=3, queries=12, controls=2)
+    f = fixed_seconds(work, 2 * REF_MAP_S)
+    m = 2 * REF_MAP_S
+    assert f["finetune-pretrained"] == pytest.approx((10 + 4 + 6) * m + 2 * 10.0)
+    assert f["finetune-random"] == f["finetune-imagenet"] == f["finetune-pretrained"]
+    assert f["finetune-scratch"] == pytest.approx((4 + 6) * m + 2 * 10.0)  # its train maps are its training
+    # 3 tiles x (multi 1 + streetview 0.85 + aerial 0.15 + 2 controls) maps of 0.7 (fewer views); 12 queries x
+    # 5 solves of 2 x 0.38 s
+    assert f["localize"] == pytest.approx(3 * 4.0 * 0.7 * m + 12 * 5 * 0.76 + 2 * 5.0)
+    assert f["pretrain"] == pytest.approx(2 * 26.0)
+
+
+@pytest.mark.parametrize("minutes", [20.0, 30.0])
+def test_priced_plan_spends_a_budget_that_holds_it(minutes):
+    """Every stage at its priced cost (the default city's counts, maps at the reference speed): the plan
+    spends the budget and no more, and the scratch baseline gets at least the pretrained head's wall time."""
+    stages = _stages()
+    fixed = fixed_seconds(CityWork(28, 8, 16, 12, 48, 2), REF_MAP_S)
+    for st in stages:
+        st.fixed_s = fixed.get(st.name, st.fixed_s)
+    left, times = minutes * 60.0, {}
+    assert fixed_total(stages) < left
     for i, st in enumerate(stages):
         train = stage_minutes(stages, i, left, times) * 60 if st.share else 0.0
         if st.name in ("finetune-random", "finetune-imagenet"):  # the pretrained head's steps: about its time
-            train = times["finetune-pretrained"] - next(s for s in stages if s.name == "finetune-pretrained").fixed_s
+            train = times["finetune-pretrained"] - fixed["finetune-pretrained"]
         times[st.name] = st.fixed_s + train
         left -= times[st.name]
-    assert sum(times.values()) == pytest.approx(14 * 60, abs=1.0)
-    assert times["finetune-scratch"] >= times["finetune-pretrained"] + stages[-1].fixed_s - 1e-6
-    assert times["pretrain"] > 0.4 * 14 * 60
+    assert sum(times.values()) == pytest.approx(minutes * 60, abs=1.0)
+    assert times["finetune-scratch"] >= times["finetune-pretrained"] + fixed["finetune-scratch"] - 1e-6
+    assert times["pretrain"] - fixed["pretrain"] > 0.5 * (minutes * 60 - fixed_total(stages))
 
 
 def test_pretrain_curve_joins_attempts_later_wins_and_skips_cut_rows(tmp_path):
