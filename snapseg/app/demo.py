@@ -365,6 +365,7 @@ def run(args: argparse.Namespace) -> int:
     write_json(times_path, times)
     write_json(out / "summary.json", summary)
     print(f"[{len(stages) + 1}/{len(stages) + 1}] report: {page}", flush=True)
+    print(f"demo: {(time.time() - t_start) / 60:.1f} min of the {args.budget_minutes:g}-minute budget", flush=True)
     _print_summary(summary)
     return 0
 

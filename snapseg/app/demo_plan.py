@@ -27,7 +27,8 @@ from snapseg.model import NeuralMapper
 # measured on the project machine (2-core AMD EPYC VM, idle), the cpu presets on the default city, 2026-12-20
 REF_MAP_S = 1.4  # :func:`time_maps` (single builds vary 1.1-1.7 s there)
 REF_SOLVE_S = 0.38  # one RANSAC localization (5k poses, coarse-to-fine) of one query in one map
-REF_OVERHEAD_S = {"pretrain": 26.0, "localize": 5.0, "finetune": 10.0}
+# a scratch run also overshoots its budget by its last end-to-end step (5-10 s each on 2 cores)
+REF_OVERHEAD_S = {"pretrain": 26.0, "localize": 5.0, "finetune": 15.0, "finetune-scratch": 40.0}
 # localization maps of the pretrained mapper (multi, streetview 0.85, aerial 0.15 of a multi-modal map), from the
 # run's map_views (6 at the cpu preset): 0.7 of a map from all ~10 views of a tile
 LOCALIZE_VARIANT_MAPS = 1.0 + 0.85 + 0.15
@@ -94,5 +95,5 @@ def fixed_seconds(work: CityWork, map_s: float) -> dict[str, float]:
         "finetune-random": head_maps * map_s + REF_OVERHEAD_S["finetune"] * k,
         "finetune-imagenet": head_maps * map_s + REF_OVERHEAD_S["finetune"] * k,
         # a scratch run maps its train tiles inside its training budget, val and test after it
-        "finetune-scratch": (work.val_tiles + work.test_tiles) * map_s + REF_OVERHEAD_S["finetune"] * k,
+        "finetune-scratch": (work.val_tiles + work.test_tiles) * map_s + REF_OVERHEAD_S["finetune-scratch"] * k,
     }

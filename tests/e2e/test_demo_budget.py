@@ -33,9 +33,9 @@ def test_fixed_seconds_count_maps_solves_and_overheads():
     work = CityWork(train_tiles=10, val_tiles=4, test_tiles=6, query_tiles=3, queries=12, controls=2)
     f = fixed_seconds(work, 2 * REF_MAP_S)
     m = 2 * REF_MAP_S
-    assert f["finetune-pretrained"] == pytest.approx((10 + 4 + 6) * m + 2 * 10.0)
+    assert f["finetune-pretrained"] == pytest.approx((10 + 4 + 6) * m + 2 * 15.0)
     assert f["finetune-random"] == f["finetune-imagenet"] == f["finetune-pretrained"]
-    assert f["finetune-scratch"] == pytest.approx((4 + 6) * m + 2 * 10.0)  # its train maps are its training
+    assert f["finetune-scratch"] == pytest.approx((4 + 6) * m + 2 * 40.0)  # its train maps are its training
     # 3 tiles x (multi 1 + streetview 0.85 + aerial 0.15 + 2 controls) maps of 0.7 (fewer views); 12 queries x
     # 5 solves of 2 x 0.38 s
     assert f["localize"] == pytest.approx(3 * 4.0 * 0.7 * m + 12 * 5 * 0.76 + 2 * 5.0)
