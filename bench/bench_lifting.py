@@ -63,8 +63,8 @@ def bench_gather(repeats: int) -> None:
     rows = {}
     for name, fn in (("embedding_bag", bilinear_gather), ("four gathers", four_gathers)):
         with torch.no_grad():
-            fwd = median_s(lambda: fn(table, (h, w), view, uv), repeats)
-        both = median_s(lambda: fn(table, (h, w), view, uv).sum().backward(), repeats)
+            fwd = median_s(lambda f=fn: f(table, (h, w), view, uv), repeats)
+        both = median_s(lambda f=fn: f(table, (h, w), view, uv).sum().backward(), repeats)
         rows[name] = (fwd, both)
         print(f"{name:>14}: forward {fwd * 1e3:7.1f} ms   forward+backward {both * 1e3:7.1f} ms")
     (f0, b0), (f1, b1) = rows["four gathers"], rows["embedding_bag"]
