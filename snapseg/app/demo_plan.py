@@ -25,10 +25,11 @@ from snapseg.data.tile_inputs import ViewSelection, tile_inputs
 from snapseg.model import NeuralMapper
 
 # measured on the project machine (2-core AMD EPYC VM, idle), the cpu presets on the default city, 2026-12-20
-REF_MAP_S = 1.4  # :func:`time_maps` (single builds vary 1.1-1.7 s there)
-REF_SOLVE_S = 0.38  # one RANSAC localization (5k poses, coarse-to-fine) of one query in one map
-# a scratch run also overshoots its budget by its last end-to-end step (5-10 s each on 2 cores)
-REF_OVERHEAD_S = {"pretrain": 26.0, "localize": 5.0, "finetune": 15.0, "finetune-scratch": 40.0}
+REF_MAP_S = 1.5  # :func:`time_maps` (bench/bench_lifting.py --data: median 1.51 s, range 1.40-1.54 s)
+STAGE_MAP_SHARE = 0.8  # a map inside a stage, saved to the feature cache: 1.2 s there, the timed tiles are heavier
+REF_SOLVE_S = 0.39  # one RANSAC localization (5k poses, coarse-to-fine) of one query in one map
+# start-up, validation, predictions, reports; a scratch run also overshoots its budget by its last end-to-end step
+REF_OVERHEAD_S = {"pretrain": 22.0, "localize": 9.0, "finetune": 25.0, "finetune-scratch": 41.0}
 # localization maps of the pretrained mapper (multi, streetview 0.85, aerial 0.15 of a multi-modal map), from the
 # run's map_views (6 at the cpu preset): 0.7 of a map from all ~10 views of a tile
 LOCALIZE_VARIANT_MAPS = 1.0 + 0.85 + 0.15
@@ -63,37 +64,42 @@ def city_work(data: Path, train_fraction: float, max_queries: int | None, contro
 
 
 def time_maps(data: Path, pretrain_preset: str, mapper_overrides: dict) -> float:
-    """Mean seconds of a neural map, over the first tile of a train, a val and a test segment (train tiles, seen
-    by more captures, take longer), built by a fresh mapper of the pretraining preset's config with
-    ``mapper_overrides``, after one warm-up build."""
+    """Seconds of a neural map on this machine: over the first tile of a train, a val and a test segment (train
+    tiles, seen by more captures, take longer), the mean of each tile's faster of two builds (single builds on
+    a shared VM vary by half), by a fresh mapper of the pretraining preset's config with ``mapper_overrides``,
+    after one warm-up build."""
     cfg = PretrainConfig.preset(pretrain_preset)
     mapper = NeuralMapper.fresh(replace(cfg.mapper, **mapper_overrides), seed=0).eval()
     reader = DatasetReader(data)
     selection = ViewSelection(cfg.view_margin, cfg.min_view_overlap)
     segs = [reader.segment(i) for split in ("train", "val", "test") for i in reader.splits.get(split, [])[:1]]
     inputs = [tile_inputs(reader, g.id, g.tiles[0].id, selection, mapper.config.modalities) for g in segs]
-    seconds = []
-    for x in inputs[:1] + inputs:
+
+    def build_s(x) -> float:
         t0 = time.perf_counter()
         with torch.no_grad():
             mapper.build_map(x.tile, x.views, x.aerial)
-        seconds.append(time.perf_counter() - t0)
-    return sum(seconds[1:]) / len(inputs)
+        return time.perf_counter() - t0
+
+    build_s(inputs[0])
+    return sum(min(build_s(x), build_s(x)) for x in inputs) / len(inputs)
 
 
 def fixed_seconds(work: CityWork, map_s: float) -> dict[str, float]:
     """Expected seconds each training stage spends outside its training budget, with maps at ``map_s``."""
     k = map_s / REF_MAP_S
+    m = STAGE_MAP_SHARE * map_s
     head_maps = work.train_tiles + work.val_tiles + work.test_tiles
     localize_maps = work.query_tiles * (LOCALIZE_VARIANT_MAPS + work.controls) * LOCALIZE_MAP_SHARE
+    frozen_head = head_maps * m + REF_OVERHEAD_S["finetune"] * k
     return {
         "pretrain": REF_OVERHEAD_S["pretrain"] * k,
-        "localize": localize_maps * map_s
+        "localize": localize_maps * m
         + work.queries * (3 + work.controls) * REF_SOLVE_S * k
         + REF_OVERHEAD_S["localize"] * k,
-        "finetune-pretrained": head_maps * map_s + REF_OVERHEAD_S["finetune"] * k,
-        "finetune-random": head_maps * map_s + REF_OVERHEAD_S["finetune"] * k,
-        "finetune-imagenet": head_maps * map_s + REF_OVERHEAD_S["finetune"] * k,
+        "finetune-pretrained": frozen_head,
+        "finetune-random": frozen_head,
+        "finetune-imagenet": frozen_head,
         # a scratch run maps its train tiles inside its training budget, val and test after it
-        "finetune-scratch": (work.val_tiles + work.test_tiles) * map_s + REF_OVERHEAD_S["finetune-scratch"] * k,
+        "finetune-scratch": (work.val_tiles + work.test_tiles) * m + REF_OVERHEAD_S["finetune-scratch"] * k,
     }

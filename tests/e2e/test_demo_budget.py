@@ -32,14 +32,14 @@ def test_fixed_seconds_count_maps_solves_and_overheads():
     """Maps on a machine twice as slow as the project machine: 2 x every reference time."""
     work = CityWork(train_tiles=10, val_tiles=4, test_tiles=6, query_tiles=3, queries=12, controls=2)
     f = fixed_seconds(work, 2 * REF_MAP_S)
-    m = 2 * REF_MAP_S
-    assert f["finetune-pretrained"] == pytest.approx((10 + 4 + 6) * m + 2 * 15.0)
+    m = 0.8 * 2 * REF_MAP_S  # a map inside a stage: 0.8 of a timed one
+    assert f["finetune-pretrained"] == pytest.approx((10 + 4 + 6) * m + 2 * 25.0)
     assert f["finetune-random"] == f["finetune-imagenet"] == f["finetune-pretrained"]
-    assert f["finetune-scratch"] == pytest.approx((4 + 6) * m + 2 * 40.0)  # its train maps are its training
+    assert f["finetune-scratch"] == pytest.approx((4 + 6) * m + 2 * 41.0)  # its train maps are its training
     # 3 tiles x (multi 1 + streetview 0.85 + aerial 0.15 + 2 controls) maps of 0.7 (fewer views); 12 queries x
-    # 5 solves of 2 x 0.38 s
-    assert f["localize"] == pytest.approx(3 * 4.0 * 0.7 * m + 12 * 5 * 0.76 + 2 * 5.0)
-    assert f["pretrain"] == pytest.approx(2 * 26.0)
+    # 5 solves of 2 x 0.39 s
+    assert f["localize"] == pytest.approx(3 * 4.0 * 0.7 * m + 12 * 5 * 0.78 + 2 * 9.0)
+    assert f["pretrain"] == pytest.approx(2 * 22.0)
 
 
 @pytest.mark.parametrize("minutes", [20.0, 30.0])
