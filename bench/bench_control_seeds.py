@@ -1,10 +1,11 @@
 """The demo's fine-tuning comparison over seeds: frozen controls over init seeds, pretrained against the
 ImageNet-init control over labelled-subset seeds.
 
-  python bench/bench_control_seeds.py --demo DEMO_OUT --out OUT [--seeds 0,1,2]
+  python bench/bench_control_seeds.py --demo DEMO_OUT --out OUT [--seeds 0,1,2] [--steps N] [--train-fraction F]
 
 On a finished `snapseg demo` folder (its data, pretraining run and pretrained head), `finetune` at the `cpu`
-preset with the demo's train fraction and exactly its pretrained head's steps, for:
+preset with the demo's train fraction and exactly its pretrained head's steps (or ``--steps``,
+``--train-fraction``), for:
 
 - ``pretrained``: the frozen pretrained mapper, labelled-subset seeds S;
 - ``imagenet``: the frozen ImageNet-init control (init seed = the pretraining seed, the mapper exactly as
@@ -127,15 +128,21 @@ def main() -> None:
     ap.add_argument("--demo", type=Path, required=True, help="a finished `snapseg demo` folder")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--seeds", default="0,1,2", help="subset seeds, and the random-init control's init seeds")
+    ap.add_argument("--steps", type=int, default=None, help="head steps (default: the demo's pretrained head's)")
+    ap.add_argument("--train-fraction", type=float, default=None, help="default: the demo's")
     a = ap.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
     head = FinetuneRun(a.demo / "finetune-pretrained").report()
     pretrain_seed = int(json.loads((a.demo / "pretrain" / "pretrain.json").read_text()).get("seed", 0))
     runs = plan(seeds, pretrain_seed)
     a.out.mkdir(parents=True, exist_ok=True)
-    results = {r.name: run_one(a.demo, a.out, r, int(head["steps"]), float(head["train_fraction"])) for r in runs}
-    md = table(results, runs, seeds, pretrain_seed)
-    (a.out / "seeds.json").write_text(json.dumps({"steps": head["steps"], "runs": results}, indent=2) + "\n")
+    steps = a.steps or int(head["steps"])
+    fraction = a.train_fraction or float(head["train_fraction"])
+    results = {r.name: run_one(a.demo, a.out, r, steps, fraction) for r in runs}
+    md = f"{steps} head steps, train fraction {fraction:g}.\n\n" + table(results, runs, seeds, pretrain_seed)
+    (a.out / "seeds.json").write_text(
+        json.dumps({"steps": steps, "train_fraction": fraction, "runs": results}, indent=2) + "\n"
+    )
     (a.out / "seeds.md").write_text(md)
     print(md)
 

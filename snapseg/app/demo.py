@@ -22,7 +22,7 @@ import json
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from snapseg.data.outputs import DatasetFolder, FinetuneRun, LocalizeRun, PretrainRun
@@ -239,8 +239,6 @@ def price_fixed_work(args: argparse.Namespace, out: Path, planned: list[Stage], 
     """Set the ``fixed_s`` of the ``planned`` stages from the city's counts and maps timed on this machine
     (:mod:`snapseg.app.demo_plan`), drop the ImageNet-init stage when the backbones start from no weights, print
     the plan in one line (and one more when the budget cannot hold it) and return it for summary.json."""
-    from dataclasses import asdict, replace
-
     from pretrain.config import PretrainConfig
 
     from .demo_plan import city_work, fixed_seconds, time_maps
