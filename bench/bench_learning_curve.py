@@ -64,6 +64,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 f"mapper.backbone={backbone}",
                 "--set",
                 f"mapper.backbone_weights={'imagenet' if imagenet else 'none'}",
+                *([] if imagenet else ["--set", "mapper.backbone_frozen_stages=0"]),  # BiT from scratch trains all
             ]
         )
     if not (loc / "summary.json").is_file():

@@ -80,11 +80,14 @@ def _finetune(
     return argv
 
 
-def _backbone_overrides(backbone: str | None) -> dict[str, str]:
-    """Mapper settings for ``--backbone``: EfficientNet-Lite with its ImageNet weights, BiT without weights."""
+def _backbone_overrides(backbone: str | None) -> dict[str, str | int]:
+    """Mapper settings for ``--backbone``: EfficientNet-Lite with its ImageNet weights (frozen as the preset
+    says), BiT without weights and trained whole."""
     if backbone is None:
         return {}
-    return {"backbone": backbone, "backbone_weights": "none" if backbone == "bit_resnet" else "imagenet"}
+    if backbone == "bit_resnet":
+        return {"backbone": backbone, "backbone_weights": "none", "backbone_frozen_stages": 0}
+    return {"backbone": backbone, "backbone_weights": "imagenet"}
 
 
 def _backbone_settings(backbone: str | None) -> list[str]:
@@ -259,7 +262,7 @@ def price_fixed_work(args: argparse.Namespace, out: Path, planned: list[Stage], 
         f"{work.queries} localization queries), {max(train_s, 0) / 60:.1f} min left for training",
         flush=True,
     )
-    floors = 60 * sum(0.5 for s in planned if s.share) + 60 * 0.5  # scratch trains at least the head's time
+    floors = 60 * sum(0.5 for s in planned if s.share)  # every training stage at its 0.5-minute floor
     if train_s < floors:
         need = (args.budget_minutes * 60 - left_s + total + floors) / 60
         print(

@@ -80,3 +80,37 @@ def test_pretrain_curve_joins_attempts_later_wins_and_skips_cut_rows(tmp_path):
         {"step": 4, "loss": 4.5, "point_rank": 0.35},
         {"step": 6, "loss": 3.5, "point_rank": 0.2},
     ]
+
+
+def test_price_fixed_work_sets_the_stages_costs_and_says_when_the_budget_is_too_small(monkeypatch, capsys, tmp_path):
+    """With the counts and the map time given, the planned stages carry fixed_seconds' values; a 14-minute
+    budget below fixed work + the 0.5-minute floors is said in one line with the budget that would hold it;
+    a mapper without backbone weights drops the ImageNet-init stage from the plan."""
+    import argparse
+
+    from snapseg.app import demo, demo_plan
+
+    work = CityWork(28, 8, 16, 15, 48, 2)
+    monkeypatch.setattr(demo_plan, "city_work", lambda *a, **k: work)
+    monkeypatch.setattr(demo_plan, "time_maps", lambda *a, **k: 2 * REF_MAP_S)
+    args = argparse.Namespace(
+        backbone=None, pretrain_preset="cpu", train_fraction=0.5, max_queries=48, budget_minutes=14
+    )
+    stages = _stages()
+    plan = demo.price_fixed_work(args, tmp_path, stages, left_s=13 * 60.0)
+    expected = fixed_seconds(work, 2 * REF_MAP_S)
+    assert plan["fixed_seconds"] == {k: round(v, 1) for k, v in expected.items()} and plan["work"]["queries"] == 48
+    assert {s.name: s.fixed_s for s in stages if s.name in expected} == expected
+    out = capsys.readouterr().out.splitlines()
+    total = fixed_total(stages)
+    assert out[0].startswith(f"plan: {total / 60:.1f} min of fixed work") and total > 13 * 60
+    need = (60 + total + 5 * 30) / 60  # 1 minute spent before, the fixed work, 5 training stages at 0.5 min
+    assert out[1] == (
+        f"plan: the 14-minute budget is too small for this city here: expect about {need:.0f} min "
+        f"(`--minutes {need:.0f}` plans for it; --max-queries fewer queries)"
+    )
+    no_weights = argparse.Namespace(**{**vars(args), "backbone": "bit_resnet"})
+    stages = _stages()
+    demo.price_fixed_work(no_weights, tmp_path, stages, left_s=60 * 60.0)
+    assert "finetune-imagenet" not in {s.name for s in stages}
+    assert len(capsys.readouterr().out.splitlines()) == 1  # an hour holds it: no second line
