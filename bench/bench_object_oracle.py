@@ -8,8 +8,8 @@ On a finished `snapseg demo` folder, two `finetune` runs (the `cpu` preset, the 
 
 - ``neural-map``: the frozen pretrained mapper (its cached maps, copied from DEMO_OUT/finetune-pretrained);
 - ``orthophoto``: the same cache entries with the features replaced by the orthophoto itself: at each cell
-  (0.2 m) the RGB of four points 5 cm around its centre (12 channels, then zeros up to the mapper's channel
-  count), valid where the orthophoto covers the cell. The digests stay the pretrained mapper's, so the
+  (0.2 m) the RGB of four points 5 cm around its centre (12 channels, standardised on the train tiles, then
+  zeros up to the mapper's channel count), valid where the orthophoto covers the cell. The digests stay the pretrained mapper's, so the
   pipeline trains and scores on these entries as if the mapper had produced them.
 
 A pole is 0.1-0.3 m wide: 1-3 orthophoto pixels. If the head finds poles in the pixels but not in the maps,
@@ -43,32 +43,36 @@ from snapseg.model.aerial import sample_north_up  # noqa: E402
 OFFSETS = ((-0.05, -0.05), (-0.05, 0.05), (0.05, -0.05), (0.05, 0.05))  # metres around a cell centre
 
 
-def orthophoto_features(
-    reader: DatasetReader, segment: str, tile: Tile, channels: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """(channels, rows, cols) float16 orthophoto RGB (minus 0.5) at four points around each cell centre, zeros
-    after the first 12 channels; (rows, cols) validity."""
+def orthophoto_features(reader: DatasetReader, segment: str, tile: Tile) -> tuple[np.ndarray, np.ndarray]:
+    """(12, rows, cols) orthophoto RGB at four points around each cell centre, 0 where the orthophoto does not
+    cover all four; (rows, cols) validity."""
     aerial = load_aerial(reader, reader.segment(segment).aerial[0])
     centers = torch.as_tensor(tile.cell_centers("world"))
     parts, valid = [], None
     for dx, dy in OFFSETS:
         rgb, ok = sample_north_up(aerial.image.double(), aerial.origin, aerial.gsd, centers + torch.tensor([dx, dy]))
-        parts.append(rgb - 0.5)
+        parts.append(rgb)
         valid = ok if valid is None else valid & ok
-    feats = torch.zeros(channels, *valid.shape, dtype=torch.float64)
-    feats[: 3 * len(OFFSETS)] = torch.cat(parts) * valid
-    return feats.numpy().astype(np.float16), valid.numpy()
+    return (torch.cat(parts) * valid).numpy(), valid.numpy()
 
 
 def oracle_cache(demo: Path, dest: Path) -> None:
-    """Copy the pretrained run's cache entries with their features replaced by the orthophoto's pixels."""
+    """Copy the pretrained run's cache entries with their features replaced by the orthophoto's pixels,
+    standardised per channel over the train entries' valid cells (the neural maps' features spread ~0.7,
+    the pixels ~0.05: Adam's first steps would otherwise barely move the head on them)."""
     reader = DatasetReader(demo / "data")
+    entries = []
     for src in sorted((demo / "finetune-pretrained" / "features").glob("*/*.npz")):
         with np.load(src, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files if k != "content_digest"}
-        a["features"], a["valid"] = orthophoto_features(
-            reader, str(a["segment"]), Tile.from_array(a["tile"]), a["features"].shape[0]
-        )
+        pixels, a["valid"] = orthophoto_features(reader, str(a["segment"]), Tile.from_array(a["tile"]))
+        entries.append((src, a, pixels))
+    train = np.concatenate([p[:, a["valid"]] for src, a, p in entries if src.parent.name == "train"], 1)
+    mean, std = train.mean(1)[:, None, None], train.std(1)[:, None, None] + 1e-6
+    for src, a, pixels in entries:
+        feats = np.zeros_like(a["features"], dtype=np.float32)
+        feats[: len(pixels)] = (pixels - mean) / std * a["valid"]
+        a["features"] = feats.astype(np.float16)
         save_npz(dest / src.parent.name / src.name, compressed=False, content_digest=np.array(content_digest(a)), **a)
 
 

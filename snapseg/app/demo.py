@@ -242,6 +242,7 @@ def price_fixed_work(args: argparse.Namespace, out: Path, planned: list[Stage], 
     """Set the ``fixed_s`` of the ``planned`` stages from the city's counts and maps timed on this machine
     (:mod:`snapseg.app.demo_plan`), drop the ImageNet-init stage when the backbones start from no weights, print
     the plan in one line (and one more when the budget cannot hold it) and return it for summary.json."""
+    # lazy: the stages and torch load when the plan is made, not when the CLI starts
     from pretrain.config import PretrainConfig
 
     from .demo_plan import city_work, fixed_seconds, time_maps

@@ -33,7 +33,8 @@ def bilinear_gather(table: Tensor, hw: tuple[int, int], view: Tensor, uv: Tensor
 
     table (V*h*w, F) flattened feature maps; view (...) view indices; uv (..., 2) pixel coordinates
     (corner convention) in the feature maps -> (..., F). The four taps are one weighted ``embedding_bag``
-    sum, which never materialises the (..., 4, F) taps (5-12x faster than four gathers on CPU).
+    sum, which never materialises the taps (bench/bench_lifting.py: 9x faster than four gathers on CPU, 3.5x
+    with the backward).
     """
     h, w = hw
     x, y = uv[..., 0] - 0.5, uv[..., 1] - 0.5
