@@ -187,7 +187,13 @@ PRESETS: dict[str, dict] = {
         backbone_weights="imagenet",
         backbone_frozen_stages=6,  # the stem and all 5 stages of the 3 FPN levels
         image_scale=1.0,
-        aerial_blocks=[1, 1, 1],
+        # the aerial encoder on the same weights, frozen the same way: mean AP of the semantic head 0.41 against
+        # 0.32 with a width-8 BiT from scratch, at the same step time (docs/benchmarks.md, "The aerial encoder on
+        # ImageNet weights")
+        aerial_backbone="efficientnet_lite0",
+        aerial_weights="imagenet",
+        aerial_frozen_stages=6,
+        aerial_blocks=[1, 1, 1],  # used by aerial_backbone=bit_resnet: the width-8 BiT of before
         aerial_width=8,
         feature_dim=48,
         matching_dim=32,

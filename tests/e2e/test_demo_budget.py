@@ -109,7 +109,7 @@ def test_price_fixed_work_sets_the_stages_costs_and_says_when_the_budget_is_too_
         f"plan: the 14-minute budget is too small for this city here: expect about {need:.0f} min "
         f"(`--minutes {need:.0f}` plans for it; --max-queries fewer queries)"
     )
-    no_weights = argparse.Namespace(**{**vars(args), "backbone": "bit_resnet"})
+    no_weights = argparse.Namespace(**{**vars(args), "pretrain_preset": "tiny"})  # BiT from scratch, both encoders
     stages = _stages()
     demo.price_fixed_work(no_weights, tmp_path, stages, left_s=60 * 60.0)
     assert "finetune-imagenet" not in {s.name for s in stages}
