@@ -23,6 +23,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pretrain.config import PretrainConfig  # noqa: E402
+from snapseg.app.demo_plan import time_maps  # noqa: E402
 from snapseg.model.streetview import bilinear_gather  # noqa: E402
 
 
@@ -72,9 +74,7 @@ def bench_gather(repeats: int) -> None:
 
 
 def bench_maps(data: Path, repeats: int) -> None:
-    from snapseg.app.demo_plan import time_maps
-
-    seconds = [time_maps(data, "cpu", {}) for _ in range(repeats)]
+    seconds = [time_maps(data, PretrainConfig.preset("cpu")) for _ in range(repeats)]
     print(
         f"neural map (cpu preset, mean of a train, val and test tile): median {statistics.median(seconds):.2f} s, "
         f"range {min(seconds):.2f}-{max(seconds):.2f} s over {repeats} runs"

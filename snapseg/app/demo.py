@@ -24,9 +24,13 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from snapseg.data.outputs import DatasetFolder, FinetuneRun, LocalizeRun, PretrainRun
 from snapseg.infra.atomic import write_json
+
+if TYPE_CHECKING:
+    from pretrain.config import PretrainConfig
 
 
 @dataclass
@@ -80,7 +84,7 @@ def _finetune(
     return argv
 
 
-def _backbone_overrides(backbone: str | None) -> dict[str, str | int]:
+def backbone_overrides(backbone: str | None) -> dict[str, str | int]:
     """Mapper settings for ``--backbone``: EfficientNet-Lite with its ImageNet weights (frozen as the preset
     says), BiT without weights and trained whole."""
     if backbone is None:
@@ -90,9 +94,17 @@ def _backbone_overrides(backbone: str | None) -> dict[str, str | int]:
     return {"backbone": backbone, "backbone_weights": "imagenet"}
 
 
-def _backbone_settings(backbone: str | None) -> list[str]:
-    """pretrain flags for ``--backbone`` (:func:`_backbone_overrides`)."""
-    return [a for k, v in _backbone_overrides(backbone).items() for a in ("--set", f"mapper.{k}={v}")]
+def pretrain_config(preset: str, backbone: str | None) -> PretrainConfig:
+    """The pretraining config the demo trains with: ``preset`` with the mapper settings of ``--backbone``."""
+    from pretrain.config import PretrainConfig  # lazy: the stage loads when a plan is made, not at CLI start
+
+    cfg = PretrainConfig.preset(preset)
+    return replace(cfg, mapper=replace(cfg.mapper, **backbone_overrides(backbone)))
+
+
+def backbone_settings(backbone: str | None) -> list[str]:
+    """pretrain flags for ``--backbone`` (:func:`backbone_overrides`)."""
+    return [a for k, v in backbone_overrides(backbone).items() for a in ("--set", f"mapper.{k}={v}")]
 
 
 def _no_backbone_weights(o: Path) -> str | None:
@@ -133,7 +145,7 @@ def _pretrain_args(a: argparse.Namespace, o: Path, m: float) -> list[str]:
         "--max-minutes",
         f"{m:.2f}",
         *(["--max-steps", str(a.pretrain_steps)] if a.pretrain_steps else []),
-        *_backbone_settings(a.backbone),
+        *backbone_settings(a.backbone),
     ]
 
 
@@ -243,16 +255,14 @@ def price_fixed_work(args: argparse.Namespace, out: Path, planned: list[Stage], 
     (:mod:`snapseg.app.demo_plan`), drop the ImageNet-init stage when the backbones start from no weights, print
     the plan in one line (and one more when the budget cannot hold it) and return it for summary.json."""
     # lazy: the stages and torch load when the plan is made, not when the CLI starts
-    from pretrain.config import PretrainConfig
-
     from .demo_plan import city_work, fixed_seconds, time_maps
 
-    overrides = _backbone_overrides(args.backbone)
-    weights = replace(PretrainConfig.preset(args.pretrain_preset).mapper, **overrides).has_backbone_weights
+    cfg = pretrain_config(args.pretrain_preset, args.backbone)
+    weights = cfg.mapper.has_backbone_weights
     if not weights:
         planned[:] = [s for s in planned if s.name != "finetune-imagenet"]
     work = city_work(out / "data", args.train_fraction, args.max_queries, controls=1 + weights)
-    map_s = time_maps(out / "data", args.pretrain_preset, overrides)
+    map_s = time_maps(out / "data", cfg)
     fixed = fixed_seconds(work, map_s)
     for st in planned:
         st.fixed_s = fixed.get(st.name, st.fixed_s)

@@ -12,12 +12,13 @@ control, each from fewer views.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from finetune.datamodule import select_fraction
+from finetune.features import tile_key
 from localize.evaluate import select_queries
 from pretrain.config import PretrainConfig
 from snapseg.data.dataset import DatasetReader
@@ -51,7 +52,7 @@ class CityWork:
 def city_work(data: Path, train_fraction: float, max_queries: int | None, controls: int) -> CityWork:
     """Count the demo's work on the dataset at ``data`` (after synth)."""
     reader = DatasetReader(data)
-    tiles = {s: [f"{g.id}__{t.id}" for g in reader.segments(s) for t in g.tiles] for s in ("train", "val", "test")}
+    tiles = {s: [tile_key(g.id, t.id) for g in reader.segments(s) for t in g.tiles] for s in ("train", "val", "test")}
     queries = select_queries(reader, "test", max_queries)
     return CityWork(
         len(select_fraction(tiles["train"], train_fraction)),
@@ -63,13 +64,11 @@ def city_work(data: Path, train_fraction: float, max_queries: int | None, contro
     )
 
 
-def time_maps(data: Path, pretrain_preset: str, mapper_overrides: dict) -> float:
+def time_maps(data: Path, cfg: PretrainConfig) -> float:
     """Seconds of a neural map on this machine: over the first tile of a train, a val and a test segment (train
     tiles, seen by more captures, take longer), the mean of each tile's faster of two builds (single builds on
-    a shared VM vary by half), by a fresh mapper of the pretraining preset's config with ``mapper_overrides``,
-    after one warm-up build."""
-    cfg = PretrainConfig.preset(pretrain_preset)
-    mapper = NeuralMapper.fresh(replace(cfg.mapper, **mapper_overrides), seed=0).eval()
+    a shared VM vary by half), by a fresh mapper of the pretraining config ``cfg``, after one warm-up build."""
+    mapper = NeuralMapper.fresh(cfg.mapper, seed=0).eval()
     reader = DatasetReader(data)
     selection = ViewSelection(cfg.view_margin, cfg.min_view_overlap)
     segs = [reader.segment(i) for split in ("train", "val", "test") for i in reader.splits.get(split, [])[:1]]

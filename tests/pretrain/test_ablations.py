@@ -64,9 +64,10 @@ def _transplant(src: NeuralMapper, cfg: MapperConfig) -> NeuralMapper:
 def test_defaults_reproduce_the_map_of_before_the_options():
     ref = np.load(FIXTURE)
     nm, q = _maps(NeuralMapper.fresh(_cfg(), 0))
-    # bit-for-bit on the project machine; the tolerance only allows for another BLAS build
+    # bit-for-bit on the machine that wrote the fixture; the tolerance allows for another BLAS build or CPU (a
+    # different float32 summation order: up to 1.3e-6 seen), far below what any change of the model moves
     for got, key in ((nm.features, "features"), (nm.matching, "matching"), (q.features, "query_features")):
-        np.testing.assert_allclose(got.numpy(), ref[key], rtol=0, atol=1e-6, err_msg=key)
+        np.testing.assert_allclose(got.numpy(), ref[key], rtol=0, atol=1e-5, err_msg=key)
     assert np.array_equal(nm.valid.numpy(), ref["valid"]) and np.array_equal(q.valid.numpy(), ref["query_valid"])
 
 
