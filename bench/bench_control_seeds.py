@@ -3,7 +3,8 @@ ImageNet-init control over labelled-subset seeds.
 
   python bench/bench_control_seeds.py --demo DEMO_OUT --out OUT [--seeds 0,1,2] [--steps N] [--train-fraction F]
 
-On a finished `snapseg demo` folder (its data, pretraining run and pretrained head), `finetune` at the `cpu`
+On a finished `snapseg demo` folder (its data, pretraining run and, unless --steps and --train-fraction are
+given, its pretrained head; a folder holding just ``data`` and ``pretrain`` links does too), `finetune` at the `cpu`
 preset with the demo's train fraction and exactly its pretrained head's steps (or ``--steps``,
 ``--train-fraction``), for:
 
@@ -132,10 +133,11 @@ def main() -> None:
     ap.add_argument("--train-fraction", type=float, default=None, help="default: the demo's")
     a = ap.parse_args()
     seeds = [int(s) for s in a.seeds.split(",")]
-    head = FinetuneRun(a.demo / "finetune-pretrained").report()
     pretrain_seed = int(json.loads((a.demo / "pretrain" / "pretrain.json").read_text()).get("seed", 0))
     runs = plan(seeds, pretrain_seed)
     a.out.mkdir(parents=True, exist_ok=True)
+    if a.steps is None or a.train_fraction is None:  # the demo's pretrained head gives what is not set
+        head = FinetuneRun(a.demo / "finetune-pretrained").report()
     steps = a.steps or int(head["steps"])
     fraction = a.train_fraction or float(head["train_fraction"])
     results = {r.name: run_one(a.demo, a.out, r, steps, fraction) for r in runs}

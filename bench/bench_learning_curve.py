@@ -4,10 +4,11 @@ recall, beside the trivial constant row) vs pretraining time.
   python bench/bench_learning_curve.py --out OUT [--data CITY] [--minutes 2,5,10,20,40] [--seed 0]
                                       [--backbones bit_resnet,efficientnet_lite0]
 
-For every backbone B and budget M: `snapseg pretrain --preset cpu --max-minutes M` (ground-level backbone B;
-EfficientNet-Lite with its ImageNet weights) into OUT/pretrain-<B>-<M>min, then `snapseg localize` on the test
-split (RANSAC, multi/streetview/aerial, with the random-init control, the ImageNet-init control for a backbone
-with weights, and the chance row), then `snapseg finetune` on the frozen pretrained mapper and on the frozen
+For every backbone B and budget M: `snapseg pretrain --preset cpu --max-minutes M` (ground-level backbone B as
+`snapseg demo --backbone B` sets it: EfficientNet-Lite with its ImageNet weights, BiT from scratch; the aerial
+encoder is the preset's) into OUT/pretrain-<B>-<M>min, then `snapseg localize` on the test split (RANSAC,
+multi/streetview/aerial, with the random-init control, the ImageNet-init control when an encoder starts from
+weights, and the chance row), then `snapseg finetune` on the frozen pretrained mapper and on the frozen
 controls with the same number of head steps. Each budget is a separate run whose learning-rate schedule
 ends with it (the `cpu` preset's step budget is sized from the measured step time). Without --data the
 demo city (`default` preset, --seed) is generated into OUT/data. A finished budget is skipped on rerun.
@@ -26,6 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from snapseg.app.demo import backbone_settings, pretrain_config  # noqa: E402
 from snapseg.cli import main as snapseg  # noqa: E402
 
 VARIANTS = ("multi", "streetview", "aerial")
@@ -44,7 +46,8 @@ def _json(path: Path) -> dict:
 
 def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
     tag = f"{backbone}-{minutes:g}min"
-    imagenet = backbone != "bit_resnet"  # EfficientNet starts from its ImageNet weights: one more control
+    # the ImageNet-init control applies when an encoder starts from weights (the cpu preset's aerial one does)
+    imagenet = pretrain_config("cpu", backbone).mapper.has_backbone_weights
     run, loc = out / f"pretrain-{tag}", out / f"localize-{tag}"
     if not (run / "last" / "mapper.json").is_file():
         _run(
@@ -60,11 +63,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 f"{minutes:g}",
                 "--max-steps",
                 str(args.max_steps),
-                "--set",
-                f"mapper.backbone={backbone}",
-                "--set",
-                f"mapper.backbone_weights={'imagenet' if imagenet else 'none'}",
-                *([] if imagenet else ["--set", "mapper.backbone_frozen_stages=0"]),  # BiT from scratch trains all
+                *backbone_settings(backbone),
             ]
         )
     if not (loc / "summary.json").is_file():
@@ -111,6 +110,8 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                     *flag,
                     "--max-steps",
                     str(args.head_steps),
+                    "--set",
+                    "max_minutes=null",  # exactly head_steps for every mapper: no wall-time cap on a loaded machine
                     "--train-fraction",
                     "0.5",
                     "--quiet",
