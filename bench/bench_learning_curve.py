@@ -9,7 +9,8 @@ For every backbone B and budget M: `snapseg pretrain --preset cpu --max-minutes 
 encoder is the preset's) into OUT/pretrain-<B>-<M>min, then `snapseg localize` on the test split (RANSAC,
 multi/streetview/aerial, with the random-init control, the ImageNet-init control when an encoder starts from
 weights, and the chance row), then `snapseg finetune` on the frozen pretrained mapper and on the frozen
-controls with the same number of head steps. Each budget is a separate run whose learning-rate schedule
+controls with the same number of head steps. The controls are the run's config with fresh weights at a fixed
+seed, the same mappers at every budget, so they are localized and fine-tuned once per backbone. Each budget is a separate run whose learning-rate schedule
 ends with it (the `cpu` preset's step budget is sized from the measured step time). Without --data the
 demo city (`default` preset, --seed) is generated into OUT/data. A finished budget is skipped on rerun.
 
@@ -66,6 +67,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 *backbone_settings(backbone),
             ]
         )
+    controls = _control_rows(out, backbone)
     if not (loc / "summary.json").is_file():
         _run(
             [
@@ -80,8 +82,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 "ransac",
                 "--modalities",
                 ",".join(VARIANTS),
-                "--random-control",
-                *(["--imagenet-control"] if imagenet else []),
+                *([] if controls else ["--random-control", *(["--imagenet-control"] if imagenet else [])]),
                 "--num-poses",
                 "5000",
                 "--coarse-to-fine",
@@ -96,7 +97,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
         [("imagenet", ["--imagenet-init"])] if imagenet else []
     )
     for mode, flag in modes:
-        folder = out / f"finetune-{mode}-{tag}"
+        folder = out / f"finetune-{mode}-{tag if mode == 'pretrained' else backbone}"
         if not (folder / "report.json").is_file():
             _run(
                 [
@@ -118,7 +119,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 ]
             )
         ft[mode] = _json(folder / "report.json")
-    summary = _json(loc / "summary.json")
+    summary = {**_control_rows(out, backbone), **_json(loc / "summary.json")}
     best = max((int(p.stem.split("=")[1]) for p in (run / "checkpoints").glob("best-step=*.ckpt")), default=None)
     steps, val = _training_log(run)
     return {
@@ -143,6 +144,16 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
             "trivial": ft["pretrained"]["trivial"]["headline"],
         },
     }
+
+
+def _control_rows(out: Path, backbone: str) -> dict:
+    """The frozen controls' localization rows of an earlier budget of ``backbone`` ({} before the first): a control
+    is the run's config with fresh weights at a fixed seed, the same mapper at every budget."""
+    for path in sorted(out.glob(f"localize-{backbone}-*min/summary.json")):
+        rows = {k: v for k, v in _json(path).items() if k.startswith(("random-", "imagenet-"))}
+        if rows:
+            return rows
+    return {}
 
 
 def _training_log(run: Path) -> tuple[int | None, dict]:
