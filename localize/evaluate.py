@@ -2,9 +2,9 @@
 
 Modality variants of the map: ``multi`` (ground-level views + aerial), ``streetview`` (views only),
 ``aerial`` (aerial only). A tile's inputs are gathered once (:func:`snapseg.data.tile_inputs.tile_inputs`:
-its map views, its queries' views, its aerial image), the map of each variant is built once
-(:func:`tile_maps`), a query's BEV once per query; the solvers are localize.solvers', the records
-localize.records'.
+its map views, its queries' views, its aerial image), its map once from all of them, each variant's map
+fused from that map's planes (:func:`variant_maps`), a query's BEV once per query; the solvers are
+localize.solvers', the records localize.records'.
 """
 
 from __future__ import annotations
@@ -75,19 +75,26 @@ class TileMaps:
     inputs: TileInputs
 
 
-def build_variant_map(mapper, inputs: TileInputs, variant: str, device: torch.device) -> tuple[NeuralMap, float] | None:
-    """The map of one modality variant and its build seconds; None if the segment lacks one of its inputs."""
-    need = VARIANTS[variant]
-    if ("streetview" in need and not inputs.has_views) or ("aerial" in need and not inputs.has_aerial):
-        return None
+def variant_maps(
+    mapper, inputs: TileInputs, variants: Sequence[str], device: torch.device
+) -> dict[str, tuple[NeuralMap, float]]:
+    """(map, build seconds) of each of ``variants`` whose inputs the segment has. One map is built from every
+    input the variants need; each variant's map is fused from its planes (:meth:`NeuralMapper.map_of`, the same
+    map as a build from its inputs alone), so the encoders run once per tile. The seconds are the build's."""
+    have = {"streetview": inputs.has_views, "aerial": inputs.has_aerial}
+    todo = [v for v in variants if all(have[m] for m in VARIANTS[v])]
+    need = {m for v in todo for m in VARIANTS[v]}
+    if not todo:
+        return {}
     t0 = time.perf_counter()
     with torch.no_grad():
-        nm = mapper.build_map(
+        full = mapper.build_map(
             inputs.tile,
             views_to(inputs.views, device) if "streetview" in need else None,
             inputs.aerial if "aerial" in need else None,
         )
-    return nm, time.perf_counter() - t0
+        seconds = time.perf_counter() - t0
+        return {v: (full if set(VARIANTS[v]) == need else mapper.map_of(full, VARIANTS[v]), seconds) for v in todo}
 
 
 def tile_maps(
@@ -101,19 +108,15 @@ def tile_maps(
     queries: Sequence[Query] = (),
 ) -> TileMaps:
     """Gather a tile's inputs once (``plan.map_views`` evenly spread over the views near it, the aerial image, the
-    views of ``queries``) and build the map of each of ``plan.variants`` (``on_map(segment_id, tile_id, variant,
-    nmap)`` for each)."""
+    views of ``queries``) and build the map of each of ``plan.variants`` (:func:`variant_maps`; ``on_map(segment_id,
+    tile_id, variant, nmap)`` for each)."""
     inputs = tile_inputs(
         reader, segment_id, tile_id, view_selection(plan), variant_inputs(plan.variants), queries=queries
     )
-    maps: dict[str, tuple[NeuralMap, float]] = {}
-    for v in plan.variants:
-        built = build_variant_map(mapper, inputs, v, device)
-        if built is None:
-            continue
-        maps[v] = built
-        if on_map is not None:
-            on_map(segment_id, tile_id, v, built[0])
+    maps = variant_maps(mapper, inputs, plan.variants, device)
+    if on_map is not None:
+        for v, (nm, _) in maps.items():
+            on_map(segment_id, tile_id, v, nm)
     return TileMaps(maps, inputs)
 
 
@@ -255,14 +258,15 @@ def evaluate(
 ) -> Iterator[QueryRecord]:
     """Localize every selected query of ``plan.split`` with every solver and modality variant.
 
-    ``mapper`` satisfies the NeuralMapper contract (``build_map(tile, views, aerial)``,
-    ``build_query(view)``, ``config.modalities``). Maps are built once per (tile, variant) (:func:`tile_maps`;
-    the queries come sorted by tile), a query's BEV once per query. Queries whose segment lacks a variant's
-    modality are skipped for that variant. ``progress`` is called once per query; ``on_map(segment_id,
-    tile_id, variant, nmap)`` once per built map. Yields records as they are computed, tagged with
-    ``mapper_name``. With ``plan.sequence`` N > 1 each query is the sequence of it and the N-1 queries
-    before it of its capture sequence, segment and tile (:func:`localize.sequences.sequence_frames`, among all
-    the dataset's queries, not only the selected ones), fused into one query BEV.
+        ``mapper`` satisfies the NeuralMapper contract (``build_map(tile, views, aerial)``,
+        ``build_query(view)``, ``map_of(map, modalities)``, ``config.modalities``). Maps are built once per tile
+    (:func:`tile_maps`;
+        the queries come sorted by tile), a query's BEV once per query. Queries whose segment lacks a variant's
+        modality are skipped for that variant. ``progress`` is called once per query; ``on_map(segment_id,
+        tile_id, variant, nmap)`` once per built map. Yields records as they are computed, tagged with
+        ``mapper_name``. With ``plan.sequence`` N > 1 each query is the sequence of it and the N-1 queries
+        before it of its capture sequence, segment and tile (:func:`localize.sequences.sequence_frames`, among all
+        the dataset's queries, not only the selected ones), fused into one query BEV.
     """
     check_plan(plan)
     queries = select_queries(reader, plan.split, plan.max_queries)

@@ -27,7 +27,7 @@ class QueryRecord:
     platform: str
     gap_days: float  # |query time - median time of the map views| in days
     score: float
-    seconds: float  # query BEV + solver (the map is built once per tile and variant: map_seconds)
+    seconds: float  # query BEV + solver (the map is built once per tile: map_seconds)
     map_seconds: float
     pred_x: float
     pred_y: float

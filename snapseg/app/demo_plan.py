@@ -31,9 +31,7 @@ STAGE_MAP_SHARE = 0.8  # a map inside a stage, saved to the feature cache: 1.2 s
 REF_SOLVE_S = 0.39  # one RANSAC localization (5k poses, coarse-to-fine) of one query in one map
 # start-up, validation, predictions, reports; a scratch run also overshoots its budget by its last end-to-end step
 REF_OVERHEAD_S = {"pretrain": 22.0, "localize": 9.0, "finetune": 25.0, "finetune-scratch": 41.0}
-# localization maps of the pretrained mapper (multi, streetview 0.85, aerial 0.15 of a multi-modal map), from the
-# run's map_views (6 at the cpu preset): 0.7 of a map from all ~10 views of a tile
-LOCALIZE_VARIANT_MAPS = 1.0 + 0.85 + 0.15
+# a localization map is built from the run's map_views (6 at the cpu preset): 0.7 of a map from all ~10 views
 LOCALIZE_MAP_SHARE = 0.7
 
 
@@ -89,7 +87,8 @@ def fixed_seconds(work: CityWork, map_s: float) -> dict[str, float]:
     k = map_s / REF_MAP_S
     m = STAGE_MAP_SHARE * map_s
     head_maps = work.train_tiles + work.val_tiles + work.test_tiles
-    localize_maps = work.query_tiles * (LOCALIZE_VARIANT_MAPS + work.controls) * LOCALIZE_MAP_SHARE
+    # one map per query tile and mapper: the streetview and aerial variants are fused from the multi map's planes
+    localize_maps = work.query_tiles * (1 + work.controls) * LOCALIZE_MAP_SHARE
     frozen_head = head_maps * m + REF_OVERHEAD_S["finetune"] * k
     return {
         "pretrain": REF_OVERHEAD_S["pretrain"] * k,

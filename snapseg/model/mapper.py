@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -155,6 +156,15 @@ class NeuralMapper(nn.Module):
             named["streetview"] = self.streetview_plane(tile, views)
         if self.aerial is not None and aerial is not None:
             named["aerial"] = self.aerial(tile, replace(aerial, image=aerial.image.to(self.device)))
+        return self._fuse(tile, named, train)
+
+    def map_of(self, nm: NeuralMap, modalities: Sequence[str]) -> NeuralMap:
+        """The map ``build_map`` gives from only ``modalities`` of the inputs ``nm`` was built from (no
+        dropout), fused again from ``nm``'s planes: no encoder runs."""
+        return self._fuse(nm.tile, {m: p for m, p in nm.planes.items() if m in modalities})
+
+    def _fuse(self, tile: Tile, named: dict[str, tuple[Tensor, Tensor]], train: bool = False) -> NeuralMap:
+        """Max-fuse the valid cells of the modality planes ``named`` and add the matching features."""
         planes = list(named.values())
         if not planes:
             raise ValueError(f"build_map needs at least one of the modalities {self.config.modalities}")

@@ -36,9 +36,9 @@ def test_fixed_seconds_count_maps_solves_and_overheads():
     assert f["finetune-pretrained"] == pytest.approx((10 + 4 + 6) * m + 2 * 25.0)
     assert f["finetune-random"] == f["finetune-imagenet"] == f["finetune-pretrained"]
     assert f["finetune-scratch"] == pytest.approx((4 + 6) * m + 2 * 41.0)  # its train maps are its training
-    # 3 tiles x (multi 1 + streetview 0.85 + aerial 0.15 + 2 controls) maps of 0.7 (fewer views); 12 queries x
-    # 5 solves of 2 x 0.39 s
-    assert f["localize"] == pytest.approx(3 * 4.0 * 0.7 * m + 12 * 5 * 0.78 + 2 * 9.0)
+    # 3 tiles x (1 map for the 3 variants + 2 controls) maps of 0.7 (fewer views); 12 queries x 5 solves of
+    # 2 x 0.39 s
+    assert f["localize"] == pytest.approx(3 * 3.0 * 0.7 * m + 12 * 5 * 0.78 + 2 * 9.0)
     assert f["pretrain"] == pytest.approx(2 * 22.0)
 
 

@@ -65,7 +65,8 @@ class Field(nn.Module):
 class FieldMapper(nn.Module):
     """``build_map`` / ``build_query`` reading a :class:`Field` of world xy (matching = features; no matching
     head, so fused sequence queries pool their matching features). ``calls``: (views given, aerial given) of
-    every ``build_map``; ``queries``: the number of ``build_query`` calls."""
+    every ``build_map``; ``derived``: the modalities of every ``map_of``; ``queries``: the number of
+    ``build_query`` calls."""
 
     def __init__(
         self, dim: int = 8, modalities=("streetview", "aerial"), seed: int = 0, query_depth: float = 8.0
@@ -75,12 +76,19 @@ class FieldMapper(nn.Module):
         self.query_depth = query_depth
         self.config = SimpleNamespace(modalities=list(modalities))
         self.calls: list[tuple[bool, bool]] = []
+        self.derived: list[tuple[str, ...]] = []
         self.queries = 0
 
     def build_map(self, tile, views, aerial, train=False):
         self.calls.append((views is not None, aerial is not None))
         f = self.field(torch.from_numpy(tile.cell_centers("world"))).permute(2, 0, 1)
-        return NeuralMap(f, torch.ones(tile.shape, dtype=torch.bool), f, tile)
+        valid = torch.ones(tile.shape, dtype=torch.bool)
+        given = ("streetview",) * (views is not None) + ("aerial",) * (aerial is not None)
+        return NeuralMap(f, valid, f, tile, {m: (f, valid) for m in given})
+
+    def map_of(self, nm, modalities):
+        self.derived.append(tuple(modalities))
+        return NeuralMap(nm.features, nm.valid, nm.matching, nm.tile, {m: nm.planes[m] for m in modalities})
 
     def build_query(self, view, z_offset=0.0):
         self.queries += 1

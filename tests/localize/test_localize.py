@@ -59,12 +59,40 @@ def test_evaluate_localizes_every_query_with_both_solvers_and_variants(dataset):
     )
     recs = list(evaluate(DatasetReader(dataset), mapper, plan))
     assert len(recs) == 3 * 2 * 3
-    assert sorted(set(mapper.calls)) == [(False, True), (True, False), (True, True)]
-    assert len(mapper.calls) == 3  # one map per variant for the shared tile
+    assert mapper.calls == [(True, True)]  # the shared tile's map is built once, from both inputs
+    assert mapper.derived == [("streetview",), ("aerial",)]  # the single-input variants are fused from its planes
     for r in recs:
         assert r.err_m < 0.3 and r.err_deg < 2.5, r  # within the 0.2 m / 0.25 deg grid quantisation
         assert r.platform == "backpack" and r.gap_days == pytest.approx(30.0, abs=1e-3)
         assert r.closest_view_m > 0 and 0 <= r.closest_view_deg <= 180
+
+
+def test_variant_maps_equal_maps_built_from_their_inputs_alone(tmp_path):
+    """One build from views and aerial, the streetview and aerial maps fused again from its planes: the same
+    features, validity and matching features as ``build_map`` given that variant's inputs only."""
+    from localize.evaluate import VARIANTS, variant_maps, view_selection
+    from snapseg.data.dataset import DatasetReader
+    from snapseg.data.tile_inputs import tile_inputs
+    from snapseg.model import MapperConfig, NeuralMapper
+
+    data, _, split = tiny_city(tmp_path / "city", tmp_path / "run", segments=1)
+    reader = DatasetReader(data)
+    seg = reader.segments(split)[0]
+    plan = EvalPlan(variants=list(VARIANTS), split=split, map_views=3)
+    inputs = tile_inputs(reader, seg.id, seg.tiles[0].id, view_selection(plan), ("streetview", "aerial"))
+    mapper = NeuralMapper.fresh(MapperConfig.preset("tiny"), 3).eval()
+    maps = variant_maps(mapper, inputs, plan.variants, torch.device("cpu"))
+    assert list(maps) == ["multi", "streetview", "aerial"]
+    with torch.no_grad():
+        for v, need in VARIANTS.items():
+            ref = mapper.build_map(
+                inputs.tile, inputs.views if "streetview" in need else None, inputs.aerial if "aerial" in need else None
+            )
+            got = maps[v][0]
+            assert torch.equal(got.valid, ref.valid) and set(got.planes) == set(need), v
+            torch.testing.assert_close(got.features, ref.features, rtol=0, atol=1e-5, msg=v)
+            torch.testing.assert_close(got.matching, ref.matching, rtol=0, atol=1e-5, msg=v)
+    assert not torch.equal(maps["streetview"][0].features, maps["multi"][0].features)
 
 
 def test_closest_view_distance_and_axis_angle():
