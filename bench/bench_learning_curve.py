@@ -10,9 +10,10 @@ encoder is the preset's) into OUT/pretrain-<B>-<M>min, then `snapseg localize` o
 multi/streetview/aerial, with the random-init control, the ImageNet-init control when an encoder starts from
 weights, and the chance row), then `snapseg finetune` on the frozen pretrained mapper and on the frozen
 controls with the same number of head steps. The controls are the run's config with fresh weights at a fixed
-seed, the same mappers at every budget, so they are localized and fine-tuned once per backbone. Each budget is a separate run whose learning-rate schedule
-ends with it (the `cpu` preset's step budget is sized from the measured step time). Without --data the
-demo city (`default` preset, --seed) is generated into OUT/data. A finished budget is skipped on rerun.
+seed, the same mappers at every budget, so they are localized and fine-tuned once per backbone. Each budget is
+a separate run whose learning-rate schedule ends with it (the `cpu` preset's step budget is sized from the
+measured step time). Without --data the demo city (`default` preset, --seed) is generated into OUT/data. A
+finished budget is skipped on rerun.
 
 Writes OUT/curve.json ({"budgets": [{minutes, steps, best_step, val, localization, finetune}]}), OUT/curve.md and
 OUT/curve.png, and prints the table.

@@ -258,15 +258,14 @@ def evaluate(
 ) -> Iterator[QueryRecord]:
     """Localize every selected query of ``plan.split`` with every solver and modality variant.
 
-        ``mapper`` satisfies the NeuralMapper contract (``build_map(tile, views, aerial)``,
-        ``build_query(view)``, ``map_of(map, modalities)``, ``config.modalities``). Maps are built once per tile
-    (:func:`tile_maps`;
-        the queries come sorted by tile), a query's BEV once per query. Queries whose segment lacks a variant's
-        modality are skipped for that variant. ``progress`` is called once per query; ``on_map(segment_id,
-        tile_id, variant, nmap)`` once per built map. Yields records as they are computed, tagged with
-        ``mapper_name``. With ``plan.sequence`` N > 1 each query is the sequence of it and the N-1 queries
-        before it of its capture sequence, segment and tile (:func:`localize.sequences.sequence_frames`, among all
-        the dataset's queries, not only the selected ones), fused into one query BEV.
+    ``mapper`` satisfies the NeuralMapper contract (``build_map(tile, views, aerial)``, ``build_query(view)``,
+    ``map_of(map, modalities)``, ``config.modalities``). A tile's map is built once (:func:`tile_maps`; the
+    queries come sorted by tile), a query's BEV once per query. Queries whose segment lacks a variant's
+    modality are skipped for that variant. ``progress`` is called once per query; ``on_map(segment_id,
+    tile_id, variant, nmap)`` once per variant's map. Yields records as they are computed, tagged with
+    ``mapper_name``. With ``plan.sequence`` N > 1 each query is the sequence of it and the N-1 queries
+    before it of its capture sequence, segment and tile (:func:`localize.sequences.sequence_frames`, among all
+    the dataset's queries, not only the selected ones), fused into one query BEV.
     """
     check_plan(plan)
     queries = select_queries(reader, plan.split, plan.max_queries)
