@@ -120,7 +120,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 ]
             )
         ft[mode] = _json(folder / "report.json")
-    summary = {**_control_rows(out, backbone), **_json(loc / "summary.json")}
+    summary = {**controls, **_json(loc / "summary.json")}  # the first budget's own summary holds the controls
     best = max((int(p.stem.split("=")[1]) for p in (run / "checkpoints").glob("best-step=*.ckpt")), default=None)
     steps, val = _training_log(run)
     return {

@@ -84,7 +84,7 @@ def _finetune(
     return argv
 
 
-def backbone_overrides(backbone: str | None) -> dict[str, str | int]:
+def _backbone_overrides(backbone: str | None) -> dict[str, str | int]:
     """Mapper settings for ``--backbone``: EfficientNet-Lite with its ImageNet weights (frozen as the preset
     says), BiT without weights and trained whole."""
     if backbone is None:
@@ -99,12 +99,12 @@ def pretrain_config(preset: str, backbone: str | None) -> PretrainConfig:
     from pretrain.config import PretrainConfig  # lazy: the stage loads when a plan is made, not at CLI start
 
     cfg = PretrainConfig.preset(preset)
-    return replace(cfg, mapper=replace(cfg.mapper, **backbone_overrides(backbone)))
+    return replace(cfg, mapper=replace(cfg.mapper, **_backbone_overrides(backbone)))
 
 
 def backbone_settings(backbone: str | None) -> list[str]:
-    """pretrain flags for ``--backbone`` (:func:`backbone_overrides`)."""
-    return [a for k, v in backbone_overrides(backbone).items() for a in ("--set", f"mapper.{k}={v}")]
+    """pretrain flags for ``--backbone`` (:func:`_backbone_overrides`)."""
+    return [a for k, v in _backbone_overrides(backbone).items() for a in ("--set", f"mapper.{k}={v}")]
 
 
 def _no_backbone_weights(o: Path) -> str | None:
