@@ -19,14 +19,14 @@ def _pad_to(x: Tensor, multiple: int) -> Tensor:
 
 class _Encoder(nn.Module):
     """A backbone (fresh; :meth:`load_backbone` fills it from ``spec.weights``) and an FPN decoder to
-    ``feature_dim`` at the backbone's finest stride. Frozen units (``spec.frozen_stages``) get no gradient and,
-    like every BatchNorm with ``spec.norm == "frozen"``, stay in eval mode: their statistics never change."""
+    ``feature_dim`` at the backbone's finest stride. Frozen units (``spec.frozen_stages``) get no gradient, and
+    their BatchNorm statistics (every BatchNorm's with ``spec.norm == "frozen"``) never change, in any mode."""
 
     def __init__(self, spec: BackboneSpec, feature_dim: int, checkpoint: bool, setting: str):
         super().__init__()
         self.spec, self.setting = spec, setting
         self.backbone = spec.build(checkpoint)
-        self._frozen = spec.freeze(self.backbone)
+        spec.freeze(self.backbone)
         self.decoder = FPNDecoder(self.backbone.channels, feature_dim, activate_inputs=spec.arch == "bit_resnet")
         self.stride = self.backbone.strides[0]
         self.multiple = self.backbone.strides[-1]
@@ -34,17 +34,6 @@ class _Encoder(nn.Module):
     def load_backbone(self) -> str | None:
         """Load ``spec.weights`` into the backbone (strict); returns the file read (None: "none")."""
         return self.spec.load(self.backbone, self.setting)
-
-    def train(self, mode: bool = True) -> _Encoder:
-        super().train(mode)
-        if mode:
-            for unit in self._frozen:
-                unit.eval()
-            if self.spec.norm == "frozen":
-                for m in self.backbone.modules():
-                    if isinstance(m, nn.BatchNorm2d):
-                        m.eval()
-        return self
 
     def decode(self, images: Tensor) -> Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, C, ceil(H / stride), ceil(W / stride)) decoder output."""

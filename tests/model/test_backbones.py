@@ -14,7 +14,7 @@ from helpers.model_scene import aerial_for, make_views, scene
 from snapseg.data.images import read_image
 from snapseg.infra.errors import InputError
 from snapseg.model import MapperConfig, NeuralMapper
-from snapseg.model.backbones import BackboneSpec, EfficientNetLite, ResNetV2
+from snapseg.model.backbones import BackboneSpec, EfficientNetLite, FrozenStatsBatchNorm2d, ResNetV2
 from snapseg.model.backbones.weights import imagenet_file
 
 BERLIN_IMAGES = Path(__file__).resolve().parents[2].parent / "shared" / "realdata" / "opensfm_berlin" / "images"
@@ -164,18 +164,25 @@ def test_frozen_stages_and_frozen_batchnorm():
     frozen = [*net._conv_stem.parameters(), *net._bn0.parameters(), *net._blocks[0].parameters()]
     assert all(not p.requires_grad for p in frozen)
     assert all(p.requires_grad for p in net._blocks[1].parameters())
-    mapper.train()
+    mapper.train()  # the mode does not matter: frozen statistics are frozen in train mode too
     bns = [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)]
-    assert bns and all(not m.training for m in bns) and enc.decoder.training
-    stats = [m.running_mean.clone() for m in bns]
+    assert bns and all(isinstance(m, FrozenStatsBatchNorm2d) and m.training for m in bns)
+    stats = [(m.running_mean.clone(), m.running_var.clone(), m.num_batches_tracked.clone()) for m in bns]
     feats, _ = enc(torch.rand(3, 3, 32, 48))
     feats.sum().backward()
-    assert all(torch.equal(s, m.running_mean) for s, m in zip(stats, bns))
+    assert all(
+        all(map(torch.equal, s, (m.running_mean, m.running_var, m.num_batches_tracked))) for s, m in zip(stats, bns)
+    )
     assert all(p.grad is None for p in frozen) and net._blocks[1]._bn1.weight.grad is not None
     # "batch" statistics: BatchNorm trains, except in the frozen units
     cfg_b = MapperConfig.preset("tiny", backbone="efficientnet_lite0", backbone_norm="batch", backbone_frozen_stages=1)
     net_b = NeuralMapper(cfg_b).train().image_encoder.backbone
-    assert not net_b._bn0.training and net_b._blocks[0]._bn1.training
+    assert isinstance(net_b._bn0, FrozenStatsBatchNorm2d)
+    assert type(net_b._blocks[0]._bn1) is torch.nn.BatchNorm2d
+    before = net_b._bn0.running_mean.clone(), net_b._blocks[0]._bn1.running_mean.clone()
+    net_b(torch.rand(2, 3, 32, 48))
+    assert torch.equal(before[0], net_b._bn0.running_mean)
+    assert not torch.equal(before[1], net_b._blocks[0]._bn1.running_mean)
 
 
 def test_controls_differ_only_where_they_should():

@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import nn
+import torch.nn.functional as F
+from torch import Tensor, nn
 
 from .efficientnet import VARIANTS, EfficientNetLite
 from .resnet import ResNetV2
@@ -77,12 +78,38 @@ class BackboneSpec:
         """Fill ``backbone`` from :attr:`weights` (strict); returns the file read, None for "none"."""
         return load_backbone_weights(backbone, self.arch, self.weights, self.full_shapes(backbone), setting)
 
-    def freeze(self, backbone: nn.Module) -> list[nn.Module]:
-        """Stop gradients into the first ``frozen_stages`` units; returns those units (kept in eval mode)."""
+    def freeze(self, backbone: nn.Module) -> None:
+        """Stop gradients into the first ``frozen_stages`` units and fix the BatchNorm statistics there (and in
+        every unit with ``norm == "frozen"``), whatever the train/eval mode."""
         units = list(backbone.units)[: self.frozen_stages]
         for unit in units:
             unit.requires_grad_(False)
-        return units
+        freeze_batchnorm_stats(backbone, None if self.norm == "frozen" else units)
 
 
-__all__ = ["BACKBONES", "BackboneSpec", "EfficientNetLite", "ResNetV2", "WEIGHT_SOURCES"]
+class FrozenStatsBatchNorm2d(nn.BatchNorm2d):
+    """A BatchNorm2d that always normalises with its running statistics and never updates them (nor
+    ``num_batches_tracked``), in train mode too: Lightning does not call ``model.train()`` at the start of fit,
+    so an override of ``train()`` cannot keep statistics fixed. Same parameters, buffers and state-dict keys as
+    nn.BatchNorm2d; its affine weight and bias still train unless their unit is frozen."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias, False, 0.0, self.eps)
+
+
+def freeze_batchnorm_stats(root: nn.Module, within: list[nn.Module] | None = None) -> None:
+    """Replace every nn.BatchNorm2d of ``root`` (only those inside the modules ``within``, if given) by a
+    :class:`FrozenStatsBatchNorm2d` holding the same parameter and buffer tensors."""
+    scope = root.modules() if within is None else (m for unit in within for m in unit.modules())
+    chosen = {id(m) for m in scope if type(m) is nn.BatchNorm2d}
+    for parent in list(root.modules()):
+        for name, child in list(parent.named_children()):
+            if id(child) in chosen:
+                frozen = FrozenStatsBatchNorm2d(child.num_features, child.eps, child.momentum, child.affine)
+                frozen.weight, frozen.bias = child.weight, child.bias
+                for buf in ("running_mean", "running_var", "num_batches_tracked"):
+                    setattr(frozen, buf, getattr(child, buf))
+                setattr(parent, name, frozen)
+
+
+__all__ = ["BACKBONES", "BackboneSpec", "EfficientNetLite", "FrozenStatsBatchNorm2d", "ResNetV2", "WEIGHT_SOURCES"]
