@@ -42,6 +42,9 @@ class FinetuneConfig:
     strategy: str = "auto"  # Lightning strategy ("ddp" is chosen for devices > 1)
     workers: int = 0  # DataLoader worker processes for the train/val tiles
     progress: bool = True  # tqdm / Lightning progress bars
+    # folder of the frozen backbone units' outputs, one float16 entry per image, shared with other runs (a
+    # pretraining run's frozen-cache/, say); None: kept in memory for this run only
+    frozen_cache: str | None = None
     # the --preset these settings started from (a label: the values above are what runs)
     preset_name: str | None = None
 
@@ -76,6 +79,7 @@ RUNTIME_OPTIONS = (
     "devices",
     "strategy",
     "progress",
+    "frozen_cache",
     "preset_name",
 )
 

@@ -14,6 +14,7 @@ from typing import Any
 
 from snapseg.data.outputs import FinetuneRun
 from snapseg.infra.digests import module_digest
+from snapseg.model.frozen_cache import FrozenPrefixCache
 
 from .callbacks import KeepBest
 from .datamodule import CachedTileDataset, dataset_frequencies
@@ -197,6 +198,7 @@ def finetune(
 
     seed = init_seed(plan.cfg, opts)
     mapper = load_mapper(plan.cfg, opts.mode, seed)
+    mapper.use_frozen_cache(FrozenPrefixCache(opts.frozen_cache))
     init_digest = module_digest(mapper)  # the weights training starts from (and, frozen, must keep)
     views = replace(ViewChoice.of_run(plan.cfg), modalities=tuple(mapper.config.modalities))
     train_set, val_set = datasets(plan, mapper, views, opts, features_dir)

@@ -19,6 +19,7 @@ from snapseg.infra.errors import InputError
 from snapseg.infra.progress import log
 from snapseg.infra.settings import dump, from_preset
 from snapseg.model import NeuralMapper
+from snapseg.model.frozen_cache import FrozenPrefixCache
 
 from .evaluate import BASELINES, VARIANTS, EvalPlan, evaluate, select_queries
 from .records import QueryRecord
@@ -69,6 +70,9 @@ class LocalizeConfig:
     # a `snapseg map` folder: each tile's map is cropped from its stitched map instead of built (its modality
     # variant replaces --modalities; only the queries of the segments it was built from are evaluated)
     stitched: str | None = None
+    # folder of the frozen backbone units' outputs, one float16 entry per image, shared with other runs (a
+    # pretraining run's frozen-cache/, say); None: kept in memory for this run only
+    frozen_cache: str | None = None
     # the --preset these settings started from (a label: the values above are what runs)
     preset_name: str | None = None
 
@@ -267,13 +271,22 @@ def solver_records(
 
 
 def control_records(
-    reader, mapper, run: RunSettings, plan: EvalPlan, opts: LocalizeConfig, n: int, device, progress: bool
+    reader,
+    mapper,
+    run: RunSettings,
+    plan: EvalPlan,
+    opts: LocalizeConfig,
+    n: int,
+    device,
+    progress: bool,
+    cache: FrozenPrefixCache | None = None,
 ) -> list[QueryRecord]:
     """The same solver on frozen controls: a freshly initialised mapper (what training added) and the mapper as
     pretraining started it, ImageNet backbone and the rest fresh from the run's seed (what SNAP added to it)."""
     records: list[QueryRecord] = []
     for name, control in controls(mapper, run, opts) if plan.solvers else []:
         untrained = replace(plan.solvers[0], log_temperature=run.config.init_log_temperature)
+        control.use_frozen_cache(cache)
         with query_bar(n, f"localize ({name} control)", progress) as bar:
             records.extend(
                 evaluate(
@@ -312,6 +325,8 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeConfig, pro
     opts = replace(opts, split=choose_split(reader, opts.split))
     device = torch_device(opts.accelerator)
     mapper = NeuralMapper.load(mapper_path).to(device).eval()
+    cache = FrozenPrefixCache(opts.frozen_cache)  # the ImageNet-init control shares the frozen units' outputs
+    mapper.use_frozen_cache(cache)
     if opts.stitched is not None:  # tile maps cropped from a stitched map (localize.stitch_localize)
         mapper, opts = stitched_localization(mapper, reader, opts)
     check_modalities(mapper, opts, mapper_path)
@@ -327,7 +342,7 @@ def localize(data: Path, mapper_path: Path, out: Path, opts: LocalizeConfig, pro
     records = solver_records(reader, mapper, plan, opts, n, maps, progress)
     if not records:
         raise InputError(data, "no query could be evaluated (missing modalities for every variant)")
-    records += control_records(reader, mapper, run, plan, opts, n, device, progress)
+    records += control_records(reader, mapper, run, plan, opts, n, device, progress, cache)
     by_name = group_records(records)
     summaries = all_summaries(reader, by_name, maps.storage, opts)
     figures = opts.figures > 0

@@ -75,6 +75,9 @@ class PretrainConfig:
     query_z_jitter: float = 2.0  # query height planes shift by U(-j, j) metres at train
     photometric_jitter: float = 0.0  # per-image colour/brightness/contrast/gamma jitter at train (+-share; paper: 0)
     num_workers: int = 4
+    # folder of the frozen backbone units' outputs, one float16 entry per image (None: RUN/frozen-cache); any
+    # number of runs may share one, and localize / finetune --frozen-cache read it
+    frozen_cache: str | None = None
     # --- logging / validation
     val_every_steps: int = 5000
     val_examples: int = 8192  # at most this many validation maps per validation run

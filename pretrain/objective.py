@@ -114,7 +114,8 @@ class PoseObjective(nn.Module):
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """Loss = mean over the example's queries; metrics averaged over its "query" queries, with
         ``view_loss`` / ``view_recall_*`` for held-out map views."""
-        nm = mapper.build_map(ex.tile, ex.views, ex.aerial, train=train)
+        cross = self.config.cross_modal_weight > 0
+        nm = mapper.build_map(ex.tile, ex.views, ex.aerial, train=train, encode_dropped=cross)
         losses, per_source = [], {}
         for q in ex.queries:
             qb = mapper.build_query(q.view, z_offset=q.z_offset)
@@ -129,7 +130,7 @@ class PoseObjective(nn.Module):
                 metrics[f"view_{k}"] = v
         metrics["temperature"] = self.log_temperature.detach().exp()
         total = torch.stack(losses).mean()
-        if self.config.cross_modal_weight > 0 and {"streetview", "aerial"} <= set(nm.planes):
+        if cross and {"streetview", "aerial"} <= set(nm.planes):
             cross = self.cross_modal(mapper, nm, generator)
             metrics["cross_modal_nll"] = cross.detach()
             total = total + self.config.cross_modal_weight * cross

@@ -28,6 +28,7 @@ from snapseg.infra.errors import InputError
 from snapseg.infra.progress import log
 from snapseg.infra.run_lifecycle import Resume, RunLifecycle
 from snapseg.infra.runlock import is_launching_rank
+from snapseg.model.frozen_cache import FrozenPrefixCache
 
 from .callbacks import ExportMapper, ShareErrors
 from .config import PretrainConfig
@@ -37,7 +38,7 @@ from .module import PretrainModule
 MONITOR = "val/loss"  # the smoothest read-out of held-out alignment (recall moves in steps of 1 query)
 # settings that shape how long and how observably a run trains, not what it learns per step
 RUNTIME_KEYS = frozenset(
-    {"max_steps", "max_minutes", "num_workers", "val_every_steps", "log_every_steps", "preset_name"}
+    {"max_steps", "max_minutes", "num_workers", "val_every_steps", "log_every_steps", "preset_name", "frozen_cache"}
 )
 
 
@@ -146,6 +147,7 @@ def train(
     L.seed_everything(config.seed, workers=True, verbose=False)
     # built before the folder is touched: bad backbone weights stop the run with nothing written
     model = PretrainModule(config, time_budget_s=None if max_minutes is None else max_minutes * 60)
+    model.mapper.use_frozen_cache(FrozenPrefixCache(config.frozen_cache or run.frozen_cache))
     lifecycle.prepare(plan)  # DDP ranks re-run this function: only the launcher changes the folder
     run_options = dict(strategy=strategy, accelerator=accelerator, devices=devices, num_nodes=num_nodes)
     trainer = _trainer(lifecycle, config, has_val, run_options, callbacks or [], progress, max_minutes)

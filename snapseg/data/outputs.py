@@ -78,7 +78,8 @@ class TrainingRun:
 class PretrainRun(TrainingRun):
     """``snapseg pretrain``: pretrain.json (settings), mapper.* (best validated) + objective.json, last/ (the
     same, final, written when training ends: the completeness mark), logs/version_<N>/metrics.csv,
-    tensorboard/, checkpoints/ (best-<step>.ckpt, last.ckpt)."""
+    tensorboard/, checkpoints/ (best-<step>.ckpt, last.ckpt), frozen-cache/ (the default folder of the
+    frozen backbone units' outputs, :mod:`snapseg.model.frozen_cache`)."""
 
     @property
     def settings(self) -> Path:
@@ -110,7 +111,12 @@ class PretrainRun(TrainingRun):
             self.mapper,
             self.mapper_weights,
             self.objective,
+            self.frozen_cache,
         )
+
+    @property
+    def frozen_cache(self) -> Path:
+        return self.root / "frozen-cache"
 
     @property
     def mapper(self) -> Path:

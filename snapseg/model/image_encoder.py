@@ -9,6 +9,7 @@ from torch import Tensor, nn
 
 from .backbones import BackboneSpec
 from .fpn import FPNDecoder
+from .frozen_cache import FrozenPrefixCache, PrefixRunner
 
 
 def _pad_to(x: Tensor, multiple: int) -> Tensor:
@@ -27,6 +28,8 @@ class _Encoder(nn.Module):
         self.spec, self.setting = spec, setting
         self.backbone = spec.build(checkpoint)
         spec.freeze(self.backbone)
+        self.prefix = PrefixRunner(self.backbone, spec.frozen_stages, spec.arch)
+        self.frozen_cache: FrozenPrefixCache | None = None  # outputs of the frozen units, computed once per image
         self.decoder = FPNDecoder(self.backbone.channels, feature_dim, activate_inputs=spec.arch == "bit_resnet")
         self.stride = self.backbone.strides[0]
         self.multiple = self.backbone.strides[-1]
@@ -35,10 +38,17 @@ class _Encoder(nn.Module):
         """Load ``spec.weights`` into the backbone (strict); returns the file read (None: "none")."""
         return self.spec.load(self.backbone, self.setting)
 
+    def backbone_features(self, x: Tensor) -> list[Tensor]:
+        """The backbone's stage outputs on padded images; the frozen units' come from :attr:`frozen_cache`."""
+        if self.frozen_cache is None or self.prefix.units == 0:
+            return self.backbone(x)
+        outs, x = self.prefix(x, self.frozen_cache)
+        return self.backbone.forward_units(x, self.prefix.units, self.backbone.num_units, outs)[0]
+
     def decode(self, images: Tensor) -> Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, C, ceil(H / stride), ceil(W / stride)) decoder output."""
         h, w = images.shape[-2:]
-        y = self.decoder(self.backbone(_pad_to(images, self.multiple)))
+        y = self.decoder(self.backbone_features(_pad_to(images, self.multiple)))
         return y[..., : -(-h // self.stride), : -(-w // self.stride)]
 
 

@@ -21,7 +21,8 @@ from snapseg.infra.atomic import atomic_path, read_json, write_text
 from snapseg.infra.errors import InputError
 
 from .aerial import AerialBranch
-from .config import MapperConfig
+from .config import MODALITIES, MapperConfig
+from .frozen_cache import FrozenPrefixCache
 from .image_encoder import ImageEncoder
 from .query import query_grid
 from .streetview import ColumnLifter
@@ -32,7 +33,8 @@ WEIGHTS, CONFIG = "mapper.safetensors", "mapper.json"
 @dataclass
 class NeuralMap:
     """A tile's neural map: features (C, rows, cols), valid (rows, cols), matching (Cm, rows, cols).
-    ``planes``: each modality's own plane before fusion and dropout, {name: (features, valid)}."""
+    ``planes``: each modality's own plane before fusion and dropout, {name: (features, valid)} (at train time
+    without a plane that dropout removed before encoding it: :meth:`NeuralMapper.build_map`)."""
 
     features: Tensor
     valid: Tensor
@@ -91,6 +93,13 @@ class NeuralMapper(nn.Module):
             out["aerial"] = self.aerial.encoder.load_backbone()
         return out
 
+    def use_frozen_cache(self, cache: FrozenPrefixCache | None) -> None:
+        """Read the outputs of both encoders' frozen backbone units from ``cache`` (None: compute them every
+        time); a mapper without frozen units is unaffected."""
+        self.image_encoder.frozen_cache = cache
+        if self.aerial is not None:
+            self.aerial.encoder.frozen_cache = cache
+
     @property
     def device(self) -> torch.device:
         return self.matching_head.weight.device
@@ -146,35 +155,57 @@ class NeuralMapper(nn.Module):
 
     # --- public API ----------------------------------------------------------------------------
     def build_map(
-        self, tile: Tile, views: ViewTensors | None, aerial: AerialTensor | None, train: bool = False
+        self,
+        tile: Tile,
+        views: ViewTensors | None,
+        aerial: AerialTensor | None,
+        train: bool = False,
+        encode_dropped: bool = False,
     ) -> NeuralMap:
         """Neural map of ``tile`` from the modalities in config.modalities that are given. At train
         time each modality is dropped with probability config.modality_dropout (never all, and never so
-        that no valid cell is left)."""
+        that no valid cell is left); a dropped aerial plane is not even encoded, and so is missing from the
+        map's ``planes``, unless ``encode_dropped``."""
         named: dict[str, tuple[Tensor, Tensor]] = {}
-        if "streetview" in self.config.modalities and views is not None and len(views) > 0:
+        wanted = {
+            "streetview": "streetview" in self.config.modalities and views is not None and len(views) > 0,
+            "aerial": self.aerial is not None and aerial is not None,
+        }
+        given = [m for m in MODALITIES if wanted[m]]
+        keep = None
+        if train and len(given) > 1 and self.config.modality_dropout > 0:
+            keep = dict(zip(given, (torch.rand(len(given)) >= self.config.modality_dropout).tolist()))
+        if wanted["streetview"]:
             named["streetview"] = self.streetview_plane(tile, views)
-        if self.aerial is not None and aerial is not None:
+        # an aerial plane that dropout removes is not encoded (unless ``encode_dropped``, or no kept plane has a
+        # valid cell: then every plane is kept)
+        skip = keep is not None and not keep["aerial"] and not encode_dropped and self._any_kept(named, keep)
+        if wanted["aerial"] and not skip:
             named["aerial"] = self.aerial(tile, replace(aerial, image=aerial.image.to(self.device)))
-        return self._fuse(tile, named, train)
+        return self._fuse(tile, named, keep)
 
     def map_of(self, nm: NeuralMap, modalities: Sequence[str]) -> NeuralMap:
         """The map ``build_map`` gives from only ``modalities`` of the inputs ``nm`` was built from (no
         dropout), fused again from ``nm``'s planes: no encoder runs."""
         return self._fuse(nm.tile, {m: p for m, p in nm.planes.items() if m in modalities})
 
-    def _fuse(self, tile: Tile, named: dict[str, tuple[Tensor, Tensor]], train: bool = False) -> NeuralMap:
-        """Max-fuse the valid cells of the modality planes ``named`` and add the matching features."""
-        planes = list(named.values())
-        if not planes:
+    @staticmethod
+    def _any_kept(named: dict[str, tuple[Tensor, Tensor]], keep: dict[str, bool]) -> bool:
+        return any(keep[m] and bool(p[1].any()) for m, p in named.items())
+
+    def _fuse(
+        self, tile: Tile, named: dict[str, tuple[Tensor, Tensor]], keep: dict[str, bool] | None = None
+    ) -> NeuralMap:
+        """Max-fuse the valid cells of the modality planes ``named`` and add the matching features. ``keep``:
+        the modalities dropout keeps (train time); all are kept when no kept plane has a valid cell."""
+        if not named:
             raise ValueError(f"build_map needs at least one of the modalities {self.config.modalities}")
+        fused_planes = named
+        if keep is not None and self._any_kept(named, keep):
+            fused_planes = {m: p for m, p in named.items() if keep[m]}
+        planes = list(fused_planes.values())
         feats = torch.stack([p[0].float() for p in planes])  # (M, C, rows, cols)
         valid = torch.stack([p[1] for p in planes])  # (M, rows, cols)
-        if train and len(planes) > 1 and self.config.modality_dropout > 0:
-            keep = torch.rand(len(planes), device=valid.device) >= self.config.modality_dropout
-            kept = valid & keep[:, None, None]
-            if kept.any():  # never all modalities, nor the only ones with valid cells
-                valid = kept
         fused = feats.masked_fill(~valid[:, None], -math.inf).amax(0)
         any_valid = valid.any(0)
         fused = fused.masked_fill(~any_valid[None], 0)

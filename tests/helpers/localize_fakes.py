@@ -86,6 +86,9 @@ class FieldMapper(nn.Module):
         given = ("streetview",) * (views is not None) + ("aerial",) * (aerial is not None)
         return NeuralMap(f, valid, f, tile, {m: (f, valid) for m in given})
 
+    def use_frozen_cache(self, cache) -> None:
+        """No encoder, so nothing to cache."""
+
     def map_of(self, nm, modalities):
         self.derived.append(tuple(modalities))
         return NeuralMap(nm.features, nm.valid, nm.matching, nm.tile, {m: nm.planes[m] for m in modalities})

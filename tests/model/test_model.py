@@ -354,3 +354,31 @@ def test_view_chunked_encoder_gives_the_same_gradients():
     assert got.keys() == ref.keys() and ref
     for n in ref:
         torch.testing.assert_close(got[n], ref[n], atol=1e-4 * float(ref[n].abs().max()) + 1e-8, rtol=1e-4)
+
+
+def test_a_dropped_aerial_plane_is_not_encoded():
+    """The aerial branch runs in every train-time map but those that show the street-view plane alone (dropout
+    removed the aerial plane and the street-view plane has valid cells), unless ``encode_dropped``."""
+    torch.manual_seed(0)
+    mapper = NeuralMapper(MapperConfig.preset("tiny", modality_dropout=0.5))
+    c, rows, cols = mapper.config.feature_dim, 4, 6
+    left = torch.zeros(rows, cols, dtype=torch.bool)
+    left[:, :3] = True
+    mapper.streetview_plane = _Plane(torch.full((c, rows, cols), 2.0), left).forward
+    mapper.aerial = _Plane(torch.ones(c, rows, cols), torch.ones(rows, cols, dtype=torch.bool))
+    calls = []
+    mapper.aerial.register_forward_hook(lambda *_: calls.append(1))
+    tile = Tile(10.0, 5.0, 0.0, length=3.0, width=2.0, cell=0.5)
+    aerial = aerial_for(tile)
+    with torch.no_grad():
+        sv_only = 0
+        for _ in range(200):
+            nm = mapper.build_map(tile, [None], aerial, train=True)
+            sv_only += not bool(nm.valid[:, 3:].any())
+            assert ("aerial" in nm.planes) != (not nm.valid[:, 3:].any())
+        assert 25 < sv_only < 80 and len(calls) == 200 - sv_only  # P(street view alone) = p (1 - p) = 0.25
+        calls.clear()
+        planes = [
+            set(mapper.build_map(tile, [None], aerial, train=True, encode_dropped=True).planes) for _ in range(50)
+        ]
+    assert len(calls) == 50 and all(p == {"streetview", "aerial"} for p in planes)

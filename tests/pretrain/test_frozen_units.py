@@ -1,6 +1,6 @@
 """Frozen means frozen: after `pretrain` and `finetune --from-scratch` (their real entry points), every parameter
 and buffer of a frozen backbone unit, and every BatchNorm statistic under ``norm="frozen"``, is bit-identical to
-the ImageNet wheel's, while the units that train did change."""
+the ImageNet wheel's, while the units that train did change. Their outputs, cached, give the same losses."""
 
 from __future__ import annotations
 
@@ -12,8 +12,11 @@ from safetensors.torch import load_file
 
 from helpers.pretrain_scene import write_dataset
 from pretrain.config import PretrainConfig
+from pretrain.datamodule import MapDataset
+from pretrain.module import PretrainModule
 from pretrain.train import train
 from snapseg.model import MapperConfig, NeuralMapper
+from snapseg.model.frozen_cache import FrozenPrefixCache
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
 
@@ -59,6 +62,34 @@ def test_pretrain_keeps_frozen_units_and_statistics(tmp_path: Path) -> None:
     assert result.trainer.global_step == 4
     for weights in ("mapper.safetensors", "last/mapper.safetensors"):
         _assert_frozen_kept(start, load_file(str(tmp_path / "run" / weights)))
+    assert len(list((tmp_path / "run" / "frozen-cache").rglob("*.safetensors"))) > 0  # the default cache folder
+
+
+def test_cached_and_uncached_losses_agree(tmp_path: Path) -> None:
+    data = write_dataset(tmp_path / "ds")
+    cfg = PretrainConfig.preset("tiny", mapper=MapperConfig.preset("tiny", **MAPPER))
+    module = PretrainModule(cfg)
+    examples = [MapDataset(data, "train", cfg, train=False)[i] for i in range(2)]
+
+    def losses(cache: FrozenPrefixCache | None) -> list[float]:
+        module.mapper.use_frozen_cache(cache)
+        out = []
+        for ex in examples:
+            g = torch.Generator().manual_seed(0)
+            loss, _ = module.objective(module.mapper, ex, train=False, generator=g)
+            out.append(float(loss))
+        return out
+
+    with torch.no_grad():
+        plain, cache = losses(None), FrozenPrefixCache()
+        cold = losses(cache)
+        misses = cache.stats.misses
+        warm = losses(cache)
+    assert misses > 0 and cache.stats.misses == misses  # the second pass read every image from the cache
+    assert cold == warm
+    # float16 rounding of the prefix moves the similarities a little, and with them the RANSAC samples drawn:
+    # measured 1.3e-3 relative at most
+    assert cold == pytest.approx(plain, rel=5e-3)
 
 
 def test_finetune_from_scratch_keeps_frozen_units_and_statistics(tmp_path: Path, monkeypatch) -> None:

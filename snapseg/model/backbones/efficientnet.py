@@ -160,19 +160,33 @@ class EfficientNetLite(nn.Module):
         x = (images - self.mean) / self.std
         return F.relu6(self._bn0(self._conv_stem(_same_pad(x, 3, 2))))
 
-    def forward(self, images: Tensor) -> list[Tensor]:
-        x = self._stem(images)
-        outs, stage, wanted = [], 0, set(self.out_stages)
+    @property
+    def num_units(self) -> int:
+        """Units a forward pass runs: the stem and the stages up to the coarsest output."""
+        return self.out_stages[-1] + 2
+
+    def _unit(self, u: int, x: Tensor) -> Tensor:
+        """Unit ``u`` (0: the stem, u >= 1: stage u - 1) on its input."""
+        if u == 0:
+            return self._stem(x)
         remat = self.checkpoint_units and torch.is_grad_enabled()
-        for i, block in enumerate(self._blocks):
+        start = 0 if u == 1 else self.stage_ends[u - 2]
+        for block in self._blocks[start : self.stage_ends[u - 1]]:
             x = checkpoint(block, x, use_reentrant=False) if remat else block(x)
-            if i + 1 == self.stage_ends[stage]:
-                if stage in wanted:
-                    outs.append(x)
-                if stage == self.out_stages[-1]:
-                    break
-                stage += 1
-        return outs
+        return x
+
+    def forward_units(self, x: Tensor, start: int, stop: int, outs: list[Tensor] = ()) -> tuple[list[Tensor], Tensor]:
+        """Units [start, stop) on ``x`` (the images for start 0, else unit start - 1's output) -> (``outs`` plus
+        the stage outputs they produce that the decoder takes, the last unit's output)."""
+        outs, wanted = list(outs), set(self.out_stages)
+        for u in range(start, stop):
+            x = self._unit(u, x)
+            if u - 1 in wanted:
+                outs.append(x)
+        return outs, x
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        return self.forward_units(images, 0, self.num_units)[0]
 
     def classify(self, images: Tensor) -> Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, 1000) ImageNet logits (needs ``classifier=True``)."""

@@ -93,14 +93,29 @@ class ResNetV2(nn.Module):
         """The freezable units in order: the stem, then each stage."""
         return [self.stem, *self.stages]
 
-    def forward(self, x: Tensor) -> list[Tensor]:
-        x = self.stem(x * 2 - 1)  # [0, 1] -> [-1, 1]
-        if self.root:
-            x = F.max_pool2d(x, 3, stride=2, padding=1)
-        outs = []
+    @property
+    def num_units(self) -> int:
+        return 1 + len(self.stages)
+
+    def _unit(self, u: int, x: Tensor) -> Tensor:
+        """Unit ``u`` (0: the stem, u >= 1: stage u - 1) on its input."""
+        if u == 0:
+            x = self.stem(x * 2 - 1)  # [0, 1] -> [-1, 1]
+            return F.max_pool2d(x, 3, stride=2, padding=1) if self.root else x
         remat = self.checkpoint_units and torch.is_grad_enabled()
-        for stage in self.stages:
-            for unit in stage:
-                x = checkpoint(unit, x, use_reentrant=False) if remat else unit(x)
-            outs.append(x)
-        return outs
+        for unit in self.stages[u - 1]:
+            x = checkpoint(unit, x, use_reentrant=False) if remat else unit(x)
+        return x
+
+    def forward_units(self, x: Tensor, start: int, stop: int, outs: list[Tensor] = ()) -> tuple[list[Tensor], Tensor]:
+        """Units [start, stop) on ``x`` (the images for start 0, else unit start - 1's output) -> (``outs`` plus
+        the stage outputs they produce, the last unit's output)."""
+        outs = list(outs)
+        for u in range(start, stop):
+            x = self._unit(u, x)
+            if u > 0:
+                outs.append(x)
+        return outs, x
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        return self.forward_units(x, 0, self.num_units)[0]
