@@ -20,6 +20,9 @@ Rules shared by all: a class with no support has recall, IoU, F1 and AP ``None``
 precision is ``None`` when nothing was predicted as that class. Means are over the classes with support > 0
 (of all 10, and of each group); in a mean precision a class with support but nothing predicted counts 0.
 Surface accuracy is the share of surface-scored cells whose argmax is right.
+
+Beside the cell families, given each tile's :class:`snapseg.geo.tiles.Tile`, the object instances found within
+a distance (``objects_within``, :mod:`finetune.instances`) at the same calibrated thresholds.
 """
 
 from __future__ import annotations
@@ -38,7 +41,9 @@ from torchmetrics.classification import (
 )
 
 from snapseg.data.classes import CLASSES, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.geo.tiles import Tile
 
+from .instances import HEADLINE_RADIUS_M, ObjectInstances, radius_key
 from .thresholds import ObjectThresholds
 
 AGGREGATION = (
@@ -74,6 +79,7 @@ class SemanticMetrics:
         self.object_ap = MultilabelAveragePrecision(
             num_labels=NUM_OBJECT, average=None, thresholds=None, validate_args=False
         )
+        self.instances = ObjectInstances(self.thresholds)
 
     def update(
         self,
@@ -84,12 +90,16 @@ class SemanticMetrics:
         object_probs,
         gt_objects,
         valid_objects,
+        tile: Tile | None = None,
     ) -> None:
         """One tile (or a batch) in raster layout: ``pred_surface`` (..., R, W) argmax ids, ``surface_probs``
         (..., R, W, 5) softmax probabilities, ``gt_surface`` (..., R, W) with ``valid`` (..., R, W) bool;
         ``object_probs`` (..., R, W, 5) sigmoid probabilities, ``gt_objects`` (..., R, W, 5) bool with
         ``valid_objects`` (..., R, W) bool. Objects are thresholded here (> 0.5, and at the calibrated
-        thresholds)."""
+        thresholds). ``tile``: the one tile of these (R, W) rasters; given, its object instances are matched
+        too (:class:`finetune.instances.ObjectInstances`)."""
+        if tile is not None:
+            self.instances.update(object_probs, gt_objects, valid_objects, tile)
         valid, valid_objects = _t(valid).bool(), _t(valid_objects).bool()
         if valid.any():
             gt = _t(gt_surface)[valid].long()
@@ -126,9 +136,13 @@ class SemanticMetrics:
         return out
 
     def compute(self) -> dict:
-        return summarize_semantics(
+        """The metric summary (:func:`summarize_semantics`), with ``objects_within`` when tiles were given."""
+        out = summarize_semantics(
             self.counts(), self.average_precision(), self.counts(calibrated=True), self.thresholds
         )
+        if self.instances.tiles:
+            out["objects_within"] = self.instances.compute()
+        return out
 
 
 def _ratio(num: int, den: int) -> float | None:
@@ -205,27 +219,33 @@ def summarize_semantics(
 
 
 def headline(metrics: dict) -> dict[str, float | None]:
-    """The three numbers a report leads with: mean AP, calibrated mean F1, the paper's mean recall."""
-    return {
+    """The numbers a report leads with: mean AP, calibrated mean F1, the paper's mean recall and, with
+    ``objects_within``, the object F1 @ 1 m (``object_f1_1m``: the objects' mean instance F1 within 1 m)."""
+    out = {
         "mean_ap": metrics.get("mean_ap"),
         "calibrated_mean_f1": (metrics.get("calibrated") or {}).get("mean_f1"),
         "mean_recall": metrics.get("mean_recall"),
     }
+    if "objects_within" in metrics:
+        out["object_f1_1m"] = metrics["objects_within"][radius_key(HEADLINE_RADIUS_M)]["mean_f1"]
+    return out
 
 
 def trivial_metrics(gt_tiles: list[tuple], majority_surface: int) -> dict:
     """The trivial row: the metrics of the best constant prediction, on a split's GT.
 
-    ``gt_tiles``: [(gt_surface (R, W), valid (R, W), gt_objects (R, W, 5), valid_objects (R, W))];
+    ``gt_tiles``: [(gt_surface (R, W), valid (R, W), gt_objects (R, W, 5), valid_objects (R, W), tile)] (``tile``:
+    the tile of the rasters, for the object instances);
     ``majority_surface``: the train labels' most frequent surface. The constant: that surface everywhere
     (softmax one-hot) and every object class everywhere (probability 1). It is the best constant for each
     metric: recall (all objects; the majority surface maximises a one-class surface predictor's mean recall,
     and its mean F1, 2p / (1 + p) growing with p), F1 (per object class, all-positive gives 2p / (1 + p) > 0
     against all-negative's 0) and AP (any constant score gets exactly the positive rate). Calibrating the
-    constant's thresholds on val keeps it all-positive, so the calibrated block equals the 0.5 one."""
+    constant's thresholds on val keeps it all-positive, so the calibrated block equals the 0.5 one. Its object
+    instances are the components of each tile's scored cells: a painting baseline there, not a best constant."""
     m = SemanticMetrics()
     onehot = np.eye(NUM_SURFACE, dtype=np.float32)[majority_surface]
-    for gt_surface, valid, gt_objects, valid_objects in gt_tiles:
+    for gt_surface, valid, gt_objects, valid_objects, tile in gt_tiles:
         shape = np.shape(gt_surface)
         m.update(
             np.full(shape, majority_surface, np.uint8),
@@ -235,5 +255,6 @@ def trivial_metrics(gt_tiles: list[tuple], majority_surface: int) -> dict:
             np.ones(shape + (NUM_OBJECT,), np.float32),
             gt_objects,
             valid_objects,
+            tile,
         )
     return {"majority_surface": SURFACE_CLASSES[majority_surface], **m.compute()}

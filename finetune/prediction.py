@@ -72,7 +72,8 @@ def write_predictions(
     head: SemanticHead, test: CachedTileDataset, out_dir: Path, thresholds: ObjectThresholds | None = None
 ) -> SemanticMetrics:
     """One NPZ per test tile (``<key>.npz``) in a folder swapped in atomically; returns the metrics
-    accumulated from exactly the arrays written. Objects are at ``thresholds`` (None: 0.5)."""
+    accumulated from exactly the arrays written (object instances included). Objects are at ``thresholds``
+    (None: 0.5)."""
     thresholds = thresholds or ObjectThresholds.default()
     metrics = SemanticMetrics(thresholds)
     was_training = head.training
@@ -97,7 +98,7 @@ def write_predictions(
                 tile_id=np.array(t.tile_id),
             )
             save_npz(tmp / f"{t.key}.npz", **arrays)
-            metrics.update(surface, surface_probs, t.surface, valid, object_probs, t.objects, valid_objects)
+            metrics.update(surface, surface_probs, t.surface, valid, object_probs, t.objects, valid_objects, t.tile)
     head.train(was_training)
     return metrics
 

@@ -4,7 +4,8 @@ without report.json is incomplete). Everything is rebuilt from files in the run 
 
 report.md leads with the answer: one sentence and one table (this run, its baselines and the trivial row by
 mean AP, calibrated mean F1 and the paper's mean recall), the per-class AP chart, predicted against GT
-rasters of four test tiles (objects at the calibrated thresholds); the detailed tables follow.
+rasters of four test tiles (objects at the calibrated thresholds); then the objects found within a distance
+(led by object F1 @ 1 m beside the instance AP, one per-class table per radius); the detailed tables follow.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from snapseg.infra.errors import InputError
 
 from . import figures
 from .features import load_cached
+from .instances import RADII_M, lead_numbers, radius_key
 from .scoring import REPORT_FORMAT, build_report, metrics_from_predictions, sweep_row
 from .thresholds import read_thresholds
 
@@ -85,6 +87,43 @@ def calibrated_table(report: dict) -> str:
         + "\n".join(lines)
         + "\n"
     )
+
+
+def objects_markdown(report: dict, baselines: list[dict] = ()) -> str:
+    """The objects found within a distance (:mod:`finetune.instances`, numbers in %): one sentence, the lead
+    table (object F1 and instance AP at each radius of this run, its baselines and the trivial row), then one
+    per-class table per radius."""
+    runs = headline_runs(report, baselines)
+    lead = lead_numbers(report)
+    trivial = lead_numbers(report.get("trivial", {}))
+    f1, ap = list(lead)[:2]  # the headline radius: object F1 @ 1 m and its AP
+    text = (
+        "Object instances (8-connected components at the calibrated thresholds) matched one to one to the true "
+        "instances by centroid (AP: the instances ranked by their mean probability): "
+        f"**{f1} {_fmt(lead[f1])}** (trivial {_fmt(trivial[f1])}), {ap} {_fmt(lead[ap])} "
+        f"(trivial {_fmt(trivial[ap])}). All in %.\n\n"
+        "| run | " + " | ".join(lead) + " |\n|---|" + "---:|" * len(lead) + "\n"
+    )
+    for label, r in runs.items():
+        text += f"| {label} | " + " | ".join(_fmt(v) for v in lead_numbers(r).values()) + " |\n"
+    for radius in RADII_M:
+        block = report["objects_within"][radius_key(radius)]
+        lines = [
+            "| object | F1 | AP | precision | recall | TP | FP | FN | true instances |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for name in OBJECT_CLASSES:
+            c = block["classes"][name]
+            lines.append(
+                f"| {name} | {_fmt(c['f1'])} | {_fmt(c['ap'])} | {_fmt(c['precision'])} | {_fmt(c['recall'])} "
+                f"| {c['tp']} | {c['fp']} | {c['fn']} | {c['support']} |"
+            )
+        lines.append(
+            f"| **mean** | {_fmt(block['mean_f1'])} | {_fmt(block['mean_ap'])} | {_fmt(block['mean_precision'])} "
+            f"| {_fmt(block['mean_recall'])} | | | | |"
+        )
+        text += f"\n### Within {radius:g} m\n\n" + "\n".join(lines) + "\n"
+    return text
 
 
 def headline_text(report: dict) -> str:
@@ -169,8 +208,10 @@ def report_markdown(report: dict, baselines: list[dict] = ()) -> str:
         + headline_markdown(report, baselines)
         + "\n![per-class average precision of each run](figures/ap.png)\n\n"
         "![ground truth against prediction, objects at the calibrated thresholds](figures/rasters.png)\n\n"
-        "## Run\n\n"
     )
+    if "objects_within" in report:
+        top += "## Objects within a distance\n\n" + objects_markdown(report, baselines) + "\n"
+    top += "## Run\n\n"
     head = (
         f"- data: `{report['data']}`, test split `{report['split']}` ({report['num_test_tiles']} tiles)\n"
         f"- mapper: `{report['mapper']}` ({report.get('mapper_weights', 'pretrained')} weights); head trained on "
@@ -310,9 +351,10 @@ def rebuild(
 ) -> dict:
     """Rebuild a fine-tuning run's figures, report.md and report.json from its saved outputs; returns the report.
 
-    The metrics are recomputed from predictions/*.npz alone (objects at head.json's thresholds; the trivial row
-    from its recorded majority surface); report.json keeps its run information and gets the recomputed numbers
-    (a note is printed when they differ). ``baselines``: other run folders shown beside
+    The metrics are recomputed from predictions/*.npz alone (objects and their instances at head.json's
+    thresholds; the trivial row from its recorded majority surface); report.json keeps its run information and
+    gets the recomputed numbers (a note is printed when they differ; a report of an older version gains
+    ``objects_within`` and the current version). ``baselines``: other run folders shown beside
     this one. A sweep folder (sweep.json, no report.json) gets its table and figure rebuilt instead
     (:func:`rebuild_sweep`), and the result is ``{"sweep": rows}``.
     """
@@ -328,7 +370,8 @@ def rebuild(
         run.predictions, thresholds, None if majority is None else SURFACE_CLASSES.index(majority)
     )
     report = {**old, **build_report(metrics, trivial, num_test_tiles=n)}
-    if any(old.get(k) != report.get(k) for k in ("classes", "calibrated", "trivial", "mean_recall", "num_test_tiles")):
+    keys = ("classes", "calibrated", "objects_within", "trivial", "mean_recall", "num_test_tiles")
+    if any(old.get(k) != report.get(k) for k in keys):
         print("note: report.json differed from its predictions; rewritten from predictions/")
     reports = [FinetuneRun(Path(b)).report() for b in baselines]
     write_report(run.root, report, reports, tiles=tiles, tsne_per_class=tsne_per_class, seed=seed)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from snapseg.geo.tiles import Tile
 from snapseg.infra.errors import InputError
 
 from .datamodule import CachedTileDataset
@@ -17,8 +18,17 @@ from .metrics import AGGREGATION, SemanticMetrics, headline, trivial_metrics
 from .thresholds import ObjectThresholds
 
 REPORT_FORMAT = "snapseg.finetune.report"
-REPORT_VERSION = 2  # 2: average precision, calibrated object thresholds, the trivial row
-PREDICTION_KEYS = ("surface", "surface_probs", "object_probs", "gt_surface", "gt_objects", "valid", "valid_objects")
+REPORT_VERSION = 3  # 2: average precision, calibrated object thresholds, the trivial row; 3: objects_within
+PREDICTION_KEYS = (
+    "surface",
+    "surface_probs",
+    "object_probs",
+    "gt_surface",
+    "gt_objects",
+    "valid",
+    "valid_objects",
+    "tile",
+)
 
 
 def read_prediction(p: Path) -> dict[str, np.ndarray]:
@@ -40,8 +50,9 @@ def read_prediction(p: Path) -> dict[str, np.ndarray]:
 def metrics_from_predictions(
     pred_dir: Path, thresholds: ObjectThresholds | None = None, majority_surface: int | None = None
 ) -> tuple[SemanticMetrics, int, dict | None]:
-    """Re-accumulate the metrics from a predictions folder alone -> (metrics with objects at ``thresholds``,
-    number of tiles, the trivial row of ``majority_surface`` on the same GT, or None without it)."""
+    """Re-accumulate the metrics from a predictions folder alone -> (metrics with objects at ``thresholds``, their
+    instances matched in each file's ``tile``, number of tiles, the trivial row of ``majority_surface`` on the same
+    GT, or None without it)."""
     files = sorted(Path(pred_dir).glob("*.npz"))
     if not files:
         raise InputError(pred_dir, "no prediction files (*.npz) here")
@@ -49,6 +60,10 @@ def metrics_from_predictions(
     gts = []
     for p in files:
         z = read_prediction(p)
+        try:
+            tile = Tile.from_array(z["tile"])
+        except (TypeError, ValueError) as e:
+            raise InputError(p, f"not a tile [cx, cy, yaw, L, W, cell]: {e}") from None
         metrics.update(
             z["surface"],
             z["surface_probs"],
@@ -57,8 +72,9 @@ def metrics_from_predictions(
             z["object_probs"],
             z["gt_objects"],
             z["valid_objects"],
+            tile,
         )
-        gts.append((z["gt_surface"], z["valid"], z["gt_objects"], z["valid_objects"]))
+        gts.append((z["gt_surface"], z["valid"], z["gt_objects"], z["valid_objects"], tile))
     trivial = None if majority_surface is None else trivial_metrics(gts, majority_surface)
     return metrics, len(files), trivial
 
@@ -68,13 +84,14 @@ def trivial_row(test: CachedTileDataset, majority_surface: int) -> dict:
     gts = []
     for t in test.tiles:
         valid, valid_objects = t.scored()
-        gts.append((t.surface, valid, t.objects, valid_objects))
+        gts.append((t.surface, valid, t.objects, valid_objects, t.tile))
     return trivial_metrics(gts, majority_surface)
 
 
 def build_report(metrics: SemanticMetrics, trivial: dict | None = None, **info) -> dict:
-    """The report.json document: info fields, the metric summary (all 10 classes), its ``headline`` (mean AP,
-    calibrated mean F1, mean recall) and the ``trivial`` row (:func:`finetune.metrics.trivial_metrics`, with
+    """The report.json document: info fields, the metric summary (all 10 classes; ``objects_within`` when the
+    metrics were given tiles), its ``headline`` (mean AP, calibrated mean F1, mean recall, object F1 @ 1 m) and
+    the ``trivial`` row (:func:`finetune.metrics.trivial_metrics`, with
     its own headline) when given."""
     m = metrics.compute()
     report = {"format": REPORT_FORMAT, "version": REPORT_VERSION, "aggregation": AGGREGATION, **info, **m}

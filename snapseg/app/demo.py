@@ -77,6 +77,8 @@ def _finetune(
             str(a.train_fraction),
             "--preset",
             "cpu",  # validation every 100 steps; the budget below replaces its 3 minutes
+            "--frozen-cache",  # the frozen ImageNet units' outputs of pretraining, localization and other heads
+            str(PretrainRun(o / "pretrain").frozen_cache),
             *extra,
             *budget,
         ]
@@ -166,6 +168,8 @@ def _localize_args(a: argparse.Namespace, o: Path, m: float) -> list[str]:
         "multi,streetview,aerial",
         "--random-control",
         "--imagenet-control",
+        "--frozen-cache",
+        str(PretrainRun(o / "pretrain").frozen_cache),
         # 5k hypotheses + coarse-to-fine refinement, voting at 10 deg bins (localize.run.PRESETS)
         "--preset",
         "cpu",
@@ -425,6 +429,7 @@ def _summary(out: Path, times: dict[str, float]) -> dict:
 
 
 def _print_summary(summary: dict) -> None:
+    from finetune.instances import lead_numbers
     from snapseg.data.classes import CLASSES
 
     runs = summary["finetune"]
@@ -432,6 +437,10 @@ def _print_summary(summary: dict) -> None:
     print("\nsemantic maps        " + "".join(f"{m:>12}" for m in runs))
     for key, name in HEADLINE:
         print(f"  {name:<18} " + "".join(f"      {fmt((r or {}).get('headline', {}).get(key))}" for r in runs.values()))
+    print("\nobject instances     " + "".join(f"{m:>12}" for m in runs))
+    for name in lead_numbers({}):
+        vals = [lead_numbers(r or {})[name] for r in runs.values()]
+        print(f"  {name:<18} " + "".join(f"      {fmt(v)}" for v in vals))
     print("\nper-class AP         " + "".join(f"{m:>12}" for m in runs) + "   support")
     for c in CLASSES:
         vals = [(r or {}).get("classes", {}).get(c, {}) for r in runs.values()]

@@ -1,9 +1,10 @@
 """The demo's static report page, DIR/report/index.html, from the stages' saved outputs.
 
 The page leads with the answer: one sentence and one table (the fine-tuned heads and the trivial row by mean
-AP, calibrated mean F1 and the paper's mean recall, the numbers of summary.json), the per-class AP chart of
-the runs and the pretrained head's predicted against GT rasters. Figures are copied into DIR/report/figures/
-so the folder can be moved or shared as a whole. The folder is built beside its place and swapped in whole
+AP, calibrated mean F1 and the paper's mean recall, the numbers of summary.json), the objects found within a
+distance (object F1 @ 1 m first, beside the instance AP), the per-class AP chart of the runs and the pretrained
+head's predicted against GT rasters. Figures are copied into DIR/report/figures/ so the folder can be moved or
+shared as a whole. The folder is built beside its place and swapped in whole
 (snapseg.infra.atomic.atomic_dir): a killed run leaves the previous report or the new one, never a mix.
 """
 
@@ -13,8 +14,9 @@ import shutil
 from pathlib import Path
 
 from finetune.figures import class_bars
+from finetune.instances import HEADLINE_RADIUS_M, lead_numbers, radius_key
 from finetune.report import save_figure
-from snapseg.data.classes import CLASSES
+from snapseg.data.classes import CLASSES, OBJECT_CLASSES
 from snapseg.infra.atomic import atomic_dir
 
 from .html_report import Section, Table, write_page
@@ -59,6 +61,40 @@ def headline_table(summary: dict) -> Table:
         rows,
         "Semantic maps on the test split: mean average precision (threshold-free), mean F1 with objects at "
         "thresholds calibrated on val, and the paper's mean recall; trivial = the best constant prediction",
+    )
+
+
+def objects_table(summary: dict) -> Table:
+    """The objects found within a distance of each run and the trivial row: object F1 @ 1 m, its instance AP,
+    then the same at the other radii (report.json's ``objects_within``; a dash where a report has none)."""
+    return Table(
+        ["run", *lead_numbers({})],
+        [[m, *lead_numbers(r).values()] for m, r in _runs(summary).items()],
+        "Objects found within a distance on the test split: instances (8-connected components at the calibrated "
+        "thresholds) matched one to one to the true instances by centroid; mean F1 and instance AP over the "
+        "object classes",
+    )
+
+
+def _object_class_table(summary: dict) -> Table:
+    """Per object class, each run's F1 and instance AP within the headline radius, and the true instances."""
+    runs = _runs(summary)
+    key = radius_key(HEADLINE_RADIUS_M)
+    rows = []
+    for c in OBJECT_CLASSES:
+        cells = [((r.get("objects_within") or {}).get(key) or {}).get("classes", {}).get(c, {}) for r in runs.values()]
+        support = next((x.get("support") for x in cells if x), None)
+        rows.append([c, *(x.get("f1") for x in cells), *(x.get("ap") for x in cells), support])
+    return Table(
+        [
+            "object",
+            *(f"F1 @ {HEADLINE_RADIUS_M:g} m ({m})" for m in runs),
+            *(f"AP @ {HEADLINE_RADIUS_M:g} m ({m})" for m in runs),
+            "true instances",
+        ],
+        rows,
+        f"Objects found within {HEADLINE_RADIUS_M:g} m per class on the test split (instances accumulated over "
+        "all test tiles)",
     )
 
 
@@ -200,7 +236,12 @@ def write_demo_report(out: Path, summary: dict) -> Path:
                 )
             )
         sections = [
-            Section("Semantic maps", headline_sentence(summary), [headline_table(summary)], lead_figs),
+            Section(
+                "Semantic maps",
+                headline_sentence(summary),
+                [headline_table(summary), objects_table(summary)],
+                lead_figs,
+            ),
             Section(
                 "Pipeline",
                 "Synthetic city -> rasters -> pretraining -> localization -> fine-tuning.",
@@ -217,7 +258,7 @@ def write_demo_report(out: Path, summary: dict) -> Path:
                 data_figs,
             ),
             Section("Pretraining", tables=_pretrain_table(summary)),
-            Section("Semantic mapping", tables=[_class_table(summary)]),
+            Section("Semantic mapping", tables=[_class_table(summary), _object_class_table(summary)]),
         ]
         for stage, title in FIGURE_SOURCES:
             tables = _localization_tables(summary.get("localization")) if stage == "localize" else []

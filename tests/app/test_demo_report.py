@@ -1,13 +1,13 @@
 """The demo page's lead (snapseg.app.demo_report) on a hand-made summary: the headline table is summary.json's
-numbers, the sentence states the ratio to the trivial row, runs that did not run are left out, and the page
-starts with them."""
+numbers, the sentence states the ratio to the trivial row, runs that did not run are left out, the objects
+found within a distance follow (object F1 @ 1 m first), and the page starts with them."""
 
 from pathlib import Path
 
 import numpy as np
 
 from helpers.page_tables import FMT, tables
-from snapseg.app.demo_report import headline_sentence, headline_table, write_demo_report
+from snapseg.app.demo_report import headline_sentence, headline_table, objects_table, write_demo_report
 from snapseg.data.classes import CLASSES
 
 
@@ -49,6 +49,26 @@ def test_headline_table_and_sentence_are_the_summary_numbers():
     assert "Each frozen control shows one init seed (random: fresh (seed 3))" in headline_sentence(summary)
 
 
+OBJECT_COLUMNS = ["object F1 @ 1 m", "object AP @ 1 m", "object F1 @ 0.5 m", "object AP @ 0.5 m"]
+
+
+def _with_objects(summary: dict) -> dict:
+    """The pretrained report with an objects_within block (the others have none, as reports before it)."""
+    pole = {"f1": 0.5, "ap": 0.4, "support": 6}
+    summary["finetune"]["pretrained"]["objects_within"] = {
+        "1m": {"mean_f1": 0.3, "mean_ap": 0.2, "classes": {"pole": pole}},
+        "0.5m": {"mean_f1": 0.1, "mean_ap": 0.05, "classes": {}},
+    }
+    return summary
+
+
+def test_objects_table_leads_with_object_f1_at_1m():
+    table = objects_table(_with_objects(_summary()))
+    assert table.header == ["run", *OBJECT_COLUMNS]
+    assert table.rows[0] == ["pretrained", 0.3, 0.2, 0.1, 0.05] and table.rows[1] == ["random", None, None, None, None]
+    assert [r[0] for r in table.rows] == ["pretrained", "random", "scratch", "trivial"]
+
+
 def test_page_leads_with_the_headline(tmp_path):
     from matplotlib.figure import Figure
 
@@ -57,9 +77,12 @@ def test_page_leads_with_the_headline(tmp_path):
     fig.add_subplot().imshow(np.zeros((2, 2)))
     (out / "finetune-pretrained" / "figures").mkdir(parents=True)
     fig.savefig(out / "finetune-pretrained" / "figures" / "rasters.png")
-    summary = _summary()
+    summary = _with_objects(_summary())
     page = Path(write_demo_report(out, summary)).read_text()
-    first = tables(page)[0]
+    first, objects = tables(page)[:2]
+    assert objects[0] == ["run", *OBJECT_COLUMNS] and objects[1] == ["pretrained", *map(FMT, (0.3, 0.2, 0.1, 0.05))]
+    (per_class,) = [t for t in tables(page) if t[0][0] == "object"]
+    assert per_class[0][1] == "F1 @ 1 m (pretrained)" and per_class[2][:2] == ["pole", FMT(0.5)]
     for row in first[1:]:
         h = summary["finetune"][row[0]]["headline"]
         assert row[1:] == [FMT(h["mean_ap"]), FMT(h["calibrated_mean_f1"]), FMT(h["mean_recall"])]

@@ -1,5 +1,6 @@
 """End to end on the tiny synthetic city: every output is written, the mapper stays frozen, the numbers
-in report.json are reproduced exactly from predictions/*.npz alone, inputs are checked."""
+in report.json (the objects found within a distance included) are reproduced exactly from predictions/*.npz
+alone, inputs are checked."""
 
 import json
 import shutil
@@ -172,6 +173,18 @@ def test_pretrained_run_writes_everything_and_stays_frozen(city, tmp_path, loade
     assert json.loads((out / "report.json").read_text()) == report
     assert "baseline" in (out / "report.md").read_text()
     check_report_figures(out / "figures", figs.figures, num_tiles=2, num_reports=2, trained=False)
+    # the objects found within a distance are recomputed with the rest; a report written before them (version 2)
+    # is rebuilt with them, equal to the run's own, and a note says the numbers differed
+    assert report["version"] == 3 and set(report["objects_within"]) == {"rule", "radii_m", "1m", "0.5m"}
+    assert report["headline"]["object_f1_1m"] == report["objects_within"]["1m"]["mean_f1"]
+    assert "## Objects within a distance" in (out / "report.md").read_text()
+    old = {k: v for k, v in report.items() if k != "objects_within"} | {"version": 2}
+    old["trivial"] = {k: v for k, v in report["trivial"].items() if k not in ("objects_within", "headline")}
+    (out / "report.json").write_text(json.dumps(old))
+    capsys.readouterr()
+    assert main(["report", "--run", str(out)]) == 0
+    assert "differed from its predictions" in capsys.readouterr().out
+    assert json.loads((out / "report.json").read_text()) == report
 
     # a head.json whose thresholds are of other classes is refused in one line (exit 2); one without loads at 0.5
     doc = json.loads((out / "head.json").read_text())

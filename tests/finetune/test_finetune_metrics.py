@@ -8,9 +8,11 @@ import pytest
 import torch
 from sklearn.metrics import average_precision_score
 
+from finetune.instances import label_instances
 from finetune.metrics import SemanticMetrics, summarize_semantics, trivial_metrics
 from finetune.thresholds import DEFAULT_THRESHOLD, ObjectThresholds, best_f1_threshold, read_thresholds
 from snapseg.data.classes import CLASSES, NUM_OBJECT, NUM_SURFACE, OBJECT_CLASSES, SURFACE_CLASSES
+from snapseg.geo.tiles import Tile
 from snapseg.infra.errors import InputError
 
 N = 255
@@ -245,7 +247,8 @@ def test_calibrated_counts_use_the_thresholds():
 
 def test_trivial_row_by_hand():
     split = _random_split(3)
-    gts = [(gt, valid, ogt, ovalid) for _, _, gt, valid, _, ogt, ovalid in split]
+    tile = Tile(0.0, 0.0, 0.0, 9 * 0.2, 6 * 0.2, 0.2)
+    gts = [(gt, valid, ogt, ovalid, tile) for _, _, gt, valid, _, ogt, ovalid in split]
     r = trivial_metrics(gts, majority_surface=2)
     gt = np.concatenate([t[2][t[3]] for t in split])
     ogt = np.concatenate([t[5][t[6]] for t in split])
@@ -262,6 +265,12 @@ def test_trivial_row_by_hand():
     # 3 surfaces with support at recall 0, 1 at 1, 4 objects at 1
     assert r["mean_recall"] == pytest.approx(5 / 8)
     assert r["calibrated"]["mean_f1"] == pytest.approx(r["mean_f1"])
+    # the constant's object instances: the components of each tile's scored cells, against the true ones
+    predicted = sum(label_instances(t[6])[1] for t in split)
+    for k, name in enumerate(OBJECT_CLASSES):
+        c = r["objects_within"]["1m"]["classes"][name]
+        assert c["tp"] + c["fp"] == predicted
+        assert c["support"] == sum(label_instances(t[5][..., k] & t[6])[1] for t in split)
 
 
 def test_thresholds_documents_round_trip_and_refuse_other_classes(capsys):

@@ -133,6 +133,7 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     # prediction files alone reproduce the numbers exactly
     again, n, trivial = metrics_from_predictions(tmp_path / "predictions", thresholds, 0)
     assert n == 2 and again.compute() == {k: report[k] for k in again.compute()}
+    assert "objects_within" in again.compute() and report["headline"]["object_f1_1m"] is not None
     assert trivial == {k: v for k, v in report["trivial"].items() if k != "headline"}
     z = np.load(tmp_path / "predictions" / "seg10__t0.npz", allow_pickle=False)
     assert z["surface"].dtype == np.uint8 and z["objects"].dtype == bool and z["objects"].shape == (R, W, 5)
@@ -168,6 +169,9 @@ def test_training_learns_keeps_best_and_reports(tiles, tmp_path, monkeypatch):
     assert set(doc["classes"]) == set(CLASSES)
     md = (tmp_path / "report.md").read_text()
     assert all(c in md for c in CLASSES) and "| class | pretrained | random | scratch |" in md
+    objects = md.split("## Objects within a distance")[1].split("## Run")[0]
+    assert "| run | object F1 @ 1 m | object AP @ 1 m |" in objects and "| trivial (constant) |" in objects
+    assert "### Within 1 m" in objects and "### Within 0.5 m" in objects
     check_report_figures(tmp_path / "figures", spy.figures, num_tiles=2, num_reports=3, trained=True)
 
 
@@ -200,6 +204,7 @@ def test_a_constant_head_gets_exactly_the_trivial_row(tiles, tmp_path):
     report = build_report(write_predictions(head, test, tmp_path / "p", thresholds), trivial_row(test, majority))
     assert _numbers(report) == _numbers(report["trivial"])
     assert report["headline"] == report["trivial"]["headline"]
+    assert report["objects_within"] == report["trivial"]["objects_within"]  # the same instances, scores aside
     # ... and those are the constant's numbers by formula: AP = positive rate, F1 = 2p / (1 + p), recall 1
     scored = [t.scored() for t in test.tiles]
     gt_o = np.concatenate([t.objects[vo] for t, (_, vo) in zip(test.tiles, scored)])
