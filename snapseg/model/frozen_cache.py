@@ -146,12 +146,13 @@ class PrefixRunner:
         self._digest: tuple[tuple, str] | None = None
 
     def digest(self) -> str:
-        """Digest of the prefix's architecture and weights, recomputed only when a tensor of it changed."""
-        modules = nn.ModuleList(self.backbone.units[: self.units])
-        state = modules.state_dict()
-        stamp = tuple((t.data_ptr(), t._version, str(t.device)) for t in state.values())
+        """Digest of the prefix's architecture and weights, recomputed only when a tensor of it was replaced or
+        changed in place (its storage or version counter moved)."""
+        units = self.backbone.units[: self.units]
+        tensors = [t for u in units for m in u.modules() for t in (*m._parameters.values(), *m._buffers.values())]
+        stamp = tuple((t.data_ptr(), t._version) for t in tensors if t is not None)
         if self._digest is None or self._digest[0] != stamp:
-            self._digest = (stamp, f"{self.arch}:{self.units}:{module_digest(modules)}")
+            self._digest = (stamp, f"{self.arch}:{self.units}:{module_digest(nn.ModuleList(units))}")
         return self._digest[1]
 
     def __call__(self, images: Tensor, cache: FrozenPrefixCache) -> tuple[list[Tensor], Tensor]:
