@@ -3,6 +3,7 @@ recall, beside the trivial constant row) vs pretraining time.
 
   python bench/bench_learning_curve.py --out OUT [--data CITY] [--minutes 2,5,10,20,40] [--seed 0]
                                       [--backbones bit_resnet,efficientnet_lite0]
+                                      [--set mapper.backbone_frozen_stages=5 ... --name last-stage]
 
 For every backbone B and budget M: `snapseg pretrain --preset cpu --max-minutes M` (ground-level backbone B as
 `snapseg demo --backbone B` sets it: EfficientNet-Lite with its ImageNet weights, BiT from scratch; the aerial
@@ -33,7 +34,12 @@ from snapseg.app.demo import backbone_settings, pretrain_config  # noqa: E402
 from snapseg.cli import main as snapseg  # noqa: E402
 
 VARIANTS = ("multi", "streetview", "aerial")
-FT_METRICS = (("mean_ap", "mean AP"), ("calibrated_mean_f1", "calibrated mean F1"), ("mean_recall", "mean recall"))
+FT_METRICS = (
+    ("mean_ap", "mean AP"),
+    ("calibrated_mean_f1", "calibrated mean F1"),
+    ("mean_recall", "mean recall"),
+    ("object_f1_1m", "object F1 @ 1 m"),
+)
 
 
 def _run(argv: list[str]) -> None:
@@ -47,7 +53,7 @@ def _json(path: Path) -> dict:
 
 
 def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
-    tag = f"{backbone}-{minutes:g}min"
+    tag = f"{args.name or backbone}-{minutes:g}min"
     # the ImageNet-init control applies when an encoder starts from weights (the cpu preset's aerial one does)
     imagenet = pretrain_config("cpu", backbone).mapper.has_backbone_weights
     run, loc = out / f"pretrain-{tag}", out / f"localize-{tag}"
@@ -66,8 +72,10 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 "--max-steps",
                 str(args.max_steps),
                 *backbone_settings(backbone),
+                *(a for kv in args.set for a in ("--set", kv)),
             ]
         )
+    cache = ["--frozen-cache", str(run / "frozen-cache")]  # the frozen units' outputs pretraining computed
     controls = _control_rows(out, backbone)
     if not (loc / "summary.json").is_file():
         _run(
@@ -91,6 +99,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 str(args.queries),
                 "--figures",
                 "0",
+                *cache,
             ]
         )
     ft = {}
@@ -117,6 +126,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                     "--train-fraction",
                     "0.5",
                     "--quiet",
+                    *cache,
                 ]
             )
         ft[mode] = _json(folder / "report.json")
@@ -125,6 +135,8 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
     steps, val = _training_log(run)
     return {
         "backbone": backbone,
+        "name": args.name or backbone,
+        "settings": args.set,
         "minutes": minutes,
         "steps": steps,
         "best_step": best,
@@ -198,7 +210,7 @@ def table(rows: list[dict]) -> str:
         rec = [loc.get(k, {}).get("recall", {}).get("2.5m_5deg") for k, _ in LOC_ROWS]
         ft_cells = [" / ".join(f(ft.get(m, {}).get(k)) for m in FT_MODES) for k, _ in FT_METRICS]
         lines.append(
-            f"| {r.get('backbone', 'bit_resnet')} | {r['minutes']:g} | {r['steps']} ({r['best_step']}) | "
+            f"| {r.get('name', r.get('backbone', 'bit_resnet'))} | {r['minutes']:g} | {r['steps']} ({r['best_step']}) | "
             f"{v.get('loss')} ({v.get('loss_chance')}) | {v.get('point_rank')} | "
             + " | ".join("n/a" if c is None else f"{c:.2f}%" for c in rec)
             + " | "
@@ -271,6 +283,8 @@ def main() -> None:
         default="bit_resnet,efficientnet_lite0",
         help="ground-level backbones run side by side (EfficientNet-Lite with its ImageNet weights)",
     )
+    p.add_argument("--set", action="append", default=[], help="pretraining setting KEY=VALUE (repeatable)")
+    p.add_argument("--name", default=None, help="label of these settings in folder names and tables (the backbone)")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     data = args.data

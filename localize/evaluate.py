@@ -13,7 +13,7 @@ import itertools
 import math
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -22,6 +22,7 @@ from snapseg.data.dataset import DatasetReader, Query
 from snapseg.data.tensors import ViewTensors, gt_pose
 from snapseg.data.tile_inputs import TileInputs, ViewSelection, tile_inputs
 from snapseg.geo.geometry import Pose2
+from snapseg.infra.errors import InputError
 from snapseg.model import NeuralMap, QueryBEV
 
 from .records import QueryRecord, closest_view
@@ -44,6 +45,7 @@ class EvalPlan:
     min_view_overlap: float = 0.0  # share of a view's ground frustum inside the tile to map it (0: any)
     max_queries: int | None = None  # evenly spread subset of the split's queries
     sequence: int = 1  # frames per query: the query and those before it of its sequence (localize.sequences)
+    map_cell: float | None = None  # cell of the maps, metres (None: each tile's own)
 
 
 def select_queries(reader: DatasetReader, split: str, max_queries: int | None) -> list[Query]:
@@ -113,6 +115,11 @@ def tile_maps(
     inputs = tile_inputs(
         reader, segment_id, tile_id, view_selection(plan), variant_inputs(plan.variants), queries=queries
     )
+    if plan.map_cell is not None:
+        try:
+            inputs = replace(inputs, tile=replace(inputs.tile, cell=plan.map_cell))
+        except ValueError as e:
+            raise InputError("--map-cell", f"{plan.map_cell} m for tile {segment_id}/{tile_id}: {e}") from None
     maps = variant_maps(mapper, inputs, plan.variants, device)
     if on_map is not None:
         for v, (nm, _) in maps.items():

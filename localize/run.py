@@ -52,6 +52,8 @@ class LocalizeConfig:
     mask_out_of_map: bool = False  # score query points off the map or on invalid cells as 0 (else: border)
     log_temperature: float | None = None  # sampling log inverse temperature (None: the run's trained value)
     map_views: int | None = None  # map views per tile (None: the run's)
+    # cell of the maps localized against, metres (None: each tile's own; e.g. 0.8, the cpu preset's train_cell)
+    map_cell: float | None = None
     view_margin: float | None = None  # metres around a tile where map views may stand (None: the run's)
     max_queries: int | None = None  # evaluate an evenly spread subset of this many queries
     # also localize with a frozen mapper of the run's config and fresh weights (seed: seed), first solver and
@@ -169,6 +171,7 @@ def eval_plan(opts: LocalizeConfig, run: RunSettings) -> EvalPlan:
         c.min_view_overlap,
         opts.max_queries,
         opts.sequence,
+        opts.map_cell,
     )
 
 

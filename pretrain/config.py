@@ -72,6 +72,11 @@ class PretrainConfig:
     queries_per_map: int = 1  # queries of the tile aligned with each map built (the paper: 1)
     view_queries: int = 0  # held-out map views of the map capture added as extra queries at train time
     train_cell: float | None = None  # cell size of training and validation maps (None: the tile's)
+    # the last ``fine_cell_share`` of training (of its steps or time budget, whichever is further) builds its
+    # training maps at ``fine_cell`` metres instead (None: never), nearer the tile's cell that fine-tuning reads;
+    # validation stays at train_cell, so its losses compare across the run
+    fine_cell: float | None = None
+    fine_cell_share: float = 0.0
     query_z_jitter: float = 2.0  # query height planes shift by U(-j, j) metres at train
     photometric_jitter: float = 0.0  # per-image colour/brightness/contrast/gamma jitter at train (+-share; paper: 0)
     num_workers: int = 4
@@ -101,6 +106,10 @@ class PretrainConfig:
             raise ValueError("need queries_per_map >= 1, view_queries >= 0 and map_views >= 1")
         if self.train_cell is not None and self.train_cell < self.mapper.cell - 1e-9:
             raise ValueError("train_cell must be >= the mapper's cell")
+        if self.fine_cell is not None and self.fine_cell < self.mapper.cell - 1e-9:
+            raise ValueError("fine_cell must be >= the mapper's cell")
+        if not 0 <= self.fine_cell_share <= 1:
+            raise ValueError("fine_cell_share must be in [0, 1]")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> PretrainConfig:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import lightning as L
 import torch
@@ -12,7 +13,7 @@ from snapseg.infra.checkpoints import rng_states, set_rng_states
 from snapseg.model import NeuralMapper
 
 from .config import PretrainConfig
-from .datamodule import Example
+from .datamodule import Example, map_tile
 from .objective import PoseObjective
 
 VAL_PREFIXES = ("val", "trainval")  # validation dataloader 0: the val split; 1: train maps scored the same way
@@ -89,7 +90,14 @@ class PretrainModule(L.LightningModule):
         return loss
 
     def training_step(self, batch: list[Example], batch_idx: int) -> torch.Tensor:
-        return self._step(batch, True, "train")
+        return self._step(self.train_grid(batch), True, "train")
+
+    def train_grid(self, batch: list[Example]) -> list[Example]:
+        """The batch on the grid of this step: ``fine_cell`` over the last ``fine_cell_share`` of training."""
+        cfg = self.config
+        if cfg.fine_cell is None or self.progress(self.global_step) < 1 - cfg.fine_cell_share:
+            return batch
+        return [replace(ex, tile=map_tile(ex.tile, cfg.fine_cell)) for ex in batch]
 
     def validation_step(self, batch: list[Example], batch_idx: int, dataloader_idx: int = 0) -> None:
         g = torch.Generator(device=self.device).manual_seed(self.config.seed * 100_003 + batch_idx)

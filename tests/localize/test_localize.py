@@ -6,6 +6,7 @@ bookkeeping are tested independently of the learned mapper).
 import csv
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -28,6 +29,7 @@ from localize.records import closest_view
 from localize.solvers import SolverConfig, estimate_pose, map_as_query, map_to_map_gt
 from snapseg.geo.geometry import Pose3
 from snapseg.geo.tiles import Tile
+from snapseg.infra.errors import InputError
 from snapseg.model import query_grid
 
 
@@ -65,6 +67,22 @@ def test_evaluate_localizes_every_query_with_both_solvers_and_variants(dataset):
         assert r.err_m < 0.3 and r.err_deg < 2.5, r  # within the 0.2 m / 0.25 deg grid quantisation
         assert r.platform == "backpack" and r.gap_days == pytest.approx(30.0, abs=1e-3)
         assert r.closest_view_m > 0 and 0 <= r.closest_view_deg <= 180
+
+
+def test_maps_on_another_cell_still_localize(dataset):
+    """--map-cell: every map is built on that grid of the same tile, and the poses come out in the same frame."""
+    from snapseg.data.dataset import DatasetReader
+
+    cells = []
+    solver = SolverConfig("ransac", num_poses=500, log_temperature=3.0, xy_range=0.8, deg_range=5.0)
+    plan = EvalPlan([solver], ["multi"], "test", map_views=20, map_cell=2 * TILE.cell)
+    recs = list(evaluate(DatasetReader(dataset), FieldMapper(), plan, on_map=lambda *a: cells.append(a[-1].tile)))
+    assert [(t.cell, t.shape, t.cx, t.yaw) for t in cells] == [
+        (2 * TILE.cell, (TILE.shape[0] // 2, TILE.shape[1] // 2), TILE.cx, TILE.yaw)
+    ]
+    assert len(recs) == 3 and all(r.err_m < 0.5 and r.err_deg < 2.5 for r in recs)
+    with pytest.raises(InputError, match="--map-cell"):
+        list(evaluate(DatasetReader(dataset), FieldMapper(), replace(plan, map_cell=0.37)))
 
 
 def test_variant_maps_equal_maps_built_from_their_inputs_alone(tmp_path):
