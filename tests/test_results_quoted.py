@@ -1,0 +1,35 @@
+"""The numbers docs quote come from one place: each bench's results file under bench/results/, rendered by the
+bench's own table function, appears verbatim in the docs that quote it."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# results file -> (the bench script that wrote it, the docs that quote its table)
+QUOTED = {"frozen_cache.json": ("bench_frozen_cache.py", ("docs/benchmarks.md",))}
+
+
+def _bench(script: str, monkeypatch):
+    spec = importlib.util.spec_from_file_location(script.removesuffix(".py"), ROOT / "bench" / script)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("results", sorted(QUOTED))
+def test_docs_quote_the_results_file(results, monkeypatch):
+    script, docs = QUOTED[results]
+    table = _bench(script, monkeypatch).table(json.loads((ROOT / "bench" / "results" / results).read_text()))
+    for doc in docs:
+        assert table in (ROOT / doc).read_text(), f"{doc} does not quote bench/results/{results} as it is now"
+
+
+def test_every_results_file_is_quoted():
+    assert {p.name for p in (ROOT / "bench" / "results").glob("*.json")} == set(QUOTED)
