@@ -74,11 +74,13 @@ def bench_gather(repeats: int) -> None:
 
 
 def bench_maps(data: Path, repeats: int) -> None:
-    seconds = [time_maps(data, PretrainConfig.preset("cpu")) for _ in range(repeats)]
-    print(
-        f"neural map (cpu preset, mean of a train, val and test tile): median {statistics.median(seconds):.2f} s, "
-        f"range {min(seconds):.2f}-{max(seconds):.2f} s over {repeats} runs"
-    )
+    times = [time_maps(data, PretrainConfig.preset("cpu")) for _ in range(repeats)]
+    for kind in ("cold", "warm"):
+        seconds = [getattr(t, kind) for t in times]
+        print(
+            f"neural map (cpu preset, mean of a train, val and test tile; {kind} frozen-prefix cache): median "
+            f"{statistics.median(seconds):.2f} s, range {min(seconds):.2f}-{max(seconds):.2f} s over {repeats} runs"
+        )
 
 
 def main() -> None:

@@ -266,14 +266,15 @@ def price_fixed_work(args: argparse.Namespace, out: Path, planned: list[Stage], 
     if not weights:
         planned[:] = [s for s in planned if s.name != "finetune-imagenet"]
     work = city_work(out / "data", args.train_fraction, args.max_queries, controls=1 + weights)
-    map_s = time_maps(out / "data", cfg)
-    fixed = fixed_seconds(work, map_s)
+    maps = time_maps(out / "data", cfg)
+    fixed = fixed_seconds(work, maps)
     for st in planned:
         st.fixed_s = fixed.get(st.name, st.fixed_s)
     total = fixed_total(planned)
     train_s = left_s - total
     print(
-        f"plan: {total / 60:.1f} min of fixed work on this machine (a neural map {map_s:.2f} s; "
+        f"plan: {total / 60:.1f} min of fixed work on this machine (a neural map {maps.cold:.2f} s, "
+        f"{maps.warm:.2f} s from the frozen-prefix cache; "
         f"{work.queries} localization queries), {max(train_s, 0) / 60:.1f} min left for training",
         flush=True,
     )
@@ -286,7 +287,8 @@ def price_fixed_work(args: argparse.Namespace, out: Path, planned: list[Stage], 
             flush=True,
         )
     return {
-        "map_seconds": round(map_s, 3),
+        "map_seconds": round(maps.cold, 3),
+        "cached_map_seconds": round(maps.warm, 3),
         "work": asdict(work),
         "fixed_seconds": {k: round(v, 1) for k, v in fixed.items()},
     }

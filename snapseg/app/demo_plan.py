@@ -3,7 +3,8 @@ city and priced by neural maps timed here.
 
 A stage's fixed work is tile maps, localization solves and an overhead (start-up, validation rounds,
 predictions, reports). The maps are counted from the city's splits. The mean time of the map of a train, a
-val and a test tile, built by a fresh mapper of the pretraining preset's config, prices a map on this machine;
+val and a test tile, built by a fresh mapper of the pretraining preset's config, cold and warm (its frozen
+backbone units computed, or read from the frozen-prefix cache that the stages share), prices a map on this machine;
 the solves and overheads, measured on the project machine, are scaled by its ratio to the same mean there.
 Localization builds three modality variants per tile for the pretrained mapper and one multi-modal map per
 control, each from fewer views.
@@ -24,6 +25,7 @@ from pretrain.config import PretrainConfig
 from snapseg.data.dataset import DatasetReader
 from snapseg.data.tile_inputs import ViewSelection, tile_inputs
 from snapseg.model import NeuralMapper
+from snapseg.model.frozen_cache import FrozenPrefixCache
 
 # measured on the project machine (2-core AMD EPYC VM, idle), the cpu presets on the default city, 2026-12-20
 REF_MAP_S = 1.5  # :func:`time_maps` (bench/bench_lifting.py --data: median 1.51 s, range 1.40-1.54 s)
@@ -62,42 +64,62 @@ def city_work(data: Path, train_fraction: float, max_queries: int | None, contro
     )
 
 
-def time_maps(data: Path, cfg: PretrainConfig) -> float:
-    """Seconds of a neural map on this machine: over the first tile of a train, a val and a test segment (train
-    tiles, seen by more captures, take longer), the mean of each tile's faster of two builds (single builds on
-    a shared VM vary by half), by a fresh mapper of the pretraining config ``cfg``, after one warm-up build."""
+@dataclass(frozen=True)
+class MapTimes:
+    """Seconds of a neural map on this machine: ``cold``, its frozen backbone units computed (an image no stage
+    has encoded yet), and ``warm``, read from the frozen-prefix cache (an image pretraining or localization
+    already encoded with the same frozen units)."""
+
+    cold: float
+    warm: float
+
+
+def time_maps(data: Path, cfg: PretrainConfig) -> MapTimes:
+    """Map seconds on this machine (:class:`MapTimes`): over the first tile of a train, a val and a test segment
+    (train tiles, seen by more captures, take longer), the mean of each tile's faster of two builds (single
+    builds on a shared VM vary by half), by a fresh mapper of the pretraining config ``cfg``, after one warm-up
+    build; cold builds each start from an empty frozen-prefix cache, warm ones from a full one."""
     mapper = NeuralMapper.fresh(cfg.mapper, seed=0).eval()
     reader = DatasetReader(data)
     selection = ViewSelection(cfg.view_margin, cfg.min_view_overlap)
     segs = [reader.segment(i) for split in ("train", "val", "test") for i in reader.splits.get(split, [])[:1]]
     inputs = [tile_inputs(reader, g.id, g.tiles[0].id, selection, mapper.config.modalities) for g in segs]
 
-    def build_s(x) -> float:
+    def build_s(x, cache: FrozenPrefixCache) -> float:
+        mapper.use_frozen_cache(cache)
         t0 = time.perf_counter()
         with torch.no_grad():
             mapper.build_map(x.tile, x.views, x.aerial)
         return time.perf_counter() - t0
 
-    build_s(inputs[0])
-    return sum(min(build_s(x), build_s(x)) for x in inputs) / len(inputs)
+    build_s(inputs[0], FrozenPrefixCache())
+    cold = [min(build_s(x, FrozenPrefixCache()), build_s(x, FrozenPrefixCache())) for x in inputs]
+    full = FrozenPrefixCache()
+    warm = [min(build_s(x, full), build_s(x, full)) for x in inputs]
+    return MapTimes(sum(cold) / len(cold), sum(warm) / len(warm))
 
 
-def fixed_seconds(work: CityWork, map_s: float) -> dict[str, float]:
-    """Expected seconds each training stage spends outside its training budget, with maps at ``map_s``."""
-    k = map_s / REF_MAP_S
-    m = STAGE_MAP_SHARE * map_s
+def fixed_seconds(work: CityWork, maps: MapTimes) -> dict[str, float]:
+    """Expected seconds each training stage spends outside its training budget, with maps at ``maps``: cold
+    where no stage encoded the images with the same frozen units before (localization's maps, the random-init
+    control), warm where pretraining or localization did (the heads on the pretrained and ImageNet-init mappers,
+    and the scratch mapper, whose frozen units are the ImageNet start's)."""
+    k = maps.cold / REF_MAP_S
+    cold, warm = STAGE_MAP_SHARE * maps.cold, STAGE_MAP_SHARE * maps.warm
     head_maps = work.train_tiles + work.val_tiles + work.test_tiles
-    # one map per query tile and mapper: the streetview and aerial variants are fused from the multi map's planes
-    localize_maps = work.query_tiles * (1 + work.controls) * LOCALIZE_MAP_SHARE
-    frozen_head = head_maps * m + REF_OVERHEAD_S["finetune"] * k
+    # one map per query tile and mapper: the streetview and aerial variants are fused from the multi map's planes;
+    # the ImageNet-init control (a second control) reads the pretrained mapper's frozen outputs
+    localize_maps = (
+        work.query_tiles * LOCALIZE_MAP_SHARE * (cold * (1 + min(work.controls, 1)) + warm * (work.controls > 1))
+    )
     return {
         "pretrain": REF_OVERHEAD_S["pretrain"] * k,
-        "localize": localize_maps * m
+        "localize": localize_maps
         + work.queries * (3 + work.controls) * REF_SOLVE_S * k
         + REF_OVERHEAD_S["localize"] * k,
-        "finetune-pretrained": frozen_head,
-        "finetune-random": frozen_head,
-        "finetune-imagenet": frozen_head,
+        "finetune-pretrained": head_maps * warm + REF_OVERHEAD_S["finetune"] * k,
+        "finetune-random": head_maps * cold + REF_OVERHEAD_S["finetune"] * k,
+        "finetune-imagenet": head_maps * warm + REF_OVERHEAD_S["finetune"] * k,
         # a scratch run maps its train tiles inside its training budget, val and test after it
-        "finetune-scratch": (work.val_tiles + work.test_tiles) * m + REF_OVERHEAD_S["finetune-scratch"] * k,
+        "finetune-scratch": (work.val_tiles + work.test_tiles) * warm + REF_OVERHEAD_S["finetune-scratch"] * k,
     }

@@ -4,7 +4,7 @@ splitting what is left after them by share."""
 import pytest
 
 from snapseg.app.demo import Stage, _stages, fixed_total, stage_minutes
-from snapseg.app.demo_plan import REF_MAP_S, CityWork, fixed_seconds
+from snapseg.app.demo_plan import REF_MAP_S, CityWork, MapTimes, fixed_seconds
 
 
 def _stage(name, share, fixed_s, at_least=None):
@@ -29,16 +29,18 @@ def test_a_stage_held_to_another_wall_time():
 
 
 def test_fixed_seconds_count_maps_solves_and_overheads():
-    """Maps on a machine twice as slow as the project machine: 2 x every reference time."""
+    """Maps on a machine twice as slow as the project machine: 2 x every reference time; warm maps (frozen units
+    read from the cache) take a quarter of that."""
     work = CityWork(train_tiles=10, val_tiles=4, test_tiles=6, query_tiles=3, queries=12, controls=2)
-    f = fixed_seconds(work, 2 * REF_MAP_S)
-    m = 0.8 * 2 * REF_MAP_S  # a map inside a stage: 0.8 of a timed one
-    assert f["finetune-pretrained"] == pytest.approx((10 + 4 + 6) * m + 2 * 25.0)
-    assert f["finetune-random"] == f["finetune-imagenet"] == f["finetune-pretrained"]
-    assert f["finetune-scratch"] == pytest.approx((4 + 6) * m + 2 * 41.0)  # its train maps are its training
-    # 3 tiles x (1 map for the 3 variants + 2 controls) maps of 0.7 (fewer views); 12 queries x 5 solves of
-    # 2 x 0.39 s
-    assert f["localize"] == pytest.approx(3 * 3.0 * 0.7 * m + 12 * 5 * 0.78 + 2 * 9.0)
+    f = fixed_seconds(work, MapTimes(2 * REF_MAP_S, 0.5 * REF_MAP_S))
+    cold, warm = 0.8 * 2 * REF_MAP_S, 0.8 * 0.5 * REF_MAP_S  # a map inside a stage: 0.8 of a timed one
+    assert f["finetune-pretrained"] == pytest.approx((10 + 4 + 6) * warm + 2 * 25.0)
+    assert f["finetune-imagenet"] == f["finetune-pretrained"]
+    assert f["finetune-random"] == pytest.approx((10 + 4 + 6) * cold + 2 * 25.0)  # other frozen units
+    assert f["finetune-scratch"] == pytest.approx((4 + 6) * warm + 2 * 41.0)  # its train maps are its training
+    # 3 tiles x (1 map for the 3 variants + the random control: cold; the ImageNet control: warm) of 0.7 (fewer
+    # views); 12 queries x 5 solves of 2 x 0.39 s
+    assert f["localize"] == pytest.approx(3 * 0.7 * (2 * cold + warm) + 12 * 5 * 0.78 + 2 * 9.0)
     assert f["pretrain"] == pytest.approx(2 * 22.0)
 
 
@@ -47,7 +49,7 @@ def test_priced_plan_spends_a_budget_that_holds_it(minutes):
     """Every stage at its priced cost (the default city's counts, maps at the reference speed): the plan
     spends the budget and no more, and the scratch baseline gets at least the pretrained head's wall time."""
     stages = _stages()
-    fixed = fixed_seconds(CityWork(28, 8, 16, 12, 48, 2), REF_MAP_S)
+    fixed = fixed_seconds(CityWork(28, 8, 16, 12, 48, 2), MapTimes(REF_MAP_S, REF_MAP_S))
     for st in stages:
         st.fixed_s = fixed.get(st.name, st.fixed_s)
     left, times = minutes * 60.0, {}
@@ -92,13 +94,13 @@ def test_price_fixed_work_sets_the_stages_costs_and_says_when_the_budget_is_too_
 
     work = CityWork(28, 8, 16, 15, 48, 2)
     monkeypatch.setattr(demo_plan, "city_work", lambda *a, **k: work)
-    monkeypatch.setattr(demo_plan, "time_maps", lambda *a, **k: 2 * REF_MAP_S)
+    monkeypatch.setattr(demo_plan, "time_maps", lambda *a, **k: MapTimes(2 * REF_MAP_S, REF_MAP_S))
     args = argparse.Namespace(
         backbone=None, pretrain_preset="cpu", train_fraction=0.5, max_queries=48, budget_minutes=14
     )
     stages = _stages()
     plan = demo.price_fixed_work(args, tmp_path, stages, left_s=13 * 60.0)
-    expected = fixed_seconds(work, 2 * REF_MAP_S)
+    expected = fixed_seconds(work, MapTimes(2 * REF_MAP_S, REF_MAP_S))
     assert plan["fixed_seconds"] == {k: round(v, 1) for k, v in expected.items()} and plan["work"]["queries"] == 48
     assert {s.name: s.fixed_s for s in stages if s.name in expected} == expected
     out = capsys.readouterr().out.splitlines()
