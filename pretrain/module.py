@@ -73,20 +73,27 @@ class PretrainModule(L.LightningModule):
             set_rng_states(checkpoint["rng_states"])
 
     def _step(self, batch: list[Example], train: bool, prefix: str, generator=None) -> torch.Tensor:
+        """The batch's loss (the mean over its examples); each metric is logged as a mean over the queries it
+        averages (``queries``, or ``view_queries`` for ``view_*``), so that an example with one query left over
+        weighs one query, not a map."""
         losses, metrics = [], {}
         for ex in batch:
             loss, m = self.objective(self.mapper, ex, train=train, generator=generator, step=self.global_step)
             losses.append(loss)
+            counts = {k: float(m.pop(k)) for k in ("queries", "view_queries")}
             for k, v in m.items():
-                metrics.setdefault(k, []).append(v.float())
+                w = counts["view_queries" if k.startswith("view_") else "queries"]
+                metrics.setdefault(k, []).append((v.float(), w))
         loss = torch.stack(losses).mean()
-        n = len(batch)
-        log = dict(batch_size=n, sync_dist=not train, add_dataloader_idx=False)
-        self.log(f"{prefix}/objective", loss, prog_bar=train, **log)
-        for k, v in metrics.items():
-            self.log(
-                f"{prefix}/{k}", torch.stack(v).mean(), prog_bar=k == "recall_2m_5deg" and prefix != "trainval", **log
-            )
+        log = dict(sync_dist=not train, add_dataloader_idx=False)
+        self.log(f"{prefix}/objective", loss, prog_bar=train, batch_size=len(batch), **log)
+        for k, items in metrics.items():
+            total = sum(w for _, w in items)
+            if total == 0:  # per-map values (temperature, cross-modal): a mean over maps
+                items, total = [(v, 1.0) for v, _ in items], len(items)
+            value = sum(v * w for v, w in items) / total
+            bar = k == "recall_2m_5deg" and prefix != "trainval"
+            self.log(f"{prefix}/{k}", value, prog_bar=bar, batch_size=max(1, round(total)), **log)
         return loss
 
     def training_step(self, batch: list[Example], batch_idx: int) -> torch.Tensor:

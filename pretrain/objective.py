@@ -113,7 +113,8 @@ class PoseObjective(nn.Module):
         self, mapper: NeuralMapper, ex: Example, train: bool, generator: torch.Generator | None = None, step: int = 0
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """Loss = mean over the example's queries; metrics averaged over its "query" queries, with
-        ``view_loss`` / ``view_recall_*`` for held-out map views."""
+        ``view_loss`` / ``view_recall_*`` for held-out map views, and the counts of both (``queries``,
+        ``view_queries``) that weigh them when examples are averaged."""
         cross = self.config.cross_modal_weight > 0
         nm = mapper.build_map(ex.tile, ex.views, ex.aerial, train=train, encode_dropped=cross)
         losses, per_source = [], {}
@@ -128,6 +129,8 @@ class PoseObjective(nn.Module):
         for k, v in _mean_metrics(per_source.get("map_view", [])).items():
             if k == "loss" or k.startswith("recall"):
                 metrics[f"view_{k}"] = v
+        metrics["queries"] = torch.tensor(float(len(per_source.get("query", []))))
+        metrics["view_queries"] = torch.tensor(float(len(per_source.get("map_view", []))))
         metrics["temperature"] = self.log_temperature.detach().exp()
         total = torch.stack(losses).mean()
         if cross and {"streetview", "aerial"} <= set(nm.planes):
