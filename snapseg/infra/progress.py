@@ -101,7 +101,7 @@ def bar(iterable: Iterable | None = None, *, enabled: bool = True, **kw: Any):
 
 def trainer_progress(enabled: bool) -> tuple[bool, list]:
     """(Lightning's enable_progress_bar, extra callbacks): its bar on a terminal, else a line every
-    LINE_SECONDS with the step and the logged losses."""
+    LINE_SECONDS with the step and the progress-bar metrics (the same as the bar shows)."""
     if not (enabled and bars_enabled()):
         return False, []
     if sys.stderr.isatty():
@@ -117,7 +117,10 @@ def trainer_progress(enabled: bool) -> tuple[bool, list]:
             if now - self.last < LINE_SECONDS and trainer.global_step < (trainer.max_steps or -1):
                 return
             self.last = now
-            vals = {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
+            # the metrics a stage marks for its progress bar (the losses, a recall), not every logged one
+            vals = {
+                k: float(v) for k, v in trainer.progress_bar_metrics.items() if getattr(v, "numel", lambda: 1)() == 1
+            }
             shown = ", ".join(f"{k} {v:.4g}" for k, v in sorted(vals.items()))
             print(
                 f"step {trainer.global_step}/{trainer.max_steps}" + (f": {shown}" if shown else ""),
