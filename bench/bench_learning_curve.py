@@ -4,6 +4,7 @@ recall, beside the trivial constant row) vs pretraining time.
   python bench/bench_learning_curve.py --out OUT [--data CITY] [--minutes 2,5,10,20,40] [--seed 0]
                                       [--backbones bit_resnet,efficientnet_lite0]
                                       [--set mapper.backbone_frozen_stages=5 ... --name last-stage]
+                                      [--pretrain-data MORE_SEGMENTS]
 
 For every backbone B and budget M: `snapseg pretrain --preset cpu --max-minutes M` (ground-level backbone B as
 `snapseg demo --backbone B` sets it: EfficientNet-Lite with its ImageNet weights, BiT from scratch; the aerial
@@ -62,7 +63,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
             [
                 "pretrain",
                 "--data",
-                str(data),
+                str(args.pretrain_data or data),
                 "--out",
                 str(run),
                 "--preset",
@@ -76,7 +77,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
             ]
         )
     cache = ["--frozen-cache", str(run / "frozen-cache")]  # the frozen units' outputs pretraining computed
-    controls = _control_rows(out, backbone)
+    controls = _control_rows(out, args.name or backbone)
     if not (loc / "summary.json").is_file():
         _run(
             [
@@ -159,10 +160,10 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
     }
 
 
-def _control_rows(out: Path, backbone: str) -> dict:
-    """The frozen controls' localization rows of an earlier budget of ``backbone`` ({} before the first): a control
-    is the run's config with fresh weights at a fixed seed, the same mapper at every budget."""
-    for path in sorted(out.glob(f"localize-{backbone}-*min/summary.json")):
+def _control_rows(out: Path, name: str) -> dict:
+    """The frozen controls' localization rows of an earlier budget of the settings ``name`` ({} before the first):
+    a control is the run's config with fresh weights at a fixed seed, the same mapper at every budget."""
+    for path in sorted(out.glob(f"localize-{name}-*min/summary.json")):
         rows = {k: v for k, v in _json(path).items() if k.startswith(("random-", "imagenet-"))}
         if rows:
             return rows
@@ -282,6 +283,9 @@ def main() -> None:
         "--backbones",
         default="bit_resnet,efficientnet_lite0",
         help="ground-level backbones run side by side (EfficientNet-Lite with its ImageNet weights)",
+    )
+    p.add_argument(
+        "--pretrain-data", type=Path, default=None, help="dataset to pretrain on (default: --data, which evaluates)"
     )
     p.add_argument("--set", action="append", default=[], help="pretraining setting KEY=VALUE (repeatable)")
     p.add_argument("--name", default=None, help="label of these settings in folder names and tables (the backbone)")
