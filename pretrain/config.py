@@ -72,11 +72,10 @@ class PretrainConfig:
     queries_per_map: int = 1  # queries of the tile aligned with each map built (the paper: 1)
     view_queries: int = 0  # held-out map views of the map capture added as extra queries at train time
     train_cell: float | None = None  # cell size of training and validation maps (None: the tile's)
-    # the last ``fine_cell_share`` of training (of its steps or time budget, whichever is further) builds its
-    # training maps at ``fine_cell`` metres instead (None: never), nearer the tile's cell that fine-tuning reads;
-    # validation stays at train_cell, so its losses compare across the run
+    # training maps of the last fine_cell_share of training on this finer grid, metres (None: never), nearer the
+    # tile's cell that fine-tuning reads; validation stays at train_cell, so its losses compare across the run
     fine_cell: float | None = None
-    fine_cell_share: float = 0.0
+    fine_cell_share: float = 0.0  # that share of the steps or of the time budget, whichever is further along
     query_z_jitter: float = 2.0  # query height planes shift by U(-j, j) metres at train
     photometric_jitter: float = 0.0  # per-image colour/brightness/contrast/gamma jitter at train (+-share; paper: 0)
     num_workers: int = 4
