@@ -181,18 +181,20 @@ class MapperConfig:
 PRESETS: dict[str, dict] = {
     "paper": {},
     "cpu": dict(
-        # ImageNet EfficientNet-Lite0, frozen whole: its features already match across captures, and no backward
-        # through it (measured against BiT from scratch in docs/benchmarks.md, "Pretrained backbones")
+        # ImageNet EfficientNet-Lite0 (against BiT from scratch: docs/benchmarks.md, "Pretrained backbones"),
+        # frozen but for its last stage (stride 16, 112 channels), which trains on top of the cached frozen
+        # outputs: 10 minutes reach val loss 2.27 nats below chance and 22.9% multi-modal localization, against
+        # 14.01 / 10.4% in 5 minutes frozen whole (docs/benchmarks.md, "The learning curve with frozen means frozen")
         backbone="efficientnet_lite0",
         backbone_weights="imagenet",
-        backbone_frozen_stages=6,  # the stem and all 5 stages of the 3 FPN levels
+        backbone_frozen_stages=5,  # the stem and the first 4 of the 5 stages of the 3 FPN levels
         image_scale=1.0,
-        # the aerial encoder on the same weights, frozen the same way: mean AP of the semantic head 0.41 against
-        # 0.32 with a width-8 BiT from scratch, at the same step time (docs/benchmarks.md, "The aerial encoder on
+        # the aerial encoder on the same weights, frozen the same way (mean AP of the semantic head 0.41 against
+        # 0.32 with a width-8 BiT from scratch, at the same step time: docs/benchmarks.md, "The aerial encoder on
         # ImageNet weights")
         aerial_backbone="efficientnet_lite0",
         aerial_weights="imagenet",
-        aerial_frozen_stages=6,
+        aerial_frozen_stages=5,
         aerial_blocks=[1, 1, 1],  # used by aerial_backbone=bit_resnet: the width-8 BiT of before
         aerial_width=8,
         feature_dim=48,
