@@ -1,4 +1,5 @@
-"""Pretraining step time of the `cpu` preset: today's code against the code before the frozen-prefix cache.
+"""Pretraining step time of the `cpu` preset with both encoders frozen whole (the preset of 124c407): today's code
+against the code before the frozen-prefix cache.
 
   python bench/bench_frozen_cache.py --data CITY --old-tree DIR [--steps 24] [--rounds 3] [--threads 1]
 
@@ -27,11 +28,13 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "frozen_cache.json"
 MODES = ("before", "uncached", "cached")
+FROZEN = 6  # frozen units of both Lite0 encoders: all of them
 
 
 def cpu_name() -> str:
@@ -52,6 +55,8 @@ def worker(data: Path, steps: int, cached: bool, threads: int) -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     cfg = PretrainConfig.preset("cpu")
+    # the same settings in both trees: the cpu preset of 124c407, both encoders frozen whole
+    cfg.mapper = replace(cfg.mapper, backbone_frozen_stages=FROZEN, aerial_frozen_stages=FROZEN)
     module = PretrainModule(cfg)
     if cached:
         from snapseg.model.frozen_cache import FrozenPrefixCache
@@ -104,7 +109,8 @@ def summarize(rounds: list[dict[str, dict]], meta: dict) -> dict:
 def table(results: dict) -> str:
     """The markdown table docs/benchmarks.md quotes."""
     lines = [
-        f"`cpu` preset, {results['steps']} steps x 2 passes, {results['threads']} torch thread(s), "
+        f"`cpu` preset with both Lite0 encoders frozen whole, {results['steps']} steps x 2 passes, "
+        f"{results['threads']} torch thread(s), "
         f"{results['cpu']}, median of {len(results['rounds'])} interleaved rounds:",
         "",
         "| code | s per step | steps per minute vs before |",
