@@ -31,6 +31,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_frozen_cache import cpu_name  # noqa: E402  (bench/ is the script's folder)
+
 from snapseg.app.demo import backbone_settings, pretrain_config  # noqa: E402
 from snapseg.cli import main as snapseg  # noqa: E402
 
@@ -160,6 +162,22 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
     }
 
 
+RESULTS = Path(__file__).resolve().parent / "results" / "learning_curve.json"
+
+
+def add_results(data: Path, rows: list[dict]) -> None:
+    """Merge ``rows`` into bench/results/learning_curve.json (a row of the same settings and budget is replaced)."""
+    old = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"budgets": []}
+    key = lambda r: (r["name"], r["minutes"])  # noqa: E731
+    new = {key(r) for r in rows}
+    merged = [r for r in old["budgets"] if key(r) not in new] + rows
+    merged.sort(key=lambda r: (r["name"], r["minutes"]))
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    tmp = RESULTS.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"data": str(data), "cpu": cpu_name(), "budgets": merged}, indent=2) + "\n")
+    tmp.replace(RESULTS)
+
+
 def _control_rows(out: Path, name: str) -> dict:
     """The frozen controls' localization rows of an earlier budget of the settings ``name`` ({} before the first):
     a control is the run's config with fresh weights at a fixed seed, the same mapper at every budget."""
@@ -219,6 +237,15 @@ def table(rows: list[dict]) -> str:
             + " |"
         )
     return "\n".join(lines) + "\n"
+
+
+def results_table(results: dict) -> str:
+    """The table of a results file ({"data", "budgets": rows}, bench/results/learning_curve.json) as docs quote
+    it."""
+    return (
+        f"City: {Path(results['data']).name}; one torch thread per run, two runs at a time, 2-core {results['cpu']}.\n\n"
+        + table(results["budgets"])
+    )
 
 
 def figure(rows: list[dict], path: Path) -> None:
@@ -289,6 +316,9 @@ def main() -> None:
     )
     p.add_argument("--set", action="append", default=[], help="pretraining setting KEY=VALUE (repeatable)")
     p.add_argument("--name", default=None, help="label of these settings in folder names and tables (the backbone)")
+    p.add_argument(
+        "--results", action="store_true", help="also add the rows to bench/results/learning_curve.json (docs quote it)"
+    )
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     data = args.data
@@ -300,6 +330,8 @@ def main() -> None:
     minutes = [float(m) for m in args.minutes.split(",") if m.strip()]
     rows = [budget(args.out, data, b, m, args) for b in args.backbones.split(",") for m in minutes]
     (args.out / "curve.json").write_text(json.dumps({"data": str(data), "budgets": rows}, indent=2) + "\n")
+    if args.results:
+        add_results(data, rows)
     md = table(rows)
     (args.out / "curve.md").write_text(md)
     figure(rows, args.out / "curve.png")
