@@ -11,8 +11,11 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-# results file -> (the bench script that wrote it, the docs that quote its table)
-QUOTED = {"frozen_cache.json": ("bench_frozen_cache.py", ("docs/benchmarks.md",))}
+# results file -> (the bench script that wrote it, its function that renders the table, the docs that quote it)
+QUOTED = {
+    "frozen_cache.json": ("bench_frozen_cache.py", "table", ("docs/benchmarks.md",)),
+    "learning_curve.json": ("bench_learning_curve.py", "results_table", ("docs/benchmarks.md",)),
+}
 
 
 def _bench(script: str, monkeypatch):
@@ -25,8 +28,9 @@ def _bench(script: str, monkeypatch):
 
 @pytest.mark.parametrize("results", sorted(QUOTED))
 def test_docs_quote_the_results_file(results, monkeypatch):
-    script, docs = QUOTED[results]
-    table = _bench(script, monkeypatch).table(json.loads((ROOT / "bench" / "results" / results).read_text()))
+    script, render, docs = QUOTED[results]
+    monkeypatch.syspath_prepend(str(ROOT / "bench"))  # a bench imports its neighbours as a script does
+    table = getattr(_bench(script, monkeypatch), render)(json.loads((ROOT / "bench" / "results" / results).read_text()))
     for doc in docs:
         assert table in (ROOT / doc).read_text(), f"{doc} does not quote bench/results/{results} as it is now"
 
