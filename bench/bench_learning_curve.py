@@ -57,6 +57,8 @@ def _json(path: Path) -> dict:
 
 def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
     tag = f"{args.name or backbone}-{minutes:g}min"
+    seed = args.run_seed
+    control = backbone + (f"-seed{seed}" if seed else "")  # the controls' fine-tuning folders of this run seed
     # the ImageNet-init control applies when an encoder starts from weights (the cpu preset's aerial one does)
     imagenet = pretrain_config("cpu", backbone).mapper.has_backbone_weights
     run, loc = out / f"pretrain-{tag}", out / f"localize-{tag}"
@@ -76,6 +78,7 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 str(args.max_steps),
                 *backbone_settings(backbone),
                 *(a for kv in args.set for a in ("--set", kv)),
+                *(["--set", f"seed={seed}"] if seed else []),
             ]
         )
     cache = ["--frozen-cache", str(run / "frozen-cache")]  # the frozen units' outputs pretraining computed
@@ -102,15 +105,18 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
                 str(args.queries),
                 "--figures",
                 "0",
+                "--seed",  # RANSAC sampling and the random-init control's weights
+                str(seed),
                 *cache,
             ]
         )
     ft = {}
-    modes = [("pretrained", []), ("random", ["--random-init"])] + (
+    # the ImageNet-init control starts as pretraining did (its seed); the random-init one is drawn from the run seed
+    modes = [("pretrained", []), ("random", ["--random-init", "--init-seed", str(seed)])] + (
         [("imagenet", ["--imagenet-init"])] if imagenet else []
     )
     for mode, flag in modes:
-        folder = out / f"finetune-{mode}-{tag if mode == 'pretrained' else backbone}"
+        folder = out / f"finetune-{mode}-{tag if mode == 'pretrained' else control}"
         if not (folder / "report.json").is_file():
             _run(
                 [
@@ -139,6 +145,8 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
     return {
         "backbone": backbone,
         "name": args.name or backbone,
+        "city": data.name,
+        "run_seed": seed,
         "settings": args.set,
         "minutes": minutes,
         "steps": steps,
@@ -165,16 +173,16 @@ def budget(out: Path, data: Path, backbone: str, minutes: float, args) -> dict:
 RESULTS = Path(__file__).resolve().parent / "results" / "learning_curve.json"
 
 
-def add_results(data: Path, rows: list[dict]) -> None:
+def add_results(rows: list[dict]) -> None:
     """Merge ``rows`` into bench/results/learning_curve.json (a row of the same settings and budget is replaced)."""
     old = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"budgets": []}
-    key = lambda r: (r["name"], r["minutes"])  # noqa: E731
+    key = lambda r: (r["city"], r["name"], r["minutes"], r["run_seed"])  # noqa: E731
     new = {key(r) for r in rows}
     merged = [r for r in old["budgets"] if key(r) not in new] + rows
-    merged.sort(key=lambda r: (r["name"], r["minutes"]))
+    merged.sort(key=key)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     tmp = RESULTS.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"data": str(data), "cpu": cpu_name(), "budgets": merged}, indent=2) + "\n")
+    tmp.write_text(json.dumps({"cpu": cpu_name(), "budgets": merged}, indent=2) + "\n")
     tmp.replace(RESULTS)
 
 
@@ -216,20 +224,20 @@ def table(rows: list[dict]) -> str:
     """One line per (backbone, budget): validation, R@2.5m/5deg of every localization row, and each fine-tuning
     metric for the pretrained mapper, its frozen controls and the trivial constant."""
     head = (
-        "| backbone | minutes | steps (best) | best val loss (chance) | val point rank | "
+        "| settings | city | seed | minutes | steps (best) | best val loss (chance) | val point rank | "
         + " | ".join(f"R@2.5m/5° {label}" for _, label in LOC_ROWS)
         + " | "
         + " | ".join(f"fine-tune {name}: " + " / ".join(FT_MODES) for _, name in FT_METRICS)
         + " |"
     )
-    lines = [head, "|---|" + "---:|" * (4 + len(LOC_ROWS) + len(FT_METRICS))]
+    lines = [head, "|---|---|" + "---:|" * (5 + len(LOC_ROWS) + len(FT_METRICS))]
     f = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
     for r in rows:
         loc, ft, v = r["localization"], r["finetune"], r["val"]
         rec = [loc.get(k, {}).get("recall", {}).get("2.5m_5deg") for k, _ in LOC_ROWS]
         ft_cells = [" / ".join(f(ft.get(m, {}).get(k)) for m in FT_MODES) for k, _ in FT_METRICS]
         lines.append(
-            f"| {r.get('name', r.get('backbone', 'bit_resnet'))} | {r['minutes']:g} | {r['steps']} ({r['best_step']}) | "
+            f"| {r['name']} | {r['city']} | {r['run_seed']} | {r['minutes']:g} | {r['steps']} ({r['best_step']}) | "
             f"{v.get('loss')} ({v.get('loss_chance')}) | {v.get('point_rank')} | "
             + " | ".join("n/a" if c is None else f"{c:.2f}%" for c in rec)
             + " | "
@@ -240,10 +248,10 @@ def table(rows: list[dict]) -> str:
 
 
 def results_table(results: dict) -> str:
-    """The table of a results file ({"data", "budgets": rows}, bench/results/learning_curve.json) as docs quote
+    """The table of a results file ({"cpu", "budgets": rows}, bench/results/learning_curve.json) as docs quote
     it."""
     return (
-        f"City: {Path(results['data']).name}; one torch thread per run, two runs at a time, 2-core {results['cpu']}.\n\n"
+        f"One torch thread per run, two runs at a time, 2-core {results['cpu']}.\n\n"
         + table(results["budgets"])
     )
 
@@ -314,6 +322,12 @@ def main() -> None:
     p.add_argument(
         "--pretrain-data", type=Path, default=None, help="dataset to pretrain on (default: --data, which evaluates)"
     )
+    p.add_argument(
+        "--run-seed",
+        type=int,
+        default=0,
+        help="pretraining seed, RANSAC seed and the frozen controls' init seeds (use a --name per seed)",
+    )
     p.add_argument("--set", action="append", default=[], help="pretraining setting KEY=VALUE (repeatable)")
     p.add_argument("--name", default=None, help="label of these settings in folder names and tables (the backbone)")
     p.add_argument(
@@ -331,7 +345,7 @@ def main() -> None:
     rows = [budget(args.out, data, b, m, args) for b in args.backbones.split(",") for m in minutes]
     (args.out / "curve.json").write_text(json.dumps({"data": str(data), "budgets": rows}, indent=2) + "\n")
     if args.results:
-        add_results(data, rows)
+        add_results(rows)
     md = table(rows)
     (args.out / "curve.md").write_text(md)
     figure(rows, args.out / "curve.png")
