@@ -66,7 +66,8 @@ def best_val_loss(run: Path) -> tuple[float, int, float]:
 
 
 def run_variant(name: str, args) -> list[dict]:
-    from localize.run import LocalizeConfig, localize
+    from localize.config import LocalizeConfig
+    from localize.run import localize
     from pretrain.train import train
 
     run = args.out / name

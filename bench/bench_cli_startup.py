@@ -21,7 +21,7 @@ COMMANDS = ([], ["localize"], ["rasterize"], ["finetune"], ["pretrain"])
 
 
 def once(tree: Path, command: list[str]) -> float:
-    code = "import sys; from snapseg.cli import main; sys.exit(main())"
+    code = "import sys; from snapseg.app.cli import main; sys.exit(main())"
     start = time.perf_counter()
     subprocess.run([sys.executable, "-c", code, *command, "--help"], cwd=tree, check=True, stdout=subprocess.DEVNULL)
     return time.perf_counter() - start

@@ -30,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from finetune.options import FinetuneConfig  # noqa: E402
+from finetune.config import FinetuneConfig  # noqa: E402
 from finetune.pipeline import finetune  # noqa: E402
 from snapseg.data.classes import CLASSES  # noqa: E402
 from snapseg.data.outputs import FinetuneRun  # noqa: E402

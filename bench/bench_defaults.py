@@ -10,7 +10,7 @@ other flags than the paths:
     snapseg localize --data city --mapper run --out loc     # --preset cpu: 5k poses, coarse-to-fine
     snapseg finetune --data city --mapper run --out ft      # --preset cpu: 3 minutes, at most 1000 steps
 
-Each command runs as ``python -m snapseg.cli`` from this checkout. Prints a table: stage, wall seconds and
+Each command runs as ``python -m snapseg.app.cli`` from this checkout. Prints a table: stage, wall seconds and
 its result (pretraining: last validation loss vs its chance level; localization: R@2.5m/5deg per variant
 with the chance row; fine-tuning: mean AP / calibrated mean F1 / mean recall with the trivial row).
 """
@@ -32,7 +32,7 @@ def snapseg(*argv: str) -> float:
     """Run ``snapseg ARGV`` from this checkout; its wall seconds (a failure stops the benchmark)."""
     print("$ snapseg " + " ".join(argv), flush=True)
     t = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "snapseg.cli", *argv], cwd=ROOT, check=True)
+    subprocess.run([sys.executable, "-m", "snapseg.app.cli", *argv], cwd=ROOT, check=True)
     return time.perf_counter() - t
 
 

@@ -33,8 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_frozen_cache import cpu_name  # noqa: E402  (bench/ is the script's folder)
 
-from snapseg.app.demo import backbone_settings, pretrain_config  # noqa: E402
-from snapseg.cli import main as snapseg  # noqa: E402
+from snapseg.app.cli import main as snapseg  # noqa: E402
+from snapseg.app.demo_stages import backbone_overrides, pretrain_config  # noqa: E402
 
 VARIANTS = ("multi", "streetview", "aerial")
 FT_METRICS = (
@@ -43,6 +43,11 @@ FT_METRICS = (
     ("mean_recall", "mean recall"),
     ("object_f1_1m", "object F1 @ 1 m"),
 )
+
+
+def backbone_settings(backbone: str | None) -> list[str]:
+    """pretrain flags for ``--backbone``, as `snapseg demo --backbone` sets the mapper (demo_stages.backbone_overrides)."""
+    return [a for k, v in backbone_overrides(backbone).items() for a in ("--set", f"mapper.{k}={v}")]
 
 
 def _run(argv: list[str]) -> None:
@@ -250,10 +255,7 @@ def table(rows: list[dict]) -> str:
 def results_table(results: dict) -> str:
     """The table of a results file ({"cpu", "budgets": rows}, bench/results/learning_curve.json) as docs quote
     it."""
-    return (
-        f"One torch thread per run, two runs at a time, 2-core {results['cpu']}.\n\n"
-        + table(results["budgets"])
-    )
+    return f"One torch thread per run, two runs at a time, 2-core {results['cpu']}.\n\n" + table(results["budgets"])
 
 
 def figure(rows: list[dict], path: Path) -> None:

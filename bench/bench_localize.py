@@ -1,6 +1,6 @@
 """RANSAC + grid refinement vs exhaustive FFT voting at the same pose resolution, on the same maps.
 
-Maps: synthetic matching maps of a random smooth texture (localize.synthetic.synthetic_pair) on the paper's
+Maps: synthetic matching maps of a random smooth texture (tests/helpers/synthetic_pairs.py) on the paper's
 64 x 16 m tile at 0.2 m, a query frustum of SNAP's shape, a known pose per trial, query feature noise.
 Resolution: voting uses 0.2 m (the map cell) x 360/R deg with R = 1440 (0.25 deg, the refinement's step)
 by default; RANSAC uses N hypotheses + the paper's +-4 m / +-5 deg refinement at 0.2 m / 0.25 deg.
@@ -14,17 +14,21 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from localize.metrics import recall
-from localize.solvers import SolverConfig, estimate_pose
-from localize.synthetic import synthetic_pair
-from snapseg.geo.geometry import Pose2
-from snapseg.geo.tiles import Tile
-from snapseg.model import query_grid
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from helpers.synthetic_pairs import synthetic_pair  # noqa: E402  (tests/ holds the synthetic matching pairs)
+from localize.metrics import recall  # noqa: E402
+from localize.solvers import SolverConfig, estimate_pose  # noqa: E402
+from snapseg.geo.geometry import Pose2  # noqa: E402
+from snapseg.geo.tiles import Tile  # noqa: E402
+from snapseg.model import query_grid  # noqa: E402
 
 
 def main() -> None:

@@ -29,8 +29,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from finetune.config import FinetuneConfig  # noqa: E402
 from finetune.features import content_digest  # noqa: E402
-from finetune.options import FinetuneConfig  # noqa: E402
 from finetune.pipeline import finetune  # noqa: E402
 from snapseg.data.classes import CLASSES  # noqa: E402
 from snapseg.data.dataset import DatasetReader  # noqa: E402

@@ -74,7 +74,7 @@ def main() -> None:
 
     from rasterize import bin_points
     from rasterize.cli import run
-    from snapseg.cli import build_parser
+    from snapseg.app.cli import build_parser
     from snapseg.data.classes import get_class_map
     from snapseg.data.pointio import read_points
     from snapseg.geo.tiles import Tile

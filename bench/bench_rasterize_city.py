@@ -60,8 +60,8 @@ def street_lines() -> list[np.ndarray]:
 
 
 def write_tiles(path: Path, n: int) -> None:
-    from rasterize.tiles_along import tiles_along_lines
-    from rasterize.tiles_list import write_tiles_csv
+    from rasterize.stream.tiles_along import tiles_along_lines
+    from rasterize.stream.tiles_list import write_tiles_csv
 
     lines = street_lines()
     total = sum(float(np.hypot(*(ln[1] - ln[0]))) for ln in lines)
@@ -265,7 +265,7 @@ def exact_sample(files: list[Path], tiles_csv: Path, out: Path, k: int = 5) -> b
     """k tiles (the most populated) cell-exact against bin_points on all points of all files."""
     from rasterize import RasterResult, bin_points
     from rasterize.sources import PointSource, load_sources
-    from rasterize.tiles_list import read_tiles
+    from rasterize.stream.tiles_list import read_tiles
     from snapseg.data.classes import get_class_map
 
     tiles, _ = read_tiles(tiles_csv)

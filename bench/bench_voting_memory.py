@@ -2,7 +2,7 @@
 
 Tile: the paper's 64 x 16 m at 0.2 m (80 x 320 cells), Cm = 32 matching channels (the `cpu` and paper
 presets), SNAP's 16 m / 72 deg query frustum at 0.2 m (4,652 points, a 202 x 202 template), a synthetic
-matching pair (localize.synthetic.synthetic_pair). "after" = ``exhaustive_voting`` (templates streamed
+matching pair (tests/helpers/synthetic_pairs.py). "after" = ``exhaustive_voting`` (templates streamed
 ``chunk`` rotations at a time); "before" = the former all-at-once algorithm, the reference copy
 ``voting_all_at_once`` of tests/helpers/voting_reference.py (tested equal to the new one).
 
@@ -44,8 +44,8 @@ def child(algorithm: str, num_rotations: int, chunk: int) -> None:
     sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
     import torch
 
+    from helpers.synthetic_pairs import synthetic_pair
     from helpers.voting_reference import voting_all_at_once
-    from localize.synthetic import synthetic_pair
     from localize.voting import exhaustive_voting
     from snapseg.geo.geometry import Pose2
     from snapseg.geo.tiles import Tile

@@ -51,8 +51,9 @@ from pathlib import Path
 
 import torch
 
+from localize.config import LocalizeConfig
 from localize.evaluate import query_bev, solve
-from localize.run import LocalizeConfig, RunSettings, solver_configs
+from localize.run import RunSettings, solver_configs
 from localize.solvers import SolverConfig
 from pretrain.config import PretrainConfig
 from pretrain.datamodule import Example, QueryItem

@@ -9,6 +9,14 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+from snapseg.data.outputs import FinetuneSweep
+from snapseg.infra import settings as settings_io
+from snapseg.infra.errors import InputError
+from snapseg.infra.settings import add_preset_argument, add_settings_arguments
+
+from .config import MODES, PRESETS, FinetuneConfig
+from .head import WEIGHT_SCHEMES
+
 
 def _fractions(text: str) -> list[float]:
     try:
@@ -21,10 +29,6 @@ def _fractions(text: str) -> list[float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import add_preset_argument, add_settings_arguments
-
-    from .options import PRESETS, FinetuneConfig
-
     p.add_argument("--data", required=True, type=Path, help="dataset folder with rasters/ (snapseg rasterize --data)")
     p.add_argument("--mapper", required=True, type=Path, help="mapper run folder (mapper.json + mapper.safetensors)")
     p.add_argument("--out", required=True, type=Path, help="output run folder (an existing one is resumed)")
@@ -78,12 +82,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings(args: argparse.Namespace):
     """FinetuneConfig: --preset < --config (YAML/JSON, or a run's head.json) < flags < --set."""
-    from snapseg.infra import settings as settings_io
-    from snapseg.infra.errors import InputError
-
-    from .head import WEIGHT_SCHEMES
-    from .options import MODES, FinetuneConfig
-
     opts = settings_io.resolve(FinetuneConfig, args, settings_io.preset_base(FinetuneConfig, args), file_key="options")
     opts = replace(opts, progress=opts.progress and not getattr(args, "quiet", False))
     if opts.mode not in MODES:
@@ -102,8 +100,7 @@ def settings(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from snapseg.data.outputs import FinetuneSweep
-
+    # the stage (Lightning, the training pipeline, the report's figures) only when it runs
     from .pipeline import finetune
     from .report import headline_text
     from .sweep import sweep

@@ -140,7 +140,7 @@ def tsne_points(
 
 def tsne_figure(features: np.ndarray, class_ids: np.ndarray, seed: int = 0, max_iter: int = 500) -> Figure:
     """2D t-SNE of neural-map cells (N, C) coloured by GT class (paper Fig. 5, left)."""
-    from sklearn.manifold import TSNE
+    from sklearn.manifold import TSNE  # lazy: scikit-learn (2-4 s) only for the t-SNE figure
 
     fig = Figure(figsize=(6, 6), layout="constrained")
     ax = fig.add_subplot()

@@ -12,16 +12,17 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from snapseg.data.dataset import DatasetReader
 from snapseg.data.outputs import FinetuneRun
 from snapseg.infra.digests import module_digest
 from snapseg.model.frozen_cache import FrozenPrefixCache
 
 from .callbacks import KeepBest
+from .config import FinetuneConfig, check_options
 from .datamodule import CachedTileDataset, dataset_frequencies
-from .features import ViewChoice, extract_split, tile_key
+from .features import ViewChoice, extract_split, labelled_tiles, tile_key
 from .metrics import SemanticMetrics
 from .module import SemanticModule
-from .options import FinetuneConfig, check_options
 from .prediction import calibrate, save_head, write_predictions
 from .report import write_report
 from .scoring import build_report, trivial_row
@@ -37,6 +38,7 @@ from .training import (
     init_seed,
     load_mapper,
     plan_training,
+    select_train_tiles,
     semantic_module,
 )
 
@@ -53,7 +55,11 @@ class FinetuneResult:
     """What :func:`finetune` wrote: the run folder and its report.json document ({} on a DDP rank but 0)."""
 
     run: FinetuneRun
-    report: dict[str, Any]
+    report: dict[str, Any]  # report.json: per-class AP / F1 / recall / IoU, means, the run's information
+
+    @property
+    def root(self) -> Path:
+        return self.run.root
 
 
 @dataclass
@@ -213,3 +219,17 @@ def finetune(
     cache = features_dir if opts.mode != "scratch" else run.features
     ev = evaluate_head(trained, init_digest, opts, cache, train_set, val_set, run)
     return FinetuneResult(run, write_run(run, trained, opts, ev, splits_note))
+
+
+def run_tiles(data: Path | DatasetReader, opts: FinetuneConfig) -> dict[str, list[tuple[str, str]]]:
+    """The (segment, tile) pairs a run of ``opts`` on the dataset ``data`` (or its reader) trains, validates and
+    tests on, by role (train, val, test): the share of the train split it trains on (``opts.train_fraction``,
+    seeded by ``opts.seed``), every tile of the others, with the splits a small dataset's missing ones leave
+    (:func:`finetune.splits.settle_splits`). For pricing a run before it starts; reads no raster, but needs them
+    written (InputError naming the first missing one)."""
+    check_options(opts)
+    reader = data if isinstance(data, DatasetReader) else DatasetReader(data)
+    opts, _ = settle_splits(reader, opts)
+    items = {s: labelled_tiles(reader, s) for s in opts.splits}
+    _, val, test = opts.splits
+    return {"train": select_train_tiles(items, opts)[0], "val": items[val], "test": items[test]}

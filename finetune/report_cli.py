@@ -11,6 +11,9 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
+from snapseg.infra import settings as settings_io
+from snapseg.infra.settings import add_settings_arguments
+
 
 @dataclass
 class ReportOptions:
@@ -20,8 +23,6 @@ class ReportOptions:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import add_settings_arguments
-
     p.add_argument("--run", required=True, type=Path, help="run folder of `snapseg finetune` (or a --sweep folder)")
     p.add_argument(
         "--baseline",
@@ -34,13 +35,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def settings(args: argparse.Namespace) -> ReportOptions:
-    from snapseg.infra import settings as settings_io
-
     return settings_io.resolve(ReportOptions, args, ReportOptions())
 
 
 def run(args: argparse.Namespace) -> int:
-    from .report import headline_text, rebuild
+    from .report import headline_text, rebuild  # the report (torch, matplotlib) only when it runs
 
     o = settings(args)
     run_dir: Path = args.run

@@ -15,7 +15,7 @@ from pathlib import Path
 from snapseg.data.dataset import DatasetReader
 from snapseg.infra.errors import InputError
 
-from .options import FinetuneConfig
+from .config import FinetuneConfig
 
 DEFAULT_SPLITS = ("train", "val", "test")
 ROLES = ("train", "val", "test")  # what each of FinetuneConfig.splits does: trains, validates/calibrates, is scored
@@ -26,11 +26,11 @@ def tiled_splits(reader: DatasetReader) -> set[str]:
     return {s for s in reader.splits if any(seg.tiles for seg in reader.segments(s))}
 
 
-def settle_splits(data: Path, opts: FinetuneConfig) -> tuple[FinetuneConfig, str | None]:
+def settle_splits(data: Path | DatasetReader, opts: FinetuneConfig) -> tuple[FinetuneConfig, str | None]:
     """(``opts`` with the splits the run uses, the note line saying what stands in for a missing split, or
-    None when the splits are used as given). InputError (dataset.json) when no split can train or be scored,
-    or when a split named by ``--splits`` does not exist."""
-    reader = DatasetReader(data)
+    None when the splits are used as given) for the dataset at ``data`` (or its reader). InputError
+    (dataset.json) when no split can train or be scored, or when a split named by ``--splits`` does not exist."""
+    reader = data if isinstance(data, DatasetReader) else DatasetReader(data)
     index = Path(reader.root) / "dataset.json"
     have = tiled_splits(reader)
     splits = tuple(opts.splits)

@@ -10,7 +10,7 @@ from snapseg.data.outputs import FinetuneSweep
 from snapseg.infra.atomic import write_json
 from snapseg.model import NeuralMapper
 
-from .options import MODES, FinetuneConfig
+from .config import MODES, FinetuneConfig
 from .pipeline import finetune
 from .report import write_sweep_report
 from .scoring import SweepRow, sweep_row

@@ -25,11 +25,11 @@ from snapseg.infra.run_lifecycle import RunLifecycle
 from snapseg.model import NeuralMapper
 
 from .callbacks import KeepBest
+from .config import RUNTIME_OPTIONS, FinetuneConfig
 from .datamodule import CachedTileDataset, RawTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
 from .features import ViewChoice, extract_split, labelled_tiles, tile_key
 from .head import ClassWeights, HeadConfig, SemanticHead
 from .module import SemanticModule
-from .options import RUNTIME_OPTIONS, FinetuneConfig
 
 
 def check_mapper_run(path: Path) -> Path:

@@ -24,15 +24,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from snapseg.infra import settings as settings_io
+from snapseg.infra.errors import InputError
+from snapseg.infra.settings import add_preset_argument, add_settings_arguments
+
+from .config import PRESETS, LocalizeConfig
+
 # LocalizeConfig field -> flag(s): the first name is the one every subcommand shares
 FLAG_NAMES = {"solvers": ("solvers", "solver")}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import add_preset_argument, add_settings_arguments
-
-    from .run import PRESETS, LocalizeConfig
-
     p.add_argument("--data", type=Path, required=True, help="dataset folder")
     p.add_argument("--mapper", type=Path, required=True, help="pretraining run folder (or its mapper.json)")
     p.add_argument("--out", type=Path, required=True, help="output folder (written whole)")
@@ -51,17 +53,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def settings(args: argparse.Namespace):
-    from snapseg.infra import settings as settings_io
-
-    from .run import LocalizeConfig
-
     return settings_io.resolve(LocalizeConfig, args, settings_io.preset_base(LocalizeConfig, args))
 
 
 def run(args: argparse.Namespace) -> int:
-    from snapseg.infra.errors import InputError
-
-    from .run import localize
+    from .run import localize  # the evaluation (mapper, solvers, SfM baseline, report) only when it runs
 
     opts = settings(args)
     if args.out.exists() and not args.overwrite:

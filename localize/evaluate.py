@@ -29,7 +29,7 @@ from .records import QueryRecord, closest_view
 from .sequences import frames_world_T_cam, fuse_queries, relative_poses, sequence_frames
 from .solvers import SolverConfig, estimate_pose
 
-BASELINES = ("sfm-sift",)  # solvers outside the neural-map path: localize.sfm_baseline (SfM+SIFT, pycolmap)
+BASELINES = ("sfm-sift",)  # solvers outside the neural-map path: localize.sfm.baseline (SfM+SIFT, pycolmap)
 VARIANTS = {"multi": ("streetview", "aerial"), "streetview": ("streetview",), "aerial": ("aerial",)}
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from snapseg.model.map_colors import pca_rgb
 
@@ -15,8 +16,6 @@ from .records import QueryRecord
 
 def recall_figure(errors: dict[str, tuple[np.ndarray, np.ndarray]], max_m: float, max_deg: float):
     """Joint recall (%) vs the (scaled) thresholds, one curve per solver/modality name."""
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=(5.5, 4), layout="constrained")
     ax = fig.add_subplot()
     for name, (dt, dr) in errors.items():
@@ -34,8 +33,6 @@ def recall_figure(errors: dict[str, tuple[np.ndarray, np.ndarray]], max_m: float
 def map_figure(nmap, records: list[QueryRecord], title: str = ""):
     """A neural map (PCA-to-RGB, tile frame) with each query's GT (green) and predicted (red) camera
     position and heading (the optical axis, +y of the query gravity frame)."""
-    from matplotlib.figure import Figure
-
     tile = nmap.tile
     rgb = pca_rgb([(nmap.features.detach().cpu().numpy(), nmap.valid.cpu().numpy())], (2, 98))[0]
     aspect = tile.width / tile.length

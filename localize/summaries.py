@@ -21,7 +21,7 @@ def group_records(records: list[QueryRecord]) -> dict[str, list[QueryRecord]]:
 
 def mb_per_tile(records: list[QueryRecord], storage: dict[tuple[str, str, str], int]) -> float | None:
     """Mean map storage in MB (1e6 bytes) over the distinct tiles of ``records``; ``storage`` is keyed by
-    (segment, tile, modality variant) for neural maps (localize.sfm_baseline.neural_map_bytes: fp16 matching
+    (segment, tile, modality variant) for neural maps (localize.sfm.baseline.neural_map_bytes: fp16 matching
     map + 1-bit validity; the random-init control's maps have the same size) and by (segment, tile, solver)
     for a baseline (SfmMap.storage_bytes). None when no map of them was recorded."""
     keys = {(r.segment, r.tile, r.solver if r.solver in BASELINES else r.modality) for r in records}

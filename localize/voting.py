@@ -111,19 +111,6 @@ def rotated_chunks(t: Template, num_rotations: int, chunk: int) -> Iterator[tupl
             yield idx + k * q, torch.rot90(f0, -k, dims=(-2, -1)), torch.rot90(v0, -k, dims=(-2, -1))
 
 
-def rotated_templates(t: Template, num_rotations: int) -> tuple[Tensor, Tensor, Tensor]:
-    """All ``num_rotations`` templates at once (memory R x Cm x S x S; for inspection and tests,
-    ``exhaustive_voting`` streams ``rotated_chunks``) -> angles (R,) = 2 pi k / R, features (R, Cm, S, S),
-    valid (R, S, S)."""
-    angles = torch.arange(num_rotations, dtype=torch.float64) * (2 * math.pi / num_rotations)
-    cm, size, _ = t.features.shape
-    feats = t.features.new_empty(num_rotations, cm, size, size)
-    valid = torch.empty(num_rotations, size, size, dtype=torch.bool, device=t.features.device)
-    for idx, f, v in rotated_chunks(t, num_rotations, num_rotations):
-        feats[idx], valid[idx] = f, v
-    return angles, feats, valid
-
-
 @dataclass
 class VotingResult:
     """Best pose (tile_T_q, batch ()), its score, and the per-rotation best scores (R,)."""

@@ -10,17 +10,17 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+from snapseg.infra import settings as settings_io
 from snapseg.infra.errors import InputError
+from snapseg.infra.settings import add_preset_argument, add_settings_arguments
+
+from .config import PRESETS, PretrainConfig
 
 # PretrainConfig field -> flag, where the flag uses the name every subcommand shares
 FLAG_NAMES = {"num_workers": "workers", "val_every_steps": "val_every", "log_every_steps": "log_every"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import add_preset_argument, add_settings_arguments
-
-    from .config import PRESETS, PretrainConfig
-
     p.add_argument("--data", required=True, type=Path, help="dataset folder (snapseg format)")
     p.add_argument("--out", required=True, type=Path, help="run folder (created; an existing one is resumed)")
     add_preset_argument(
@@ -55,10 +55,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings(args: argparse.Namespace):
     """The run's PretrainConfig: --preset < --config (e.g. a run's pretrain.json) < flags < --set."""
-    from snapseg.infra import settings as settings_io
-
-    from .config import PretrainConfig
-
     cfg = settings_io.resolve(PretrainConfig, args, settings_io.preset_base(PretrainConfig, args))
     if args.modalities:
         mods = [m.strip() for m in args.modalities.split(",") if m.strip()]
@@ -74,7 +70,7 @@ def settings(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from .train import train
+    from .train import train  # the stage (Lightning) only when it runs
 
     config = settings(args)
     result = train(

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import lightning as L
@@ -44,10 +44,22 @@ RUNTIME_KEYS = frozenset(
 
 @dataclass
 class PretrainResult:
-    """What :func:`train` wrote (``run``) and the Trainer that fitted it (its step and logged metrics)."""
+    """What :func:`train` wrote (``run``), the optimizer steps it reached and the values the Trainer logged last;
+    ``trainer`` is the fitted Trainer itself (its module and callbacks, for tests and benches)."""
 
     run: PretrainRun
-    trainer: L.Trainer
+    steps: int
+    metrics: dict[str, float]  # the last logged scalars: val/loss, val/loss_chance, val/point_rank, train/loss, ...
+    trainer: L.Trainer | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def root(self) -> Path:
+        return self.run.root
+
+
+def last_metrics(trainer: L.Trainer) -> dict[str, float]:
+    """The scalar values ``trainer`` logged last (its callback metrics)."""
+    return {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
 
 
 class PretrainLifecycle(RunLifecycle):
@@ -128,8 +140,8 @@ def train(
     max_minutes: float | None = None,
     fallback: bool = False,
 ) -> PretrainResult:
-    """Fit (or resume) the run folder ``out``; returns it with the Trainer. ``fallback``: resume from the newest
-    readable checkpoint when last.ckpt is unreadable. Bad input (not a dataset, a refused resume, bad backbone
+    """Fit (or resume) the run folder ``out``; returns it with its steps, last metrics and Trainer. ``fallback``:
+    resume from the newest readable checkpoint when last.ckpt is unreadable. Bad input (not a dataset, a refused resume, bad backbone
     weights) stops the run before the folder is touched. ``max_minutes``: overrides ``config.max_minutes``."""
     max_minutes = config.max_minutes if max_minutes is None else max_minutes
     run = PretrainRun(Path(out))
@@ -151,4 +163,5 @@ def train(
     lifecycle.prepare(plan)  # DDP ranks re-run this function: only the launcher changes the folder
     run_options = dict(strategy=strategy, accelerator=accelerator, devices=devices, num_nodes=num_nodes)
     trainer = _trainer(lifecycle, config, has_val, run_options, callbacks or [], progress, max_minutes)
-    return PretrainResult(run, lifecycle.fit(trainer, model, dm, plan))
+    fitted = lifecycle.fit(trainer, model, dm, plan)
+    return PretrainResult(run, int(fitted.global_step), last_metrics(fitted), fitted)

@@ -12,6 +12,7 @@ See docs/rasterize.md for the exact semantics, the file format and the CLI.
 
 from snapseg.data.pointio import read_points
 
-from .core import RasterConfig, RasterizeWarning, RasterResult, bin_points, cell_keys, rasterize
+from .config import RasterConfig
+from .core import RasterizeWarning, RasterResult, bin_points, cell_keys, rasterize
 
 __all__ = ["RasterConfig", "RasterResult", "RasterizeWarning", "bin_points", "cell_keys", "rasterize", "read_points"]

@@ -15,8 +15,15 @@ import math
 import sys
 from pathlib import Path
 
+from snapseg.data.classes import get_class_map
 from snapseg.data.pointio import FORMATS
+from snapseg.geo.tiles import Tile
+from snapseg.infra import settings as settings_io
 from snapseg.infra.errors import InputError
+from snapseg.infra.settings import add_settings_arguments
+
+from .config import RasterConfig
+from .core import bin_points, result_warnings
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -71,19 +78,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--chunk-points", type=int, default=500_000, help="points read and binned at a time")
     m.add_argument("--scheduler", help="dask: 'local' (a LocalCluster of --workers processes) or a scheduler address")
     m.add_argument("--geotiff", action="store_true", help="also write OUT/<id>.tif (surface + object bands)")
-    from snapseg.infra.settings import add_settings_arguments
-
-    from .core import RasterConfig
-
     add_settings_arguments(p, RasterConfig, RasterConfig(), title="raster semantics")
 
 
 def settings(args: argparse.Namespace):
     """RasterConfig: defaults < --config < flags < --set."""
-    from snapseg.infra import settings as settings_io
-
-    from .core import RasterConfig
-
     return settings_io.resolve(RasterConfig, args, RasterConfig())
 
 
@@ -117,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_dataset(args: argparse.Namespace) -> int:
-    from .dataset_mode import rasterize_dataset
+    from .dataset_mode import rasterize_dataset  # the dataset reader (torch) only in dataset mode
 
     if args.inputs:
         raise InputError(args.inputs[0], "give either INPUT files or --data, not both")
@@ -128,10 +127,9 @@ def _run_dataset(args: argparse.Namespace) -> int:
 
 
 def _run_tiles(args: argparse.Namespace) -> int:
-    from snapseg.data.classes import get_class_map
-
-    from .stream import StreamConfig, default_workers, rasterize_tiles
-    from .tiles_list import TileListConfig, write_tiles_csv
+    # the many-tile path (process pools, writer threads) only in tiles mode: `rasterize --help` stays light
+    from .stream.pipeline import StreamConfig, default_workers, rasterize_tiles
+    from .stream.tiles_list import TileListConfig, write_tiles_csv
 
     _check_tiles_args(args)
     z_min, z_max = _numbers(args.z_range, 2, "--z-range", "ZMIN,ZMAX") if args.z_range else (None, None)
@@ -192,10 +190,10 @@ def _check_tiles_args(args: argparse.Namespace) -> None:
 def _tile_list(args: argparse.Namespace, defaults):
     """(tiles, CRS text of the tile list or None) of --tiles, --tiles-from-line or --tiles-from-trajectory."""
     if args.tiles is not None:
-        from .tiles_list import read_tiles
+        from .stream.tiles_list import read_tiles  # tiles mode only, as in _run_tiles
 
         return read_tiles(args.tiles, defaults)
-    from .tiles_along import tiles_along_lines, tiles_along_trajectory
+    from .stream.tiles_along import tiles_along_lines, tiles_along_trajectory  # the dataset reader (torch)
 
     if args.tiles_from_line is not None:
         return tiles_along_lines(args.tiles_from_line, args.spacing, defaults), None
@@ -207,11 +205,9 @@ def _params(args: argparse.Namespace):
 
 
 def _run_files(args: argparse.Namespace) -> int:
-    from snapseg.data.classes import get_class_map
+    # the point sources and KITTI poses only in file mode: `rasterize --help` stays light
     from snapseg.data.kitti_calib import read_calib, read_poses, world_T_scans
-    from snapseg.geo.tiles import Tile
 
-    from .core import bin_points, result_warnings
     from .sources import PointSource, load_sources
 
     if not args.inputs:
@@ -243,7 +239,7 @@ def _run_files(args: argparse.Namespace) -> int:
         _warn([f"{f}: dropped {n} points with non-finite coordinates" for f, n in points.nonfinite_by_file().items()])
     _warn([f"{args.out}: {w}" for w in result_warnings(result) if "non-finite" not in w])
     if args.preview is not None:
-        from .preview import write_preview
+        from .preview import write_preview  # matplotlib only with --preview
 
         write_preview(result, args.preview)
     result.save(args.out)

@@ -30,25 +30,13 @@ from snapseg.data.classes import CLASSES, IGNORED, NO_SURFACE, NUM_SURFACE, Clas
 from snapseg.data.rasters import load_raster, raster_arrays, write_raster
 from snapseg.geo.tiles import Tile
 
+from .config import RasterConfig
+
 SLOTS = len(CLASSES) + 1  # slot 0 = ignored label, slot 1 + c = class c
 
 
 class RasterizeWarning(UserWarning):
     """A tile was rasterized but something about its input deserves attention (empty, dropped points)."""
-
-
-@dataclass(frozen=True)
-class RasterConfig:
-    """Thresholds of the raster semantics (both >= 1)."""
-
-    min_surface_points: int = 1  # a cell gets a surface label only with at least this many surface points
-    object_min_points: int = 2  # an object class is present in a cell with at least this many points
-
-    def __post_init__(self):
-        for name in ("min_surface_points", "object_min_points"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
 
 
 @dataclass

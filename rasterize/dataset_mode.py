@@ -20,19 +20,25 @@ from pathlib import Path
 
 from snapseg.data.classes import IGNORED, NO_SURFACE, get_class_map
 from snapseg.data.dataset import POINT_KINDS, DatasetReader
+from snapseg.data.outputs import DatasetFolder
 from snapseg.geo.georef import same_crs
 from snapseg.infra.errors import InputError
 from snapseg.infra.progress import bar as progress_bar
 
-from .core import RasterConfig, bin_points, result_warnings
-from .plan import inspect_file
+from .config import RasterConfig
+from .core import bin_points, result_warnings
 from .sources import PointSource, load_sources
+from .stream.plan import inspect_file
 
 
 @dataclass
-class DatasetSummary:
+class RasterizeResult:
+    """What :func:`rasterize_dataset` did: the dataset whose rasters/ it wrote, the raster files written and those
+    already there, and its warnings."""
+
+    data: DatasetFolder
     written: list[Path] = field(default_factory=list)
-    skipped: list[Path] = field(default_factory=list)  # already done
+    skipped: list[Path] = field(default_factory=list)  # already done (a rerun resumes)
     warnings: list[str] = field(default_factory=list)
 
 
@@ -109,12 +115,12 @@ def rasterize_dataset(
     params: RasterConfig = RasterConfig(),
     overwrite: bool = False,
     progress: bool = True,
-) -> DatasetSummary:
+) -> RasterizeResult:
     """Write the rasters of every tile of every segment of the dataset at ``root`` (see module doc).
 
     ``kind`` "auto" (the default): "lidar" when a segment has lidar point files, else "sfm" when one has sfm
     point files, else "lidar". ``workers`` > 1 runs segments in that many processes. Segments without point files of ``kind``
-    are skipped with a warning. Returns the paths written and skipped and the warnings. InputError, with
+    are skipped with a warning. Returns a :class:`RasterizeResult`: the paths written and skipped, the warnings. InputError, with
     nothing written, when no raster would be written or none would have a labelled cell (module doc).
     """
     if kind not in (*POINT_KINDS, "auto"):
@@ -162,10 +168,10 @@ def auto_kind(reader: DatasetReader) -> str:
 
 def _plan_jobs(
     reader: DatasetReader, kind: str, params: RasterConfig, overwrite: bool
-) -> tuple[DatasetSummary, list[_Job], set[str]]:
+) -> tuple[RasterizeResult, list[_Job], set[str]]:
     """One job per segment with tiles to write (those existing are skipped unless ``overwrite``), the summary
     so far (skipped rasters, segments without ``kind`` points) and the point kinds the dataset has."""
-    summary = DatasetSummary()
+    summary = RasterizeResult(DatasetFolder(reader.root))
     jobs = []
     kinds: set[str] = set()
     for seg in reader.segments():

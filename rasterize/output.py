@@ -14,18 +14,19 @@ import math
 from pathlib import Path
 
 import numpy as np
+import rasterio
+from affine import Affine
+from rasterio.crs import CRS
 
 from snapseg.data.classes import OBJECT_CLASSES
 from snapseg.infra.atomic import atomic_path, write_json
 
 from .core import RasterResult
-from .tiles_list import footprint
+from .stream.tiles_list import footprint
 
 
 def tile_transform(result: RasterResult):
     """The affine.Affine world_xy = A * (col, row) of a tile's raster (pixel corners)."""
-    from affine import Affine
-
     t = result.tile
     c, s = math.cos(t.yaw), math.sin(t.yaw)
     hl, hw = t.length / 2, t.width / 2
@@ -34,9 +35,6 @@ def tile_transform(result: RasterResult):
 
 def write_geotiff(result: RasterResult, path: str | Path, crs=None) -> Path:
     """Write the tile's surface + object bands as a GeoTIFF atomically; ``crs``: a pyproj CRS or None."""
-    import rasterio
-    from rasterio.crs import CRS
-
     rows, cols = result.tile.shape
     bands = np.concatenate([result.surface[None], np.moveaxis(result.objects, -1, 0)]).astype(np.uint8)
     profile = dict(

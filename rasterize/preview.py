@@ -29,7 +29,7 @@ def raster_rgb(result: RasterResult) -> np.ndarray:
 
 def write_preview(result: RasterResult, path: str | Path, title: str = "") -> Path:
     """Write a PNG of :func:`raster_rgb` (tile +y up, +x right) with a legend, atomically."""
-    import matplotlib
+    import matplotlib  # lazy: matplotlib with the Agg backend chosen before pyplot, at the first --preview
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -1,5 +1,5 @@
 import sys
 
-from snapseg.cli import main
+from snapseg.app.cli import main
 
 sys.exit(main())

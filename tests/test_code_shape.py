@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("snapseg", "rasterize", "pretrain", "localize", "finetune")
 MAX_LINES = 60
 # Functions that are a data table (one record per entry), exempt from MAX_LINES.
-TABLES = {"snapseg/app/demo.py:_stages"}
+TABLES = {"snapseg/app/demo_stages.py:stages"}
 
 
 def long_functions(root: Path) -> list[str]:

@@ -19,12 +19,13 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("data", ("snapseg.data",)),
     ("model", ("snapseg.model",)),
     ("importers", ("snapseg.importers",)),
+    ("exporters", ("snapseg.exporters",)),
     ("synth", ("snapseg.synth",)),
     ("stages", STAGES),
-    ("app", ("snapseg.app", "snapseg.cli", "snapseg.api", "snapseg.__main__")),
+    ("app", ("snapseg.app", "snapseg.__main__")),
 ]
-# importers and synth both write the dataset format and never import each other.
-PEERS = {frozenset({"importers", "synth"})}
+# importers and synth both write the dataset format, exporters read it; none of the three imports another.
+PEERS = {frozenset({"importers", "synth"}), frozenset({"importers", "exporters"}), frozenset({"exporters", "synth"})}
 # The only stage-to-stage imports: localization reads a pretraining run's settings through its contract.
 STAGE_CONTRACTS = {("localize", "pretrain.config")}
 # Imported inside functions so that `snapseg --help` and light commands never pay for them (import times
@@ -65,7 +66,9 @@ LAZY_FIRST_PARTY = {
 def is_entry(module: str) -> bool:
     """Command-line entry modules: imported by `snapseg --help`, so they import their stage in `run`."""
     last = module.rsplit(".", 1)[-1]
-    return module in ("snapseg.cli", "snapseg.api", "snapseg.app.demo") or last == "cli" or last.endswith("_cli")
+    return (
+        module in ("snapseg.app.cli", "snapseg.app.api", "snapseg.app.demo") or last == "cli" or last.endswith("_cli")
+    )
 
 
 def layer_of(module: str) -> int:

@@ -11,6 +11,7 @@ shared as a whole. The folder is built beside its place and swapped in whole
 from __future__ import annotations
 
 import shutil
+import sys
 from pathlib import Path
 
 from finetune.figures import class_bars
@@ -32,6 +33,11 @@ HEADLINE = (  # (report.json "headline" key, column name)
     ("mean_ap", "mean AP"),
     ("calibrated_mean_f1", "calibrated mean F1"),
     ("mean_recall", "mean recall (paper)"),
+)
+CONSOLE_HEADLINE = (
+    ("mean_ap", "mean AP"),
+    ("calibrated_mean_f1", "calibrated mean F1"),
+    ("mean_recall", "mean recall"),
 )
 
 
@@ -265,3 +271,32 @@ def write_demo_report(out: Path, summary: dict) -> Path:
             sections.append(Section(title, tables=tables, figures=_copy_figures(out, stage, figs_dir)))
         write_page(report / "index.html", "snapseg demo report", sections)
     return out / "report" / "index.html"
+
+
+def print_summary(summary: dict) -> None:
+    """The demo's numbers on the console: the heads' semantic and object scores, per-class AP, the last
+    pretraining validation and the localization recall."""
+    runs = summary["finetune"]
+    fmt = lambda v: "   -  " if v is None else f"{v:6.3f}"  # noqa: E731
+    print("\nsemantic maps        " + "".join(f"{m:>12}" for m in runs))
+    for key, name in CONSOLE_HEADLINE:
+        print(f"  {name:<18} " + "".join(f"      {fmt((r or {}).get('headline', {}).get(key))}" for r in runs.values()))
+    print("\nobject instances     " + "".join(f"{m:>12}" for m in runs))
+    for name in lead_numbers({}):
+        vals = [lead_numbers(r or {})[name] for r in runs.values()]
+        print(f"  {name:<18} " + "".join(f"      {fmt(v)}" for v in vals))
+    print("\nper-class AP         " + "".join(f"{m:>12}" for m in runs) + "   support")
+    for c in CLASSES:
+        vals = [(r or {}).get("classes", {}).get(c, {}) for r in runs.values()]
+        print(f"  {c:<18} " + "".join(f"      {fmt(v.get('ap'))}" for v in vals) + f"   {vals[0].get('support', '-')}")
+    curve = summary.get("pretrain", {}).get("validation") or []
+    if curve:
+        last = curve[-1]
+        print(f"\npretraining: val loss {last.get('loss')} (chance {last.get('loss_chance')}) at step {last['step']}")
+    print("\nlocalization recall in % (1m/2deg, 2.5m/5deg, 5m/10deg) and AUC 2.5m/5deg:")
+    for name, s in sorted((summary.get("localization") or {}).items()):
+        r = s["recall"]
+        print(
+            f"  {name:<27} {fmt(r['1m_2deg'])} {fmt(r['2.5m_5deg'])} {fmt(r['5m_10deg'])}   {fmt(s['auc']['2.5m_5deg'])}"
+        )
+    sys.stdout.flush()

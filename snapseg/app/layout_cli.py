@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from snapseg.data.capture import read_capture
+from snapseg.importers.layout import add_layout_arguments, lay_out, layout_settings, summary
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.importers.layout import add_layout_arguments
-
     p.add_argument(
         "--data", type=Path, required=True, help="dataset folder written by `snapseg import` (holds capture.json)"
     )
@@ -20,15 +21,10 @@ def output_folder(args: argparse.Namespace) -> Path:
 
 
 def settings(args: argparse.Namespace):
-    from snapseg.importers.layout import layout_settings
-
     return layout_settings(args)
 
 
 def run(args: argparse.Namespace) -> int:
-    from snapseg.data.capture import read_capture
-    from snapseg.importers.layout import lay_out, summary
-
     capture = read_capture(args.data)
     print(summary(lay_out(args.data, capture, settings(args)), capture))
     return 0

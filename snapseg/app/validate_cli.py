@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from snapseg.data.images import read_image
+from snapseg.infra.errors import InputError
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder")
@@ -11,14 +14,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from snapseg.data.dataset import DatasetReader
+    from snapseg.data.dataset import DatasetReader  # torch (through the cameras): `validate --help` stays light
 
     reader = DatasetReader(args.data)
     reader.validate()
     if args.images:
-        from snapseg.data.images import read_image
-        from snapseg.infra.errors import InputError
-
         views = [v for s in reader.segments() for v in s.views] + [q.view for q in reader.queries()]
         for v in views:
             img = read_image(reader.path(v.image))

@@ -57,7 +57,7 @@ def read_image(path: str | Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB image; InputError if missing, truncated or unreadable. PNG and JPEG files are
     checked to be complete before decoding: the decoders would write a warning of their own to stderr and
     a truncated JPEG would decode as a grey-padded image."""
-    import cv2  # lazy: 0.3 s, and `snapseg --help` reaches this module
+    import cv2  # lazy: 0.3 s, and `snapseg validate --help` reaches this module
 
     path = Path(path)
     if not path.is_file():
@@ -85,7 +85,7 @@ def read_image(path: str | Path) -> np.ndarray:
 
 def write_image(path: str | Path, rgb: np.ndarray, quality: int = 92) -> None:
     """Write an (H, W, 3) uint8 RGB (or (H, W) gray/label) image atomically; format from the suffix."""
-    import cv2  # lazy: 0.3 s, and `snapseg --help` reaches this module
+    import cv2  # lazy: 0.3 s, and `snapseg validate --help` reaches this module
 
     arr = rgb[..., ::-1] if rgb.ndim == 3 else rgb
     params = [cv2.IMWRITE_JPEG_QUALITY, quality] if str(path).lower().endswith((".jpg", ".jpeg")) else []

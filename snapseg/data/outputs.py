@@ -1,7 +1,7 @@
 """Output contracts of the stages: what each writes, how to tell it is complete, and how to load it.
 
 The stages write these folders (docs/format.md, pretrain.md, localize.md, finetune.md); the demo, the
-report and the Python API (:mod:`snapseg.api`) read them through these classes instead of spelling paths.
+report and the Python API (:mod:`snapseg.app.api`) read them through these classes instead of spelling paths.
 A folder is **complete** when the file its stage writes last exists (every file is written atomically).
 """
 

@@ -20,7 +20,7 @@ from snapseg.infra.errors import InputError
 
 def write_labelled_ply(path: str | Path, xyz: np.ndarray, labels: np.ndarray, attribute: str = "labels") -> None:
     """Write points (N, 3) float and labels (N,) as a binary PLY with an int32 attribute, atomically."""
-    import open3d as o3d
+    import open3d as o3d  # lazy: open3d (2 s); `snapseg rasterize --help` reaches this module
 
     pcd = o3d.t.geometry.PointCloud()
     pcd.point.positions = o3d.core.Tensor(np.ascontiguousarray(xyz, np.float64))
@@ -47,7 +47,7 @@ def read_labelled_points(path: str | Path, attribute: str = "labels") -> tuple[n
         except zlib.error as e:
             raise InputError(path, f"damaged NPZ file ({e})") from None
     elif suffix in (".ply", ".pcd"):
-        import open3d as o3d
+        import open3d as o3d  # lazy: open3d (2 s); `snapseg rasterize --help` reaches this module
 
         if suffix == ".ply":
             check_ply_complete(path)
@@ -178,7 +178,7 @@ def read_points(path: str | Path, fmt: str = "auto", label_attribute: str = "lab
 
 def read_las(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """LAS / LAZ (laspy; LAZ decoded by lazrs) -> (scaled xyz (N, 3) float64, classification (N,) uint8)."""
-    import laspy
+    import laspy  # lazy: laspy (1 s); `snapseg rasterize --help` reaches this module
 
     path = Path(path)
     try:

@@ -16,7 +16,7 @@ from snapseg.geo.geometry import Pose2, Pose3, gravity_frame
 from snapseg.geo.tiles import Tile
 from snapseg.infra.errors import InputError
 
-from .dataset import Aerial, DatasetReader, Query, Segment, View
+from .dataset import Aerial, DatasetReader, View
 from .images import read_image
 
 
@@ -77,39 +77,6 @@ class AerialTensor:
 
 def load_aerial(reader: DatasetReader, aerial: Aerial) -> AerialTensor:
     return AerialTensor(image_tensor(read_image(reader.path(aerial.image))), aerial.origin, aerial.gsd)
-
-
-class SegmentDataset(torch.utils.data.Dataset):
-    """Segments of one split as (Segment record, ViewTensors, AerialTensor | None)."""
-
-    def __init__(self, reader: DatasetReader, split: str | None = None):
-        self.reader = reader
-        self.ids = reader.segment_ids if split is None else reader.splits.get(split, [])
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    def __getitem__(self, i: int) -> tuple[Segment, ViewTensors, AerialTensor | None]:
-        seg = self.reader.segment(self.ids[i])
-        views = load_views(self.reader, seg.views, f"segment {seg.id}")
-        aerial = load_aerial(self.reader, seg.aerial[0]) if seg.aerial else None
-        return seg, views, aerial
-
-
-class QueryDataset(torch.utils.data.Dataset):
-    """Queries (optionally of one split's segments) as (Query record, ViewTensors of 1 view)."""
-
-    def __init__(self, reader: DatasetReader, split: str | None = None):
-        self.reader = reader
-        ids = set(reader.segment_ids if split is None else reader.splits.get(split, []))
-        self.queries: list[Query] = [q for q in reader.queries() if q.segment in ids]
-
-    def __len__(self) -> int:
-        return len(self.queries)
-
-    def __getitem__(self, i: int) -> tuple[Query, ViewTensors]:
-        q = self.queries[i]
-        return q, load_views(self.reader, [q.view], f"query {q.id}")
 
 
 def gt_pose(tile: Tile, query: ViewTensors) -> Pose2:

@@ -47,7 +47,7 @@ class Georef:
 
 def parse_crs(text: Any, where: str | object):
     """A projected pyproj CRS from "EPSG:<code>", an integer code or WKT; InputError naming ``where``."""
-    from pyproj import CRS
+    from pyproj import CRS  # lazy: pyproj (0.5 s); most commands' --help reach this module
     from pyproj.exceptions import CRSError
 
     try:

@@ -5,7 +5,7 @@ it is complete and valid (an existing non-empty ``--out`` is refused unless ``--
 the capture out into tiles and splits (:mod:`snapseg.importers.layout`, the same options as ``snapseg layout``),
 validates the result and prints a summary. ``import colmap|opensfm --locations FILE.csv | --gps-exif`` first
 scales and georeferences the capture (:mod:`snapseg.importers.georeference`). ``import orthophoto`` adds an orthophoto, and ``import points`` labelled point files, to an existing dataset.
-The reverse, ``snapseg export`` (:mod:`snapseg.importers.export_cli`), writes a dataset in the formats these read.
+The reverse, ``snapseg export`` (:mod:`snapseg.exporters.cli`), writes a dataset in the formats these read.
 """
 
 from __future__ import annotations
@@ -13,6 +13,14 @@ from __future__ import annotations
 import argparse
 import importlib
 from pathlib import Path
+
+from snapseg.data.capture import write_capture
+from snapseg.infra.atomic import atomic_dir
+from snapseg.infra.errors import InputError
+from snapseg.infra.settings import HelpFormatter
+
+from .georeference import add_georeference_arguments, georeference, prepare, summary_lines
+from .layout import LayoutConfig, add_layout_arguments, lay_out, layout_settings, summary
 
 # importer -> (module, one-line help); modules are imported only when used.
 IMPORTERS: dict[str, tuple[str, str]] = {
@@ -31,11 +39,6 @@ ADD_TO_DATASET = ("orthophoto", "points")  # importers that add to an existing -
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import HelpFormatter
-
-    from .georeference import add_georeference_arguments
-    from .layout import add_layout_arguments
-
     sub = p.add_subparsers(dest="importer", metavar="SOURCE", required=True)
     for name, (module, help_) in IMPORTERS.items():  # importer modules keep heavy imports inside functions
         q = sub.add_parser(name, help=help_, description=help_, formatter_class=HelpFormatter)
@@ -56,8 +59,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings(args: argparse.Namespace):
     """The layout settings of a capture import (an orthophoto or points import has none)."""
-    from .layout import LayoutConfig, layout_settings
-
     return LayoutConfig() if args.importer in ADD_TO_DATASET else layout_settings(args)
 
 
@@ -66,20 +67,12 @@ def output_folder(args: argparse.Namespace) -> Path | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from snapseg.infra.errors import InputError
-
     module = importlib.import_module(IMPORTERS[args.importer][0])
     if args.importer in ADD_TO_DATASET:
         return int(module.run(args) or 0)
     out: Path = args.out
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
         raise InputError(out, "exists and is not empty; pass --overwrite to replace it")
-    from snapseg.data.capture import write_capture
-    from snapseg.infra.atomic import atomic_dir
-
-    from .georeference import georeference, prepare, summary_lines
-    from .layout import lay_out, summary
-
     read_args, request = prepare(args) if args.importer in ("colmap", "opensfm") else (args, None)
     with atomic_dir(out) as tmp:
         capture = module.read(read_args, tmp)

@@ -234,7 +234,7 @@ def find_model(sparse: Path) -> Path:
 
 def read_model(sparse: Path):
     """The pycolmap Reconstruction at ``sparse`` (text or binary); InputError if it cannot be read."""
-    import pycolmap
+    import pycolmap  # lazy: pycolmap (0.5 s), kept off `snapseg import --help`
 
     path = find_model(sparse)
     check_model(path)  # damaged files: one line here, not a crash inside pycolmap
@@ -315,7 +315,7 @@ def _cam_from_world(im, path: Path) -> tuple[np.ndarray, np.ndarray]:
             f"translation {' '.join(f'{v:g}' for v in M[:, 3])}) cannot be a pose (zero or non-finite)",
         )
     if abs(norm - 1.0) > 1e-9:
-        import pycolmap
+        import pycolmap  # lazy: pycolmap (0.5 s), kept off `snapseg import --help`
 
         M = np.asarray(_call(pycolmap.Rigid3d(pycolmap.Rotation3d(q / norm), M[:, 3]).matrix), np.float64)
     return M[:3, :3], M[:3, 3]

@@ -48,7 +48,7 @@ def model_format(path: Path) -> str:
 
 def _num_params() -> dict[int, tuple[str, int]]:
     """COLMAP camera model id -> (name, number of parameters), from the installed pycolmap."""
-    import pycolmap
+    import pycolmap  # lazy: pycolmap (0.5 s), kept off `snapseg import --help`
 
     out = {}
     for name, v in pycolmap.CameraModelId.__members__.items():

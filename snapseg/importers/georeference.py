@@ -171,7 +171,7 @@ def exif_gps(path: Path) -> tuple[float, float, float] | None:
 def gps_positions(capture: Capture, root: Path, crs: str | None, where: object) -> tuple[dict, str]:
     """view id -> projected (e, n, up) of the views whose images (placed under ``root``) carry EXIF GPS, and
     the CRS used; InputError naming ``where`` with fewer than 3 such images."""
-    from pyproj import Transformer
+    from pyproj import Transformer  # lazy: pyproj (0.5 s), kept off `snapseg import --help`
 
     lla = {v.id: exif_gps(root / v.image) for v in capture.views}
     lla = {k: g for k, g in lla.items() if g is not None}

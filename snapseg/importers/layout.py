@@ -334,12 +334,6 @@ def choose_layout(views: list[View], opt: LayoutConfig) -> tuple[LayoutConfig, l
     return used, [b for b in blocks if b.tiles], notes
 
 
-def plan_blocks(views: list[View], opt: LayoutConfig) -> tuple[list[_Block], list[str]]:
-    """Tiles along every trajectory, grouped into area blocks with their split; plus notes."""
-    _, blocks, notes = choose_layout(views, opt)
-    return blocks, notes
-
-
 def _assign_splits(blocks: list[_Block], fractions: tuple[float, float, float], seed: int) -> None:
     n = len(blocks)
     share = np.asarray(fractions, np.float64) / sum(fractions)

@@ -25,6 +25,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from snapseg.data.capture import Capture
 from snapseg.data.dataset import CameraSpec, View
@@ -143,7 +144,7 @@ class EnuToUtm:
     UTM zone of that point: ``utm(enu)`` (N, 3) -> (N, 3) easting, northing, ellipsoidal height."""
 
     def __init__(self, lat0: float, lon0: float, alt0: float):
-        from pyproj import Transformer
+        from pyproj import Transformer  # lazy: pyproj (0.5 s), kept off `snapseg import --help`
 
         self.lat0, self.lon0, self.alt0 = lat0, lon0, alt0
         self.epsg = utm_epsg(lat0, lon0)
@@ -372,8 +373,6 @@ def reprojected_observations(
 ) -> Observations:
     """Observations of the world points ``xyz`` (N, 3) (OpenSfM's frame) in every shot where they project in
     front, within the field of view and inside the image (snapseg's camera model; no occlusion test)."""
-    import torch
-
     parts = []
     for i, (R, t, v) in enumerate(zip(shot_R, shot_t, views)):
         p_cam = torch.as_tensor(xyz @ R.T + t, dtype=torch.float64)

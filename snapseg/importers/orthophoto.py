@@ -73,7 +73,7 @@ def world_file_of(image: Path) -> Path | None:
 
 def read_world_file(path: Path):
     """An ESRI world file -> the rasterio Affine mapping pixel-corner (col, row) to CRS (x, y)."""
-    from affine import Affine
+    from affine import Affine  # lazy: rasterio/pyproj, kept off `snapseg import --help`
 
     try:
         vals = [float(v) for v in path.read_text().split()]
@@ -111,7 +111,7 @@ class _Source:
 
     def read_rgb(self, c0: int, r0: int, c1: int, r1: int) -> np.ndarray:
         """Pixels [r0, r1) x [c0, c1) as (3, r1 - r0, c1 - c0) uint8 RGB."""
-        from rasterio.windows import Window
+        from rasterio.windows import Window  # lazy: rasterio/pyproj, kept off `snapseg import --help`
 
         bands = (1, 2, 3) if self.ds.count >= 3 else (1,)
         with _gdal_errors(self.path):
@@ -124,7 +124,7 @@ class _Source:
 @contextlib.contextmanager
 def _gdal_errors(path: Path) -> Iterator[None]:
     """GDAL/rasterio failures (and its log warnings) -> one InputError line naming ``path``."""
-    from rasterio.errors import NotGeoreferencedWarning, RasterioError
+    from rasterio.errors import NotGeoreferencedWarning, RasterioError  # lazy: off `snapseg import --help`
 
     log = logging.getLogger("rasterio")
     level = log.level
@@ -145,7 +145,7 @@ def _gdal_errors(path: Path) -> Iterator[None]:
 
 
 def _parse_any_crs(text: str, where: Path):
-    from pyproj import CRS
+    from pyproj import CRS  # lazy: rasterio/pyproj, kept off `snapseg import --help`
     from pyproj.exceptions import CRSError
 
     try:
@@ -156,7 +156,7 @@ def _parse_any_crs(text: str, where: Path):
 
 @contextlib.contextmanager
 def _open(spec: dict) -> Iterator[_Source]:
-    import rasterio
+    import rasterio  # lazy: rasterio/pyproj, kept off `snapseg import --help`
     from affine import Affine
     from pyproj import CRS
     from rasterio.enums import ColorInterp
@@ -238,7 +238,7 @@ class _Mapper:
     """Dataset CRS coordinates <-> source pixel-corner coordinates (col, row), vectorized."""
 
     def __init__(self, src: _Source, dst_crs):
-        from pyproj import Transformer
+        from pyproj import Transformer  # lazy: rasterio/pyproj, kept off `snapseg import --help`
 
         self.src = src
         self.inv = ~src.transform
@@ -304,7 +304,7 @@ def _crop(m: _Mapper, box: tuple[float, float, float, float], dst_crs) -> tuple[
             out[:, ir0 - r0 : ir1 - r0, ic0 - c0 : ic1 - c0] = src.read_rgb(ic0, ir0, ic1, ir1)
         return out, t.c + c0 * g, t.f - r0 * gy, g
 
-    from affine import Affine
+    from affine import Affine  # lazy: rasterio/pyproj, kept off `snapseg import --help`
     from rasterio.crs import CRS as RioCRS
     from rasterio.warp import Resampling, reproject
 
@@ -346,7 +346,7 @@ def _crop(m: _Mapper, box: tuple[float, float, float, float], dst_crs) -> tuple[
 
 def _shifted(t, c0: int, r0: int):
     """The geotransform of the window whose top-left pixel is (c0, r0) of ``t``'s raster."""
-    from affine import Affine
+    from affine import Affine  # lazy: rasterio/pyproj, kept off `snapseg import --help`
 
     return Affine(t.a, t.b, t.c + t.a * c0 + t.b * r0, t.d, t.e, t.f + t.d * c0 + t.e * r0)
 

@@ -82,7 +82,7 @@ def _class_map(classes: str, root: Path) -> str:
 
 def _check_las(path: Path, labels: np.ndarray, georef: Georef, dataset_json: Path) -> None:
     """A LAS/LAZ file needs a classification and the dataset's CRS (when its header has one)."""
-    import laspy
+    import laspy  # lazy: laspy (1 s), kept off `snapseg import --help`
 
     if not len(labels) or not labels.any():
         raise InputError(path, "has no classification (every point is class 0, never classified); classify it first")

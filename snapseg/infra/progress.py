@@ -57,7 +57,7 @@ class _Silent:
 
 
 def _plain_class():
-    from tqdm.auto import tqdm
+    from tqdm.auto import tqdm  # lazy: tqdm (0.2 s); `snapseg --help` reaches this module
 
     class PlainBar(tqdm):
         """tqdm that prints its status as a whole line at most every LINE_SECONDS, and once when it ends."""
@@ -90,7 +90,7 @@ def _plain_class():
 
 def bar(iterable: Iterable | None = None, *, enabled: bool = True, **kw: Any):
     """A progress bar (tqdm's arguments); off when ``enabled`` is False or after ``-q``."""
-    from tqdm.auto import tqdm
+    from tqdm.auto import tqdm  # lazy: tqdm (0.2 s); `snapseg --help` reaches this module
 
     if not (enabled and bars_enabled()):
         return tqdm(iterable, disable=True, **kw)
@@ -106,7 +106,7 @@ def trainer_progress(enabled: bool) -> tuple[bool, list]:
         return False, []
     if sys.stderr.isatty():
         return True, []
-    import lightning as L
+    import lightning as L  # lazy: Lightning (4-13 s); `snapseg --help` reaches this module
 
     class StepLines(L.Callback):
         def __init__(self) -> None:

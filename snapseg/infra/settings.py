@@ -298,7 +298,7 @@ def given_flags(args: argparse.Namespace) -> dict[str, Any]:
 
 def load_file(path: Path) -> dict:
     """A YAML or JSON settings file as a dict (InputError naming the file)."""
-    from omegaconf import OmegaConf
+    from omegaconf import OmegaConf  # lazy: OmegaConf (0.3 s); `snapseg --help` reaches this module
     from omegaconf.errors import OmegaConfBaseException
 
     if not Path(path).is_file():
@@ -324,7 +324,7 @@ def _merge(base: dict, over: dict) -> dict:
 
 def dotted(items: list[str]) -> dict:
     """``["a.b=1", "c=[1, 2]"]`` -> ``{"a": {"b": 1}, "c": [1, 2]}`` (YAML values)."""
-    from omegaconf import OmegaConf
+    from omegaconf import OmegaConf  # lazy: OmegaConf (0.3 s); `snapseg --help` reaches this module
     from omegaconf.errors import OmegaConfBaseException
 
     for it in items:
@@ -355,6 +355,6 @@ def resolve(cls: type, args: argparse.Namespace, base: Any, file_key: str | None
 
 def dump(settings: Any) -> str:
     """Settings as YAML (accepted back by --config)."""
-    from omegaconf import OmegaConf
+    from omegaconf import OmegaConf  # lazy: OmegaConf (0.3 s); `snapseg --help` reaches this module
 
     return OmegaConf.to_yaml(OmegaConf.create(to_dict(settings)))

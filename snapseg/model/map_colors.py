@@ -13,7 +13,7 @@ def pca_rgb(
     """Neural maps [(features (C, R, W), valid (R, W))] -> RGB images (R, W, 3) float in [0, 1], from one PCA
     fitted jointly on all their valid cells (so that the maps share colours), each component stretched from
     its ``percentiles`` over those cells to [0, 1]; invalid cells are black (all black with < 3 valid cells)."""
-    from sklearn.decomposition import PCA
+    from sklearn.decomposition import PCA  # lazy: scikit-learn (2-4 s); `snapseg map --help` reaches this module
 
     cells = [np.asarray(f, np.float32).reshape(f.shape[0], -1).T[np.asarray(v, bool).reshape(-1)] for f, v in maps]
     stacked = np.concatenate(cells) if cells else np.zeros((0, 1), np.float32)

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
@@ -228,8 +230,6 @@ class NeuralMapper(nn.Module):
     # --- files ---------------------------------------------------------------------------------
     def save(self, run_dir: str | Path) -> Path:
         """Write run_dir/mapper.safetensors and run_dir/mapper.json (atomically); returns the JSON path."""
-        from safetensors.torch import save_file
-
         run_dir = Path(run_dir)
         state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         with atomic_path(run_dir / WEIGHTS) as tmp:
@@ -262,9 +262,6 @@ class NeuralMapper(nn.Module):
     @classmethod
     def load(cls, path: str | Path) -> NeuralMapper:
         """Load from a run folder or its mapper.json (the weights file sits beside it)."""
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
         path = Path(path)
         cfg_path = path / CONFIG if path.is_dir() else path
         model = cls(cls.read_config(cfg_path), backbone_weights=False)

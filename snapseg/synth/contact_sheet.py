@@ -37,14 +37,14 @@ def colorize(cls: np.ndarray) -> np.ndarray:
 
 
 def _fit(img: np.ndarray, height: int) -> np.ndarray:
-    import cv2
+    import cv2  # lazy: OpenCV (0.3 s); `snapseg synth --help` reaches this module
 
     w = max(1, round(img.shape[1] * height / img.shape[0]))
     return cv2.resize(img, (w, height), interpolation=cv2.INTER_NEAREST)
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
-    import cv2
+    import cv2  # lazy: OpenCV (0.3 s); `snapseg synth --help` reaches this module
 
     out = np.ascontiguousarray(img.copy())
     cv2.putText(out, text, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 3, cv2.LINE_AA)
@@ -58,7 +58,7 @@ def _row(images: list[np.ndarray], width: int) -> np.ndarray:
 
 
 def _legend(height: int) -> np.ndarray:
-    import cv2
+    import cv2  # lazy: OpenCV (0.3 s); `snapseg synth --help` reaches this module
 
     names = list(CLASSES) + [SYNTH_EXTRA_IDS[i] for i in sorted(EXTRA_COLORS)]
     colours = [CLASS_COLORS[n] for n in CLASSES] + [EXTRA_COLORS[i] for i in sorted(EXTRA_COLORS)]
@@ -82,7 +82,7 @@ def contact_sheet(
     views: (name, rgb (H, W, 3), class (H, W)); aerial (Ha, Wa, 3) and its class (Ha, Wa); lidar_bev (Ha, Wa)
     top-most LiDAR label per aerial pixel; tile_polys: tile corners (4, 2) in aerial pixel coordinates.
     """
-    import cv2
+    import cv2  # lazy: OpenCV (0.3 s); `snapseg synth --help` reaches this module
 
     vh = 128
     top = [_label(_fit(rgb, vh), name) for name, rgb, _ in views]

@@ -11,10 +11,12 @@ import numpy as np
 
 from snapseg.data.classes import SYNTH_EXTRA_IDS
 from snapseg.data.dataset import SPLITS, CameraSpec, DatasetReader, DatasetWriter, Query, View
+from snapseg.data.outputs import DatasetFolder
 from snapseg.infra.atomic import atomic_dir, remove_temporaries
 from snapseg.infra.errors import InputError
 from snapseg.infra.progress import bar as progress_bar
 
+from .config import SynthConfig
 from .presets import get_preset
 from .segment import GENERATOR_VERSION, SegmentBuilder, segment_id, split_of
 
@@ -86,6 +88,12 @@ def generate(
     bar.close()
     _write_index(out, n, seed, preset)
     return out
+
+
+def synthesize(out: str | Path, config: SynthConfig, progress: bool = False) -> DatasetFolder:
+    """The synthetic city of ``config`` generated (or completed) in ``out`` (:func:`generate`): the dataset it
+    wrote, as its contract."""
+    return DatasetFolder(generate(out, config.preset, config.segments, config.seed, config.workers, progress=progress))
 
 
 def _query_from_json(d: dict) -> Query:

@@ -28,7 +28,7 @@ class Material:
 @cache
 def _unit(shape: str, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit primitives centred at the origin: (vertices (V, 3) float64, triangles (T, 3) int32)."""
-    import open3d as o3d
+    import open3d as o3d  # lazy: open3d (2 s); `snapseg synth --help` reaches this module
 
     G = o3d.geometry.TriangleMesh
     if shape == "box":
@@ -83,7 +83,7 @@ class Mesh:
 
     def build_scene(self, nthreads: int = 1):
         """An open3d RaycastingScene holding these triangles as geometry 0."""
-        import open3d as o3d
+        import open3d as o3d  # lazy: open3d (2 s); `snapseg synth --help` reaches this module
 
         scene = o3d.t.geometry.RaycastingScene(nthreads=nthreads)
         scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.triangles.astype(np.uint32)))

@@ -45,7 +45,7 @@ class Renderer:
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> Hits:
         """origins, dirs (N, 3) street frame (dirs need not be unit)."""
-        import open3d as o3d
+        import open3d as o3d  # lazy: open3d (2 s); `snapseg synth --help` reaches this module
 
         rays = np.concatenate([origins, dirs], 1).astype(np.float32)
         out = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
@@ -64,7 +64,7 @@ class Renderer:
 
     def shade(self, hits: Hits, dirs: np.ndarray) -> np.ndarray:
         """RGB (N, 3) float in [0, 1] of the hits (sky colour where a ray missed)."""
-        import open3d as o3d
+        import open3d as o3d  # lazy: open3d (2 s); `snapseg synth --help` reaches this module
 
         cap = self.capture
         rgb = np.zeros((len(dirs), 3), np.float32)

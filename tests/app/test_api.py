@@ -11,7 +11,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
 
 
 def test_notebook_walkthrough(tmp_path):
-    from snapseg import api
+    from snapseg.app import api
 
     data = api.synth(tmp_path / "city", preset="tiny", segments=3)
     assert data.complete and len(api.load_dataset(data).segments()) == 3

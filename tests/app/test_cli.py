@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from snapseg.cli import COMMANDS, main
+from snapseg.app.cli import COMMANDS, main
 from snapseg.data.images import write_image
 
 
@@ -30,10 +30,10 @@ def test_no_command_prints_help(capsys):
 
 def test_help_does_not_import_torch():
     code = (
-        "import sys, contextlib, io, snapseg.cli\n"
+        "import sys, contextlib, io, snapseg.app.cli\n"
         "with contextlib.redirect_stdout(io.StringIO()) as out:\n"
         "    try:\n"
-        "        snapseg.cli.main(['--help'])\n"
+        "        snapseg.app.cli.main(['--help'])\n"
         "    except SystemExit as e:\n"
         "        assert e.code == 0\n"
         "assert 'validate' in out.getvalue()\n"
@@ -124,7 +124,7 @@ def test_an_existing_out_is_never_silently_replaced(tmp_path, capsys):
 
 
 def test_quiet_and_verbose_after_an_importer_name():
-    from snapseg.cli import build_parser
+    from snapseg.app.cli import build_parser
 
     parse = build_parser("import").parse_args
     assert parse(["import", "points", "f.las", "--data", "d", "--classes", "asprs", "-q"]).quiet is True

@@ -4,7 +4,7 @@ also run, end to end: tests/e2e/test_readme_walkthrough.py)."""
 import pytest
 
 from helpers.readme import WALKTHROUGH, snapseg_commands
-from snapseg.cli import COMMANDS, build_parser
+from snapseg.app.cli import COMMANDS, build_parser
 
 LINES = snapseg_commands()
 

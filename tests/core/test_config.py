@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from snapseg.cli import COMMANDS, build_parser, main
+from snapseg.app.cli import COMMANDS, build_parser, main
 from snapseg.infra import settings as settings_io
 from snapseg.infra.errors import InputError
 

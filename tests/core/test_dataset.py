@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
+from helpers.datasets import QueryDataset, SegmentDataset
 from snapseg.data.dataset import DatasetReader, DatasetWriter, Segment, TileRecord
 from snapseg.data.images import write_image
 from snapseg.data.pointio import read_labelled_points
-from snapseg.data.tensors import QueryDataset, SegmentDataset
 from snapseg.geo.tiles import Tile
 from snapseg.infra.atomic import atomic_dir, atomic_path, save_npz, write_json
 from snapseg.infra.errors import InputError, OutputError

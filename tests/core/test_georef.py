@@ -11,7 +11,7 @@ import numpy as np
 import pyproj
 import pytest
 
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.data.dataset import DatasetReader, DatasetWriter, PointCloud, Segment, TileRecord
 from snapseg.geo.georef import Georef, parse_crs, parse_georef
 from snapseg.geo.tiles import Tile

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rasterize import RasterResult, bin_points
-from rasterize.core import RasterConfig
+from rasterize.config import RasterConfig
 from snapseg.geo.tiles import Tile
 from snapseg.infra.npz import npz_bytes
 

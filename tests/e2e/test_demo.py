@@ -10,8 +10,8 @@ import pytest
 
 from helpers.page_tables import FMT, Rows, tables
 from helpers.semantic_check import recompute
+from snapseg.app.cli import main
 from snapseg.app.demo import FINETUNE_RUNS
-from snapseg.cli import main
 from snapseg.data.classes import CLASSES
 
 pytestmark = pytest.mark.slow

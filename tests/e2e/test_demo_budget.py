@@ -1,14 +1,28 @@
-"""The demo's time plan: fixed costs priced from the city's counts and one timed map, and stage_minutes
-splitting what is left after them by share."""
+"""The demo's time plan: fixed costs priced from the city's counts, the maps and a localization query timed on
+this machine, and stage_minutes splitting what is left after them by share."""
 
 import pytest
 
-from snapseg.app.demo import Stage, _stages, fixed_total, stage_minutes
-from snapseg.app.demo_plan import REF_MAP_S, CityWork, MapTimes, fixed_seconds
+from localize.run import QuerySeconds
+from snapseg.app.demo_plan import (
+    OVERHEAD_MAPS,
+    STAGE_MAP_SHARE,
+    CityWork,
+    MapTimes,
+    fixed_seconds,
+    fixed_total,
+    stage_minutes,
+)
+from snapseg.app.demo_stages import Stage
+from snapseg.app.demo_stages import stages as all_stages
+
+# the project machine (2-core AMD EPYC VM): a map 1.5 s cold, 0.7 s from the frozen-prefix cache; a localization
+# map (6 views) 1.05 s, a query's BEV and RANSAC solve 0.39 s
+PROJECT = (MapTimes(1.5, 0.7), QuerySeconds(1.05, 0.39))
 
 
 def _stage(name, share, fixed_s, at_least=None):
-    return Stage(name, lambda o: False, lambda a, o, m: [], share, at_least, fixed_s=fixed_s)
+    return Stage(name, lambda o: False, lambda a, o, m: None, share, at_least, fixed_s=fixed_s)
 
 
 def test_share_of_what_is_left_after_fixed_costs():
@@ -29,27 +43,31 @@ def test_a_stage_held_to_another_wall_time():
 
 
 def test_fixed_seconds_count_maps_solves_and_overheads():
-    """Maps on a machine twice as slow as the project machine: 2 x every reference time; warm maps (frozen units
-    read from the cache) take a quarter of that."""
+    """A machine where a map takes 3 s cold and 0.75 s warm (frozen units read from the cache), a localization map
+    2 s and a query 0.5 s: the overheads are ratios of the cold map (twice the project machine's 1.5 s: twice its
+    22, 9, 25 and 41 s), a stage's map 0.8 of a timed one."""
     work = CityWork(train_tiles=10, val_tiles=4, test_tiles=6, query_tiles=3, queries=12, controls=2)
-    f = fixed_seconds(work, MapTimes(2 * REF_MAP_S, 0.5 * REF_MAP_S))
-    cold, warm = 0.8 * 2 * REF_MAP_S, 0.8 * 0.5 * REF_MAP_S  # a map inside a stage: 0.8 of a timed one
+    f = fixed_seconds(work, MapTimes(3.0, 0.75), QuerySeconds(map=2.0, query=0.5))
+    assert STAGE_MAP_SHARE == 0.8 and OVERHEAD_MAPS["pretrain"] * 1.5 == pytest.approx(22.0)
+    cold, warm = 0.8 * 3.0, 0.8 * 0.75
     assert f["finetune-pretrained"] == pytest.approx((10 + 4 + 6) * warm + 2 * 25.0)
     assert f["finetune-imagenet"] == f["finetune-pretrained"]
     assert f["finetune-random"] == pytest.approx((10 + 4 + 6) * cold + 2 * 25.0)  # other frozen units
     assert f["finetune-scratch"] == pytest.approx((4 + 6) * warm + 2 * 41.0)  # its train maps are its training
-    # 3 tiles x (1 map for the 3 variants + the random control: cold; the ImageNet control: warm) of 0.7 (fewer
-    # views); 12 queries x 5 solves of 2 x 0.39 s
-    assert f["localize"] == pytest.approx(3 * 0.7 * (2 * cold + warm) + 12 * 5 * 0.78 + 2 * 9.0)
+    # 3 tiles x (1 map of 2 s for the 3 variants + the random control's, cold; the ImageNet control's at the warm
+    # share 0.25); 12 queries x (3 variants + 2 controls) x 0.5 s
+    assert f["localize"] == pytest.approx(3 * 2.0 * (2 + 0.25) + 12 * 5 * 0.5 + 2 * 9.0)
     assert f["pretrain"] == pytest.approx(2 * 22.0)
+    one_control = fixed_seconds(CityWork(10, 4, 6, 3, 12, 1), MapTimes(3.0, 0.75), QuerySeconds(2.0, 0.5))
+    assert one_control["localize"] == pytest.approx(3 * 2.0 * 2 + 12 * 4 * 0.5 + 2 * 9.0)  # no ImageNet control
 
 
 @pytest.mark.parametrize("minutes", [20.0, 30.0])
 def test_priced_plan_spends_a_budget_that_holds_it(minutes):
     """Every stage at its priced cost (the default city's counts, maps at the reference speed): the plan
     spends the budget and no more, and the scratch baseline gets at least the pretrained head's wall time."""
-    stages = _stages()
-    fixed = fixed_seconds(CityWork(28, 8, 16, 12, 48, 2), MapTimes(REF_MAP_S, REF_MAP_S))
+    stages = all_stages()
+    fixed = fixed_seconds(CityWork(28, 8, 16, 12, 48, 2), *PROJECT)
     for st in stages:
         st.fixed_s = fixed.get(st.name, st.fixed_s)
     left, times = minutes * 60.0, {}
@@ -85,23 +103,26 @@ def test_pretrain_curve_joins_attempts_later_wins_and_skips_cut_rows(tmp_path):
 
 
 def test_price_fixed_work_sets_the_stages_costs_and_says_when_the_budget_is_too_small(monkeypatch, capsys, tmp_path):
-    """With the counts and the map time given, the planned stages carry fixed_seconds' values; a 14-minute
-    budget below fixed work + the 0.5-minute floors is said in one line with the budget that would hold it;
-    a mapper without backbone weights drops the ImageNet-init stage from the plan."""
+    """With the counts and the timings given (a machine twice as slow as the project machine), the planned stages
+    carry fixed_seconds' values; a 14-minute budget below fixed work + the 0.5-minute floors is said in one line
+    with the budget that would hold it; a mapper without backbone weights drops the ImageNet-init stage from the
+    plan."""
     import argparse
 
-    from snapseg.app import demo, demo_plan
+    from snapseg.app import demo_plan
 
     work = CityWork(28, 8, 16, 15, 48, 2)
+    slow = (MapTimes(2 * 1.5, 2 * 0.7), QuerySeconds(2 * 1.05, 2 * 0.39))
     monkeypatch.setattr(demo_plan, "city_work", lambda *a, **k: work)
-    monkeypatch.setattr(demo_plan, "time_maps", lambda *a, **k: MapTimes(2 * REF_MAP_S, REF_MAP_S))
+    monkeypatch.setattr(demo_plan, "time_work", lambda *a, **k: slow)
     args = argparse.Namespace(
-        backbone=None, pretrain_preset="cpu", train_fraction=0.5, max_queries=48, budget_minutes=14
+        backbone=None, pretrain_preset="cpu", train_fraction=0.5, max_queries=48, budget_minutes=14, solvers="ransac"
     )
-    stages = _stages()
-    plan = demo.price_fixed_work(args, tmp_path, stages, left_s=13 * 60.0)
-    expected = fixed_seconds(work, MapTimes(2 * REF_MAP_S, REF_MAP_S))
+    stages = all_stages()
+    plan = demo_plan.price_fixed_work(args, tmp_path, stages, left_s=13 * 60.0)
+    expected = fixed_seconds(work, *slow)
     assert plan["fixed_seconds"] == {k: round(v, 1) for k, v in expected.items()} and plan["work"]["queries"] == 48
+    assert (plan["map_seconds"], plan["query_seconds"]) == (3.0, 0.78)
     assert {s.name: s.fixed_s for s in stages if s.name in expected} == expected
     out = capsys.readouterr().out.splitlines()
     total = fixed_total(stages)
@@ -112,7 +133,7 @@ def test_price_fixed_work_sets_the_stages_costs_and_says_when_the_budget_is_too_
         f"(`--minutes {need:.0f}` plans for it; --max-queries fewer queries)"
     )
     no_weights = argparse.Namespace(**{**vars(args), "pretrain_preset": "tiny"})  # BiT from scratch, both encoders
-    stages = _stages()
-    demo.price_fixed_work(no_weights, tmp_path, stages, left_s=60 * 60.0)
+    stages = all_stages()
+    demo_plan.price_fixed_work(no_weights, tmp_path, stages, left_s=60 * 60.0)
     assert "finetune-imagenet" not in {s.name for s in stages}
     assert len(capsys.readouterr().out.splitlines()) == 1  # an hour holds it: no second line

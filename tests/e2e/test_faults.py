@@ -18,7 +18,7 @@ import torch
 
 from helpers.fault_run import kill_when, run_with_file_size_limit, start
 from helpers.pretrain_scene import write_dataset
-from snapseg.cli import main
+from snapseg.app.cli import main
 
 pytestmark = pytest.mark.slow
 
@@ -88,7 +88,7 @@ def test_kill_9_during_pretraining_resumes_from_the_checkpoint(one_map, tmp_path
     an uninterrupted run. The rerun is the command's own function, `pretrain.train.train`, with a step probe."""
     from pretrain.cli import settings
     from pretrain.train import train
-    from snapseg.cli import build_parser
+    from snapseg.app.cli import build_parser
 
     full, cut = tmp_path / "full", tmp_path / "cut"
     assert main(_pretrain_args(one_map, full)) == 0

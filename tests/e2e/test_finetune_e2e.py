@@ -11,7 +11,7 @@ import torch
 
 from helpers.figure_check import FigureSpy, check_report_figures
 from helpers.semantic_check import recompute
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.data.classes import CLASSES, NO_SURFACE, NUM_SURFACE
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_thread")]
@@ -243,7 +243,7 @@ def test_scratch_run_trains_a_fresh_mapper(city, tmp_path):
 
 
 def test_sweep_and_label_efficiency(city, tmp_path):
-    from finetune.options import FinetuneConfig
+    from finetune.config import FinetuneConfig
     from finetune.sweep import sweep
 
     data, mapper_dir = city

@@ -17,12 +17,12 @@ import pytest
 
 from helpers.fault_run import kill_when
 from rasterize import RasterResult, bin_points
-from rasterize.core import RasterConfig
+from rasterize.config import RasterConfig
 from rasterize.sources import PointSource, load_sources
-from rasterize.stream import StreamConfig, rasterize_tiles
-from rasterize.tiles_along import tiles_along_lines
-from rasterize.tiles_list import NamedTile, TileListConfig, read_tiles
-from snapseg.cli import main
+from rasterize.stream.pipeline import StreamConfig, rasterize_tiles
+from rasterize.stream.tiles_along import tiles_along_lines
+from rasterize.stream.tiles_list import NamedTile, TileListConfig, read_tiles
+from snapseg.app.cli import main
 from snapseg.data.classes import get_class_map
 from snapseg.geo.tiles import Tile
 
@@ -270,7 +270,9 @@ def test_kill_then_rerun_completes_identically(tmp_path, capsys):
     assert main([*argv, "--out", str(clean)]) == 0
     # slowed after every task, killed once a (done after part0 and part1) is written; c waits for part2
     kill_when(
-        [*argv, "--out", str(killed)], lambda: (killed / "a.npz").exists(), slow=[("rasterize.runner", "run_task", 0.4)]
+        [*argv, "--out", str(killed)],
+        lambda: (killed / "a.npz").exists(),
+        slow=[("rasterize.stream.runner", "run_task", 0.4)],
     )
     assert not (killed / "c.npz").exists() and not (killed / "index.geojson").exists()
     capsys.readouterr()
@@ -337,7 +339,7 @@ def test_bad_tile_list_refused(tmp_path, capsys, name, content, message):
 
 def test_geojson_rectangles_read_as_tiles(tmp_path):
     tile = Tile(1012.5, 2007.0, 2.5, 32.0, 8.0, 0.5)
-    from rasterize.tiles_list import footprint
+    from rasterize.stream.tiles_list import footprint
 
     ring = footprint(tile)[[1, 2, 3, 0, 1]].tolist()  # starts at another corner: first edge is now the short one
     p = tmp_path / "t.geojson"
@@ -395,7 +397,7 @@ def _view(vid: str, seq: str, time: float, x: float, y: float):
 
 
 def test_tiles_from_trajectory(tmp_path, capsys):
-    from rasterize.tiles_along import tiles_along_trajectory
+    from rasterize.stream.tiles_along import tiles_along_trajectory
     from snapseg.data.dataset import DatasetWriter, Segment, TileRecord
     from snapseg.geo.georef import Georef
 
@@ -444,7 +446,7 @@ def test_tiles_from_trajectory(tmp_path, capsys):
 
 def test_finalize_sparse_equals_finalize():
     from rasterize.core import SLOTS, finalize
-    from rasterize.merge import finalize_sparse
+    from rasterize.stream.merge import finalize_sparse
 
     rng = np.random.default_rng(5)
     tile = Tile(3.0, -2.0, 0.4, 8.0, 4.0, 0.5)
@@ -474,14 +476,14 @@ def test_finalize_sparse_equals_finalize():
 
 def test_rasterizer_does_not_import_torch():
     """The many-tile path and its worker processes stay numpy-only (torch costs ~1 s and ~230 MB per process)."""
-    code = "import sys, rasterize.stream, rasterize.output, rasterize.cli; print('torch' in sys.modules)"
+    code = "import sys, rasterize.stream.pipeline, rasterize.output, rasterize.cli; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
 
 
 def test_grid_candidates_hold_every_kept_point():
     from rasterize.core import cell_keys
-    from rasterize.index import TileGrid
+    from rasterize.stream.index import TileGrid
 
     rng = np.random.default_rng(9)
     tiles = [

@@ -17,7 +17,7 @@ import pytest
 
 from helpers.readme import WALKTHROUGH, snapseg_commands
 from rasterize.core import rasterize
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.data.capture import read_capture
 from snapseg.data.dataset import DatasetReader
 from snapseg.data.pointio import read_points

@@ -6,8 +6,8 @@ import dataclasses
 
 import yaml
 
-from finetune.options import PRESETS, RUNTIME_OPTIONS, FinetuneConfig
-from snapseg.cli import main
+from finetune.config import PRESETS, RUNTIME_OPTIONS, FinetuneConfig
+from snapseg.app.cli import main
 
 BASE = ["finetune", "--data", "d", "--mapper", "m", "--out", "o", "--print-config"]
 

@@ -5,7 +5,7 @@ import shutil
 
 import pytest
 
-from finetune.options import FinetuneConfig
+from finetune.config import FinetuneConfig
 from finetune.splits import settle_splits, splits_record
 from snapseg.infra.errors import InputError
 from tests.conftest import write_tiny_dataset

@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from finetune.callbacks import KeepBest
+from finetune.config import FinetuneConfig
 from finetune.datamodule import CachedTileDataset, SemanticDataModule, dataset_frequencies, select_fraction
 from finetune.features import CachedTile
 from finetune.head import ClassWeights, HeadConfig, SemanticHead
 from finetune.module import SemanticModule
-from finetune.options import FinetuneConfig
 from finetune.prediction import calibrate, load_head, write_predictions
 from finetune.report import write_report
 from finetune.scoring import build_report, metrics_from_predictions, trivial_row
@@ -259,7 +259,7 @@ from finetune.callbacks import KeepBest
 from finetune.datamodule import CachedTileDataset, SemanticDataModule
 from finetune.head import ClassWeights, HeadConfig, SemanticHead
 from finetune.module import SemanticModule
-from finetune.options import FinetuneConfig
+from finetune.config import FinetuneConfig
 from finetune.training import FinetuneLifecycle, trainer as make_trainer
 from snapseg.data.outputs import FinetuneRun
 import lightning as L

@@ -35,7 +35,7 @@ for module, qualname, delay in slow:
             return out
         return g
     setattr(owner, name, slowed(getattr(owner, name)))
-from snapseg.cli import main
+from snapseg.app.cli import main
 sys.exit(main(argv))
 """
 

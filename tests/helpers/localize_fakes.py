@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from snapseg import synth
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.data.dataset import Aerial, CameraSpec, DatasetReader, DatasetWriter, Query, Segment, TileRecord, View
 from snapseg.data.images import write_image
 from snapseg.geo.geometry import gravity_frame

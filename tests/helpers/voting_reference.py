@@ -1,5 +1,6 @@
 """The all-at-once FFT voting of localize.voting before its templates were streamed: the reference of
-tests/localize/test_voting.py and the "before" of bench/bench_voting_memory.py."""
+tests/localize/test_voting.py and the "before" of bench/bench_voting_memory.py; and ``rotated_templates``, the
+streamed ``rotated_chunks`` gathered at once for the tests."""
 
 from __future__ import annotations
 
@@ -8,9 +9,22 @@ import math
 import torch
 from torch import Tensor
 
-from localize.voting import Template, VotingResult, fft_size, query_template, rotate_template
+from localize.voting import Template, VotingResult, fft_size, query_template, rotate_template, rotated_chunks
 from snapseg.geo.geometry import Pose2
 from snapseg.geo.tiles import Tile
+
+
+def rotated_templates(t: Template, num_rotations: int) -> tuple[Tensor, Tensor, Tensor]:
+    """All ``num_rotations`` templates at once (memory R x Cm x S x S; for inspection and tests,
+    ``exhaustive_voting`` streams ``rotated_chunks``) -> angles (R,) = 2 pi k / R, features (R, Cm, S, S),
+    valid (R, S, S)."""
+    angles = torch.arange(num_rotations, dtype=torch.float64) * (2 * math.pi / num_rotations)
+    cm, size, _ = t.features.shape
+    feats = t.features.new_empty(num_rotations, cm, size, size)
+    valid = torch.empty(num_rotations, size, size, dtype=torch.bool, device=t.features.device)
+    for idx, f, v in rotated_chunks(t, num_rotations, num_rotations):
+        feats[idx], valid[idx] = f, v
+    return angles, feats, valid
 
 
 def templates_all_at_once(t: Template, num_rotations: int) -> tuple[Tensor, Tensor, Tensor]:

@@ -15,10 +15,10 @@ import numpy as np
 import pycolmap  # a dependency (pyproject): a missing one must fail, not skip
 import pytest
 
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.data.dataset import CameraSpec, DatasetReader
 from snapseg.data.pointio import read_points
-from snapseg.importers.export_colmap import camera_model
+from snapseg.exporters.colmap import camera_model
 from snapseg.importers.georeference import read_locations
 from snapseg.infra.errors import InputError
 from snapseg.synth import generate
@@ -289,7 +289,7 @@ def test_import_orthophoto_crops_the_same_pixels(exported, city, city_crs):
 
 
 def test_a_dataset_with_its_own_crs(city_crs, tmp_path, capsys):
-    from snapseg import api
+    from snapseg.app import api
 
     out = tmp_path / "x"
     doc = api.export(city_crs, out)

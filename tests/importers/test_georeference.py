@@ -13,7 +13,7 @@ import pycolmap
 import pytest
 from PIL import Image
 
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.geo.similarity import Similarity2D, fit_similarity_2d, umeyama_2d
 from snapseg.infra.errors import InputError
 

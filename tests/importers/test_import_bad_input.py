@@ -17,7 +17,7 @@ import pycolmap  # a dependency (pyproject): a missing one must fail, not skip
 import pytest
 from PIL import Image
 
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.importers import colmap as colmap_imp
 from snapseg.importers import colmap_files
 

@@ -257,7 +257,7 @@ def test_kitti_missing_files_are_input_errors(tmp_path, missing):
 
 
 def test_kitti_missing_calib_cli_one_line(tmp_path, capsys):
-    from snapseg.cli import main
+    from snapseg.app.cli import main
 
     root = make_kitti(tmp_path / "kitti")
     (root / "sequences" / "00" / "calib.txt").unlink()
@@ -267,7 +267,7 @@ def test_kitti_missing_calib_cli_one_line(tmp_path, capsys):
 
 
 def test_kitti_import_end_to_end_validates(tmp_path, capsys):
-    from snapseg.cli import main
+    from snapseg.app.cli import main
 
     root = make_kitti(tmp_path / "kitti")
     out = tmp_path / "out"
@@ -508,7 +508,7 @@ def test_corrupt_geotiff_is_one_line_error(tmp_path):
 
 @real
 def test_corrupt_geotiff_cli_exit_2(tmp_path, capsys):
-    from snapseg.cli import main
+    from snapseg.app.cli import main
 
     origin = (14322312.0, 4532562.0, 0.0)
     data = make_dataset(tmp_path / "d", Georef("EPSG:3857", origin), [Tile(0.0, 0.0, 0.0, 32.0, 16.0, 0.2)])
@@ -581,7 +581,7 @@ def test_kitti_orthophoto_and_relayout_end_to_end(tmp_path, capsys):
     snapseg layout with other tiles: the orthophoto is re-attached to the new segments."""
     from affine import Affine
 
-    from snapseg.cli import main
+    from snapseg.app.cli import main
 
     out = tmp_path / "out"
     assert main(["import", "kitti", str(make_kitti(tmp_path / "kitti")), "--sequence", "00", "--out", str(out)]) == 0

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.data.classes import CLASS_IDS, NO_SURFACE
 from snapseg.data.dataset import DatasetReader, DatasetWriter
 from snapseg.data.pointio import write_points_npz

@@ -15,7 +15,7 @@ import pycolmap  # a dependency (pyproject): a missing one must fail, not skip
 import pytest
 import torch
 
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.data.classes import get_class_map
 from snapseg.importers import colmap as colmap_imp
 from snapseg.importers import opensfm as opensfm_imp

@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from snapseg.cli import main
+from helpers.layout_blocks import plan_blocks
+from snapseg.app.cli import main
 from snapseg.data.capture import Capture, read_capture, write_capture
 from snapseg.data.dataset import CameraSpec, DatasetReader, View
 from snapseg.data.pointio import write_points_npz
@@ -20,7 +21,6 @@ from snapseg.importers.layout import (
     distance_to_tile,
     lay_out,
     min_tiles,
-    plan_blocks,
     rectangles_intersect,
     stations_along,
 )

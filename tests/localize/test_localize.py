@@ -152,7 +152,7 @@ def test_map_to_map_alignment_recovers_relative_tile_pose():
 def test_align_returns_the_score_of_its_pose_and_refinement_does_not_lower_it(cfg):
     """res.score is E(res.pose), recomputed from its definition (tests/score_ref.py) with the config's clip
     and masking settings; refinement never lowers E of the coarse pose; without refinement pose = coarse."""
-    from localize.synthetic import synthetic_pair
+    from helpers.synthetic_pairs import synthetic_pair
     from snapseg.geo.geometry import Pose2
 
     pair = synthetic_pair(
@@ -263,7 +263,7 @@ def test_cli_uses_the_runs_clip_setting_and_trained_temperature(dataset, tmp_pat
     import localize.evaluate as loc
     import snapseg.model
     from pretrain.config import PretrainConfig
-    from snapseg.cli import main
+    from snapseg.app.cli import main
 
     run = tmp_path / "run"
     run.mkdir()
@@ -410,7 +410,8 @@ def test_real_mapper_on_tiny_synthetic_city(tmp_path_factory):
 def test_controls_are_the_random_init_and_the_pretraining_start():
     """--random-control: every weight fresh from --seed; --imagenet-control: the mapper as pretraining started it
     (the run's seed, the backbone weights loaded); no imagenet row for a mapper whose backbones had no weights."""
-    from localize.run import LocalizeConfig, RunSettings, controls
+    from localize.config import LocalizeConfig
+    from localize.run import RunSettings, controls
     from pretrain.config import PretrainConfig
     from snapseg.model import MapperConfig, NeuralMapper
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import yaml
 
-from localize.run import LocalizeConfig
-from snapseg.cli import main
+from localize.config import LocalizeConfig
+from snapseg.app.cli import main
 
 BASE = ["localize", "--data", "d", "--mapper", "m", "--out", "o", "--print-config"]
 

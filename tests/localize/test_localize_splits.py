@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from helpers.localize_fakes import DAY, TILE, FieldMapper, one_tile_dataset, query_view
-from snapseg.cli import main
+from snapseg.app.cli import main
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

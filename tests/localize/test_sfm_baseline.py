@@ -1,4 +1,4 @@
-"""The SfM+SIFT baseline (localize.sfm_baseline) and its wiring into `snapseg localize --solver sfm-sift`."""
+"""The SfM+SIFT baseline (localize.sfm.baseline) and its wiring into `snapseg localize --solver sfm-sift`."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from helpers.localize_fakes import save_untrained_mapper, snapseg_cli
-from localize.sfm_baseline import QueryLocalizer, localize_sfm_query, tile_T_query
-from localize.sfm_colmap import SfmConfig, colmap_camera, colmap_model, uint8_image
-from localize.sfm_map import MapImage, SfmMap, spatial_pairs
+from localize.sfm.baseline import QueryLocalizer, localize_sfm_query, tile_T_query
+from localize.sfm.colmap import SfmConfig, colmap_camera, colmap_model, uint8_image
+from localize.sfm.map import MapImage, SfmMap, spatial_pairs
 from localize.summaries import neural_map_bytes
 from snapseg.geo.cameras import Camera  # noqa: E402
 
@@ -118,7 +118,8 @@ def test_config_validation():
 
 
 def test_localize_options_accept_sfm_sift():
-    from localize.run import LocalizeConfig, RunSettings, solver_configs
+    from localize.config import LocalizeConfig
+    from localize.run import RunSettings, solver_configs
     from pretrain.config import PretrainConfig
 
     opts = LocalizeConfig(solvers=["sfm-sift", "ransac"])
@@ -247,7 +248,7 @@ def test_map_building_and_blank_query(city):
     """Every matching path builds a map of the tile's views; (b) at the function level: a constant image has no
     SIFT keypoints -> a failure with a reason."""
     from localize.evaluate import EvalPlan, view_selection
-    from localize.sfm_map import build_sfm_map
+    from localize.sfm.map import build_sfm_map
     from snapseg.data.dataset import DatasetReader
     from snapseg.data.tile_inputs import tile_inputs
 

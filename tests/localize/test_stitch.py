@@ -12,10 +12,10 @@ import torch
 from scipy.ndimage import map_coordinates
 
 from helpers.localize_fakes import snapseg_cli, tiny_city
-from localize.stitch import WorldGrid, crop_tile, sample_cells, stitch
-from localize.stitch_build import MapConfig
-from localize.stitch_files import load_stitched, map_meta, save_stitched
-from localize.stitch_localize import StitchedMapper
+from localize.stitch.build import MapConfig
+from localize.stitch.files import load_stitched, map_meta, save_stitched
+from localize.stitch.grid import WorldGrid, crop_tile, sample_cells, stitch
+from localize.stitch.localize import StitchedMapper
 from snapseg.geo.georef import Georef
 from snapseg.geo.tiles import Tile
 from snapseg.infra.errors import InputError
@@ -257,7 +257,7 @@ def test_snapseg_map_writes_the_stitched_map_of_the_splits_tiles(city, tmp_path)
     want = [(s.id, t.id) for s in reader.segments(split) for t in s.tiles]
     assert [(t["segment"], t["tile"]) for t in meta["tiles"]] == want
     mapper = NeuralMapper.load(run).eval()
-    from localize.stitch_build import mapper_digest
+    from localize.stitch.build import mapper_digest
 
     assert meta["mapper"]["digest"] == mapper_digest(mapper) and meta["modality"] == "aerial"
     assert meta["cell"] == reader.segment(want[0][0]).tile(want[0][1]).tile.cell
@@ -280,7 +280,7 @@ def test_stitched_mapper_crops_instead_of_building(city, tmp_path):
     data, run, split = city
     reader = DatasetReader(data)
     mapper = NeuralMapper.load(run).eval()
-    from localize.stitch_build import build_stitched
+    from localize.stitch.build import build_stitched
 
     st = build_stitched(reader, mapper, MapConfig(split=split, modality="multi", map_views=2))
     wrapped = StitchedMapper(mapper, st)
@@ -367,7 +367,8 @@ def test_localize_stitched_evaluates_only_the_segments_on_the_map(tmp_path):
     """A map of one of a split's two segments: only that segment's queries are localized (the others' tiles
     are not on it), and every query of the dataset is still checked."""
     from helpers.pretrain_scene import write_dataset
-    from localize.run import LocalizeConfig, localize
+    from localize.config import LocalizeConfig
+    from localize.run import localize
     from snapseg.model import MapperConfig, NeuralMapper
 
     data = write_dataset(tmp_path / "data", {"s0": "test", "s1": "test"}, queries_per_segment=2)

@@ -3,6 +3,7 @@ chunked templates equal to the all-at-once algorithm, peak memory independent of
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,11 +13,11 @@ import torch
 from torch import Tensor
 
 from helpers.score_ref import reference_score
-from helpers.voting_reference import templates_all_at_once, voting_all_at_once
+from helpers.synthetic_pairs import synthetic_pair
+from helpers.voting_reference import rotated_templates, templates_all_at_once, voting_all_at_once
 from localize import voting
 from localize.solvers import SolverConfig, estimate_pose
-from localize.synthetic import synthetic_pair
-from localize.voting import exhaustive_voting, query_template, rotate_template, rotated_templates
+from localize.voting import exhaustive_voting, query_template, rotate_template
 from snapseg.geo.geometry import Pose2
 from snapseg.geo.tiles import Tile
 from snapseg.model import query_grid
@@ -207,7 +208,8 @@ def test_voting_resamples_each_quarter_angle_once_at_most_chunk_at_a_time(monkey
 _PEAK_SCRIPT = """
 import json, re, sys
 import torch
-from localize.voting import exhaustive_voting, query_template, rotated_templates
+from helpers.voting_reference import rotated_templates
+from localize.voting import exhaustive_voting, query_template
 from snapseg.model import query_grid
 from snapseg.geo.tiles import Tile
 tile = Tile(0.3, -1.0, 0.2, length=9.6, width=6.4, cell=0.2)
@@ -237,7 +239,7 @@ def _rss_growth(mode: str) -> int:
         capture_output=True,
         text=True,
         cwd=root,
-        env={"PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"},
+        env={"PYTHONPATH": os.pathsep.join([str(root), str(root / "tests")]), "OMP_NUM_THREADS": "1"},
         timeout=120,
         check=True,
     ).stdout

@@ -225,7 +225,7 @@ def test_config_refuses_unknown_backbones():
 
 
 def test_pretrain_with_a_wrong_weights_file_stops_in_one_line_and_writes_nothing(tmp_path, capfd):
-    from snapseg.cli import main
+    from snapseg.app.cli import main
     from snapseg.synth import generate
 
     data = generate(tmp_path / "data", preset="tiny", segments=3, seed=0)

@@ -260,7 +260,7 @@ def test_grid_offsets_paper_size():
 
 
 def test_coarse_to_fine_refinement_reaches_the_fine_grid_optimum():
-    from localize.synthetic import synthetic_pair
+    from helpers.synthetic_pairs import synthetic_pair
     from snapseg.model import query_grid
     from snapseg.model.pose_search import refine_coarse_to_fine
 

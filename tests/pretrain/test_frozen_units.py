@@ -94,7 +94,7 @@ def test_cached_and_uncached_losses_agree(tmp_path: Path) -> None:
 
 def test_finetune_from_scratch_keeps_frozen_units_and_statistics(tmp_path: Path, monkeypatch) -> None:
     import finetune.pipeline as pipeline
-    from finetune.options import FinetuneConfig
+    from finetune.config import FinetuneConfig
     from rasterize.dataset_mode import rasterize_dataset
     from snapseg.synth import generate
 

@@ -6,7 +6,7 @@ import yaml
 
 from pretrain.config import PretrainConfig
 from pretrain.train import RUNTIME_KEYS
-from snapseg.cli import main
+from snapseg.app.cli import main
 
 BASE = ["pretrain", "--data", "d", "--out", "o", "--print-config"]
 

@@ -19,7 +19,7 @@ from helpers.pretrain_scene import DETERMINISTIC_DATA, seeded_per_example, write
 from pretrain.config import PretrainConfig
 from pretrain.datamodule import MapDataset
 from pretrain.module import PretrainModule
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.model import NeuralMapper
 
 ROOT = Path(__file__).resolve().parents[2]

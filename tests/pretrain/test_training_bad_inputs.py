@@ -11,7 +11,7 @@ and the tile without inputs only when a tile is loaded, i.e. in a DataLoader wor
 them in the main process while caching the maps).
 
 Each broken dataset is a copy of one small base dataset (the tiny synthetic city, rasterized, with a
-saved tiny mapper) with one thing broken; `snapseg.cli.main` runs in-process. stderr is captured at the
+saved tiny mapper) with one thing broken; `snapseg.app.cli.main` runs in-process. stderr is captured at the
 file-descriptor level (capfd), so lines that a C library (libpng, libjpeg) or a worker process writes
 count too.
 """
@@ -32,7 +32,7 @@ import lightning  # noqa: F401
 import pytest
 import torch
 
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.infra.errors import InputError, SnapsegError
 
 TRAIN_SEG = "s0000"  # the synthetic city's train segment (val: s0001, test: s0002)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rasterize import RasterResult, bin_points, rasterize
-from snapseg.cli import main
+from snapseg.app.cli import main
 from snapseg.data.classes import get_class_map
 from snapseg.data.pointio import write_labelled_ply, write_points_npz
 from snapseg.geo.tiles import Tile

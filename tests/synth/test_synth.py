@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
+from helpers.datasets import QueryDataset, SegmentDataset
 from snapseg.data.dataset import DatasetReader
 from snapseg.data.images import read_image
 from snapseg.data.pointio import read_labelled_points
-from snapseg.data.tensors import QueryDataset, SegmentDataset
 from snapseg.geo.geometry import Pose3
 from snapseg.infra.errors import InputError
 from snapseg.synth import generate
@@ -195,7 +195,7 @@ def test_other_settings_in_the_same_folder_are_refused(tiny, tmp_path):
 
 
 def test_cli_completes_existing_dataset(tiny, capsys):
-    from snapseg.cli import main
+    from snapseg.app.cli import main
 
     meta = json.loads((tiny / "dataset.json").read_text())
     assert main(["synth", "--out", str(tiny), "--preset", "tiny", "--segments", "2"]) == 0

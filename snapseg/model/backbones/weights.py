@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from snapseg.infra.errors import InputError
@@ -62,8 +63,6 @@ def read_state(path: Path) -> dict[str, Tensor]:
         raise InputError(path, "backbone weights file does not exist")
     try:
         if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
             state = load_file(str(path))
         elif path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:

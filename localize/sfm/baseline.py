@@ -2,15 +2,15 @@
 
 Steps, one function or class each:
 
-1. :func:`localize.sfm_colmap.colmap_camera` -- a snapseg :class:`~snapseg.geo.cameras.Camera` as a ``pycolmap.Camera``. Both put pixel
+1. :func:`localize.sfm.colmap.colmap_camera` -- a snapseg :class:`~snapseg.geo.cameras.Camera` as a ``pycolmap.Camera``. Both put pixel
    (0, 0) at the top-left CORNER of the top-left pixel (snapseg/geo/cameras.py; COLMAP's models.h, see
    snapseg/importers/colmap.py, which converts the other way), so f and c are copied as they are: pinhole
    without distortion -> PINHOLE, with distortion -> OPENCV (k3 = 0) or FULL_OPENCV (k3 != 0, k4..k6 = 0),
    fisheye -> OPENCV_FISHEYE. snapseg's ``max_fov`` has no COLMAP counterpart (COLMAP projects any point in
    front of the camera).
-2. :func:`localize.sfm_map.build_sfm_map` -- a tile's map views (selected and loaded as the SNAP solvers'
+2. :func:`localize.sfm.map.build_sfm_map` -- a tile's map views (selected and loaded as the SNAP solvers'
    maps: :func:`snapseg.data.tile_inputs.tile_inputs` with :func:`localize.evaluate.view_selection`) -> an
-   :class:`~localize.sfm_map.SfmMap`: the images are written to a temporary folder,
+   :class:`~localize.sfm.map.SfmMap`: the images are written to a temporary folder,
    SIFT is extracted on the CPU (``pycolmap.extract_features``), image pairs (all pairs for at most
    ``SfmConfig.exhaustive_max_images`` views, else each view with its ``spatial_neighbors`` nearest by camera
    centre: :func:`spatial_pairs`) are matched guided by the KNOWN poses (:func:`match_with_poses`; or, with
@@ -50,6 +50,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import torch
 from torch import Tensor
 
@@ -59,9 +60,9 @@ from snapseg.geo.cameras import Camera
 from snapseg.geo.geometry import Pose2, Pose3, gravity_frame
 from snapseg.geo.tiles import Tile
 
-from .evaluate import EvalPlan, query_truth, select_queries, view_selection
-from .records import QueryRecord
-from .sfm_colmap import (
+from ..evaluate import EvalPlan, query_truth, select_queries, view_selection
+from ..records import QueryRecord
+from .colmap import (
     SfmConfig,
     colmap_camera,
     colmap_log,
@@ -70,7 +71,7 @@ from .sfm_colmap import (
     require_pycolmap,
     uint8_image,
 )
-from .sfm_map import SfmMap, build_sfm_map
+from .map import SfmMap, build_sfm_map
 
 SOLVER = "sfm-sift"
 MODALITY = "streetview"
@@ -100,8 +101,6 @@ class QueryLocalizer:
     """Localizes query images in :class:`SfmMap` s, holding the SIFT extractor and matcher (created once)."""
 
     def __init__(self, config: SfmConfig):
-        import pycolmap
-
         self.config = config
         self.extractor = pycolmap.FeatureExtractor.create(extraction_options(config), pycolmap.Device.cpu)
         self.matcher = pycolmap.FeatureMatcher.create(matching_options(config), pycolmap.Device.cpu)
@@ -110,8 +109,6 @@ class QueryLocalizer:
         """SIFT of ``image`` (3, H, W) in [0, 1] matched with every map image's kept descriptors ->
         unique (query keypoint, 3D point) correspondences: 2D (M, 2) pixels, 3D (M, 3) in the map frame, and
         the number of query keypoints."""
-        import pycolmap
-
         grey = pycolmap.Bitmap.from_array(uint8_image(image)).clone_as_grey()  # as extract_features reads a file
         kps, desc = self.extractor.extract(grey)
         xy = np.asarray(pycolmap.keypoints_to_matrix(kps), np.float64).reshape(-1, 4)[:, :2]
@@ -127,8 +124,6 @@ class QueryLocalizer:
 
     def localize(self, smap: SfmMap, image: Tensor, camera: Camera) -> SfmQueryResult:
         """world_T_cam of one query image (3, H, W) with its single camera (batch ()), or a failure."""
-        import pycolmap
-
         t0 = time.perf_counter()
         c = self.config
         with colmap_log(c.quiet):

@@ -2,20 +2,20 @@
 
 The streaming path, one module per step:
 
-- :mod:`rasterize.plan`: header facts of the point files (:func:`~rasterize.plan.inspect_file`) and their
+- :mod:`rasterize.stream.plan`: header facts of the point files (:func:`~rasterize.stream.plan.inspect_file`) and their
   split into tasks (point ranges of whole chunks; a LAS/LAZ file is read with laspy's seek + chunked reads,
   other formats are read whole, one task per file), each with the tiles its file's bounding box overlaps;
-- :mod:`rasterize.index`: a uniform grid of cells a quarter of a tile's short side (:class:`TileGrid`)
+- :mod:`rasterize.stream.index`: a uniform grid of cells a quarter of a tile's short side (:class:`TileGrid`)
   that lists, per grid cell, the tiles whose padded footprint overlaps it; a chunk's points are paired with
   the tiles of their cell and each tile runs the exact cell test of :func:`rasterize.core.bin_points` on
   its candidates (about 1.5x the points it keeps);
-- :mod:`rasterize.runner`: a task bins its chunks and returns its partial integer histograms (sparse: the
+- :mod:`rasterize.stream.runner`: a task bins its chunks and returns its partial integer histograms (sparse: the
   nonzero entries per touched tile); tasks run in this process, a process pool or on dask;
-- :mod:`rasterize.merge`: the parent only merges: it keeps a tile's sparse partial sums (or, once they
+- :mod:`rasterize.stream.merge`: the parent only merges: it keeps a tile's sparse partial sums (or, once they
   would outgrow it, its dense histogram) until every task whose file's bounding box overlaps the tile is in
   (integer addition: any task order and any number of workers give the same sums);
-- :mod:`rasterize.writer`: writer threads (:class:`TileWriter`) finalise the tile
-  (:func:`~rasterize.merge.finalize_sparse`: core's ``finalize`` on the occupied cells) and write
+- :mod:`rasterize.stream.writer`: writer threads (:class:`TileWriter`) finalise the tile
+  (:func:`~rasterize.stream.merge.finalize_sparse`: core's ``finalize`` on the occupied cells) and write
   ``<id>.tif`` and then ``<id>.npz`` atomically while the parent goes on merging;
 - this module: :func:`rasterize_tiles`, which chains them under a :class:`StreamConfig`.
 
@@ -34,14 +34,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from snapseg.data.classes import ClassMap
 from snapseg.infra.errors import InputError
 
-from .core import RasterConfig, RasterResult
+from ..config import RasterConfig
+from ..core import RasterResult
+from ..output import tile_index_feature, write_geotiff, write_index
 from .index import TileGrid, footprint_boxes
 from .merge import TileMerger
-from .output import tile_index_feature, write_geotiff, write_index
 from .plan import PointFile, Task, check_tiles_crs, common_crs, inspect_file, plan_tasks
 from .runner import Job, TaskRunner
 from .tiles_list import NamedTile
@@ -168,8 +170,6 @@ def rasterize_pending(
 
 def points_bar(files: list[PointFile], tasks: list[Task], enabled: bool):
     """A tqdm bar over the points of the planned tasks' files (grown as files of unknown size are read)."""
-    from tqdm.auto import tqdm
-
     return tqdm(
         total=sum(files[i].count or 0 for i in {t.file for t in tasks}),
         unit="pt",

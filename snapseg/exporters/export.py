@@ -2,10 +2,10 @@
 
 ``DIR`` (built in a temporary sibling folder and renamed into place as a whole; docs/import.md, Export):
 
-- ``colmap/``: a COLMAP text model of every posed view (:mod:`.export_colmap`), ``images/`` its images,
+- ``colmap/``: a COLMAP text model of every posed view (:mod:`.colmap`), ``images/`` its images,
   ``locations.csv`` the cameras' true centres in the CRS (``snapseg import colmap --locations``);
-- ``lidar/<segment>.laz`` (or ``.las`` without a LAZ backend) and ``classes.json`` (:mod:`.export_points`);
-- ``orthophoto.tif``: a GeoTIFF mosaic of the aerial tiles (:mod:`.export_ortho`);
+- ``lidar/<segment>.laz`` (or ``.las`` without a LAZ backend) and ``classes.json`` (:mod:`.points`);
+- ``orthophoto.tif``: a GeoTIFF mosaic of the aerial tiles (:mod:`.ortho`);
 - ``export.json``: CRS, origin, counts, the files written and the model similarity.
 
 The CRS is the dataset's (``dataset.json``); a dataset without one (the synthetic city) needs ``--crs`` and
@@ -15,7 +15,6 @@ The CRS is the dataset's (``dataset.json``); a dataset without one (the syntheti
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,26 +24,13 @@ from snapseg.geo.georef import Georef, crs_string, parse_crs
 from snapseg.infra.atomic import atomic_dir, write_json
 from snapseg.infra.errors import InputError
 
-from .export_colmap import ModelFrame, check_cameras, place_images, posed_views, write_colmap, write_locations
-from .export_ortho import plan_mosaic, write_orthophoto
-from .export_points import SCALE, write_lidar
+from .colmap import ModelFrame, check_cameras, place_images, posed_views, write_colmap, write_locations
+from .config import ExportConfig
+from .ortho import plan_mosaic, write_orthophoto
+from .points import SCALE, write_lidar
 
 FORMAT = "snapseg.export"
 VERSION = 1
-
-
-@dataclass(frozen=True)
-class ExportConfig:
-    crs: str | None = None  # CRS of a dataset that has none (EPSG:<code> or WKT, projected); needs --origin
-    origin: tuple[float, ...] | None = None  # E,N[,H]: CRS coordinates of the dataset's local (0, 0, 0)
-    model_similarity: tuple[float, ...] | None = None  # S,HEADING_DEG,TX,TY,TZ: COLMAP model frame from local
-
-    def __post_init__(self):
-        if self.origin is not None and (len(self.origin) not in (2, 3) or not all(map(math.isfinite, self.origin))):
-            raise InputError("--origin", f"expected E,N or E,N,H (finite numbers), got {self.origin}")
-        s = self.model_similarity
-        if s is not None and (len(s) != 5 or not all(map(math.isfinite, s)) or not s[0] > 0):
-            raise InputError("--model-similarity", f"expected S,HEADING_DEG,TX,TY,TZ with S > 0, got {s}")
 
 
 def dataset_georef(reader: DatasetReader, opt: ExportConfig) -> Georef:

@@ -1,5 +1,5 @@
 """`snapseg map`: every tile map of a split's segments built with localization's view selection and stitched
-(localize.stitch) into one north-up grid with its map.json content (localize.stitch_files.map_meta)."""
+(localize.stitch.grid) into one north-up grid with its map.json content (localize.stitch.files.map_meta)."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ from snapseg.data.outputs import DatasetFolder
 from snapseg.infra.digests import module_digest
 from snapseg.infra.errors import InputError
 
-from .evaluate import VARIANTS, EvalPlan, TileMaps, tile_maps
-from .stitch import Stitched, Stitcher, WorldGrid
-from .stitch_files import map_meta
+from ..evaluate import VARIANTS, EvalPlan, TileMaps, tile_maps
+from .files import map_meta
+from .grid import Stitched, Stitcher, WorldGrid
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""`snapseg localize --stitched DIR`: tile maps cropped from a stitched map (localize.stitch.crop_tile) instead of
+"""`snapseg localize --stitched DIR`: tile maps cropped from a stitched map (localize.stitch.grid.crop_tile) instead of
 built, so the solvers run unchanged against a large-area map."""
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ from snapseg.infra.errors import InputError
 from snapseg.infra.progress import log
 from snapseg.model import NeuralMap
 
-from .evaluate import VARIANTS
-from .stitch import Stitched, crop_tile
-from .stitch_build import mapper_digest
-from .stitch_files import META_FILE, load_stitched
+from ..evaluate import VARIANTS
+from .build import mapper_digest
+from .files import META_FILE, load_stitched
+from .grid import Stitched, crop_tile
 
 
 class StitchedMapper:

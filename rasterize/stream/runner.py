@@ -1,6 +1,6 @@
 """Running the tasks of the many-tile path: the work of one task (in a worker) and the pool that runs them.
 
-A task bins each chunk of its points only into the tiles it touches (:class:`rasterize.index.TileGrid`)
+A task bins each chunk of its points only into the tiles it touches (:class:`rasterize.stream.index.TileGrid`)
 and returns its partial integer histograms, sparse: the nonzero entries per touched tile
 (:class:`Partial`). :class:`TaskRunner` runs the tasks in this process, in a process pool or on dask, at
 most ``2 * workers`` in flight. Memory per worker: one chunk and the task's partials, not the cloud.
@@ -22,7 +22,7 @@ from snapseg.data.pointio import read_points
 from snapseg.geo.tiles import Tile
 from snapseg.infra.errors import InputError
 
-from .core import SLOTS, count_nonfinite, slot_keys
+from ..core import SLOTS, count_nonfinite, slot_keys
 from .index import TileGrid
 from .plan import LAS_FORMATS, PointFile, Task
 
@@ -59,7 +59,7 @@ def chunks(job: Job, task: Task) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         for a in range(0, len(xyz), job.chunk_points):
             yield xyz[a : a + job.chunk_points], labels[a : a + job.chunk_points]
         return
-    import laspy
+    import laspy  # lazy: laspy (1 s) only for LAS/LAZ files, in each pool worker
 
     # single-threaded lazrs: parallelism comes from the workers, and a rayon pool does not survive fork.
     # Only the LAZ layers of x, y, z and classification are decompressed (point formats 6-10 store the
@@ -190,7 +190,7 @@ class TaskRunner:
             self._client = self._stack.enter_context(dask_client(self.scheduler, self.workers))
             self._job_f = self._client.scatter(self.job, broadcast=True)
             self._window = 2 * max(1, sum(self._client.nthreads().values()))  # a remote cluster's own size
-            from dask.distributed import as_completed as dask_completed
+            from dask.distributed import as_completed as dask_completed  # lazy: dask (2 s) only with --scheduler
 
             self._stack.callback(self._cancel)
             first = [self._dask_submit(task) for task in itertools.islice(self._todo, self._window)]
@@ -242,7 +242,7 @@ class TaskRunner:
 @contextlib.contextmanager
 def dask_client(scheduler: str, workers: int) -> Iterator:
     try:
-        from dask.distributed import Client, LocalCluster
+        from dask.distributed import Client, LocalCluster  # lazy: dask (2 s) only with --scheduler
     except ImportError:
         raise InputError("--scheduler", "needs dask.distributed (pip install 'dask[distributed]')") from None
     if scheduler == "local":

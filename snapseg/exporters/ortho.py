@@ -15,7 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import rasterio
+from affine import Affine
 from PIL import Image, UnidentifiedImageError
+from rasterio.crs import CRS as RioCRS
+from rasterio.windows import Window
 
 from snapseg.data.dataset import Aerial, DatasetReader
 from snapseg.data.images import read_image
@@ -94,11 +98,6 @@ def plan_mosaic(reader: DatasetReader) -> Mosaic | None:
 def write_orthophoto(mosaic: Mosaic, georef: Georef, path: Path) -> dict:
     """Write the mosaic to ``path`` (GeoTIFF, RGB uint8, internal nodata mask). Returns {"size": [w, h],
     "gsd", "tiles", "top_left": [E, N] in the CRS}."""
-    import rasterio
-    from affine import Affine
-    from rasterio.crs import CRS as RioCRS
-    from rasterio.windows import Window
-
     g, left, top = mosaic.gsd, mosaic.x0 + georef.origin[0], mosaic.y0 + georef.origin[1]
     profile = {
         "driver": "GTiff",

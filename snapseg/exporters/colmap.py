@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
+import pycolmap
 
 from snapseg.data.capture import place_file
 from snapseg.data.dataset import CameraSpec, DatasetReader, View
@@ -144,8 +145,6 @@ def write_colmap(
 ) -> tuple[int, int, int]:
     """Write ``out/`` (cameras.txt, images.txt, points3D.txt, with pycolmap's rigs.txt and frames.txt) with
     every view of ``views`` posed in the model frame; returns (cameras, images, points)."""
-    import pycolmap
-
     rec = pycolmap.Reconstruction()
     camera_ids: dict[tuple, int] = {}
     R_f = frame.rotation

@@ -40,7 +40,7 @@ def inspect_file(path: str | Path, fmt: str = "auto") -> PointFile:
         if fmt == "semantickitti":
             raise InputError(path, "SemanticKITTI scans need --poses, which the many-tile mode does not take")
         return PointFile(path, fmt, None, None)
-    import laspy
+    import laspy  # lazy: laspy (1 s) only for LAS/LAZ files; dataset mode and the pool workers import this module
 
     try:
         with laspy.open(path) as f:
@@ -105,7 +105,7 @@ def plan_tasks(files: list[PointFile], boxes: np.ndarray, task_points: int) -> l
 
 def check_tiles_crs(tiles_crs: str, points_crs) -> None:
     """InputError unless the tile list's CRS (text of its GeoJSON ``crs`` member) is the points' CRS."""
-    from pyproj import CRS
+    from pyproj import CRS  # lazy: pyproj (0.5 s) only for a tile list that carries a CRS
     from pyproj.exceptions import CRSError
 
     try:

@@ -1,38 +1,55 @@
 """The Python API: every stage as one call that takes its settings object and returns a result object.
 
-    from snapseg import api
+    from snapseg.app import api
 
     data = api.synth("city", preset="tiny", segments=4)                  # DatasetFolder
     api.rasterize(data)                                                  # RasterizeResult
     run = api.pretrain(data, "run", api.PretrainConfig.preset("tiny"))   # PretrainResult
-    loc = api.localize(data, run, "loc", api.LocalizeConfig(max_queries=4))
-    ft = api.finetune(data, run, "ft", api.FinetuneConfig(max_steps=20))
+    loc = api.localize(data, run, "loc", api.LocalizeConfig(max_queries=4))  # LocalizeResult
+    ft = api.finetune(data, run, "ft", api.FinetuneConfig(max_steps=20))      # FinetuneResult
     api.report(ft)
 
-The settings classes are the stages' own (``PretrainConfig``, ``LocalizeConfig``, ``FinetuneConfig``,
-``RasterConfig``), reachable here; the CLI subcommands are thin layers over the same functions, and
-``snapseg <stage> --print-config`` prints a settings object the way :func:`load_settings` reads it back.
-Stage packages are imported only when a call needs them. docs/api.md walks through it.
+A thin layer: each function forwards to its stage's one typed entry point (``synthesize``,
+``rasterize_dataset``, ``train``, ``localize``, ``finetune``), the same the CLI subcommands and the demo call,
+and returns that stage's own result type, which holds the output contract it wrote (``run`` or ``data``) and a
+few values (steps and metrics, summaries, the report, the rasters written). The settings and result classes are
+the stages' own (``PretrainConfig``, ``PretrainResult``, ...), reachable here; ``snapseg <stage>
+--print-config`` prints a settings object the way :func:`load_settings` reads it back. Stage packages are
+imported only when a call needs them. docs/api.md walks through it.
 """
 
 from __future__ import annotations
 
 import importlib
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from snapseg.data.outputs import DatasetFolder, FinetuneRun, LocalizeRun, PretrainRun
+from snapseg.infra.settings import from_dict, load_file
+
+if TYPE_CHECKING:
+    from finetune.pipeline import FinetuneResult
+    from localize.run import LocalizeResult
+    from pretrain.train import PretrainResult
+    from rasterize.dataset_mode import RasterizeResult
 
 _SETTINGS = {
     "PretrainConfig": "pretrain.config",
-    "LocalizeConfig": "localize.run",
-    "FinetuneConfig": "finetune.options",
-    "RasterConfig": "rasterize.core",
+    "LocalizeConfig": "localize.config",
+    "FinetuneConfig": "finetune.config",
+    "RasterConfig": "rasterize.config",
     "MapperConfig": "snapseg.model",
     "LayoutConfig": "snapseg.importers.layout",
-    "ExportConfig": "snapseg.importers.export",
+    "ExportConfig": "snapseg.exporters.config",
+    "SynthConfig": "snapseg.synth",
+}
+# each stage's result type: the output contract it wrote and what a caller reads of it
+_RESULTS = {
+    "RasterizeResult": "rasterize.dataset_mode",
+    "PretrainResult": "pretrain.train",
+    "LocalizeResult": "localize.run",
+    "FinetuneResult": "finetune.pipeline",
 }
 
 __all__ = [
@@ -50,12 +67,14 @@ __all__ = [
     "LocalizeRun",
     "FinetuneRun",
     *_SETTINGS,
+    *_RESULTS,
 ]
 
 
 def __getattr__(name: str) -> Any:
-    if name in _SETTINGS:
-        return getattr(importlib.import_module(_SETTINGS[name]), name)
+    """The stages' settings and result classes, imported when first asked for (the stages import torch)."""
+    if name in _SETTINGS or name in _RESULTS:
+        return getattr(importlib.import_module({**_SETTINGS, **_RESULTS}[name]), name)
     raise AttributeError(name)
 
 
@@ -67,8 +86,6 @@ def _root(x: Any) -> Path:
 
 def load_settings(cls: type, path: str | Path, key: str | None = None) -> Any:
     """A settings object from a YAML/JSON file (e.g. a run's pretrain.json), checked like ``--config``."""
-    from snapseg.infra.settings import from_dict, load_file
-
     d = load_file(Path(path))
     return from_dict(cls, d[key] if key and key in d else d, path)
 
@@ -81,10 +98,10 @@ def synth(
     workers: int = 1,
     progress: bool = False,
 ) -> DatasetFolder:
-    """Generate (or complete) the synthetic city in ``out``."""
-    from snapseg.synth import generate
+    """Generate (or complete) the synthetic city in ``out`` (:func:`snapseg.synth.synthesize`)."""
+    from snapseg.synth import SynthConfig, synthesize  # lazy: the city generator imports torch (the dataset format)
 
-    return DatasetFolder(Path(generate(out, preset, segments, seed, workers, progress=progress)))
+    return synthesize(out, SynthConfig(preset, segments, seed, workers), progress=progress)
 
 
 def load_dataset(data: str | Path | DatasetFolder):
@@ -96,17 +113,9 @@ def export(data: str | Path | DatasetFolder, out: str | Path, config: Any = None
     """Write the dataset as a COLMAP model with images, LAS/LAZ and a GeoTIFF in ``out`` (``snapseg export``;
     ``config``: an :class:`ExportConfig`, e.g. with the CRS and origin of a dataset without one); returns
     the export.json written."""
-    from snapseg.importers.export import ExportConfig, export_dataset
+    from snapseg.exporters.export import ExportConfig, export_dataset  # lazy: the dataset reader imports torch
 
     return export_dataset(_root(data), Path(out), config or ExportConfig(), overwrite=overwrite)
-
-
-@dataclass
-class RasterizeResult:
-    data: DatasetFolder
-    written: list[Path] = field(default_factory=list)
-    skipped: list[Path] = field(default_factory=list)  # already done (a rerun resumes)
-    warnings: list[str] = field(default_factory=list)
 
 
 def rasterize(
@@ -117,23 +126,13 @@ def rasterize(
     overwrite: bool = False,
     progress: bool = False,
 ) -> RasterizeResult:
-    """Ground-truth rasters of every tile of the dataset (``params``: a ``RasterConfig``)."""
-    from rasterize.core import RasterConfig
+    """Ground-truth rasters of every tile of the dataset (``params``: a ``RasterConfig``); a RasterizeResult
+    (``data``, ``written``, ``skipped``: already done, a rerun resumes; ``warnings``)."""
+    # lazy, as every stage below: `import snapseg.app.api` stays light, the stage loads on its first call
+    from rasterize.config import RasterConfig
     from rasterize.dataset_mode import rasterize_dataset
 
-    s = rasterize_dataset(_root(data), kind, workers, params or RasterConfig(), overwrite, progress)
-    return RasterizeResult(DatasetFolder(_root(data)), s.written, s.skipped, s.warnings)
-
-
-@dataclass
-class PretrainResult:
-    run: PretrainRun
-    steps: int
-    metrics: dict[str, float]  # the trainer's last logged values (val/loss, val/loss_chance, ...)
-
-    @property
-    def root(self) -> Path:
-        return self.run.root
+    return rasterize_dataset(_root(data), kind, workers, params or RasterConfig(), overwrite, progress)
 
 
 def pretrain(
@@ -146,10 +145,11 @@ def pretrain(
     max_minutes: float | None = None,
     progress: bool = False,
 ) -> PretrainResult:
-    """Contrastive pretraining (``config``: a ``PretrainConfig``); an existing run folder is resumed."""
-    from pretrain.train import train
+    """Contrastive pretraining (``config``: a ``PretrainConfig``); an existing run folder is resumed. A
+    PretrainResult: ``run`` (the PretrainRun), ``steps``, ``metrics`` (the last logged val/loss, ...)."""
+    from pretrain.train import train  # lazy: Lightning
 
-    trainer = train(
+    return train(
         _root(data),
         Path(out),
         config,
@@ -158,9 +158,7 @@ def pretrain(
         accelerator=accelerator,
         progress=progress,
         max_minutes=max_minutes,
-    ).trainer
-    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if getattr(v, "numel", lambda: 1)() == 1}
-    return PretrainResult(PretrainRun(Path(out)), int(trainer.global_step), metrics)
+    )
 
 
 def localize(
@@ -169,26 +167,16 @@ def localize(
     out: str | Path,
     options: Any = None,
     progress: bool = False,
-):
-    """Localization of the split's queries (``options``: a ``LocalizeConfig``, default its cpu preset); returns a LocalizeResult
-    (``run``: the LocalizeRun it wrote, ``summaries``: recall and AUC per solver/modality and controls,
-    ``records``: one per query)."""
-    from localize.run import LocalizeConfig
+) -> LocalizeResult:
+    """Localization of the split's queries (``options``: a ``LocalizeConfig``, default its cpu preset); a
+    LocalizeResult (``run``: the LocalizeRun it wrote, ``summaries``: recall and AUC per solver/modality and
+    controls, ``records``: one per query)."""
+    from localize.config import LocalizeConfig  # lazy: torch
     from localize.run import localize as run_localize
 
     return run_localize(
         _root(data), _root(mapper), Path(out), options or LocalizeConfig.preset("cpu"), progress=progress
     )
-
-
-@dataclass
-class FinetuneResult:
-    run: FinetuneRun
-    report: dict[str, Any]  # report.json: per-class recall / precision / IoU, means, run information
-
-    @property
-    def root(self) -> Path:
-        return self.run.root
 
 
 def finetune(
@@ -197,14 +185,13 @@ def finetune(
     out: str | Path,
     options: Any = None,
 ) -> FinetuneResult:
-    """The semantic head on frozen neural maps (``options``: a ``FinetuneConfig``, default its cpu preset; ``mode`` "random" is the
-    random-init control, "scratch" the end-to-end baseline); an existing run folder is resumed."""
-    from finetune.options import FinetuneConfig
+    """The semantic head on frozen neural maps (``options``: a ``FinetuneConfig``, default its cpu preset; ``mode``
+    "random" is the random-init control, "scratch" the end-to-end baseline); an existing run folder is resumed. A
+    FinetuneResult: ``run`` (the FinetuneRun), ``report`` (its report.json)."""
+    from finetune.config import FinetuneConfig  # lazy: Lightning
     from finetune.pipeline import finetune as run_finetune
 
-    opts = options or FinetuneConfig.preset("cpu", progress=False)
-    result = run_finetune(_root(data), _root(mapper), Path(out), opts)
-    return FinetuneResult(result.run, result.report)
+    return run_finetune(_root(data), _root(mapper), Path(out), options or FinetuneConfig.preset("cpu", progress=False))
 
 
 def report(
@@ -216,6 +203,6 @@ def report(
 ) -> dict[str, Any]:
     """Rebuild a fine-tuning run's report.md, report.json and figures from its saved outputs, beside the
     ``baselines`` (other runs, e.g. the random-init control and the scratch baseline)."""
-    from finetune.report import rebuild
+    from finetune.report import rebuild  # lazy: matplotlib, torch
 
     return rebuild(_root(run), [_root(b) for b in baselines], tiles, tsne_per_class, seed)

@@ -1,4 +1,4 @@
-"""The triangulated SIFT map of a tile for the SfM+SIFT baseline (localize.sfm_baseline, step 2).
+"""The triangulated SIFT map of a tile for the SfM+SIFT baseline (localize.sfm.baseline, step 2).
 
 A tile's map views -> an :class:`SfmMap`: the images are written to a temporary folder, SIFT is extracted on the
 CPU (``pycolmap.extract_features``), image pairs (all pairs for at most ``SfmConfig.exhaustive_max_images``
@@ -19,13 +19,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 from PIL import Image
 
 from snapseg.data.tensors import ViewTensors
 from snapseg.geo.cameras import Camera
 from snapseg.geo.geometry import Pose3
 
-from .sfm_colmap import SfmConfig, colmap_camera, colmap_log, extraction_options, matching_options, uint8_image
+from .colmap import SfmConfig, colmap_camera, colmap_log, extraction_options, matching_options, uint8_image
 
 
 @dataclass
@@ -70,8 +71,6 @@ class SfmMap:
 
     def descriptor_sets(self) -> list:
         """``pycolmap.FeatureDescriptors`` of every map image (built once)."""
-        import pycolmap
-
         if len(self._descriptors) != len(self.images):
             self._descriptors = [
                 pycolmap.FeatureDescriptors(
@@ -113,8 +112,6 @@ def match_with_poses(
     line (COLMAP's guided matching, on normalised coordinates, so lens distortion is handled), then the
     ratio test and cross check. The matches are written as the pairs' verified (CALIBRATED) two-view
     geometries, which is what triangulation reads. Returns the number of pairs with matches."""
-    import pycolmap
-
     matcher = pycolmap.FeatureMatcher.create(matching_options(config), pycolmap.Device.cpu)
     db = pycolmap.Database.open(db_path)
     try:
@@ -163,8 +160,6 @@ def write_map_images(views: ViewTensors, img_dir: Path) -> list[str]:
 def extract_map_features(db_path: Path, img_dir: Path, names: list[str], cameras: Camera, config: SfmConfig) -> dict:
     """SIFT of every map image into the database, one COLMAP camera per distinct snapseg camera; returns
     image name -> the (model, params, width, height) its camera must have."""
-    import pycolmap
-
     expected: dict[str, tuple] = {}
     for key, idx in camera_groups(cameras):
         reader = pycolmap.ImageReaderOptions()
@@ -189,8 +184,6 @@ def match_map_pairs(
     """Match the map image pairs (all pairs, or spatial pairs by world camera centre beyond
     ``config.exhaustive_max_images``), guided by the known poses ``map_T_cam`` or (``guided=False``) by COLMAP's
     pose-free verification."""
-    import pycolmap
-
     n = len(names)
     pairs = (
         list(itertools.combinations(range(n), 2))
@@ -226,8 +219,6 @@ class PosedDatabase:
 def posed_database(db_path: Path, names: list[str], map_T_cam: np.ndarray, expected: dict) -> PosedDatabase:
     """A reconstruction of the database's cameras and images at their KNOWN poses (each image's camera checked
     against ``expected``), plus the database's counts, descriptors and keypoints."""
-    import pycolmap
-
     db = pycolmap.Database.open(db_path)
     try:
         rec = pycolmap.Reconstruction()
@@ -257,8 +248,6 @@ def posed_database(db_path: Path, names: list[str], map_T_cam: np.ndarray, expec
 
 def triangulate(rec, db_path: Path, img_dir: Path, out_dir: Path, config: SfmConfig):
     """``pycolmap.triangulate_points`` with cameras and poses fixed -> the triangulated reconstruction."""
-    import pycolmap
-
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = config.num_threads
     opts.min_num_matches = config.min_pair_matches
@@ -300,8 +289,6 @@ def build_sfm_map(views: ViewTensors, world_T_cam: Pose3, work: Path, config: Sf
     ``world_T_cam`` (V,): their poses, float64 preferred (``TileInputs.view_poses``); ``work``: an empty folder
     for the images, COLMAP's database and its output. Cameras and poses are fixed; only points are estimated.
     """
-    import pycolmap
-
     t0 = time.perf_counter()
     work = Path(work)
     img_dir, out_dir = work / "images", work / "triangulated"

@@ -2,7 +2,7 @@
 
 The parent keeps a tile's sparse partial sums (or, once they would outgrow it, its dense histogram) until
 every task whose file's bounding box overlaps the tile is in (integer addition: any task order and any
-number of workers give the same sums), then hands them to a writer (:class:`rasterize.writer.TileWriter`),
+number of workers give the same sums), then hands them to a writer (:class:`rasterize.stream.writer.TileWriter`),
 which finalises the tile with :func:`finalize_sparse` (core's ``finalize`` on the occupied cells).
 """
 
@@ -14,7 +14,8 @@ import numpy as np
 
 from snapseg.geo.tiles import Tile
 
-from .core import SLOTS, RasterConfig, RasterResult, finalize
+from ..config import RasterConfig
+from ..core import SLOTS, RasterResult, finalize
 from .plan import Task
 from .runner import Partial
 

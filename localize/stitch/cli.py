@@ -2,7 +2,7 @@
 
 Each tile's map is built as `snapseg localize` builds it (the same map views: the run's map_views evenly
 spread over those within view_margin of the tile and facing it), resampled onto one north-up grid in the
-dataset's local frame, and overlapping tiles are combined by cell-wise max (localize.stitch).
+dataset's local frame, and overlapping tiles are combined by cell-wise max (localize.stitch.grid).
 
 OUT/ (written whole, then swapped in; an existing OUT is replaced only with --overwrite):
   map.safetensors   features float16 (C, rows, cols) (0 where invalid), valid bool (rows, cols)
@@ -18,12 +18,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from snapseg.data.dataset import DatasetReader
+from snapseg.infra import settings as settings_io
+from snapseg.infra.atomic import atomic_dir
+from snapseg.infra.errors import InputError
+from snapseg.infra.progress import log
+from snapseg.infra.settings import add_settings_arguments, dump
+from snapseg.model import NeuralMapper
+
+from ..evaluate import VARIANTS
+from .build import MapConfig, build_stitched
+from .files import SETTINGS_FILE, save_stitched
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from snapseg.infra.settings import add_settings_arguments
-
-    from .stitch_build import MapConfig
-
     p.add_argument("--data", type=Path, required=True, help="dataset folder")
     p.add_argument("--mapper", type=Path, required=True, help="pretraining run folder (or its mapper.json)")
     p.add_argument("--out", type=Path, required=True, help="output folder (written whole)")
@@ -32,25 +40,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def settings(args: argparse.Namespace):
-    from snapseg.infra import settings as settings_io
-
-    from .stitch_build import MapConfig
-
     return settings_io.resolve(MapConfig, args, MapConfig())
 
 
 def run(args: argparse.Namespace) -> int:
-    from snapseg.data.dataset import DatasetReader
-    from snapseg.infra.atomic import atomic_dir
-    from snapseg.infra.errors import InputError
-    from snapseg.infra.progress import log
-    from snapseg.infra.settings import dump
-    from snapseg.model import NeuralMapper
-
-    from .evaluate import VARIANTS
-    from .run import read_run, torch_device
-    from .stitch_build import build_stitched
-    from .stitch_files import SETTINGS_FILE, save_stitched
+    from ..run import read_run, torch_device  # localization's run module (its report, the SfM baseline) only here
 
     opts = settings(args)
     if args.out.exists() and not args.overwrite:

@@ -1,5 +1,5 @@
 """Tile lists for many-tile rasterization: a CSV or GeoJSON rectangles (tiles placed along lines or camera
-trajectories: :mod:`rasterize.tiles_along`).
+trajectories: :mod:`rasterize.stream.tiles_along`).
 
 CSV: header ``id,cx,cy,yaw`` plus optional ``length,width,cell`` columns (world metres, yaw in radians
 CCW from world +x, as ``--tile``); a missing optional value takes the CLI default. GeoJSON: a

@@ -10,9 +10,9 @@ import numpy as np
 
 from snapseg.geo.tiles import Tile
 
-from .core import RasterConfig
+from ..config import RasterConfig
+from ..output import tile_index_feature, write_geotiff
 from .merge import Counts, finalize_sparse
-from .output import tile_index_feature, write_geotiff
 
 
 class TileWriter:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import laspy
 import numpy as np
 
 from snapseg.data.classes import CLASSES, IGNORED, SYNTH_EXTRA_IDS, get_class_map
@@ -48,8 +49,6 @@ INT32 = 2**31 - 1
 
 def las_suffix() -> str:
     """``.laz`` when laspy can write LAZ (lazrs or laszip), else ``.las``."""
-    import laspy
-
     return ".laz" if laspy.LazBackend.detect_available() else ".las"
 
 
@@ -99,8 +98,6 @@ def segment_points(reader: DatasetReader, seg, done: set[Path]) -> tuple[np.ndar
 
 def write_las(path: Path, xyz: np.ndarray, codes: np.ndarray, georef: Georef) -> None:
     """Points xyz (N, 3) local metres with LAS codes (N,) as LAS 1.4 point format 6 in the CRS, atomically."""
-    import laspy
-
     ok = np.isfinite(xyz).all(axis=1)
     xyz, codes = xyz[ok], codes[ok]
     centre = np.round((xyz.min(0) + xyz.max(0)) / 2) if len(xyz) else np.zeros(3)

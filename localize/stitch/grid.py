@@ -3,7 +3,7 @@
 The SNAP appendix builds large maps by "stitching" smaller neural maps via cell-wise max pooling, as the
 aerial and ground-level maps are fused. Here every tile of the chosen segments gets its map
 (``NeuralMapper.build_map`` with the map views localization picks: :func:`localize.evaluate.tile_maps`, in
-:func:`localize.stitch_build.build_stitched`), each
+:func:`localize.stitch.build.build_stitched`), each
 (rotated) tile map is resampled onto a north-up grid in the dataset's local frame, and the grid takes the max
 over the tiles valid at a cell.
 
@@ -19,12 +19,12 @@ times its corner's validity, renormalised, so an invalid cell's zeros never blee
 fully valid map it is plain bilinear). A centre within 1e-6 cell of a source cell centre reads that cell
 exactly, so axis-aligned tiles on the grid (yaw a multiple of 90 deg) stitch and crop without interpolation.
 
-**Files** (:func:`localize.stitch_files.save_stitched`): DIR/map.safetensors (``features`` float16 (C, rows, cols), 0 where
-invalid; ``valid`` bool (rows, cols)), DIR/map.json (see :func:`localize.stitch_files.map_meta`), DIR/preview.png (PCA to RGB of
+**Files** (:func:`localize.stitch.files.save_stitched`): DIR/map.safetensors (``features`` float16 (C, rows, cols), 0 where
+invalid; ``valid`` bool (rows, cols)), DIR/map.json (see :func:`localize.stitch.files.map_meta`), DIR/preview.png (PCA to RGB of
 the valid cells, north up).
 
 **Localization** against a stitched map: :func:`crop_tile` resamples a tile-frame map from the grid (the
-inverse resampling); :class:`localize.stitch_localize.StitchedMapper` wraps a mapper so that its ``build_map`` crops instead of
+inverse resampling); :class:`localize.stitch.localize.StitchedMapper` wraps a mapper so that its ``build_map`` crops instead of
 building, and the existing solvers run unchanged (``snapseg localize --stitched DIR``).
 """
 

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
 
 from snapseg.data.images import write_image
 from snapseg.geo.georef import Georef
@@ -18,11 +20,11 @@ from snapseg.infra.atomic import read_json
 from snapseg.infra.errors import InputError
 from snapseg.model.map_colors import pca_rgb
 
-from .stitch import Stitched, WorldGrid
+from .grid import Stitched, WorldGrid
 
 FORMAT, VERSION = "snapseg.stitched_map", 1
 MAP_FILE, META_FILE, PREVIEW_FILE = "map.safetensors", "map.json", "preview.png"
-SETTINGS_FILE = "map.yaml"  # written by `snapseg map` (localize.map_cli): the resolved MapConfig
+SETTINGS_FILE = "map.yaml"  # written by `snapseg map` (localize.stitch.cli): the resolved MapConfig
 
 
 def map_meta(
@@ -68,8 +70,6 @@ def map_meta(
 
 def save_stitched(out: Path, st: Stitched, preview: bool = True) -> None:
     """Write map.safetensors, map.json (``st.meta``) and preview.png into the folder ``out`` (which exists)."""
-    from safetensors.torch import save_file
-
     out = Path(out)
     save_file(
         {"features": st.features.to(torch.float16).contiguous(), "valid": st.valid.contiguous()},
@@ -84,9 +84,6 @@ def save_stitched(out: Path, st: Stitched, preview: bool = True) -> None:
 
 def load_stitched(folder: str | Path) -> Stitched:
     """Read a `snapseg map` folder (InputError naming the file on a problem); features come back float32."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     folder = Path(folder)
     meta_path, map_path = folder / META_FILE, folder / MAP_FILE
     if not meta_path.is_file():

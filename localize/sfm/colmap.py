@@ -1,4 +1,4 @@
-"""COLMAP plumbing of the SfM+SIFT baseline (localize.sfm_baseline): its settings, snapseg cameras and images as
+"""COLMAP plumbing of the SfM+SIFT baseline (localize.sfm.baseline): its settings, snapseg cameras and images as
 COLMAP's, and COLMAP's SIFT extraction and matching options.
 
 Both snapseg and COLMAP put pixel (0, 0) at the top-left CORNER of the top-left pixel (snapseg/geo/cameras.py;
@@ -14,6 +14,7 @@ import contextlib
 from dataclasses import dataclass
 
 import numpy as np
+import pycolmap
 import torch
 from torch import Tensor
 
@@ -79,8 +80,6 @@ def colmap_model(cam: Camera) -> tuple[str, list[float]]:
 
 def colmap_camera(cam: Camera, camera_id: int = 1):
     """A single snapseg camera (batch ()) -> ``pycolmap.Camera`` (:func:`colmap_model`; size rounded to pixels)."""
-    import pycolmap
-
     model, params = colmap_model(cam)
     w, h = (int(round(float(v))) for v in cam.size)
     return pycolmap.Camera(model=model, width=w, height=h, params=params, camera_id=camera_id)
@@ -95,8 +94,6 @@ def uint8_image(image: Tensor) -> np.ndarray:
 def require_pycolmap():
     """pycolmap, checked to have the 4.x API this module uses (rigs and frames, in-memory SIFT, guided
     matching with cameras); RuntimeError naming the installed version otherwise."""
-    import pycolmap
-
     need = [
         (pycolmap.Reconstruction, "add_image_with_trivial_frame"),
         (pycolmap, "FeatureExtractor"),
@@ -111,8 +108,6 @@ def require_pycolmap():
 @contextlib.contextmanager
 def colmap_log(quiet: bool):
     """COLMAP logs every step at INFO to stderr; keep warnings and errors only while ``quiet``."""
-    import pycolmap
-
     if not quiet:
         yield
         return
@@ -125,8 +120,6 @@ def colmap_log(quiet: bool):
 
 
 def extraction_options(config: SfmConfig):
-    import pycolmap
-
     o = pycolmap.FeatureExtractionOptions()
     o.use_gpu = False
     o.num_threads = config.num_threads
@@ -137,8 +130,6 @@ def extraction_options(config: SfmConfig):
 
 
 def matching_options(config: SfmConfig):
-    import pycolmap
-
     o = pycolmap.FeatureMatchingOptions()
     o.use_gpu = False
     o.num_threads = config.num_threads
