@@ -13,7 +13,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # results file -> (the bench script that wrote it, its function that renders the table, the docs that quote it)
 QUOTED = {
+    "demo.json": ("bench_demo.py", "results_table", ("README.md", "docs/benchmarks.md")),
     "frozen_cache.json": ("bench_frozen_cache.py", "table", ("docs/benchmarks.md",)),
+    "object_heads.json": ("bench_object_heads.py", "table", ("docs/benchmarks.md",)),
     "learning_curve.json": ("bench_learning_curve.py", "results_table", ("docs/benchmarks.md",)),
 }
 

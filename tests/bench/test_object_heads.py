@@ -1,0 +1,83 @@
+"""bench/bench_object_heads.py's plan, head-step timing and table, on hand-made rows."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[2] / "bench"
+
+
+@pytest.fixture
+def heads(monkeypatch) -> ModuleType:
+    """The script as a module (bench/ is not a package); registered in sys.modules for its dataclasses."""
+    monkeypatch.syspath_prepend(str(BENCH))  # it imports its neighbours as a script does
+    spec = importlib.util.spec_from_file_location("bench_object_heads", BENCH / "bench_object_heads.py")
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "bench_object_heads", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_plan_trains_the_shared_head_once(heads):
+    plan = heads.plan([100, 400], 400, ["sqrt", "focal"], [0, 1])
+    names = [h.name for h in plan]
+    assert len(names) == len(set(names))
+    # steps: 100, 400; weights: focal@400 (sqrt@400 is the steps' 400 head); seeds: pretrained subset 1 (subset 0
+    # is that head again); two controls x 2 init seeds
+    assert len(plan) == 2 + 1 + 1 + 4
+    assert {h.features for h in plan} == {
+        "features-pretrained",
+        "features-imagenet-init0",
+        "features-imagenet-init1",
+        "features-random-init0",
+        "features-random-init1",
+    }
+
+
+def _row(heads, mode, steps, seconds, f1=0.2, weights="sqrt", subset=0, init=None):
+    return {
+        "mode": mode,
+        "steps": steps,
+        "weights": weights,
+        "subset_seed": subset,
+        "init_seed": init,
+        "seconds": seconds,
+        "object_f1_1m": f1,
+        "object_f1_1m_classes": {c: f1 for c in heads.OBJECT_CLASSES},
+        "object_cell_map": 0.1,
+        "mean_ap": 0.5,
+        "predicting": 5,
+        "trivial_object_f1_1m": 0.017,
+    }
+
+
+def test_step_seconds_is_the_slope_after_the_map_building_run(heads):
+    rows = [
+        _row(heads, "pretrained", 50, 500.0),  # built the maps: left out
+        _row(heads, "pretrained", 100, 40.0),
+        _row(heads, "pretrained", 300, 50.0),
+        _row(heads, "pretrained", 1100, 90.0),
+        _row(heads, "random", 300, 400.0, init=0),  # other mappers build their maps too: not in the slope
+        _row(heads, "pretrained", 300, 400.0, weights="focal"),  # neither are other weightings
+    ]
+    assert heads.step_seconds(rows) == pytest.approx((90.0 - 40.0) / 1000)
+    assert heads.step_seconds(rows[:2]) is None  # one timed run has no slope
+
+
+def test_table_lists_the_sweeps_and_the_seed_spread(heads):
+    rows = [
+        _row(heads, "pretrained", 300, 10.0, f1=0.25),
+        _row(heads, "imagenet", 300, 10.0, f1=0.1, init=0),
+        _row(heads, "imagenet", 300, 10.0, f1=0.3, init=1),
+    ]
+    text = heads.table(
+        {"cpu": "X", "city": "c", "mapper": "m", "train_fraction": 0.5, "at": 300, "step_s": 0.05, "rows": rows}
+    )
+    assert "50 ms per head step" in text
+    assert "| pretrained | 300 | sqrt | 0.250 |" in text
+    assert "| imagenet (init seeds 0,1; 300 steps) | 0.200 ± 0.141 |" in text
