@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +93,23 @@ def write_tiny_dataset(root: Path) -> Path:
     writer.write_segment(seg)
     writer.write_queries(queries)
     writer.write_index({"train": ["seg0"], "val": [], "test": []})
+    return root
+
+
+def tiny_with_splits(tmp_path: Path, splits: dict[str, str]) -> Path:
+    """The tiny dataset (seg0, one tile t0) with copies of seg0 as the segments ``{id: split}``."""
+    root = write_tiny_dataset(tmp_path / "ds")
+    index: dict[str, list[str]] = {}
+    for sid, split in splits.items():
+        if sid != "seg0":
+            shutil.copytree(root / "segments" / "seg0", root / "segments" / sid)
+        seg = json.loads((root / "segments" / sid / "segment.json").read_text())
+        seg.update(id=sid, split=split)
+        (root / "segments" / sid / "segment.json").write_text(json.dumps(seg))
+        index.setdefault(split, []).append(sid)
+    meta = json.loads((root / "dataset.json").read_text())
+    meta["splits"] = index
+    (root / "dataset.json").write_text(json.dumps(meta))
     return root
 
 

@@ -1,9 +1,6 @@
 """finetune.pipeline.run_tiles: the tiles a run trains, validates and tests on, as the run selects them (the demo's
 plan counts its maps with it)."""
 
-import json
-import shutil
-
 import pytest
 
 from finetune.config import FinetuneConfig
@@ -12,23 +9,12 @@ from finetune.features import tile_key
 from finetune.pipeline import run_tiles
 from snapseg.data.dataset import DatasetReader
 from snapseg.infra.errors import InputError
-from tests.conftest import write_tiny_dataset
+from tests.conftest import tiny_with_splits
 
 
 def _dataset(tmp_path, splits: dict[str, str], rasters: bool = True):
     """The tiny dataset's seg0 (one tile, t0) copied to the segments ``{id: split}``, with (empty) raster files."""
-    root = write_tiny_dataset(tmp_path / "ds")
-    index: dict[str, list[str]] = {}
-    for sid, split in splits.items():
-        if sid != "seg0":
-            shutil.copytree(root / "segments" / "seg0", root / "segments" / sid)
-        seg = json.loads((root / "segments" / sid / "segment.json").read_text())
-        seg.update(id=sid, split=split)
-        (root / "segments" / sid / "segment.json").write_text(json.dumps(seg))
-        index.setdefault(split, []).append(sid)
-    meta = json.loads((root / "dataset.json").read_text())
-    meta["splits"] = index
-    (root / "dataset.json").write_text(json.dumps(meta))
+    root = tiny_with_splits(tmp_path, splits)
     reader = DatasetReader(root)
     for sid in splits if rasters else ():
         reader.raster_path(sid, "t0").parent.mkdir(parents=True, exist_ok=True)
