@@ -190,6 +190,23 @@ def _numbers(m: dict) -> dict:
     return out
 
 
+def test_a_last_epoch_shorter_than_the_logging_interval_warns_nothing(tiles, tmp_path):
+    """max_steps 51 at val_every 50: the last epoch holds one step, less than the logging interval (50)."""
+    import warnings
+
+    train, val = CachedTileDataset(tiles[:4]), CachedTileDataset(tiles[8:10])
+    module = SemanticModule(SemanticHead(HeadConfig(in_dim=C, hidden=8)), ClassWeights.uniform(), lr=1e-2)
+    opts = FinetuneConfig(max_steps=51, val_every=50, progress=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trainer = make_trainer(FinetuneLifecycle(FinetuneRun(tmp_path)), opts, KeepBest(), True)
+        trainer.fit(
+            module, datamodule=SemanticDataModule(train, val, batch_size=2, steps=51, epoch_steps=opts.val_every)
+        )
+    assert trainer.global_step == 51
+    assert not [w for w in caught if "smaller than the logging interval" in str(w.message)]
+
+
 def test_a_constant_head_gets_exactly_the_trivial_row(tiles, tmp_path):
     """A head that outputs constant logits (the train majority surface, every object) and is calibrated on val
     like any head scores exactly the trivial row, whose numbers are the constant's by formula."""
