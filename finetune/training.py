@@ -5,7 +5,6 @@ data, and the run lifecycle's fine-tuning parts (:class:`FinetuneLifecycle`: res
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
@@ -198,9 +197,6 @@ def trainer(lifecycle: FinetuneLifecycle, opts: FinetuneConfig, keep: KeepBest, 
     strategy = opts.strategy
     if opts.devices > 1 and strategy in ("auto", "ddp"):
         strategy = DDPStrategy(find_unused_parameters=False)
-    # an epoch is one validation interval, so the last one holds the steps left over (one, when a time budget sets
-    # max_steps to 101 at val_every 100) and is shorter than the logging interval: its metrics are still written
-    warnings.filterwarnings("ignore", message=r"The number of training batches \(\d+\) is smaller than the logging")
     return lifecycle.trainer(
         max_steps=opts.max_steps,
         log_every=max(1, min(50, opts.val_every, opts.max_steps)),

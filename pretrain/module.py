@@ -92,7 +92,7 @@ class PretrainModule(L.LightningModule):
             if total == 0:  # per-map values (temperature, cross-modal): a mean over maps
                 items, total = [(v, 1.0) for v, _ in items], len(items)
             value = sum(v * w for v, w in items) / total
-            bar = (k == "recall_2m_5deg" and prefix != "trainval") or (k == "loss" and prefix == "val")
+            bar = (k == "recall_2m_5deg" and prefix != "trainval") or (k in ("loss", "loss_chance") and prefix == "val")
             self.log(f"{prefix}/{k}", value, prog_bar=bar, batch_size=max(1, round(total)), **log)
         return loss
 

@@ -99,36 +99,4 @@ def bar(iterable: Iterable | None = None, *, enabled: bool = True, **kw: Any):
     return _plain_class()(iterable, **kw)
 
 
-def trainer_progress(enabled: bool) -> tuple[bool, list]:
-    """(Lightning's enable_progress_bar, extra callbacks): its bar on a terminal, else a line every
-    LINE_SECONDS with the step and the progress-bar metrics (the same as the bar shows)."""
-    if not (enabled and bars_enabled()):
-        return False, []
-    if sys.stderr.isatty():
-        return True, []
-    import lightning as L  # lazy: Lightning (4-13 s); `snapseg --help` reaches this module
-
-    class StepLines(L.Callback):
-        def __init__(self) -> None:
-            self.last = 0.0
-
-        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
-            now = time.monotonic()
-            if now - self.last < LINE_SECONDS and trainer.global_step < (trainer.max_steps or -1):
-                return
-            self.last = now
-            # the metrics a stage marks for its progress bar (the losses, a recall), not every logged one
-            vals = {
-                k: float(v) for k, v in trainer.progress_bar_metrics.items() if getattr(v, "numel", lambda: 1)() == 1
-            }
-            shown = ", ".join(f"{k} {v:.4g}" for k, v in sorted(vals.items()))
-            print(
-                f"step {trainer.global_step}/{trainer.max_steps}" + (f": {shown}" if shown else ""),
-                file=sys.stderr,
-                flush=True,
-            )
-
-    return False, [StepLines()]
-
-
 configure()  # notes are shown by default, also to Python API users; the CLI re-configures from -v / -q

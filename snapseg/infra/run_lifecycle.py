@@ -18,7 +18,7 @@ The policy:
   partial output (:meth:`RunLifecycle.discard_if_not_started`: the by-products, and the folder itself if this
   run created it and nothing else is there).
 - **the Trainer** (:meth:`RunLifecycle.trainer`): CSV logs under logs/ (a resume writes version N+1),
-  TensorBoard events under tensorboard/, checkpoints written atomically, the progress bar or lines, quiet
+  TensorBoard events under tensorboard/, checkpoints written atomically, one progress bar, quiet
   Lightning logs.
 
 Lightning is imported at the top: only training code imports this module.
@@ -27,6 +27,7 @@ Lightning is imported at the top: only training code imports this module.
 from __future__ import annotations
 
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -37,8 +38,21 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from .atomic import read_json, remove_temporaries, write_json
 from .checkpoints import AtomicCheckpointIO, quiet_lightning_logs, read_checkpoint
 from .errors import InputError
-from .progress import log, trainer_progress
+from .progress import bars_enabled, log
 from .runlock import is_launching_rank
+from .stage_bar import StageBar
+
+# Lightning warnings that do not hold for these runs, each with its reason
+UNFOUNDED_WARNINGS = (
+    # an epoch with fewer batches than log_every (a small dataset's pretraining epoch; fine-tuning's last epoch,
+    # which holds the steps left over): logging counts steps across epochs, so metrics are still written
+    r"The number of training batches \(\d+\) is smaller than the logging",
+    # a resume writes its checkpoints into the run's own checkpoints/ folder, by design
+    r"Checkpoint directory .* exists and is not empty",
+    # both stages' loaders are resumable: they rebuild the rest of the run's draw from the trainer's global step
+    # (tests/pretrain/test_pretrain_train.py, tests/e2e/test_faults.py: a resumed run equals an uninterrupted one)
+    r"You're resuming from a checkpoint that ended before the epoch ended",
+)
 
 
 class RunFolder(Protocol):
@@ -235,11 +249,13 @@ class RunLifecycle:
         extra_callbacks: list = (),
         **options: Any,
     ) -> L.Trainer:
-        """The Trainer of this run: the stage's ``callbacks``, the progress lines, ``extra_callbacks``; CSV
+        """The Trainer of this run: the stage's ``callbacks``, its progress bar (:class:`StageBar`), ``extra_callbacks``; CSV
         metrics flushed every ``log_every`` steps (a kill loses little), TensorBoard events, atomic
         checkpoints; ``options``: the stage's other Trainer arguments."""
-        show_bar, lines = trainer_progress(progress)
+        for message in UNFOUNDED_WARNINGS:
+            warnings.filterwarnings("ignore", message=message)
         root = Path(self.folder.root)
+        bars = [StageBar(root.name)] if progress and bars_enabled() else []
         logs, events = self.folder.logs, self.folder.tensorboard
         return L.Trainer(
             default_root_dir=root,
@@ -249,8 +265,8 @@ class RunLifecycle:
                 TensorBoardLogger(events.parent, name=events.name, version=""),
             ],
             log_every_n_steps=log_every,
-            callbacks=[*callbacks, *lines, *extra_callbacks],
-            enable_progress_bar=show_bar,
+            callbacks=[*callbacks, *bars, *extra_callbacks],
+            enable_progress_bar=False,
             enable_model_summary=False,
             num_sanity_val_steps=0,
             plugins=[AtomicCheckpointIO()],

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import warnings
 from pathlib import Path
 
 import lightning as L
@@ -77,7 +78,16 @@ def test_cli_run_folder_and_resume(dataset, tmp_path, capsys):
         "--val-every",
         "2",
     ]
-    assert main(args) == 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(args) == 0
+    # one bar (a plain line off a terminal): the steps, the training loss, the last val loss against chance
+    bar_lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("run:")]
+    assert bar_lines and "3/3" in bar_lines[-1] and "train/objective" in bar_lines[-1]
+    assert "val/loss " in bar_lines[-1] and "(chance " in bar_lines[-1]
+    # the tiny dataset's epoch is shorter than the logging interval: metrics are still logged (the header
+    # below), without Lightning's warning that they may not be
+    assert not [w for w in caught if "smaller than the logging interval" in str(w.message)]
     for name in (
         "mapper.json",
         "mapper.safetensors",
@@ -101,7 +111,12 @@ def test_cli_run_folder_and_resume(dataset, tmp_path, capsys):
     # against an uninterrupted run below). The run finished at step 3, which is not a validation step
     # (every 2): last.ckpt must still hold step 3, so the rerun trains nothing and leaves the weights alone
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 3
-    assert main(args) == 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(args) == 0
+    # resuming writes into the run's checkpoints/ and continues the data draw: Lightning's warnings that this
+    # may be wrong do not hold (the resume test below), and are not shown
+    assert not [w for w in caught if "resuming" in str(w.message) or "exists and is not empty" in str(w.message)]
     assert (run / "logs" / "version_1").is_dir()
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 3
     again = load_file(run / "last" / "mapper.safetensors")
