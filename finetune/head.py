@@ -211,12 +211,9 @@ def flip_maps(tensors: dict[str, Tensor], flip_x: Tensor, flip_y: Tensor) -> dic
     rows) axes. ``tensors``: name -> (B, ..., R, W); ``flip_x``, ``flip_y``: (B,) bool."""
     out = {}
     for name, t in tensors.items():
-        t = t.clone()
-        for b in range(t.shape[0]):
-            dims = [d for d, f in ((-1, flip_x[b]), (-2, flip_y[b])) if bool(f)]
-            if dims:
-                t[b] = t[b].flip(dims)
-        out[name] = t
+        shape = (-1,) + (1,) * (t.dim() - 1)
+        t = torch.where(flip_x.view(shape), t.flip(-1), t)
+        out[name] = torch.where(flip_y.view(shape), t.flip(-2), t)
     return out
 
 
