@@ -3,15 +3,15 @@ over init seeds, all on one pretraining run's frozen maps (issue 35).
 
   python bench/bench_object_heads.py --data CITY --mapper PRETRAIN_RUN --out OUT
       [--steps 150,300,600,1200,2400] [--at 1200] [--weights sqrt,posweight,focal,paper,none] [--seeds 0,1,2]
-      [--train-fraction 0.5] [--results]
+      [--controls imagenet,random] [--train-fraction 0.5] [--results]
 
 Every run is `finetune` at the `cpu` preset with exactly its head steps (no wall-time cap) on the same labelled
 subset:
 
 - ``steps``: the pretrained mapper's head at each step count, the default weighting (``sqrt``);
 - ``weights``: the pretrained mapper's head at ``--at`` steps with each loss weighting;
-- ``seeds``: at ``--at`` steps, the pretrained head over labelled-subset seeds, the frozen ImageNet-init control
-  (ImageNet backbone, the rest fresh) and the frozen random-init control over init seeds.
+- ``seeds``: at ``--at`` steps, the pretrained head over labelled-subset seeds, and the ``--controls`` over init
+  seeds: the frozen ImageNet-init control (ImageNet backbone, the rest fresh) and the frozen random-init one.
 
 Runs of one mapper share one feature cache, so its maps are built once; a head step's cost is the slope of wall
 time over steps between the shortest and the longest run. A finished run is skipped on rerun. Writes
@@ -63,11 +63,13 @@ class Head:
         return f"features-{self.mode}" + ("" if self.init_seed is None else f"-init{self.init_seed}")
 
 
-def plan(steps: list[int], at: int, weights: list[str], seeds: list[int]) -> list[Head]:
+def plan(
+    steps: list[int], at: int, weights: list[str], seeds: list[int], controls: tuple[str, ...] = ("imagenet", "random")
+) -> list[Head]:
     heads = [Head("pretrained", s) for s in steps]
     heads += [Head("pretrained", at, w) for w in weights]
     heads += [Head("pretrained", at, subset_seed=s) for s in seeds]
-    heads += [Head(m, at, init_seed=s) for m in ("imagenet", "random") for s in seeds]
+    heads += [Head(m, at, init_seed=s) for m in controls for s in seeds]
     return list(dict.fromkeys(heads))  # the sqrt head at --at steps is in every sweep; train it once
 
 
@@ -174,11 +176,15 @@ def main() -> None:
     p.add_argument("--at", type=int, default=1200, help="head steps of the weighting sweep and the seeds")
     p.add_argument("--weights", default="sqrt,posweight,focal,paper,none", help="loss weightings")
     p.add_argument("--seeds", default="0,1,2", help="subset seeds (pretrained) and init seeds (controls)")
+    p.add_argument("--controls", default="imagenet,random", help="frozen controls trained at --at steps")
     p.add_argument("--train-fraction", type=float, default=0.5)
     p.add_argument("--results", action="store_true", help="also write bench/results/object_heads.json")
     a = p.parse_args()
     ints = lambda s: [int(v) for v in s.split(",") if v.strip()]  # noqa: E731
-    heads = plan(ints(a.steps), a.at, a.weights.split(","), ints(a.seeds))
+    controls = tuple(c for c in a.controls.split(",") if c)
+    if set(controls) - {"imagenet", "random"}:
+        p.error(f"--controls: imagenet and/or random, got {a.controls!r}")
+    heads = plan(ints(a.steps), a.at, a.weights.split(","), ints(a.seeds), controls)
     a.out.mkdir(parents=True, exist_ok=True)
     rows = [train_head(a.data, a.mapper, a.out, h, a.train_fraction) for h in heads]
     results = {

@@ -38,6 +38,14 @@ def test_plan_trains_the_shared_head_once(heads):
         "features-random-init1",
     }
 
+    # only the ImageNet-init control: the random-init heads are left out
+    only = heads.plan([600], 1200, ["sqrt"], [0], ("imagenet",))
+    assert [h.name for h in only] == [
+        "pretrained-600steps-sqrt-subset0",
+        "pretrained-1200steps-sqrt-subset0",
+        "imagenet-1200steps-sqrt-subset0-init0",
+    ]
+
 
 def _row(heads, mode, steps, seconds, f1=0.2, weights="sqrt", subset=0, init=None):
     return {
