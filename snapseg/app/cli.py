@@ -16,7 +16,6 @@ import argparse
 import contextlib
 import importlib
 import sys
-import warnings
 from importlib.metadata import PackageNotFoundError, version
 
 from snapseg.infra.atomic import DISK_ERRNOS, remove_temporaries
@@ -88,9 +87,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    # torch's pytree deprecation, triggered inside Lightning at every fit: not the user's concern
-    warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
-
     configure(-1 if args.quiet else args.verbose)
     module = importlib.import_module(COMMANDS[args.command][0])
     if getattr(args, "print_config", False):

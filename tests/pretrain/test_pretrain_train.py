@@ -86,8 +86,10 @@ def test_cli_run_folder_and_resume(dataset, tmp_path, capsys):
     assert bar_lines and "3/3" in bar_lines[-1] and "train/objective" in bar_lines[-1]
     assert "val/loss " in bar_lines[-1] and "(chance " in bar_lines[-1]
     # the tiny dataset's epoch is shorter than the logging interval: metrics are still logged (the header
-    # below), without Lightning's warning that they may not be
-    assert not [w for w in caught if "smaller than the logging interval" in str(w.message)]
+    # below), without Lightning's warning that they may not be; nor torch's pytree deprecation inside Lightning
+    assert not [
+        w for w in caught if "smaller than the logging interval" in str(w.message) or "LeafSpec" in str(w.message)
+    ]
     for name in (
         "mapper.json",
         "mapper.safetensors",
