@@ -74,7 +74,7 @@ class StageBar(L.Callback):
         self._bar.update(trainer.global_step - self._bar.n)
 
     def on_validation_end(self, trainer: L.Trainer, module: L.LightningModule) -> None:
-        if not trainer.sanity_checking:
+        if trainer.is_global_zero and not trainer.sanity_checking:
             shown = ", ".join(f"{k} {v:.4g}" for k, v in sorted(_scalars(trainer.callback_metrics).items()))
             log.debug(f"step {trainer.global_step}: {shown}")
 
