@@ -16,6 +16,7 @@ QUOTED = {
     "demo.json": ("bench_demo.py", "results_table", ("README.md", "docs/benchmarks.md")),
     "frozen_cache.json": ("bench_frozen_cache.py", "table", ("docs/benchmarks.md",)),
     "object_heads.json": ("bench_object_heads.py", "table", ("docs/benchmarks.md",)),
+    "head_step.json": ("bench_head_step.py", "table", ("docs/benchmarks.md",)),
     "learning_curve.json": ("bench_learning_curve.py", "results_table", ("docs/benchmarks.md",)),
 }
 
