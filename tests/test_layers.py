@@ -60,6 +60,8 @@ LAZY_FIRST_PARTY = {
     # The output contracts are read by `snapseg demo --help` and the API's import; the dataset reader imports
     # torch (through the cameras).
     ("snapseg.data.outputs", "snapseg.data.dataset"),
+    # `snapseg import --help` builds the orthophoto importer's flags; its raster code imports rasterio and pyproj.
+    ("snapseg.importers.orthophoto", "snapseg.importers.georaster"),
 }
 
 
