@@ -60,15 +60,16 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
     InputError when the file cannot be read or placed in the dataset's CRS.
     """
 
-    from . import georaster as gr  # lazy: rasterio and pyproj (0.5 s), kept off `snapseg import --help`
+    # lazy: rasterio and pyproj (0.5 s), kept off `snapseg import --help`
+    from .georaster import PixelMapper, check_spec, crop, open_source, tile_corners, tile_samples
 
-    gr.check_spec(spec)
+    check_spec(spec)
     root = Path(root)
     aid, margin, time = spec["id"], float(spec.get("margin", 8.0)), float(spec.get("time") or 0.0)
     dst_crs = georef.pyproj_crs()
     origin = np.asarray(georef.origin[:2], np.float64)
     notes: list[str] = []
-    with gr.open_source(spec) as src:
+    with open_source(spec) as src:
         name = src.path.name
         if dst_crs is None and src.crs is not None:
             raise InputError(
@@ -78,19 +79,19 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
             )
         if dst_crs is not None and src.crs is None:
             raise InputError(src.path, f"has no CRS of its own; pass --crs (the dataset is in {dst_crs.name!r})")
-        m = gr.PixelMapper(src, dst_crs)
+        m = PixelMapper(src, dst_crs)
         for seg in segments:
             seg.aerial = [a for a in seg.aerial if a.id != aid]
             if not seg.tiles:
                 continue
-            samples = np.concatenate([gr.tile_samples(t.tile) for t in seg.tiles]) + origin
+            samples = np.concatenate([tile_samples(t.tile) for t in seg.tiles]) + origin
             cover = float(m.inside(samples).mean())
             if cover == 0:
                 notes.append(f"segment {seg.id}: not covered by {name}; no aerial image")
                 continue
-            corners = np.concatenate([gr.tile_corners(t.tile) for t in seg.tiles]) + origin
+            corners = np.concatenate([tile_corners(t.tile) for t in seg.tiles]) + origin
             lo, hi = corners.min(0) - margin, corners.max(0) + margin
-            img, x0, y0, gsd = gr.crop(m, (lo[0], lo[1], hi[0], hi[1]), dst_crs)
+            img, x0, y0, gsd = crop(m, (lo[0], lo[1], hi[0], hi[1]), dst_crs)
             if cover < 1:
                 notes.append(
                     f"segment {seg.id}: {name} covers only {100 * cover:.0f}% of its tiles; "
