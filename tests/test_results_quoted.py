@@ -3,12 +3,12 @@ bench's own table function, appears verbatim in the docs that quote it."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
+
+from helpers.bench_scripts import load_bench
 
 ROOT = Path(__file__).resolve().parents[1]
 # results file -> (the bench script that wrote it, its function that renders the table, the docs that quote it)
@@ -21,19 +21,12 @@ QUOTED = {
 }
 
 
-def _bench(script: str, monkeypatch):
-    spec = importlib.util.spec_from_file_location(script.removesuffix(".py"), ROOT / "bench" / script)
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, module)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.parametrize("results", sorted(QUOTED))
 def test_docs_quote_the_results_file(results, monkeypatch):
     script, render, docs = QUOTED[results]
-    monkeypatch.syspath_prepend(str(ROOT / "bench"))  # a bench imports its neighbours as a script does
-    table = getattr(_bench(script, monkeypatch), render)(json.loads((ROOT / "bench" / "results" / results).read_text()))
+    table = getattr(load_bench(script, monkeypatch), render)(
+        json.loads((ROOT / "bench" / "results" / results).read_text())
+    )
     for doc in docs:
         assert table in (ROOT / doc).read_text(), f"{doc} does not quote bench/results/{results} as it is now"
 

@@ -2,26 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
-import sys
-from pathlib import Path
 from types import ModuleType
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "gpu_check.py"
+from helpers.bench_scripts import load_bench
 
 
 @pytest.fixture
 def gpu_check(monkeypatch) -> ModuleType:
-    """The script as a module (bench/ is not a package); registered in sys.modules for its dataclasses."""
-    spec = importlib.util.spec_from_file_location("gpu_check", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "gpu_check", module)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("gpu_check.py", monkeypatch)
 
 
 @pytest.mark.usefixtures("one_thread")

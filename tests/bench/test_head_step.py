@@ -2,25 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
 import torch
 
-BENCH = Path(__file__).resolve().parents[2] / "bench"
+from helpers.bench_scripts import load_bench
 
 
 @pytest.fixture
-def bench(monkeypatch):
-    monkeypatch.syspath_prepend(str(BENCH))  # it imports its neighbours as a script does
-    spec = importlib.util.spec_from_file_location("bench_head_step", BENCH / "bench_head_step.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "bench_head_step", module)
-    spec.loader.exec_module(module)
-    return module
+def bench(monkeypatch) -> ModuleType:
+    return load_bench("bench_head_step.py", monkeypatch)
 
 
 def test_random_tiles_have_the_cached_layout(bench):

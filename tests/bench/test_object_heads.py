@@ -2,25 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
 from types import ModuleType
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[2] / "bench"
+from helpers.bench_scripts import load_bench
 
 
 @pytest.fixture
 def heads(monkeypatch) -> ModuleType:
-    """The script as a module (bench/ is not a package); registered in sys.modules for its dataclasses."""
-    monkeypatch.syspath_prepend(str(BENCH))  # it imports its neighbours as a script does
-    spec = importlib.util.spec_from_file_location("bench_object_heads", BENCH / "bench_object_heads.py")
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "bench_object_heads", module)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("bench_object_heads.py", monkeypatch)
 
 
 def test_plan_trains_the_shared_head_once(heads):
