@@ -95,7 +95,7 @@ def train_head(data: Path, mapper: Path, out: Path, h: Head, fraction: float) ->
         finetune(data, mapper, run.root, opts, features_dir=out / h.features)
         seconds = round(time.perf_counter() - t, 1)
     rep = run.report()
-    within = rep["objects_within"]["1m"]
+    within, cal = rep["objects_within"]["1m"], rep["calibrated"]["classes"]
     return {
         **{k: getattr(h, k) for k in ("mode", "steps", "weights", "subset_seed", "init_seed")},
         "seconds": seconds,
@@ -103,8 +103,9 @@ def train_head(data: Path, mapper: Path, out: Path, h: Head, fraction: float) ->
         "object_f1_1m_classes": {c: within["classes"][c]["f1"] for c in OBJECT_CLASSES},
         "object_cell_map": rep["object"]["mean_ap"],
         "mean_ap": rep["mean_ap"],
-        # a class predicts when some cell passes its calibrated threshold (true or false positives)
-        "predicting": sum(rep["classes"][c]["tp"] + rep["classes"][c]["fp"] > 0 for c in OBJECT_CLASSES),
+        # a class predicts when some cell passes its calibrated threshold (true or false positives); the report's
+        # top-level "classes" count at the paper's 0.5
+        "predicting": sum(cal[c]["tp"] + cal[c]["fp"] > 0 for c in OBJECT_CLASSES),
         "trivial_object_f1_1m": rep["trivial"]["objects_within"]["1m"]["mean_f1"],
     }
 
