@@ -52,6 +52,9 @@ UNFOUNDED_WARNINGS = (
     # both stages' loaders are resumable: they rebuild the rest of the run's draw from the trainer's global step
     # (tests/pretrain/test_pretrain_train.py, tests/e2e/test_faults.py: a resumed run equals an uninterrupted one)
     r"You're resuming from a checkpoint that ended before the epoch ended",
+    # a rerun of a finished run resumes at its last step: the rest of its draw is empty and it trains nothing, by
+    # design (an empty train split is refused before any fit: InputError in both stages' data)
+    r"Total length of `\w+` across ranks is zero",
     # torch's pytree deprecation, raised inside Lightning (2.6) at every fit with torch 2.13: not the user's concern
     r".*LeafSpec",
 )

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import lightning as L
@@ -259,7 +260,11 @@ def test_a_damaged_feature_cache_entry_is_detected_and_rebuilt(city, tmp_path):
     arrays["features"] = arrays["features"] + np.float16(1)  # digests left as they were
     np.savez_compressed(edited, **arrays)
     untouched = {p: p.stat().st_mtime_ns for p in entries[3:]}
-    assert main(args) == 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(args) == 0
+    # the rerun of a finished run trains nothing: no warning that its (empty) loaders are empty
+    assert not [w for w in caught if "across ranks is zero" in str(w.message)]
     for p, before in originals.items():
         with np.load(p) as z, np.load(io.BytesIO(before)) as zb:
             assert all(np.array_equal(z[k], zb[k]) for k in zb.files), p
