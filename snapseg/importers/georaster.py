@@ -30,7 +30,6 @@ from rasterio.windows import Window
 from snapseg.infra.errors import InputError
 
 KINDS = ("geotiff", "worldfile")
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 MAX_PIXELS = 200_000_000  # one crop; larger ones are refused rather than exhausting memory
 
 
@@ -58,10 +57,6 @@ def read_world_file(path: Path):
     if abs(a * e - b * d) < 1e-18:
         raise InputError(path, "degenerate world file: its pixel axes are parallel")
     return Affine(a, b, c - a / 2 - b / 2, d, e, f - d / 2 - e / 2)
-
-
-def detect_kind(path: Path) -> str:
-    return "worldfile" if path.suffix.lower() in IMAGE_SUFFIXES else "geotiff"
 
 
 # --------------------------------------------------------------------------------------------

@@ -35,6 +35,12 @@ from snapseg.infra.atomic import read_json, write_json
 from snapseg.infra.errors import InputError
 from snapseg.infra.progress import log
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")  # a source of these is an image with a world file
+
+
+def detect_kind(path: Path) -> str:
+    return "worldfile" if path.suffix.lower() in IMAGE_SUFFIXES else "geotiff"
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", type=Path, metavar="FILE", help="GeoTIFF/COG, or PNG/JPEG with a world file")
@@ -105,8 +111,6 @@ def attach(root: Path, georef, segments: list, spec: dict) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Attach FILE to every segment of --data, rewrite their segment.json and record it in capture.json."""
-
-    from .georaster import detect_kind  # lazy: rasterio and pyproj (0.5 s), kept off `snapseg import --help`
 
     root: Path = args.data
     reader = DatasetReader(root)
